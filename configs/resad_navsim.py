@@ -1,0 +1,21 @@
+"""ResAD on NAVSIM with the paper's settings (ResNet-34, 256x1024 camera, K_train 20, K_infer 200)."""
+
+
+from resad_jax.config import Config, DataConfig, EvaluationConfig, TrainingConfig
+
+
+def get_config() -> Config:
+    return Config(
+        name="resad_navsim",
+        data=DataConfig(data_root="data/navsim", train_split="trainval", val_split="test",
+                        test_split="test", batch_size=512, num_workers=8),
+        training=TrainingConfig(num_modes=20, num_epochs=100, learning_rate=6e-4,
+                                weight_decay=1e-4, warmup_epochs=3.0),
+        evaluation=EvaluationConfig(k_infer=200, num_steps=2, version="v1"),
+    )
+
+
+if __name__ == "__main__":
+    from resad_jax.config import format_tree
+
+    print(format_tree(get_config()))

@@ -1,0 +1,37 @@
+"""CPU-sized ResAD for the synthetic default dataset: tests, the README's main command, debugging.
+
+Small images (64x256 camera, 64x64 LiDAR), ResNet-18 at quarter width, d_model 64.
+"""
+
+import dataclasses
+
+from configs import resad_navsim
+
+
+def get_config():
+    c = resad_navsim.get_config()
+    c = dataclasses.replace(
+        c,
+        name="resad_tiny",
+        data=dataclasses.replace(
+            c.data, data_root="data/synthetic", train_split="train", val_split="test", test_split="test",
+            camera_height=64, camera_width=256, lidar_resolution=64, bev_height=32, bev_width=64,
+            batch_size=8, num_workers=0,
+        ),
+        model=dataclasses.replace(
+            c.model, d_model=64, num_heads=4,
+            encoder=dataclasses.replace(
+                c.model.encoder, image_backbone="resnet18", lidar_backbone="resnet18", width_multiplier=0.25,
+                img_vert_anchors=2, img_horz_anchors=8, lidar_vert_anchors=2, lidar_horz_anchors=2,
+                gpt_layers=1, bev_features_channels=16, bev_feature_size=16, tf_num_layers=1, tf_d_ffn=128,
+            ),
+            decoder=dataclasses.replace(c.model.decoder, d_ffn=128, pos_embed_dim=16),
+        ),
+        ranker=dataclasses.replace(c.ranker, num_layers=1, d_ffn=128),
+        training=dataclasses.replace(
+            c.training, num_modes=8, max_steps=200, learning_rate=1e-3, warmup_epochs=0.5,
+            log_every_steps=10, checkpoint_every_steps=100, eval_every_steps=100, grad_clip_norm=1.0,
+        ),
+        evaluation=dataclasses.replace(c.evaluation, k_infer=8, k_sweep=(1, 2, 4, 8, 16), batch_size=4),
+    )
+    return c

@@ -1,0 +1,451 @@
+"""Typed, frozen experiment configuration.
+
+A config is a tree of frozen dataclasses (`Config` at the root). Files in
+`configs/` expose `get_config() -> Config`; variants import a base file and
+override it with `dataclasses.replace` or :func:`override`.
+
+`load_config(path, overrides)` loads such a file and applies dotted overrides
+(`"model.d_model=128"`), converting every value to the field's declared type.
+Unknown keys and values that do not convert raise :class:`ConfigError`, naming
+the key and listing the allowed ones. Configs round-trip through JSON
+(:func:`to_json` / :func:`from_json`); checkpoints store them that way.
+
+Design note: one definition per field. Other modules read fields from here and
+never re-declare defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.util
+import json
+import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, Optional, Sequence
+
+
+class ConfigError(ValueError):
+    """A config key or value is invalid. The message names the key."""
+
+
+# --------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the NAVSIM-format dataset lives and how features are built."""
+
+    data_root: str = "data/synthetic"  # NAVSIM-format root (navsim_logs/, sensor_blobs/, maps/)
+    train_split: str = "train"
+    val_split: str = "test"
+    test_split: str = "test"
+    train_scene_filter: str = ""  # optional scene-filter file (token list); "" = all scenes
+    test_scene_filter: str = ""
+    num_history_frames: int = 4
+    num_future_frames: int = 10
+    frame_interval: int = 1
+    has_route: bool = True
+    # Camera feature (l0 | f0 | r0 stitched, resized): height, width.
+    camera_height: int = 256
+    camera_width: int = 1024
+    # LiDAR BEV histogram.
+    lidar_resolution: int = 256  # pixels per side
+    lidar_range_m: float = 32.0
+    lidar_split_height_m: float = 0.2
+    lidar_max_height_m: float = 100.0
+    lidar_hist_max_per_pixel: int = 5
+    # Targets.
+    num_agents: int = 30
+    bev_height: int = 128
+    bev_width: int = 256
+    bev_num_classes: int = 7
+    bev_radius_m: float = 32.0
+    # Pipeline.
+    batch_size: int = 64  # global batch (all devices, all hosts)
+    num_workers: int = 2
+    prefetch_buffer_size: int = 2
+    shuffle_seed: int = 0
+    cache_dir: str = ""  # "" = no on-disk feature cache
+    skip_bad_scenes: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """Transfuser-style camera + LiDAR encoder."""
+
+    image_backbone: Literal["resnet18", "resnet34"] = "resnet34"
+    lidar_backbone: Literal["resnet18", "resnet34"] = "resnet34"
+    width_multiplier: float = 1.0  # scales ResNet channels (tiny configs)
+    img_vert_anchors: int = 8
+    img_horz_anchors: int = 32
+    lidar_vert_anchors: int = 8
+    lidar_horz_anchors: int = 8
+    gpt_layers: int = 2
+    gpt_heads: int = 4
+    gpt_block_exp: int = 4
+    gpt_dropout: float = 0.1
+    bev_features_channels: int = 64
+    bev_feature_size: int = 64  # BEV FPN output is bev_feature_size x bev_feature_size
+    tf_num_layers: int = 3
+    tf_d_ffn: int = 1024
+    tf_dropout: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DecoderConfig:
+    """Diffusion decoder (DiffusionDrive layer, cascaded)."""
+
+    num_layers: int = 2
+    d_ffn: int = 1024
+    dropout: float = 0.1
+    pos_embed_dim: int = 64  # sine embedding per coordinate
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    d_model: int = 256
+    num_heads: int = 8
+    num_poses: int = 8
+    encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+    decoder: DecoderConfig = dataclasses.field(default_factory=DecoderConfig)
+    # Ablation switches (paper's M0-M4 and plug-and-play tables).
+    residual_modelling: bool = True  # False: predict the trajectory itself (vanilla min-max norm)
+    trajectory_head: Literal["diffusion", "mlp"] = "diffusion"  # "mlp": plain Transfuser head
+    dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (params stay float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class ResidualConfig:
+    """Inertial reference, IRP and PRNorm (paper sec. 3.2-3.3)."""
+
+    horizon_s: float = 4.0
+    interval_s: float = 0.5
+    lateral_velocity: bool = True  # False: v0 = (vx, 0) (author branch)
+    use_prnorm: bool = True
+    prnorm_granularity: Literal["per_point", "per_axis"] = "per_point"
+    gamma: float = 1.0
+    eps: float = 1e-6
+    use_perturbation: bool = True  # IRP on/off (off = K copies of the unperturbed reference)
+    sigma_v: tuple[float, float] = (1.5, 0.75)  # (sigma_vx, sigma_vy) in m/s
+    keep_unperturbed_mode0: bool = False
+    fit_with_perturbation: bool = True
+    fit_draws_per_scene: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffusionConfig:
+    num_timesteps: int = 1000
+    schedule: Literal["scaled_linear", "linear", "cosine"] = "scaled_linear"
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    spacing: Literal["leading", "trailing"] = "leading"
+    clip_sample: bool = True  # clip x0 to [-gamma, gamma] in DDIM steps
+
+
+@dataclasses.dataclass(frozen=True)
+class RankerConfig:
+    enabled: bool = True
+    num_layers: int = 2
+    d_ffn: int = 1024
+    vocabulary_size: int = 0  # extra k-means trajectories of the train split (0 = none)
+    stage: Literal["second", "joint"] = "second"
+    # Selection: sum_m w_m log sigmoid(s_m) + w_imi log softmax(imi).
+    weight_imitation: float = 1.0
+    weight_nc: float = 1.0
+    weight_dac: float = 1.0
+    weight_ep: float = 1.0
+    weight_ttc: float = 1.0
+    weight_c: float = 1.0
+    weight_ddc: float = 1.0
+    weight_tlc: float = 1.0
+    weight_lk: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ScoringConfig:
+    """PDM scorer padding sizes and metric version."""
+
+    version: Literal["v1", "v2"] = "v1"
+    max_polygons: int = 64
+    max_polygon_vertices: int = 64
+    max_lanes: int = 64
+    max_agents: int = 64
+    max_centerline_points: int = 256
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    space: Literal["normalized", "metric"] = "normalized"
+    assignment: Literal["all", "winner"] = "all"
+    trajectory_weight: float = 12.0
+    heading_weight: float = 1.0
+    agent_class_weight: float = 10.0
+    agent_box_weight: float = 1.0
+    bev_semantic_weight: float = 14.0
+    ranker_imitation_weight: float = 1.0
+    ranker_metric_weight: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingConfig:
+    seed: int = 0
+    num_modes: int = 20  # K_train
+    num_epochs: int = 100
+    max_steps: int = 0  # 0 = derived from num_epochs
+    learning_rate: float = 6e-4
+    min_learning_rate: float = 1e-6
+    weight_decay: float = 1e-4
+    warmup_epochs: float = 3.0
+    grad_clip_norm: float = 0.0  # 0 = off
+    log_every_steps: int = 50
+    checkpoint_every_steps: int = 1000
+    keep_checkpoints: int = 3
+    eval_every_steps: int = 5000
+    ranker_steps: int = 0  # second-stage ranker steps (0 = none)
+    mesh_model_axis: int = 1  # >1 shards params over a 'model' axis
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationConfig:
+    k_infer: int = 20
+    num_steps: int = 2
+    version: Literal["v1", "v2"] = "v1"
+    k_sweep: tuple[int, ...] = (1, 2, 5, 10, 20, 50, 100, 200)
+    batch_size: int = 8
+    render: int = 0
+    allow_incomplete: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    name: str = "resad"
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    residual: ResidualConfig = dataclasses.field(default_factory=ResidualConfig)
+    diffusion: DiffusionConfig = dataclasses.field(default_factory=DiffusionConfig)
+    ranker: RankerConfig = dataclasses.field(default_factory=RankerConfig)
+    scoring: ScoringConfig = dataclasses.field(default_factory=ScoringConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    training: TrainingConfig = dataclasses.field(default_factory=TrainingConfig)
+    evaluation: EvaluationConfig = dataclasses.field(default_factory=EvaluationConfig)
+
+
+# --------------------------------------------------------------------------
+# Type conversion
+# --------------------------------------------------------------------------
+
+
+def _field_types(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _type_name(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(key: str, value: Any, tp) -> Any:
+    """Converts `value` (a string from the command line, or a JSON value) to `tp`."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        non_none = [a for a in args if a is not type(None)]
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+        return _convert(key, value, non_none[0])
+    if origin is Literal:
+        for allowed in args:
+            if value == allowed or (isinstance(value, str) and str(allowed) == value):
+                return allowed
+        raise ConfigError(f"{key}: {value!r} is not {_type_name(tp)}")
+    if origin is tuple:
+        if isinstance(value, str):
+            text = value.strip().strip("()[]")
+            items = [v.strip() for v in text.split(",") if v.strip()] if text else []
+        elif isinstance(value, (list, tuple)):
+            items = list(value)
+        else:
+            raise ConfigError(f"{key}: expected a tuple, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(f"{key}[{i}]", v, args[0]) for i, v in enumerate(items))
+        if len(items) != len(args):
+            raise ConfigError(f"{key}: expected {len(args)} values, got {len(items)} ({value!r})")
+        return tuple(_convert(f"{key}[{i}]", v, a) for i, (v, a) in enumerate(zip(items, args)))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"{key}: expected a bool (true/false), got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}: expected an int, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        try:
+            return int(str(value))
+        except ValueError:
+            raise ConfigError(f"{key}: expected an int, got {value!r}") from None
+    if tp is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}: expected a float, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}: expected a float, got {value!r}") from None
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping for section {tp.__name__}, got {value!r}")
+        return from_dict(value, tp, prefix=key + ".")
+    raise ConfigError(f"{key}: unsupported field type {tp!r}")
+
+
+# --------------------------------------------------------------------------
+# Dict / JSON
+# --------------------------------------------------------------------------
+
+
+def to_dict(config) -> dict[str, Any]:
+    """Nested plain dict (tuples become lists)."""
+    out = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def from_dict(data: dict[str, Any], cls=Config, prefix: str = ""):
+    """Builds `cls` from a nested dict; unknown keys raise, missing keys take defaults."""
+    hints = _field_types(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = [k for k in data if k not in names]
+    if unknown:
+        raise ConfigError(
+            f"unknown config key {prefix + unknown[0]!r}; allowed keys in "
+            f"{prefix.rstrip('.') or 'the root'}: {', '.join(names)}"
+        )
+    kwargs = {k: _convert(prefix + k, v, hints[k]) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_json(config) -> str:
+    return json.dumps(to_dict(config), indent=2, sort_keys=False)
+
+
+def from_json(text: str, cls=Config):
+    return from_dict(json.loads(text), cls)
+
+
+def config_hash(config) -> str:
+    """A short stable hash of the resolved config (for result tables and caches)."""
+    blob = json.dumps(to_dict(config), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def format_tree(config, indent: int = 0) -> str:
+    """The resolved config as a readable indented tree."""
+    lines = []
+    pad = "  " * indent
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v):
+            lines.append(f"{pad}{f.name}:")
+            lines.append(format_tree(v, indent + 1))
+        else:
+            lines.append(f"{pad}{f.name}: {v!r}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------
+# Overrides and loading
+# --------------------------------------------------------------------------
+
+
+def override(config, key: str, value: Any):
+    """Returns a copy of `config` with the dotted `key` set to `value` (converted)."""
+    parts = key.split(".")
+    node = config
+    path = ""
+    for i, part in enumerate(parts):
+        names = [f.name for f in dataclasses.fields(node)]
+        if part not in names:
+            where = path.rstrip(".") or "the root"
+            raise ConfigError(f"unknown config key {key!r}: {where} has no field {part!r}; allowed: {', '.join(names)}")
+        path += part + "."
+        if i < len(parts) - 1:
+            node = getattr(node, part)
+            if not dataclasses.is_dataclass(node):
+                raise ConfigError(f"unknown config key {key!r}: {path.rstrip('.')} is a value, not a section")
+    return _set(config, parts, value, key)
+
+
+def _set(node, parts, value, key):
+    name = parts[0]
+    if len(parts) == 1:
+        tp = _field_types(type(node))[name]
+        if dataclasses.is_dataclass(tp) and not isinstance(value, dict):
+            raise ConfigError(f"{key} is a section; set one of its fields, e.g. {key}.<field>=...")
+        return dataclasses.replace(node, **{name: _convert(key, value, tp)})
+    child = _set(getattr(node, name), parts[1:], value, key)
+    return dataclasses.replace(node, **{name: child})
+
+
+def apply_overrides(config, overrides: Sequence[str] | None):
+    """Applies `key=value` strings in order."""
+    for item in overrides or ():
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key=value (e.g. model.d_model=128)")
+        k, v = item.split("=", 1)
+        config = override(config, k.strip(), v.strip())
+    return config
+
+
+def load_config(path: str | Path, overrides: Sequence[str] | None = None) -> Config:
+    """Loads `get_config()` from a Python config file (or a .json) and applies overrides."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"config file {path} does not exist")
+    if path.suffix == ".json":
+        config = from_json(path.read_text())
+    else:
+        # Variants import their base as `configs.<name>`: make the folder above
+        # `configs/` importable while the file runs.
+        root = str(path.resolve().parent.parent)
+        added = root not in sys.path
+        if added:
+            sys.path.insert(0, root)
+        try:
+            spec = importlib.util.spec_from_file_location(f"_resad_config_{path.stem}", path)
+            module = importlib.util.module_from_spec(spec)
+            assert spec.loader is not None
+            spec.loader.exec_module(module)
+        finally:
+            if added:
+                sys.path.remove(root)
+        if not hasattr(module, "get_config"):
+            raise ConfigError(f"config file {path} has no get_config() function")
+        config = module.get_config()
+        if not isinstance(config, Config):
+            raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, expected resad_jax.config.Config")
+    return apply_overrides(config, overrides)
