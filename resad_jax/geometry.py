@@ -1,0 +1,270 @@
+"""SE(2) and polygon geometry, written once for numpy and jax.numpy.
+
+Every function takes arrays of either kind and an optional `xp=` array namespace.
+By default the namespace is inferred: if any argument is a jax array (or tracer)
+the result is jnp, otherwise numpy. The data pipeline (numpy, in grain workers)
+and the jnp scorer / model therefore share one implementation.
+
+Conventions:
+  * A pose is `[..., 3] = (x, y, heading)`, heading in radians, counter-clockwise
+    from +x. A box is `[..., 5] = (x, y, heading, length, width)` with (x, y) its centre.
+  * "ego frame": x forward along the ego heading, y to the left, origin at the ego pose.
+  * All functions broadcast over arbitrary leading dimensions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _is_jax(x) -> bool:
+    mod = type(x).__module__
+    return mod.startswith("jax") or mod.startswith("jaxlib")
+
+
+def array_namespace(*arrays):
+    """jnp if any argument is a jax array or tracer, else numpy."""
+    for a in arrays:
+        if _is_jax(a):
+            import jax.numpy as jnp
+
+            return jnp
+    return np
+
+
+def _ns(xp, *arrays):
+    return xp if xp is not None else array_namespace(*arrays)
+
+
+# ---------------------------------------------------------------------------
+# Angles and SE(2)
+# ---------------------------------------------------------------------------
+
+
+def wrap_angle(angle, xp=None):
+    """Wraps angles to [-pi, pi)."""
+    xp = _ns(xp, angle)
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def se2_compose(a, b, xp=None):
+    """Pose composition a ∘ b: `b` expressed in the frame of `a` -> in a's parent frame.
+
+    Args:
+      a, b: poses `[..., 3]`.
+    Returns:
+      `[..., 3]`, heading wrapped to [-pi, pi).
+    """
+    xp = _ns(xp, a, b)
+    c, s = xp.cos(a[..., 2]), xp.sin(a[..., 2])
+    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    h = wrap_angle(a[..., 2] + b[..., 2], xp=xp)
+    return xp.stack([x, y, h], axis=-1)
+
+
+def se2_inverse(p, xp=None):
+    """Inverse pose: se2_compose(p, se2_inverse(p)) == identity."""
+    xp = _ns(xp, p)
+    c, s = xp.cos(p[..., 2]), xp.sin(p[..., 2])
+    x = -(c * p[..., 0] + s * p[..., 1])
+    y = s * p[..., 0] - c * p[..., 1]
+    return xp.stack([x, y, wrap_angle(-p[..., 2], xp=xp)], axis=-1)
+
+
+def transform_points(points, pose, xp=None):
+    """Maps points given in the local frame of `pose` into the pose's parent frame.
+
+    Args:
+      points: `[..., N, 2]` local coordinates.
+      pose: `[..., 3]`, broadcast against the leading dims of `points`.
+    Returns:
+      `[..., N, 2]`.
+    """
+    xp = _ns(xp, points, pose)
+    c = xp.cos(pose[..., 2])[..., None]
+    s = xp.sin(pose[..., 2])[..., None]
+    x = pose[..., 0][..., None] + c * points[..., 0] - s * points[..., 1]
+    y = pose[..., 1][..., None] + s * points[..., 0] + c * points[..., 1]
+    return xp.stack([x, y], axis=-1)
+
+
+def _inverse_transform_points(points, pose, xp):
+    c = xp.cos(pose[..., 2])[..., None]
+    s = xp.sin(pose[..., 2])[..., None]
+    dx = points[..., 0] - pose[..., 0][..., None]
+    dy = points[..., 1] - pose[..., 1][..., None]
+    return xp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def to_ego_frame(x_global, ego_pose, xp=None):
+    """Global points `[..., N, 2]` or poses `[..., N, 3]` -> the ego frame of `ego_pose [..., 3]`."""
+    xp = _ns(xp, x_global, ego_pose)
+    xy = _inverse_transform_points(x_global[..., :2], ego_pose, xp)
+    if x_global.shape[-1] == 2:
+        return xy
+    h = wrap_angle(x_global[..., 2] - ego_pose[..., 2][..., None], xp=xp)
+    return xp.concatenate([xy, h[..., None]], axis=-1)
+
+
+def to_global_frame(x_ego, ego_pose, xp=None):
+    """Ego-frame points `[..., N, 2]` or poses `[..., N, 3]` -> global; inverse of `to_ego_frame`."""
+    xp = _ns(xp, x_ego, ego_pose)
+    xy = transform_points(x_ego[..., :2], ego_pose, xp=xp)
+    if x_ego.shape[-1] == 2:
+        return xy
+    h = wrap_angle(x_ego[..., 2] + ego_pose[..., 2][..., None], xp=xp)
+    return xp.concatenate([xy, h[..., None]], axis=-1)
+
+
+# ---------------------------------------------------------------------------
+# Boxes and polygons
+# ---------------------------------------------------------------------------
+
+
+def box_corners(boxes, xp=None):
+    """Corners of oriented boxes.
+
+    Args:
+      boxes: `[..., 5]` = (x, y, heading, length, width).
+    Returns:
+      `[..., 4, 2]` in the order front-left, rear-left, rear-right, front-right
+      (counter-clockwise).
+    """
+    xp = _ns(xp, boxes)
+    half_l = boxes[..., 3] / 2.0
+    half_w = boxes[..., 4] / 2.0
+    local = xp.stack(
+        [
+            xp.stack([half_l, half_w], axis=-1),
+            xp.stack([-half_l, half_w], axis=-1),
+            xp.stack([-half_l, -half_w], axis=-1),
+            xp.stack([half_l, -half_w], axis=-1),
+        ],
+        axis=-2,
+    )
+    return transform_points(local, boxes[..., :3], xp=xp)
+
+
+def _project(corners, axis, xp):
+    # corners [..., 4, 2], axis [..., 2] -> min, max [...]
+    proj = xp.sum(corners * axis[..., None, :], axis=-1)
+    return xp.min(proj, axis=-1), xp.max(proj, axis=-1)
+
+
+def boxes_overlap(a, b, xp=None):
+    """Separating-axis test for two oriented boxes; touching counts as overlapping.
+
+    Args:
+      a, b: `[..., 5]` boxes (broadcast against each other).
+    Returns:
+      `[...]` bool.
+    """
+    xp = _ns(xp, a, b)
+    ca = box_corners(a, xp=xp)
+    cb = box_corners(b, xp=xp)
+    ca, cb = xp.broadcast_arrays(ca, cb)
+    separated = None
+    for heading in (a[..., 2], b[..., 2]):
+        for angle in (heading, heading + np.pi / 2):
+            axis = xp.stack([xp.cos(angle), xp.sin(angle)], axis=-1)
+            axis = xp.broadcast_to(axis, ca.shape[:-2] + (2,))
+            amin, amax = _project(ca, axis, xp)
+            bmin, bmax = _project(cb, axis, xp)
+            sep = (amax < bmin) | (bmax < amin)
+            separated = sep if separated is None else (separated | sep)
+    return ~separated
+
+
+def points_in_polygon(points, polygon, vertex_mask=None, xp=None):
+    """Even-odd (ray casting) point-in-polygon for padded polygons.
+
+    Args:
+      points: `[..., N, 2]`.
+      polygon: `[..., V, 2]` vertices in order (closed implicitly; no repeated last vertex
+        needed). Padded vertices are ignored where `vertex_mask` is False; the valid
+        vertices must come first.
+      vertex_mask: `[..., V]` bool, or None (all valid).
+    Returns:
+      `[..., N]` bool. Points exactly on an edge may fall on either side.
+    """
+    xp = _ns(xp, points, polygon, vertex_mask)
+    if vertex_mask is None:
+        vertex_mask = xp.ones(polygon.shape[:-1], dtype=bool)
+    # Edge i goes from vertex i to the next valid vertex (wrapping to vertex 0 after the last valid).
+    p1, p2 = _edges(polygon, vertex_mask, xp)
+    x1, y1 = p1[..., None, :, 0], p1[..., None, :, 1]  # [..., 1, V]
+    x2, y2 = p2[..., None, :, 0], p2[..., None, :, 1]
+    px, py = points[..., :, None, 0], points[..., :, None, 1]  # [..., N, 1]
+    crosses = (y1 > py) != (y2 > py)
+    dy = xp.where(y2 - y1 == 0, 1.0, y2 - y1)
+    x_at = x1 + (py - y1) * (x2 - x1) / dy
+    hit = crosses & (px < x_at) & vertex_mask[..., None, :]
+    return (xp.sum(hit.astype(np.int32), axis=-1) % 2) == 1
+
+
+def _orient(ax, ay, bx, by, cx, cy):
+    return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+
+def segments_intersect(p1, p2, q1, q2, xp=None):
+    """Whether segments p1-p2 and q1-q2 intersect (touching and collinear overlap included).
+
+    Args:
+      p1, p2, q1, q2: `[..., 2]` (broadcast).
+    Returns:
+      `[...]` bool.
+    """
+    xp = _ns(xp, p1, p2, q1, q2)
+    d1 = _orient(q1[..., 0], q1[..., 1], q2[..., 0], q2[..., 1], p1[..., 0], p1[..., 1])
+    d2 = _orient(q1[..., 0], q1[..., 1], q2[..., 0], q2[..., 1], p2[..., 0], p2[..., 1])
+    d3 = _orient(p1[..., 0], p1[..., 1], p2[..., 0], p2[..., 1], q1[..., 0], q1[..., 1])
+    d4 = _orient(p1[..., 0], p1[..., 1], p2[..., 0], p2[..., 1], q2[..., 0], q2[..., 1])
+    proper = (((d1 > 0) & (d2 < 0)) | ((d1 < 0) & (d2 > 0))) & (((d3 > 0) & (d4 < 0)) | ((d3 < 0) & (d4 > 0)))
+
+    def on_segment(a, b, c):  # c collinear with a-b and within its bounding box
+        return (
+            (xp.minimum(a[..., 0], b[..., 0]) <= c[..., 0])
+            & (c[..., 0] <= xp.maximum(a[..., 0], b[..., 0]))
+            & (xp.minimum(a[..., 1], b[..., 1]) <= c[..., 1])
+            & (c[..., 1] <= xp.maximum(a[..., 1], b[..., 1]))
+        )
+
+    touch = (
+        ((d1 == 0) & on_segment(q1, q2, p1))
+        | ((d2 == 0) & on_segment(q1, q2, p2))
+        | ((d3 == 0) & on_segment(p1, p2, q1))
+        | ((d4 == 0) & on_segment(p1, p2, q2))
+    )
+    return proper | touch
+
+
+def _edges(polygon, vertex_mask, xp):
+    V = polygon.shape[-2]
+    count = xp.sum(vertex_mask.astype(np.int32), axis=-1)
+    idx = xp.arange(V)
+    nxt = xp.where(idx + 1 < count[..., None], idx + 1, 0)
+    p2 = xp.take_along_axis(polygon, xp.broadcast_to(nxt[..., None], polygon.shape).astype(np.int32), axis=-2)
+    return polygon, p2
+
+
+def polygons_overlap(a, mask_a, b, mask_b, xp=None):
+    """Whether two simple (possibly concave) padded polygons overlap or touch.
+
+    True if any pair of edges intersects, or one polygon's first vertex lies inside the other
+    (containment).
+
+    Args:
+      a: `[..., V, 2]`, mask_a `[..., V]`; b: `[..., W, 2]`, mask_b `[..., W]` (leading dims broadcast).
+    Returns:
+      `[...]` bool.
+    """
+    xp = _ns(xp, a, b, mask_a, mask_b)
+    a1, a2 = _edges(a, mask_a, xp)
+    b1, b2 = _edges(b, mask_b, xp)
+    hit = segments_intersect(a1[..., :, None, :], a2[..., :, None, :], b1[..., None, :, :], b2[..., None, :, :], xp=xp)
+    hit = hit & mask_a[..., :, None] & mask_b[..., None, :]
+    edges = xp.any(hit, axis=(-2, -1))
+    a_in_b = points_in_polygon(a[..., :1, :], b, mask_b, xp=xp)[..., 0]
+    b_in_a = points_in_polygon(b[..., :1, :], a, mask_a, xp=xp)[..., 0]
+    return edges | a_in_b | b_in_a
