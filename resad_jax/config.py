@@ -94,6 +94,7 @@ class EncoderConfig:
     tf_num_layers: int = 3
     tf_d_ffn: int = 1024
     tf_dropout: float = 0.0
+    bev_upsample_factor: int = 2  # FPN: first bilinear upsample of the fused map, before resizing to bev_feature_size
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +155,7 @@ class RankerConfig:
     d_ffn: int = 1024
     vocabulary_size: int = 0  # extra k-means trajectories of the train split (0 = none)
     stage: Literal["second", "joint"] = "second"
+    metrics_version: Literal["v1", "v2"] = "v1"  # v1 heads: nc dac ep ttc c; v2 adds ddc tlc lk
     # Selection: sum_m w_m log sigmoid(s_m) + w_imi log softmax(imi).
     weight_imitation: float = 1.0
     weight_nc: float = 1.0
