@@ -472,3 +472,112 @@ def replace_backbone(variables: Mapping[str, Any], resnet_variables: Mapping[str
         node[branch] = jax.tree_util.tree_map(jnp.asarray, new)
         out[col] = tree
     return out
+
+
+# --------------------------------------------------------------------------
+# PyTorch (NAVSIM TransFuser / DiffusionDrive) checkpoint import
+# --------------------------------------------------------------------------
+
+
+def import_torch_transfuser(state_dict: Mapping[str, Any], config: Config, prefix: str = "") -> dict:
+    """Maps the encoder part of a NAVSIM TransFuser / DiffusionDrive `V2TransfuserModel` state dict
+    onto :class:`TransfuserEncoder` variables for `config`.
+
+    Args:
+      state_dict: name -> torch tensor or numpy array. Keys as in the PyTorch model
+        (`_backbone.image_encoder.*`, `_backbone.transformers.{i}.*`, `_tf_decoder.layers.{l}.*`,
+        `_keyval_embedding.weight`, `bev_proj.{0,2}.*`, ...). Keys of other parts (e.g.
+        `_trajectory_head.*`) are ignored.
+      config: the config the variables are for; every shape is checked against it.
+      prefix: stripped from the keys (a Lightning checkpoint of the agent uses
+        "agent._transfuser_model.").
+
+    Returns {"params", "batch_stats"} (float32 numpy). Raises KeyError naming a missing key and
+    ValueError naming a key whose shape does not fit `config`.
+    """
+    from resad_jax.model.resnet import _to_numpy, import_torch_resnet
+
+    sd = {k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}
+
+    def get(key):
+        if key not in sd:
+            raise KeyError(f"import_torch_transfuser: missing '{prefix}{key}' in the state dict")
+        return _to_numpy(sd[key]).astype(np.float32)
+
+    def linear(key):
+        return {"kernel": get(key + ".weight").T, "bias": get(key + ".bias")}
+
+    def conv(key):
+        return {"kernel": np.transpose(get(key + ".weight"), (2, 3, 1, 0)), "bias": get(key + ".bias")}
+
+    def ln(key):
+        return {"scale": get(key + ".weight"), "bias": get(key + ".bias")}
+
+    def mha(key):  # nn.MultiheadAttention: stacked in_proj (q, k, v) + out_proj
+        w, b = get(key + ".in_proj_weight"), get(key + ".in_proj_bias")
+        d = w.shape[1]
+        out = {n: {"kernel": w[i * d:(i + 1) * d].T, "bias": b[i * d:(i + 1) * d]}
+               for i, n in enumerate(("query", "key", "value"))}
+        out["out"] = linear(key + ".out_proj")
+        return out
+
+    ecfg = config.model.encoder
+    params, stats = {}, {}
+    for branch in ("image_encoder", "lidar_encoder"):
+        rv = import_torch_resnet(sd, prefix=f"_backbone.{branch}.", strict=False)
+        params[branch], stats[branch] = rv["params"], rv["batch_stats"]
+    for i in range(4):
+        g = f"_backbone.transformers.{i}"
+        t = {"pos_emb": get(g + ".pos_emb"), "ln_f": ln(g + ".ln_f")}
+        for l in range(ecfg.gpt_layers):
+            b = f"{g}.blocks.{l}"
+            t[f"block{l}"] = {
+                "ln1": ln(b + ".ln1"), "ln2": ln(b + ".ln2"),
+                "attn": {"query": linear(b + ".attn.query"), "key": linear(b + ".attn.key"),
+                         "value": linear(b + ".attn.value"), "out": linear(b + ".attn.proj")},
+                "mlp_fc1": linear(b + ".mlp.0"), "mlp_fc2": linear(b + ".mlp.2"),
+            }
+        params[f"transformer_{i}"] = t
+        params[f"lidar_channel_to_img_{i}"] = conv(f"_backbone.lidar_channel_to_img.{i}")
+        params[f"img_channel_to_lidar_{i}"] = conv(f"_backbone.img_channel_to_lidar.{i}")
+    for name in ("c5_conv", "up_conv5", "up_conv4"):
+        params[name] = conv(f"_backbone.{name}")
+    params["bev_downscale"] = conv("_bev_downscale")
+    params["status_encoding"] = linear("_status_encoding")
+    params["keyval_embedding"] = get("_keyval_embedding.weight")
+    params["query_embedding"] = get("_query_embedding.weight")
+    params["bev_proj"] = linear("bev_proj.0")
+    params["bev_proj_ln"] = ln("bev_proj.2")
+    for l in range(ecfg.tf_num_layers):
+        k = f"_tf_decoder.layers.{l}"
+        params[f"tf_decoder_{l}"] = {
+            "self_attn": mha(k + ".self_attn"), "cross_attn": mha(k + ".multihead_attn"),
+            "linear1": linear(k + ".linear1"), "linear2": linear(k + ".linear2"),
+            "norm1": ln(k + ".norm1"), "norm2": ln(k + ".norm2"), "norm3": ln(k + ".norm3"),
+        }
+    params["agent_head"] = {"states_fc1": linear("_agent_head._mlp_states.0"),
+                            "states_fc2": linear("_agent_head._mlp_states.2"),
+                            "label": linear("_agent_head._mlp_label.0")}
+    params["bev_semantic_conv1"] = conv("_bev_semantic_head.0")
+    params["bev_semantic_conv2"] = conv("_bev_semantic_head.2")
+    variables = {"params": params, "batch_stats": stats}
+
+    # Check every shape against the config's encoder.
+    d = config.data
+    feats = {"camera": jax.ShapeDtypeStruct((1, d.camera_height, d.camera_width, 3), jnp.float32),
+             "lidar_bev": jax.ShapeDtypeStruct((1, d.lidar_resolution, d.lidar_resolution,
+                                                variables["params"]["lidar_encoder"]["conv1"]["kernel"].shape[2]),
+                                               jnp.float32),
+             "ego_status": jax.ShapeDtypeStruct((1, 8), jnp.float32)}
+    want = jax.eval_shape(TransfuserEncoder(config).init, jax.random.PRNGKey(0), feats)
+    want_leaves = {jax.tree_util.keystr(p): v.shape for p, v in jax.tree_util.tree_leaves_with_path(dict(want))}
+    got_leaves = {jax.tree_util.keystr(p): np.shape(v) for p, v in jax.tree_util.tree_leaves_with_path(variables)}
+    if want_leaves.keys() != got_leaves.keys():
+        diff = sorted(set(want_leaves) ^ set(got_leaves))[:6]
+        raise ValueError(f"import_torch_transfuser: the checkpoint's structure does not fit the config "
+                         f"(differences: {diff}; check backbones, gpt_layers, tf_num_layers)")
+    for k, shp in want_leaves.items():
+        if tuple(shp) != tuple(got_leaves[k]):
+            raise ValueError(f"import_torch_transfuser: {k} has shape {tuple(got_leaves[k])} in the checkpoint, "
+                             f"the config expects {tuple(shp)}")
+    return variables
