@@ -94,7 +94,7 @@ def decoder_setup(tiny):
     refs = jnp.asarray(r.normal(size=(b, k, t, 2)) * 5, jnp.float32)
     prn = default_prnorm(tiny)
     module = dec.DiffusionDecoder(tiny)
-    params = module.init(jax.random.key(0), z, ts, refs, ctx, prn)
+    params = jax.jit(module.init)(jax.random.key(0), z, ts, refs, ctx, prn)
     return module, params, (z, ts, refs, ctx, prn)
 
 
@@ -117,22 +117,23 @@ def test_vmap_over_modes_equals_loop(tiny, decoder_setup):
     out = module.apply(params, z, ts, refs, ctx, prn)
     ego_fused = dec.EgoAgentBlock(tiny.model.d_model, tiny.model.decoder.dropout).apply(
         {"params": params["params"]["ego_agent_block"]}, ctx["ego_token"], ctx["agent_tokens"])[:, 0]
-    one = dec.ModeDecoder(tiny)
+    one = jax.jit(dec.ModeDecoder(tiny).apply)  # the un-vmapped one-mode module, same params
     p_one = {"params": params["params"]["mode_decoder"]}
     for bi in range(z.shape[0]):
         for ki in range(z.shape[1]):
-            o = one.apply(p_one, z[bi, ki], ts[bi, ki], refs[bi, ki], ctx["bev_feature"][bi],
-                          ctx["agent_tokens"][bi], ctx["ego_token"][bi], ego_fused[bi], prn)
+            o = one(p_one, z[bi, ki], ts[bi, ki], refs[bi, ki], ctx["bev_feature"][bi],
+                    ctx["agent_tokens"][bi], ctx["ego_token"][bi], ego_fused[bi], prn)
             for name in ("residual", "heading", "logit"):
                 np.testing.assert_allclose(np.asarray(out[name][bi, ki]), np.asarray(o[name]), rtol=2e-4, atol=2e-5)
 
 
 def test_mode_independence(decoder_setup):
     module, params, (z, ts, refs, ctx, prn) = decoder_setup
-    base = module.apply(params, z, ts, refs, ctx, prn)
+    apply = jax.jit(module.apply)
+    base = apply(params, z, ts, refs, ctx, prn)
     k = 3
     for z2, t2, r2 in ((z.at[:, k].add(1.0), ts, refs), (z, ts.at[:, k].set(7), refs), (z, ts, refs.at[:, k].add(2.0))):
-        out = module.apply(params, z2, t2, r2, ctx, prn)
+        out = apply(params, z2, t2, r2, ctx, prn)
         for name in ("residual", "heading", "logit"):
             a, b_ = np.asarray(base[name]), np.asarray(out[name])
             others = [i for i in range(z.shape[1]) if i != k]
@@ -153,12 +154,13 @@ def test_ranker_shapes_independence_and_selection(tiny):
     ctx = stub_context(tiny, b)
     cand = jnp.asarray(np.random.default_rng(2).normal(size=(b, k, t, 3)) * 3, jnp.float32)
     ranker = rk.Ranker(tiny)
-    params = ranker.init(jax.random.key(1), cand, ctx["scene_tokens"], ctx["ego_status"])
-    out = ranker.apply(params, cand, ctx["scene_tokens"], ctx["ego_status"])
+    params = jax.jit(ranker.init)(jax.random.key(1), cand, ctx["scene_tokens"], ctx["ego_status"])
+    apply = jax.jit(ranker.apply)
+    out = apply(params, cand, ctx["scene_tokens"], ctx["ego_status"])
     assert set(out) == set(rk.METRICS_V1) | {"imi"}
     assert all(v.shape == (b, k) for v in out.values())
     # Each candidate is scored on its own: perturbing candidate 2 changes only its logits.
-    out2 = ranker.apply(params, cand.at[:, 2].add(1.0), ctx["scene_tokens"], ctx["ego_status"])
+    out2 = apply(params, cand.at[:, 2].add(1.0), ctx["scene_tokens"], ctx["ego_status"])
     for m in out:
         np.testing.assert_allclose(np.delete(np.asarray(out[m]), 2, 1), np.delete(np.asarray(out2[m]), 2, 1),
                                    rtol=1e-5, atol=1e-6)
@@ -179,7 +181,7 @@ def test_ranker_v2_metrics(tiny):
     c = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, metrics_version="v2"))
     ctx = stub_context(c, 1)
     cand = jnp.zeros((1, 3, c.model.num_poses, 3))
-    out = rk.Ranker(c).init_with_output(jax.random.key(0), cand, ctx["scene_tokens"], ctx["ego_status"])[0]
+    out = jax.jit(rk.Ranker(c).init_with_output)(jax.random.key(0), cand, ctx["scene_tokens"], ctx["ego_status"])[0]
     assert set(out) == set(rk.METRICS_V2) | {"imi"}
     with pytest.raises(KeyError, match="ddc"):
         rk.selection_score({m: out[m] for m in rk.METRICS_V1 + ("imi",)}, c)
