@@ -258,3 +258,14 @@ def test_width_multiplier_and_resnet18_from_config():
     assert p["image_encoder"]["layer4_1"]["conv2"]["kernel"].shape == (3, 3, 256, 256)
     assert "layer1_2" not in p["image_encoder"] and "layer1_2" in p["lidar_encoder"]
     assert p["transformer_3"]["pos_emb"].shape == (1, 8 * 32 + 8 * 8, 256)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs():
+    cfg = load_config(REPO / "configs" / "resad_tiny.py", ["model.dtype=bfloat16"])
+    model = E.TransfuserEncoder(cfg)
+    feats = jax.eval_shape(lambda: E.example_features(cfg, 2))
+    variables = jax.eval_shape(model.init, jax.random.PRNGKey(0), feats)
+    assert {x.dtype for x in jax.tree_util.tree_leaves(variables)} == {jnp.dtype(jnp.float32)}
+    out = jax.eval_shape(model.apply, variables, feats)
+    assert {k: v.dtype for k, v in out.items()} == {k: jnp.dtype(jnp.float32) for k in E.CONTEXT_KEYS}
+    assert {k: v.shape for k, v in out.items()} == expected_shapes(cfg, 2)
