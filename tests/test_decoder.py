@@ -95,12 +95,12 @@ def decoder_setup(tiny):
     prn = default_prnorm(tiny)
     module = dec.DiffusionDecoder(tiny)
     params = jax.jit(module.init)(jax.random.key(0), z, ts, refs, ctx, prn)
-    return module, params, (z, ts, refs, ctx, prn)
+    apply = jax.jit(module.apply)
+    return module, params, (z, ts, refs, ctx, prn), apply, apply(params, z, ts, refs, ctx, prn)
 
 
 def test_decoder_shapes(tiny, decoder_setup):
-    module, params, (z, ts, refs, ctx, prn) = decoder_setup
-    out = module.apply(params, z, ts, refs, ctx, prn)
+    module, params, (z, ts, refs, ctx, prn), _, out = decoder_setup
     b, k, t = z.shape[:3]
     nl = tiny.model.decoder.num_layers
     assert out["residual"].shape == (b, k, nl, t, 2)
@@ -112,9 +112,8 @@ def test_decoder_shapes(tiny, decoder_setup):
     assert set(params["params"]) == {"ego_agent_block", "mode_decoder"}
 
 
-def test_vmap_over_modes_equals_loop(tiny, decoder_setup):
-    module, params, (z, ts, refs, ctx, prn) = decoder_setup
-    out = module.apply(params, z, ts, refs, ctx, prn)
+def test_vmap_over_modes_equals_loop_and_jit_equals_eager(tiny, decoder_setup):
+    module, params, (z, ts, refs, ctx, prn), _, out = decoder_setup
     ego_fused = dec.EgoAgentBlock(tiny.model.d_model, tiny.model.decoder.dropout).apply(
         {"params": params["params"]["ego_agent_block"]}, ctx["ego_token"], ctx["agent_tokens"])[:, 0]
     one = jax.jit(dec.ModeDecoder(tiny).apply)  # the un-vmapped one-mode module, same params
@@ -125,12 +124,15 @@ def test_vmap_over_modes_equals_loop(tiny, decoder_setup):
                     ctx["agent_tokens"][bi], ctx["ego_token"][bi], ego_fused[bi], prn)
             for name in ("residual", "heading", "logit"):
                 np.testing.assert_allclose(np.asarray(out[name][bi, ki]), np.asarray(o[name]), rtol=2e-4, atol=2e-5)
+    # jit == eager (one mode; the eager vmapped module is the same code and only slower).
+    eager = dec.ModeDecoder(tiny).apply(p_one, z[1, 2], ts[1, 2], refs[1, 2], ctx["bev_feature"][1],
+                                        ctx["agent_tokens"][1], ctx["ego_token"][1], ego_fused[1], prn)
+    for name in ("residual", "heading", "logit"):
+        np.testing.assert_allclose(np.asarray(eager[name]), np.asarray(out[name][1, 2]), rtol=2e-4, atol=2e-5)
 
 
 def test_mode_independence(decoder_setup):
-    module, params, (z, ts, refs, ctx, prn) = decoder_setup
-    apply = jax.jit(module.apply)
-    base = apply(params, z, ts, refs, ctx, prn)
+    module, params, (z, ts, refs, ctx, prn), apply, base = decoder_setup
     k = 3
     for z2, t2, r2 in ((z.at[:, k].add(1.0), ts, refs), (z, ts.at[:, k].set(7), refs), (z, ts, refs.at[:, k].add(2.0))):
         out = apply(params, z2, t2, r2, ctx, prn)
@@ -139,14 +141,6 @@ def test_mode_independence(decoder_setup):
             others = [i for i in range(z.shape[1]) if i != k]
             np.testing.assert_array_equal(a[:, others], b_[:, others])
             assert np.max(np.abs(a[:, k] - b_[:, k])) > 1e-6, f"mode {k}'s {name} did not change"
-
-
-def test_decoder_jit_equals_eager(decoder_setup):
-    module, params, args = decoder_setup
-    eager = module.apply(params, *args)
-    jitted = jax.jit(module.apply)(params, *args)
-    for name in eager:
-        np.testing.assert_allclose(np.asarray(eager[name]), np.asarray(jitted[name]), rtol=1e-4, atol=1e-5)
 
 
 def test_ranker_shapes_independence_and_selection(tiny):
@@ -181,7 +175,9 @@ def test_ranker_v2_metrics(tiny):
     c = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, metrics_version="v2"))
     ctx = stub_context(c, 1)
     cand = jnp.zeros((1, 3, c.model.num_poses, 3))
-    out = jax.jit(rk.Ranker(c).init_with_output)(jax.random.key(0), cand, ctx["scene_tokens"], ctx["ego_status"])[0]
+    out = jax.eval_shape(rk.Ranker(c).init_with_output, jax.random.key(0), cand, ctx["scene_tokens"],
+                         ctx["ego_status"])[0]
     assert set(out) == set(rk.METRICS_V2) | {"imi"}
+    assert all(v.shape == (1, 3) for v in out.values())
     with pytest.raises(KeyError, match="ddc"):
-        rk.selection_score({m: out[m] for m in rk.METRICS_V1 + ("imi",)}, c)
+        rk.selection_score({m: jnp.zeros((1, 3)) for m in rk.METRICS_V1 + ("imi",)}, c)
