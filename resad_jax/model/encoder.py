@@ -348,13 +348,22 @@ class TransfuserEncoder(nn.Module):
 
         image_enc = ResNet(ecfg.image_backbone, ecfg.width_multiplier, dtype=dt, name="image_encoder")
         lidar_enc = ResNet(ecfg.lidar_backbone, ecfg.width_multiplier, dtype=dt, name="lidar_encoder")
-        img_ch = stage_widths(ecfg.width_multiplier)
-        lid_ch = stage_widths(ecfg.width_multiplier)
 
-        img, lid = image_enc.stem(camera, train), lidar_enc.stem(lidar, train)
+        with jax.named_scope("stem"):
+            img, lid = image_enc.stem(camera, train), lidar_enc.stem(lidar, train)
         for i in range(4):
-            img = image_enc.stage(i, img, train)
-            lid = lidar_enc.stage(i, lid, train)
+            with jax.named_scope(f"stage{i}"):
+                img = image_enc.stage(i, img, train)
+                lid = lidar_enc.stage(i, lid, train)
+            img, lid = self._fuse(i, img, lid, train, dt)
+        fused = lid  # [B, h, w, c4]: transformer_decoder_join=True
+        return self._heads(fused, status, batch, train, dt)
+
+    def _fuse(self, i, img, lid, train, dt):
+        """TransFuser fusion after stage i: pooled tokens through a GPT, resized back, added."""
+        ecfg = self.config.model.encoder
+        img_ch = lid_ch = stage_widths(ecfg.width_multiplier)
+        with jax.named_scope(f"fusion{i}"):
             img_emb = adaptive_avg_pool(img, (ecfg.img_vert_anchors, ecfg.img_horz_anchors))
             lid_emb = adaptive_avg_pool(lid, (ecfg.lidar_vert_anchors, ecfg.lidar_horz_anchors))
             lid_emb = _conv(img_ch[i], 1, f"lidar_channel_to_img_{i}", dt)(lid_emb)
@@ -363,7 +372,12 @@ class TransfuserEncoder(nn.Module):
             lid_out = _conv(lid_ch[i], 1, f"img_channel_to_lidar_{i}", dt)(lid_out)
             img = img + resize_bilinear(img_out, img.shape[1:3])
             lid = lid + resize_bilinear(lid_out, lid.shape[1:3])
-        fused = lid  # [B, h, w, c4]: transformer_decoder_join=True
+        return img, lid
+
+    def _heads(self, fused, status, batch, train, dt):
+        """BEV FPN, keyval tokens, cross_bev_feature, transformer decoder and the aux heads."""
+        cfg, ecfg, dcfg = self.config, self.config.model.encoder, self.config.data
+        d_model = cfg.model.d_model
         fh, fw = fused.shape[1:3]
 
         # BEV FPN (top-down on the LiDAR branch).
