@@ -1,0 +1,96 @@
+"""Inference latency of `resad.plan` (encode + K-mode DDIM sampling + ranking + pick), compile excluded.
+
+    python -m resad_jax.benchmarks.inference                      # paper config, K = 20 and 200
+    python -m resad_jax.benchmarks.inference --config configs/resad_tiny.py --repeats 20
+    python -m resad_jax.benchmarks.inference --k 20 --steps 2 --set model.dtype=bfloat16
+
+Prints one row per (K, ranker on/off) plus an encoder-only row: compile seconds (first call) and
+the median / p90 latency in ms over `--repeats` calls at batch 1 (`jax.block_until_ready`), with
+the device named. Parameter values do not change the latency, so by default the parameters are
+drawn directly from the initialised shapes (`--real-init` runs `resad.init`, which on CPU compiles
+for minutes). The paper reports 11.4 ms in total at K = 20 on an RTX 4090, 7.7 ms without the ranker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from resad_jax.config import load_config
+from resad_jax.model import resad
+
+
+def synthetic_variables(config, seed: int = 0) -> dict:
+    """Parameters of the right shapes with small random values (BatchNorm: mean 0, var 1)."""
+    shapes = jax.eval_shape(lambda k: resad.init(config, k), jax.random.key(0))
+    rng = np.random.default_rng(seed)
+
+    def fill(path, s):
+        if getattr(path[0], "key", None) == "batch_stats":
+            return (jnp.ones if getattr(path[-1], "key", None) == "var" else jnp.zeros)(s.shape, s.dtype)
+        return jnp.asarray(rng.normal(0.0, 0.02, s.shape), s.dtype)
+
+    params = jax.tree_util.tree_map_with_path(fill, {"params": shapes["params"], "batch_stats": shapes["batch_stats"]})
+    return resad.bind(config, params["params"], params["batch_stats"])
+
+
+def _time(fn, repeats: int):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(0))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(i + 1))
+        times.append((time.perf_counter() - t0) * 1e3)
+    times.sort()
+    return compile_s, statistics.median(times), times[min(len(times) - 1, int(round(0.9 * (len(times) - 1))))]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="configs/resad_navsim.py")
+    ap.add_argument("--k", default="20,200", help="comma-separated K values")
+    ap.add_argument("--steps", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--real-init", action="store_true", help="initialise with resad.init (slow compile on CPU)")
+    ap.add_argument("--set", action="append", default=[], help="config override key=value")
+    args = ap.parse_args(argv)
+
+    config = load_config(args.config, args.set)
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} / {dev.device_kind} (x{jax.device_count()}), config {config.name}, "
+          f"batch {args.batch}, DDIM steps {args.steps}, dtype {config.model.dtype}, compile excluded")
+    t0 = time.perf_counter()
+    variables = resad.init(config, jax.random.key(0)) if args.real_init else synthetic_variables(config)
+    print(f"variables ready in {time.perf_counter() - t0:.1f} s; params {resad.param_table(variables)}")
+    feats = jax.tree.map(jnp.asarray, resad.example_features(config, args.batch))
+    no_ranker_cfg = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=False))
+    no_ranker = resad.bind(no_ranker_cfg, {k: v for k, v in variables["params"].items() if k != "ranker"},
+                           variables["batch_stats"])
+
+    rows = []
+    c_s, med, p90 = _time(lambda i: resad.encode(variables, feats), args.repeats)
+    rows.append(("encode only", "-", "-", c_s, med, p90))
+    for k in [int(x) for x in args.k.split(",") if x]:
+        for label, v in (("on", variables), ("off", no_ranker)):
+            if label == "on" and not config.ranker.enabled:
+                continue
+            c_s, med, p90 = _time(lambda i: resad.plan(v, feats, jax.random.key(i), num_modes=k,
+                                                       num_steps=args.steps), args.repeats)
+            rows.append(("plan", k, label, c_s, med, p90))
+    print(f"\n| entry | K | ranker | compile s | median ms | p90 ms |\n|---|---|---|---|---|---|")
+    for name, k, r, c_s, med, p90 in rows:
+        print(f"| {name} | {k} | {r} | {c_s:.1f} | {med:.1f} | {p90:.1f} |")
+    print("\npaper (RTX 4090, K = 20): 11.4 ms total, 7.7 ms without the ranker")
+
+
+if __name__ == "__main__":
+    main()
