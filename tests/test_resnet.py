@@ -195,3 +195,58 @@ def test_import_against_torchvision_resnet34():
     for g, w in zip(got, want):
         assert g.shape == w.shape
         np.testing.assert_allclose(np.asarray(g), w, rtol=1e-4, atol=1e-4 * np.abs(w).max())
+
+
+def write_safetensors(path, tensors, bf16=()):
+    """A writer from the format description (8-byte header length, JSON header, raw data)."""
+    import json
+
+    header, chunks, offset = {"__metadata__": {"format": "pt"}}, [], 0
+    for name, arr in tensors.items():
+        arr = np.ascontiguousarray(arr)
+        if name in bf16:
+            blob = (arr.astype(np.float32).view(np.uint32) >> 16).astype("<u2").tobytes()
+            dtype = "BF16"
+        else:
+            dtype = {np.float32: "F32", np.float16: "F16", np.int64: "I64"}[arr.dtype.type]
+            blob = arr.astype(arr.dtype.newbyteorder("<")).tobytes()
+        header[name] = {"dtype": dtype, "shape": list(arr.shape), "data_offsets": [offset, offset + len(blob)]}
+        chunks.append(blob)
+        offset += len(blob)
+    head = json.dumps(header).encode()
+    path.write_bytes(len(head).to_bytes(8, "little") + head + b"".join(chunks))
+
+
+def test_load_safetensors_and_import(tmp_path):
+    sd = random_state_dict("resnet18", in_ch=3, width=0.25, seed=6)
+    sd = {k: (v.astype(np.int64) if v.ndim == 0 else v) for k, v in sd.items()}
+    f = tmp_path / "model.safetensors"
+    write_safetensors(f, sd)
+    loaded = R.load_safetensors(f)
+    assert loaded.keys() == sd.keys()
+    for k in sd:
+        np.testing.assert_array_equal(loaded[k], sd[k])
+    a, b = R.import_torch_resnet(loaded), R.import_torch_resnet(sd)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
+    # float16 and bfloat16 tensors (bf16 = the top 16 bits of float32).
+    vals = np.asarray([1.0, -2.5, 0.15625, 3.0e4], np.float32)
+    write_safetensors(f, {"h": vals.astype(np.float16).reshape(2, 2), "b": vals}, bf16=("b",))
+    got = R.load_safetensors(f)
+    np.testing.assert_array_equal(got["h"], vals.astype(np.float16).reshape(2, 2))
+    np.testing.assert_array_equal(got["b"], (vals.view(np.uint32) & 0xFFFF0000).view(np.float32))
+    with pytest.raises(FileNotFoundError, match="nothere"):
+        R.load_safetensors(tmp_path / "nothere.safetensors")
+    (tmp_path / "bad.safetensors").write_bytes(b"\x05\x00\x00\x00\x00\x00\x00\x00{nope")
+    with pytest.raises(ValueError, match="bad.safetensors"):
+        R.load_safetensors(tmp_path / "bad.safetensors")
+
+
+def test_load_safetensors_against_the_reference_library(tmp_path):
+    st = pytest.importorskip("safetensors.numpy", reason="the safetensors package is not installed: "
+                                                        "the format test above still runs")
+    sd = random_state_dict("resnet18", in_ch=1, width=0.25, seed=7, with_fc=False)
+    sd = {k: v for k, v in sd.items() if v.ndim > 0}
+    st.save_file(sd, str(tmp_path / "m.safetensors"))
+    got = R.load_safetensors(tmp_path / "m.safetensors")
+    for k in sd:
+        np.testing.assert_array_equal(got[k], sd[k])

@@ -20,6 +20,8 @@ Deviations from PyTorch (documented, all tiny):
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import jax
@@ -200,6 +202,50 @@ def _to_numpy(value) -> np.ndarray:
             value = value.float()
         value = value.numpy()
     return np.asarray(value)
+
+
+_SAFETENSORS_DTYPES = {
+    "F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64, "I32": np.int32,
+    "I16": np.int16, "I8": np.int8, "U8": np.uint8, "BOOL": np.bool_,
+}
+
+
+def load_safetensors(path: str | Path) -> dict[str, np.ndarray]:
+    """Reads a `.safetensors` file (e.g. timm's `resnet34.a1_in1k/model.safetensors`) into numpy,
+    without torch. BF16 tensors are widened to float32. Feed the result to
+    :func:`import_torch_resnet`.
+
+    Format: 8-byte little-endian header length N, N bytes of JSON
+    {name: {"dtype", "shape", "data_offsets": [begin, end]}, "__metadata__": {...}}, then the data.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"load_safetensors: {path} does not exist")
+    raw = path.read_bytes()
+    if len(raw) < 8:
+        raise ValueError(f"load_safetensors: {path} is too short to be a safetensors file")
+    n = int.from_bytes(raw[:8], "little")
+    try:
+        header = json.loads(raw[8:8 + n].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"load_safetensors: {path} has no valid safetensors JSON header ({e})") from None
+    data = memoryview(raw)[8 + n:]
+    out = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        dtype, shape, (begin, end) = info["dtype"], tuple(info["shape"]), info["data_offsets"]
+        buf = data[begin:end]
+        if dtype == "BF16":
+            arr = (np.frombuffer(buf, "<u2").astype(np.uint32) << 16).view(np.float32)
+        elif dtype in _SAFETENSORS_DTYPES:
+            arr = np.frombuffer(buf, np.dtype(_SAFETENSORS_DTYPES[dtype]).newbyteorder("<"))
+        else:
+            raise ValueError(f"load_safetensors: {path}: tensor {name!r} has unsupported dtype {dtype!r}")
+        if arr.size != int(np.prod(shape)):
+            raise ValueError(f"load_safetensors: {path}: tensor {name!r} has {arr.size} values for shape {shape}")
+        out[name] = arr.reshape(shape).astype(arr.dtype.newbyteorder("="))
+    return out
 
 
 def import_torch_resnet(state_dict: Mapping[str, Any], prefix: str = "", strict: bool = True) -> dict:
