@@ -186,6 +186,13 @@ def test_replace_backbone_loads_resnet_weights(tiny):
                                   np.asarray(variables["params"]["lidar_encoder"]["conv1"]["kernel"]))
     with pytest.raises(ValueError, match="shape"):
         E.replace_backbone(variables, rv, "lidar_encoder")  # 3 input channels vs 1
+    # Inside a bigger model (resad.py keeps the encoder under "encoder"); the input is not modified.
+    nested = {c: {"encoder": variables[c], "decoder": {"w": np.zeros(2)}} for c in ("params", "batch_stats")}
+    new2 = E.replace_backbone(nested, rv, "image_encoder", path=("encoder",))
+    np.testing.assert_array_equal(np.asarray(new2["params"]["encoder"]["image_encoder"]["bn1"]["bias"]),
+                                  np.asarray(rv["params"]["bn1"]["bias"]))
+    assert "decoder" in new2["params"]
+    assert nested["params"]["encoder"]["image_encoder"] is variables["params"]["image_encoder"]
 
 
 def test_mlp_trajectory_head():
