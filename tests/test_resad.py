@@ -30,7 +30,9 @@ def tiny():
 
 @pytest.fixture(scope="module")
 def tiny_variables(tiny):
-    return resad.init(tiny, jax.random.key(0))
+    # `init`'s structure with placeholder values: compiling the real init costs ~30 s of CPU; the
+    # encoder and head initialisers are compiled and run in test_encoder.py and by `init_heads` below.
+    return resad.placeholder_variables(tiny, scale=0.1)
 
 
 def test_paper_config_shapes_and_param_counts():

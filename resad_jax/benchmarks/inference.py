@@ -20,24 +20,9 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from resad_jax.config import load_config
 from resad_jax.model import resad
-
-
-def synthetic_variables(config, seed: int = 0) -> dict:
-    """Parameters of the right shapes with small random values (BatchNorm: mean 0, var 1)."""
-    shapes = jax.eval_shape(lambda k: resad.init(config, k), jax.random.key(0))
-    rng = np.random.default_rng(seed)
-
-    def fill(path, s):
-        if getattr(path[0], "key", None) == "batch_stats":
-            return (jnp.ones if getattr(path[-1], "key", None) == "var" else jnp.zeros)(s.shape, s.dtype)
-        return jnp.asarray(rng.normal(0.0, 0.02, s.shape), s.dtype)
-
-    params = jax.tree_util.tree_map_with_path(fill, {"params": shapes["params"], "batch_stats": shapes["batch_stats"]})
-    return resad.bind(config, params["params"], params["batch_stats"])
 
 
 def _time(fn, repeats: int):
@@ -69,7 +54,7 @@ def main(argv=None):
     print(f"device: {dev.platform} / {dev.device_kind} (x{jax.device_count()}), config {config.name}, "
           f"batch {args.batch}, DDIM steps {args.steps}, dtype {config.model.dtype}, compile excluded")
     t0 = time.perf_counter()
-    variables = resad.init(config, jax.random.key(0)) if args.real_init else synthetic_variables(config)
+    variables = resad.init(config, jax.random.key(0)) if args.real_init else resad.placeholder_variables(config)
     print(f"variables ready in {time.perf_counter() - t0:.1f} s; params {resad.param_table(variables)}")
     feats = jax.tree.map(jnp.asarray, resad.example_features(config, args.batch))
     no_ranker_cfg = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=False))

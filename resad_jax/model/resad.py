@@ -413,6 +413,22 @@ def init(config: Config, key, batch_size: int = 1) -> dict:
     return bind(config, v["params"], v["batch_stats"])
 
 
+def placeholder_variables(config: Config, seed: int = 0, scale: float = 0.02) -> dict:
+    """Variables of `init`'s structure filled with N(0, scale^2) values (BatchNorm mean 0, var 1), built
+    without compiling `init` (which takes minutes on CPU for the paper config). For benchmarks and
+    shape/plumbing tests where parameter values do not matter; train from `init`."""
+    shapes = jax.eval_shape(lambda k: init(config, k), jax.random.key(0))
+    rng = np.random.default_rng(seed)
+
+    def fill(path, s):
+        if getattr(path[0], "key", None) == "batch_stats":
+            return (jnp.ones if getattr(path[-1], "key", None) == "var" else jnp.zeros)(s.shape, s.dtype)
+        return jnp.asarray(rng.normal(0.0, scale, s.shape), s.dtype)
+
+    v = jax.tree_util.tree_map_with_path(fill, {"params": shapes["params"], "batch_stats": shapes["batch_stats"]})
+    return bind(config, v["params"], v["batch_stats"])
+
+
 def init_heads(config: Config, key, context) -> dict:
     """Initializes only the trajectory head and the ranker on a given context (no encoder params):
     for tests with a stub context, or to pair new heads with an existing encoder."""
