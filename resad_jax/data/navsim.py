@@ -1,0 +1,525 @@
+"""Reader for the NAVSIM / OpenScene on-disk format (numpy + PIL + sqlite3; no navsim / nuplan imports).
+
+Layout (see shared/design/NAVSIM_FORMAT.md):
+    <data_root>/navsim_logs/<split>/<log_name>.pkl            list of 2 Hz frame dicts
+    <data_root>/sensor_blobs/<split>/<log>/CAM_*/<id>.jpg      cameras (JPEG)
+    <data_root>/sensor_blobs/<split>/<log>/MergedPointCloud/<id>.pcd   LiDAR (binary PCD)
+    <data_root>/maps/nuplan-maps-v1.0.json, maps/<location>/<version>/map.gpkg
+
+`SceneLoader(data_root, split, scene_filter)` reproduces NAVSIM's `SceneLoader` / `filter_scenes`
+(NAVSIM-v1 navsim/common/dataloader.py): windows of num_history + num_future frames with stride
+frame_interval (None -> non-overlapping), dropping short windows, windows whose current frame
+(index num_history - 1) has no roadblock_ids (has_route), and tokens outside `tokens`; the scene
+token is the current frame's token. Deviations: log files are visited in sorted name order (NAVSIM
+uses directory order, which only matters with max_scenes), and log pickles are re-read on demand
+(LRU cache) instead of keeping every window in memory.
+
+Sensors are lazy: `Frame.load_camera(name)` / `Frame.load_lidar()` read files only when called.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import pickle
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from resad_jax.data.gpkg import (  # noqa: F401  (re-exported)
+    DataFormatError,
+    MapLayerError,
+    NuPlanMap,
+    get_map,
+    resolve_map_path,
+)
+from resad_jax.data.scene import (
+    CAMERA_NAMES,
+    Annotations,
+    Camera,
+    Frame,
+    Scene,
+    SceneMetadata,
+    quaternion_yaw,
+)
+
+# Keys NAVSIM reads from each frame dict (NAVSIM-v1 dataclasses.py); `anns` is optional (test data).
+REQUIRED_FRAME_KEYS = (
+    "token",
+    "timestamp",
+    "log_name",
+    "scene_token",
+    "map_location",
+    "roadblock_ids",
+    "traffic_lights",
+    "ego2global_translation",
+    "ego2global_rotation",
+    "ego_dynamic_state",
+    "driving_command",
+    "cams",
+    "lidar_path",
+)
+ANNOTATION_KEYS = ("gt_boxes", "gt_names", "gt_velocity_3d", "instance_tokens", "track_tokens")
+CAMERA_KEYS = ("data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic", "distortion")
+PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "lidar_info")
+_PCD_KEYS = ("version", "fields", "size", "type", "count", "width", "height", "viewpoint", "points", "data")
+
+
+# --------------------------------------------------------------------------------------------------
+# Sensor files
+# --------------------------------------------------------------------------------------------------
+
+
+def read_pcd(path) -> np.ndarray:
+    """Binary PCD -> float32 [6, N] (x, y, z, intensity, ring, lidar_info), as nuPlan's
+    `LidarPointCloud.from_buffer(..., "pcd").points` returns it.
+
+    Accepts the header nuPlan's parser accepts (keys VERSION FIELDS SIZE TYPE COUNT WIDTH HEIGHT
+    VIEWPOINT POINTS DATA, COUNT 1, DATA binary) with fields in any order as long as the six named
+    fields are present; TYPE F/U/I of size 1/2/4/8. Raises FileNotFoundError / DataFormatError
+    naming the file and what was expected.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: LiDAR point cloud not found (expected a binary .pcd file)") from None
+    return parse_pcd(raw, str(path))
+
+
+def parse_pcd(raw: bytes, name: str = "<pcd>") -> np.ndarray:
+    header = {}
+    off = 0
+    while True:
+        nl = raw.find(b"\n", off)
+        if nl < 0:
+            raise DataFormatError(f"{name}: PCD header ended before a 'DATA' line (expected a binary PCD header)")
+        try:
+            line = raw[off:nl].decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise DataFormatError(f"{name}: PCD header is not ASCII text (expected 'VERSION 0.7', 'FIELDS ...')") from None
+        off = nl + 1
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        key = parts[0].lower()
+        if key not in _PCD_KEYS:
+            raise DataFormatError(f"{name}: unexpected PCD header key {parts[0]!r} (expected one of {list(_PCD_KEYS)})")
+        header[key] = parts[1:]
+        if key == "data":
+            break
+    missing = [k for k in _PCD_KEYS if k not in header]
+    if missing:
+        raise DataFormatError(f"{name}: PCD header lacks {missing} (expected keys {list(_PCD_KEYS)})")
+    if header["data"] != ["binary"]:
+        raise DataFormatError(f"{name}: PCD 'DATA {' '.join(header['data'])}' (expected 'DATA binary')")
+    fields, sizes, types, counts = header["fields"], header["size"], header["type"], header["count"]
+    if not len(fields) == len(sizes) == len(types) == len(counts):
+        raise DataFormatError(f"{name}: PCD FIELDS/SIZE/TYPE/COUNT have different lengths")
+    if any(c != "1" for c in counts):
+        raise DataFormatError(f"{name}: PCD COUNT {' '.join(counts)} (expected all 1)")
+    absent = [f for f in PCD_FIELDS if f not in fields]
+    if absent:
+        raise DataFormatError(f"{name}: PCD FIELDS {' '.join(fields)} lack {absent} (expected {' '.join(PCD_FIELDS)})")
+    try:
+        n = int(header["points"][0])
+        dt = np.dtype([(f, {"F": "<f", "U": "<u", "I": "<i"}[t] + s) for f, s, t in zip(fields, sizes, types)])
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise DataFormatError(f"{name}: bad PCD POINTS/SIZE/TYPE ({e}); expected TYPE F/U/I with SIZE 1/2/4/8") from None
+    need = n * dt.itemsize
+    if len(raw) - off < need:
+        raise DataFormatError(
+            f"{name}: PCD data truncated: {len(raw) - off} bytes after the header, expected {need} "
+            f"({n} points x {dt.itemsize} bytes)"
+        )
+    rec = np.frombuffer(raw, dtype=dt, count=n, offset=off)
+    return np.array([rec[f] for f in PCD_FIELDS], dtype=np.float32)
+
+
+def read_jpeg(path) -> np.ndarray:
+    """JPEG -> uint8 [H, W, 3] RGB via PIL (NAVSIM: `np.array(Image.open(path))`; non-RGB modes are
+    converted to RGB here). Raises FileNotFoundError / DataFormatError naming the file."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: camera image not found (expected a JPEG file)")
+    try:
+        with Image.open(path) as im:
+            im.load()
+            if im.mode != "RGB":
+                im = im.convert("RGB")
+            arr = np.asarray(im, dtype=np.uint8)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise DataFormatError(f"{path}: cannot decode the camera image (expected a JPEG, RGB): {e}") from e
+    return arr
+
+
+def read_log(path) -> list:
+    """A per-log pickle -> list of frame dicts. Raises naming the file on a missing / truncated / wrong file."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            frames = pickle.load(f)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: log pickle not found (expected navsim_logs/<split>/<log>.pkl)") from None
+    except (EOFError, pickle.UnpicklingError, AttributeError, ImportError, IndexError, ValueError, TypeError) as e:
+        raise DataFormatError(
+            f"{path}: truncated or unreadable log pickle (expected a pickled list of frame dicts): "
+            f"{type(e).__name__}: {e}"
+        ) from e
+    if not isinstance(frames, list) or not all(isinstance(fr, dict) for fr in frames):
+        raise DataFormatError(f"{path}: log pickle holds {type(frames).__name__} (expected a list of frame dicts)")
+    return frames
+
+
+def check_frame_keys(frame: dict, where: str) -> None:
+    """Raise DataFormatError naming `where` if a key NAVSIM reads is missing from the frame dict."""
+    missing = [k for k in REQUIRED_FRAME_KEYS if k not in frame]
+    if missing:
+        raise DataFormatError(f"{where}: frame dict lacks keys {missing} (expected {list(REQUIRED_FRAME_KEYS)})")
+    anns = frame.get("anns")
+    if anns is not None:
+        m = [k for k in ANNOTATION_KEYS if k not in anns]
+        if m:
+            raise DataFormatError(f"{where}: frame['anns'] lacks keys {m} (expected {list(ANNOTATION_KEYS)})")
+
+
+# --------------------------------------------------------------------------------------------------
+# Frame dict -> Frame
+# --------------------------------------------------------------------------------------------------
+
+
+def frame_from_dict(d: dict, sensor_root, where: str = "") -> Frame:
+    """One log frame dict -> `Frame` (paths resolved under `sensor_root` = sensor_blobs/<split>)."""
+    check_frame_keys(d, where or f"frame {d.get('token')}")
+    sensor_root = Path(sensor_root)
+    t = np.asarray(d["ego2global_translation"], dtype=np.float64)
+    pose = np.array([t[0], t[1], quaternion_yaw(d["ego2global_rotation"])], dtype=np.float64)
+    anns = d.get("anns")
+    annotations = None
+    if anns is not None:
+        annotations = Annotations(
+            boxes=np.asarray(anns["gt_boxes"], dtype=np.float64).reshape(-1, 7),
+            names=np.asarray(anns["gt_names"]),
+            velocity_3d=np.asarray(anns["gt_velocity_3d"], dtype=np.float64).reshape(-1, 3),
+            instance_tokens=list(anns["instance_tokens"]),
+            track_tokens=list(anns["track_tokens"]),
+        )
+    cams = {}
+    for name, c in d["cams"].items():
+        dp = c.get("data_path")
+        cams[name] = Camera(
+            name=name,
+            path=(sensor_root / dp) if dp else None,
+            sensor2lidar_rotation=np.asarray(c.get("sensor2lidar_rotation", np.eye(3)), dtype=np.float64),
+            sensor2lidar_translation=np.asarray(c.get("sensor2lidar_translation", np.zeros(3)), dtype=np.float64),
+            intrinsics=np.asarray(c.get("cam_intrinsic", np.eye(3)), dtype=np.float64),
+            distortion=np.asarray(c.get("distortion", np.zeros(5)), dtype=np.float64),
+        )
+    lp = d.get("lidar_path")
+    return Frame(
+        token=str(d["token"]),
+        timestamp=int(d["timestamp"]),
+        ego_pose=pose,
+        ego_dynamic_state=np.asarray(d["ego_dynamic_state"], dtype=np.float64),
+        driving_command=np.asarray(d["driving_command"], dtype=np.int64),
+        traffic_lights=[(int(lc), bool(red)) for lc, red in d["traffic_lights"]],
+        roadblock_ids=[str(r) for r in d["roadblock_ids"]],
+        annotations=annotations,
+        cameras=cams,
+        lidar_path=(sensor_root / lp) if lp else None,
+        info=d,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Scene filter
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SceneFilter:
+    """NAVSIM `SceneFilter` (v1 fields). frame_interval None -> num_frames (non-overlapping windows)."""
+
+    num_history_frames: int = 4
+    num_future_frames: int = 10
+    frame_interval: int | None = None
+    has_route: bool = True
+    max_scenes: int | None = None
+    log_names: list | None = None
+    tokens: list | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return self.num_history_frames + self.num_future_frames
+
+    @property
+    def interval(self) -> int:
+        return self.num_frames if self.frame_interval is None else int(self.frame_interval)
+
+    def __post_init__(self):
+        if self.num_history_frames < 1:
+            raise ValueError(f"SceneFilter.num_history_frames={self.num_history_frames} (expected >= 1)")
+        if self.frame_interval is not None and int(self.frame_interval) < 1:
+            raise ValueError(f"SceneFilter.frame_interval={self.frame_interval} (expected >= 1 or None)")
+
+    @classmethod
+    def from_file(cls, path, **overrides) -> "SceneFilter":
+        """Read a scene-filter file: NAVSIM's Hydra yaml (keys + `tokens:` / `log_names:` lists), JSON
+        (an object with these keys, or a list of tokens), or plain text (one token per line)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: scene-filter file not found")
+        text = path.read_text()
+        fields = parse_scene_filter_text(text, str(path))
+        fields.update(overrides)
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in fields.items() if k in known})
+
+
+def _yaml_scalar(v: str):
+    v = v.strip()
+    if v.startswith(("'", '"')) and v.endswith(v[0]) and len(v) >= 2:
+        return v[1:-1]
+    low = v.lower()
+    if low in ("null", "none", "~", ""):
+        return None
+    if low == "true":
+        return True
+    if low == "false":
+        return False
+    try:
+        return int(v)
+    except ValueError:
+        pass
+    try:
+        return float(v)
+    except ValueError:
+        return v
+
+
+def parse_scene_filter_text(text: str, name: str = "<scene filter>") -> dict:
+    """The subset of YAML NAVSIM's scene_filter files use; also JSON and one-token-per-line text."""
+    s = text.strip()
+    if s.startswith("{") or s.startswith("["):
+        try:
+            obj = json.loads(s)
+        except ValueError as e:
+            raise DataFormatError(f"{name}: invalid JSON scene filter: {e}") from e
+        return {"tokens": [str(t) for t in obj]} if isinstance(obj, list) else dict(obj)
+    lines = [ln.split("#", 1)[0].rstrip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln.strip()]
+    if lines and all(":" not in ln and not ln.strip().startswith("-") for ln in lines):
+        return {"tokens": [ln.strip() for ln in lines]}
+    out: dict = {}
+    key = None
+    for ln in lines:
+        st = ln.strip()
+        if st.startswith("- ") or st == "-":
+            if key is None:
+                raise DataFormatError(f"{name}: list item {st!r} outside a key (expected 'tokens:' or 'log_names:')")
+            if out.get(key) is None:
+                out[key] = []
+            out[key].append(str(_yaml_scalar(st[1:])))
+            continue
+        if ":" not in st:
+            raise DataFormatError(f"{name}: cannot parse line {st!r} (expected 'key: value' or '- item')")
+        k, v = st.split(":", 1)
+        key = k.strip()
+        v = v.strip()
+        if v.startswith("[") and v.endswith("]"):
+            out[key] = [str(_yaml_scalar(x)) for x in v[1:-1].split(",") if x.strip()]
+        else:
+            out[key] = _yaml_scalar(v)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Scene loader
+# --------------------------------------------------------------------------------------------------
+
+
+class SceneLoader:
+    """NAVSIM scenes of one split.
+
+    data_root: folder with navsim_logs/, sensor_blobs/, maps/. split: e.g. "test", "trainval", "mini".
+    scene_filter: `SceneFilter`, or a path to a scene-filter file (yaml / json / token list).
+    sensor_root / maps_root override <data_root>/sensor_blobs/<split> and <data_root>/maps.
+    load_map: attach the location's `NuPlanMap` (process-wide cache, lazy layers) to each Scene.
+
+    `.tokens` (list, log-name order then window order), `.load(token) -> Scene`, `len()`, `[i]`.
+    Pickle-able: workers get the index and re-read logs / maps themselves.
+    """
+
+    def __init__(
+        self,
+        data_root,
+        split: str,
+        scene_filter: SceneFilter | str | Path | None = None,
+        *,
+        sensor_root=None,
+        maps_root=None,
+        map_version: str = "nuplan-maps-v1.0",
+        load_map: bool = True,
+        log_cache_size: int = 4,
+    ):
+        self.data_root = Path(data_root)
+        self.split = split
+        if scene_filter is None:
+            scene_filter = SceneFilter()
+        elif isinstance(scene_filter, (str, Path)):
+            scene_filter = SceneFilter.from_file(scene_filter)
+        self.scene_filter = scene_filter
+        self.logs_dir = self.data_root / "navsim_logs" / split
+        self.sensor_root = Path(sensor_root) if sensor_root is not None else self.data_root / "sensor_blobs" / split
+        self.maps_root = Path(maps_root) if maps_root is not None else self.data_root / "maps"
+        self.map_version = map_version
+        self.load_map = load_map
+        self.log_cache_size = log_cache_size
+        self._cache: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()
+        if not self.logs_dir.is_dir():
+            raise FileNotFoundError(f"{self.logs_dir}: log folder not found (expected navsim_logs/{split}/*.pkl)")
+        self.log_paths = sorted(self.logs_dir.glob("*.pkl"))
+        if scene_filter.log_names is not None:
+            wanted = set(scene_filter.log_names)
+            self.log_paths = [p for p in self.log_paths if p.stem in wanted]
+        self._index: dict = {}  # token -> (log path, start index)
+        self._build_index()
+        self.tokens = list(self._index)
+
+    def _build_index(self) -> None:
+        sf = self.scene_filter
+        n, step, cur = sf.num_frames, sf.interval, sf.num_history_frames - 1
+        wanted = set(sf.tokens) if sf.tokens is not None else None
+        for path in self.log_paths:
+            frames = self._log(path)
+            for start in range(0, len(frames), step):
+                window = frames[start : start + n]
+                if len(window) < n:
+                    continue
+                current = window[cur]
+                where = f"{path} frame {start + cur}"
+                if "roadblock_ids" not in current or "token" not in current:
+                    check_frame_keys(current, where)
+                if sf.has_route and len(current["roadblock_ids"]) == 0:
+                    continue
+                token = str(current["token"])
+                if wanted is not None and token not in wanted:
+                    continue
+                self._index[token] = (path, start)
+                if sf.max_scenes is not None and len(self._index) >= sf.max_scenes:
+                    return
+
+    def _log(self, path: Path) -> list:
+        with self._lock:
+            if path in self._cache:
+                self._cache.move_to_end(path)
+                return self._cache[path]
+        frames = read_log(path)
+        with self._lock:
+            self._cache[path] = frames
+            while len(self._cache) > max(1, self.log_cache_size):
+                self._cache.popitem(last=False)
+        return frames
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_cache"] = collections.OrderedDict()
+        state["_lock"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def __getitem__(self, i: int) -> Scene:
+        return self.load(self.tokens[i])
+
+    def __contains__(self, token) -> bool:
+        return token in self._index
+
+    def log_of(self, token: str) -> str:
+        return self._index[token][0].stem
+
+    def scene_frame_dicts(self, token: str) -> list:
+        """The raw frame dicts of the scene's window (as stored in the log pickle)."""
+        if token not in self._index:
+            raise KeyError(f"scene token {token!r} is not in split {self.split!r} of {self.data_root} "
+                           f"(with this scene filter; {len(self.tokens)} scenes)")
+        path, start = self._index[token]
+        return self._log(path)[start : start + self.scene_filter.num_frames]
+
+    def get_map(self, location: str) -> NuPlanMap:
+        return get_map(resolve_map_path(self.maps_root, location, self.map_version), location)
+
+    def load(self, token: str) -> Scene:
+        """The `Scene` of `token` (frames parsed, sensors lazy, map attached when load_map)."""
+        dicts = self.scene_frame_dicts(token)
+        path, start = self._index[token]
+        frames = [frame_from_dict(d, self.sensor_root, f"{path} frame {start + i}") for i, d in enumerate(dicts)]
+        cur = dicts[self.scene_filter.num_history_frames - 1]
+        meta = SceneMetadata(
+            log_name=str(cur["log_name"]),
+            scene_token=str(cur["scene_token"]),
+            map_name=str(cur["map_location"]),
+            initial_token=str(cur["token"]),
+            num_history_frames=self.scene_filter.num_history_frames,
+            num_future_frames=self.scene_filter.num_future_frames,
+            log_token=str(cur.get("log_token", "")),
+            scene_name=str(cur.get("scene_name", "")),
+            vehicle_name=str(cur.get("vehicle_name", "")),
+            split=self.split,
+        )
+        map_api = self.get_map(meta.map_name) if self.load_map else None
+        return Scene(token=str(token), frames=frames, metadata=meta, map_api=map_api)
+
+    get_scene_from_token = load
+
+
+# --------------------------------------------------------------------------------------------------
+# Driving command (OpenScene helpers/driving_command.py semantics)
+# --------------------------------------------------------------------------------------------------
+
+
+def driving_command_from_centerline(centerline, ego_pose, distance: float = 20.0, lateral_offset: float = 2.0):
+    """One-hot int64 [4] (left, forward, right, unknown) from a route centreline [P, 2] (global).
+
+    Projects the ego position onto the polyline, walks `distance` metres along it, and expresses that
+    point in the ego frame (x forward, y left); y >= lateral_offset -> left, y <= -lateral_offset ->
+    right, else forward; unknown if the centreline has < 2 points. Beyond the end, the last segment
+    is extrapolated. (OpenScene expresses the look-ahead point in the frame of the ego pose.)
+    """
+    cl = np.asarray(centerline, dtype=np.float64)
+    cmd = np.zeros(4, dtype=np.int64)
+    if cl.ndim != 2 or cl.shape[0] < 2:
+        cmd[3] = 1
+        return cmd
+    seg = cl[1:] - cl[:-1]
+    seglen = np.linalg.norm(seg, axis=1)
+    keep = seglen > 0
+    if not np.any(keep):
+        cmd[3] = 1
+        return cmd
+    a = cl[:-1][keep]
+    seg = seg[keep]
+    seglen = seglen[keep]
+    p = np.asarray(ego_pose[:2], dtype=np.float64)
+    t = np.clip(np.sum((p - a) * seg, axis=1) / seglen**2, 0.0, 1.0)
+    proj = a + t[:, None] * seg
+    k = int(np.argmin(np.sum((proj - p) ** 2, axis=1)))
+    cum = np.concatenate([[0.0], np.cumsum(seglen)])
+    s = cum[k] + t[k] * seglen[k] + distance
+    j = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seglen) - 1))
+    target = a[j] + (s - cum[j]) / seglen[j] * seg[j]
+    c, sn = np.cos(ego_pose[2]), np.sin(ego_pose[2])
+    d = target - p
+    y = -sn * d[0] + c * d[1]
+    cmd[0 if y >= lateral_offset else 2 if y <= -lateral_offset else 1] = 1
+    return cmd
