@@ -1,0 +1,453 @@
+"""Transfuser features and targets of a NAVSIM `Scene` (numpy only, no jax).
+
+Re-implements NAVSIM's `TransfuserFeatureBuilder` / `TransfuserTargetBuilder` (NAVSIM-v1.1 and v2.2
+agents/transfuser/transfuser_features.py; design notes ../shared/design/TRANSFUSER.md) so that the
+arrays match the official ones (tests/test_features.py checks the navsim_mini fixtures).
+
+Layout differences from NAVSIM (deliberate, per the project contract):
+- `camera` is NHWC float32 [H, W, 3] (NAVSIM: CHW); `lidar_bev` is [R, R, 1] (NAVSIM: [1, R, R]);
+  `bev_semantic` is int32 (NAVSIM: float32 holding class ids); `trajectory` is float32 (NAVSIM float64).
+
+Features (`build_features(scene, data_config)`), all from the current frame (history index 3):
+- `camera` float32 [camera_height, camera_width, 3] in [0, 1], RGB: CAM_L0[28:-28, 416:-416] |
+  CAM_F0[28:-28, :] | CAM_R0[28:-28, 416:-416] stitched along the width, then resized with a numpy
+  re-implementation of cv2.resize INTER_LINEAR (uint8 fixed point, 11-bit weights). The crop sizes
+  scale with the image size (rows round(28 H / 1080), columns round(416 W / 1920)) when the images
+  are not 1920x1080 (NAVSIM hard-codes the pixel counts; identical at 1920x1080).
+- `lidar_bev` float32 [R, R, 1], R = lidar_resolution: histogram of the points with
+  split_height < z < max_height over x, y in [-range, range] (bin edges linspace(-range, range, R+1),
+  np.histogramdd semantics: a value equal to the last edge falls in the last bin), index [x_bin, y_bin],
+  clipped at hist_max_per_pixel, divided by it. z thresholds are compared in the points' dtype
+  (float32), as NAVSIM's numpy code does.
+- `ego_status` float32 [8]: driving command one-hot (left, forward, right, unknown), vx, vy, ax, ay.
+
+Targets (`build_targets(scene, data_config)`):
+- `trajectory` float32 [8, 3]: poses of the 8 frames after the current one, relative to it.
+- `agent_states` float32 [num_agents, 5] (x, y, heading, length, width) and `agent_labels` bool
+  [num_agents]: `vehicle` boxes with centre in [-range, range]^2, nearest first.
+- `bev_semantic` int32 [bev_height, bev_width], index [x_px, y_px], pixel size
+  2 * lidar_range_m / bev_width (0.25 m), x in [0, bev_height * pixel), y_px = y / pixel + bev_width / 2.
+  Classes painted in order (later overwrite): 1 road (LANE + INTERSECTION polygons), 2 walkways,
+  3 centerlines (LANE + LANE_CONNECTOR baseline paths, polylines of thickness 2 px), 4 static objects
+  (czone_sign, barrier, traffic_cone, generic_object boxes), 5 vehicles, 6 pedestrians. Map objects
+  are queried within `bev_radius_m` of the ego. The rasteriser (resad_jax/data/raster.py) is a port
+  of OpenCV's fillPoly / polylines integer algorithms.
+
+Scoring scenes: `scene_to_json_dict(scene)` writes the PDM scenario-JSON schema
+(../shared/fixtures/pdm_reference/README.md sec. 1), `build_scoring_scene(scene, config)` feeds it to
+`resad_jax.pdm.scene.scene_from_json`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from resad_jax.data import raster
+
+# NAVSIM's Transfuser crop at 1920 x 1080.
+_REF_W, _REF_H = 1920, 1080
+_CROP_ROWS = 28
+_CROP_SIDE_COLS = 416
+
+BEV_CLASSES = ("background", "road", "walkway", "centerline", "static_object", "vehicle", "pedestrian")
+STATIC_OBJECT_NAMES = ("czone_sign", "barrier", "traffic_cone", "generic_object")
+_RESIZE_BITS = 11
+_RESIZE_SCALE = 1 << _RESIZE_BITS
+
+
+class FeatureError(ValueError):
+    """Bad input to a feature builder. The message names the scene token / file and what was expected."""
+
+
+# =============================================================================================
+# Camera
+# =============================================================================================
+
+
+def camera_crop_box(height: int, width: int, side: bool) -> tuple[int, int, int, int]:
+    """(row0, row1, col0, col1) of NAVSIM's crop of one camera image of size height x width.
+
+    At 1920x1080: rows 28:1052 for every camera, columns 416:1504 for l0 / r0 (all columns for f0).
+    Other sizes scale the crop proportionally (rounded to whole pixels).
+    """
+    r = int(round(_CROP_ROWS * height / _REF_H))
+    c = int(round(_CROP_SIDE_COLS * width / _REF_W)) if side else 0
+    if height - 2 * r <= 0 or width - 2 * c <= 0:
+        raise FeatureError(f"camera image {height}x{width} is too small for the Transfuser crop")
+    return r, height - r, c, width - c
+
+
+def stitch_cameras(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray) -> np.ndarray:
+    """uint8 [Hc, Wl + Wf + Wr, 3]: cropped l0 | f0 | r0 (NAVSIM `_get_camera_feature` before resize)."""
+    parts = []
+    for img, side in ((l0, True), (f0, False), (r0, True)):
+        a, b, c, d = camera_crop_box(img.shape[0], img.shape[1], side)
+        parts.append(img[a:b, c:d])
+    if len({p.shape[0] for p in parts}) != 1:
+        raise FeatureError(f"cropped camera heights differ: {[p.shape for p in parts]} (l0, f0, r0)")
+    return np.concatenate(parts, axis=1)
+
+
+def _linear_coeffs(src: int, dst: int):
+    """cv2.resize INTER_LINEAR source indices and 11-bit weights along one axis."""
+    scale = src / dst
+    d = np.arange(dst, dtype=np.float64)
+    f = ((d + 0.5) * scale - 0.5).astype(np.float32)
+    s = np.floor(f).astype(np.int64)
+    f = (f - s.astype(np.float32)).astype(np.float32)
+    low = s < 0
+    f[low] = 0
+    s[low] = 0
+    high = s >= src - 1
+    f[high] = 0
+    s[high] = src - 1
+    w1 = np.rint(f * np.float32(_RESIZE_SCALE)).astype(np.int64)
+    w0 = np.rint((np.float32(1.0) - f) * np.float32(_RESIZE_SCALE)).astype(np.int64)
+    s1 = np.minimum(s + 1, src - 1)
+    return s, s1, w0, w1
+
+
+def _resize_rows_cols(rows0, rows1, b0, b1, cols0, cols1, a0, a1, gather) -> np.ndarray:
+    """Shared fixed-point arithmetic: horizontal pass (int), vertical pass as OpenCV's SIMD path."""
+    need_rows = np.unique(np.concatenate([rows0, rows1]))
+    need_cols = np.unique(np.concatenate([cols0, cols1]))
+    sub = gather(need_rows, need_cols).astype(np.int32)  # [r, c, 3]
+    ri0 = np.searchsorted(need_rows, rows0)
+    ri1 = np.searchsorted(need_rows, rows1)
+    ci0 = np.searchsorted(need_cols, cols0)
+    ci1 = np.searchsorted(need_cols, cols1)
+    # Horizontal: int sums S[x0]*a0 + S[x1]*a1 (HResizeLinear<uchar, int, short>).
+    h = sub[:, ci0] * a0[None, :, None].astype(np.int32) + sub[:, ci1] * a1[None, :, None].astype(np.int32)
+    # Vertical (VResizeLinearVec_32s8u): ((S0 >> 4) * b0 >> 16) + ((S1 >> 4) * b1 >> 16), then (+2) >> 2.
+    s0 = (h[ri0] >> 4).astype(np.int64)
+    s1 = (h[ri1] >> 4).astype(np.int64)
+    v = ((s0 * b0[:, None, None]) >> 16) + ((s1 * b1[:, None, None]) >> 16)
+    return np.clip((v + 2) >> 2, 0, 255).astype(np.uint8)
+
+
+def resize_bilinear_u8(img: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
+    """uint8 [H, W, C] -> uint8 [out_h, out_w, C], matching cv2.resize(img, (out_w, out_h)) INTER_LINEAR.
+
+    Half-pixel centres, edge clamping and 11-bit fixed-point weights as OpenCV's 8-bit path (the
+    vertical pass rounds like its SIMD kernel). Exact 2x2 averages for integer downscales of 2 and 4.
+    """
+    if img.ndim != 3 or img.dtype != np.uint8:
+        raise FeatureError(f"resize_bilinear_u8 expects uint8 [H, W, C], got {img.dtype} {img.shape}")
+    r0, r1, b0, b1 = _linear_coeffs(img.shape[0], out_h)
+    c0, c1, a0, a1 = _linear_coeffs(img.shape[1], out_w)
+    return _resize_rows_cols(r0, r1, b0, b1, c0, c1, a0, a1, lambda rr, cc: img[np.ix_(rr, cc)])
+
+
+def camera_feature(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: int = 256, width: int = 1024) -> np.ndarray:
+    """float32 [height, width, 3] in [0, 1]: resize(l0 | f0 | r0 crops) / 255 (NAVSIM camera_feature, NHWC).
+
+    Computes only the source pixels the bilinear resize reads (no full stitched copy); the result
+    equals `resize_bilinear_u8(stitch_cameras(l0, f0, r0), height, width) / 255` exactly.
+    """
+    imgs = (l0, f0, r0)
+    for name, img in zip(("CAM_L0", "CAM_F0", "CAM_R0"), imgs):
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise FeatureError(f"{name}: expected uint8 [H, W, 3] RGB, got {img.dtype} {img.shape}")
+    boxes = [camera_crop_box(img.shape[0], img.shape[1], side) for img, side in zip(imgs, (True, False, True))]
+    heights = {b[1] - b[0] for b in boxes}
+    if len(heights) != 1:
+        raise FeatureError(f"cropped camera heights differ (l0, f0, r0 shapes {[i.shape for i in imgs]})")
+    hc = heights.pop()
+    widths = [b[3] - b[2] for b in boxes]
+    starts = np.cumsum([0] + widths)
+    r0_, r1_, b0, b1 = _linear_coeffs(hc, height)
+    c0_, c1_, a0, a1 = _linear_coeffs(int(starts[-1]), width)
+
+    def gather(rows, cols):
+        out = np.empty((len(rows), len(cols), 3), dtype=np.uint8)
+        for k, (img, box) in enumerate(zip(imgs, boxes)):
+            sel = (cols >= starts[k]) & (cols < starts[k + 1])
+            if sel.any():
+                cc = cols[sel] - starts[k] + box[2]
+                out[:, sel] = img[np.ix_(rows + box[0], cc)]
+        return out
+
+    u8 = _resize_rows_cols(r0_, r1_, b0, b1, c0_, c1_, a0, a1, gather)
+    return u8.astype(np.float32) / np.float32(255.0)
+
+
+# =============================================================================================
+# LiDAR
+# =============================================================================================
+
+
+def lidar_bev_histogram(
+    points: np.ndarray,
+    resolution: int = 256,
+    range_m: float = 32.0,
+    split_height: float = 0.2,
+    max_height: float = 100.0,
+    hist_max_per_pixel: int = 5,
+) -> np.ndarray:
+    """float32 [R, R, 1] LiDAR BEV feature from points [N, >= 3] (x, y, z ego frame).
+
+    Keeps z < max_height and z > split_height (compared in the points' dtype), counts points per
+    cell of the grid with edges linspace(-range, range, R + 1) on x (rows) and y (columns) with
+    np.histogramdd semantics (right-open bins, the last bin closed; points outside are dropped),
+    clips at `hist_max_per_pixel` and divides by it.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise FeatureError(f"lidar points: expected [N, >=3] (x, y, z), got shape {pts.shape}")
+    dt = pts.dtype if np.issubdtype(pts.dtype, np.floating) else np.float64
+    z = pts[:, 2]
+    pts = pts[z < np.asarray(max_height, dtype=dt)]
+    pts = pts[pts[:, 2] > np.asarray(split_height, dtype=dt)]
+    edges = np.linspace(-range_m, range_m, resolution + 1)
+    idx = []
+    keep = np.ones(len(pts), dtype=bool)
+    for d in range(2):
+        v = pts[:, d].astype(np.float64)
+        i = np.searchsorted(edges, v, side="right")
+        i[v == edges[-1]] -= 1
+        keep &= (i >= 1) & (i <= resolution)
+        idx.append(i - 1)
+    flat = idx[0][keep] * resolution + idx[1][keep]
+    hist = np.bincount(flat, minlength=resolution * resolution).astype(np.float64).reshape(resolution, resolution)
+    hist = np.minimum(hist, hist_max_per_pixel) / hist_max_per_pixel
+    return hist.astype(np.float32)[:, :, None]
+
+
+# =============================================================================================
+# Ego status, trajectory, agents
+# =============================================================================================
+
+
+def ego_status_feature(driving_command, velocity, acceleration) -> np.ndarray:
+    """float32 [8]: command one-hot (4), ego velocity (vx, vy), ego acceleration (ax, ay)."""
+    cmd = np.asarray(driving_command, dtype=np.float32).reshape(-1)
+    if cmd.shape != (4,):
+        raise FeatureError(f"driving_command: expected 4 values (one-hot), got shape {cmd.shape}")
+    return np.concatenate(
+        [cmd, np.asarray(velocity, np.float32).reshape(2), np.asarray(acceleration, np.float32).reshape(2)]
+    ).astype(np.float32)
+
+
+def relative_poses(origin, poses) -> np.ndarray:
+    """float64 [T, 3]: global poses relative to `origin` (NAVSIM convert_absolute_to_relative_se2_array)."""
+    origin = np.asarray(origin, dtype=np.float64)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    theta = -origin[2]
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]], dtype=np.float64)
+    rel = poses - origin[None, :]
+    rel[:, :2] = rel[:, :2] @ rot.T
+    rel[:, 2] = np.arctan2(np.sin(rel[:, 2]), np.cos(rel[:, 2]))
+    return rel
+
+
+def trajectory_target(global_poses: np.ndarray, current_index: int = 3, num_poses: int = 8) -> np.ndarray:
+    """float32 [num_poses, 3]: frames current+1 .. current+num_poses relative to the current frame."""
+    g = np.asarray(global_poses, dtype=np.float64)
+    if g.shape[0] < current_index + num_poses + 1:
+        raise FeatureError(f"trajectory target needs {current_index + num_poses + 1} frames, got {g.shape[0]}")
+    return relative_poses(g[current_index], g[current_index + 1 : current_index + 1 + num_poses]).astype(np.float32)
+
+
+def agent_targets(boxes: np.ndarray, names, num_agents: int = 30, range_m: float = 32.0):
+    """(agent_states float32 [num_agents, 5], agent_labels bool [num_agents]) from boxes [N, 7].
+
+    boxes: x, y, z, length, width, height, yaw (ego frame). Keeps `vehicle` boxes whose centre is in
+    [-range, range]^2 (inclusive), sorted by centre distance (float32, np.argsort), first num_agents.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    names = np.asarray(names).reshape(-1)
+    if len(names) != len(boxes):
+        raise FeatureError(f"annotations: {len(boxes)} boxes but {len(names)} names")
+    sel = (names == "vehicle") & (boxes[:, 0] >= -range_m) & (boxes[:, 0] <= range_m)
+    sel &= (boxes[:, 1] >= -range_m) & (boxes[:, 1] <= range_m)
+    arr = boxes[sel][:, [0, 1, 6, 3, 4]].astype(np.float32)
+    states = np.zeros((num_agents, 5), dtype=np.float32)
+    labels = np.zeros(num_agents, dtype=bool)
+    if len(arr):
+        dist = np.linalg.norm(arr[:, :2], axis=-1)
+        order = np.argsort(dist)[:num_agents]
+        arr = arr[order]
+        states[: len(arr)] = arr
+        labels[: len(arr)] = True
+    return states, labels
+
+
+# =============================================================================================
+# BEV semantic map
+# =============================================================================================
+
+
+def box_corners_nuplan(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
+    """float64 [4, 2] corners FL, RL, RR, FR as nuPlan's OrientedBox.geometry (lon then lat translation)."""
+    c, s = math.cos(heading), math.sin(heading)
+    cl, sl = math.cos(heading + math.pi / 2.0), math.sin(heading + math.pi / 2.0)
+    hl, hw = length / 2.0, width / 2.0
+    out = np.empty((4, 2), dtype=np.float64)
+    for k, (fx, fy) in enumerate(((1, 1), (-1, 1), (-1, -1), (1, -1))):
+        lon, lat = fx * hl, fy * hw
+        out[k, 0] = (x + lon * c) + lat * cl
+        out[k, 1] = (y + lon * s) + lat * sl
+    return out
+
+
+def to_local_coords(points: np.ndarray, ego_pose) -> np.ndarray:
+    """Global [N, 2] -> ego frame, in the operation order of NAVSIM's `_geometry_local_coords`."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    ex, ey, eh = (float(v) for v in ego_pose)
+    a, b = math.cos(eh), math.sin(eh)
+    tx = p[:, 0] + (-ex)
+    ty = p[:, 1] + (-ey)
+    return np.stack([a * tx + b * ty, -b * tx + a * ty], axis=-1)
+
+
+def coords_to_pixel(coords: np.ndarray, pixel_size: float, bev_width: int) -> np.ndarray:
+    """int32 [N, 2] OpenCV points (x_px, y_px) = trunc(x / pixel, y / pixel + bev_width / 2) (NAVSIM)."""
+    c = np.asarray(coords, dtype=np.float64).reshape(-1, 2)
+    return (c / pixel_size + np.array([[0.0, bev_width / 2.0]])).astype(np.int32)
+
+
+def bev_semantic_map(
+    road_polygons=(),
+    walkway_polygons=(),
+    centerlines=(),
+    boxes=None,
+    names=None,
+    bev_height: int = 128,
+    bev_width: int = 256,
+    pixel_size: float = 0.25,
+) -> np.ndarray:
+    """int32 [bev_height, bev_width] BEV semantic target from ego-frame geometry.
+
+    road_polygons / walkway_polygons: lists of float [V, 2] ego-frame exterior rings; centerlines:
+    list of float [P, 2] ego-frame polylines; boxes [N, 7] (x, y, z, l, w, h, yaw) with names [N].
+    Each class is rasterised on its own uint8 mask of shape [bev_width, bev_height] (OpenCV rows = y
+    pixels, columns = x pixels), transposed to [x_px, y_px] and painted in class order 1..6.
+    """
+    out = np.zeros((bev_height, bev_width), dtype=np.int32)
+
+    def poly_mask(polys):
+        m = np.zeros((bev_width, bev_height), dtype=np.uint8)
+        for poly in polys:
+            raster.fill_poly(m, [coords_to_pixel(poly, pixel_size, bev_width)], 255)
+        return m.T > 0
+
+    def line_mask(lines):
+        m = np.zeros((bev_width, bev_height), dtype=np.uint8)
+        for line in lines:
+            raster.polylines(m, [coords_to_pixel(line, pixel_size, bev_width)], False, 255, thickness=2)
+        return m.T > 0
+
+    boxes = np.zeros((0, 7)) if boxes is None else np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    names = np.zeros(0, dtype=str) if names is None else np.asarray(names).reshape(-1)
+
+    def box_polys(kinds):
+        return [
+            box_corners_nuplan(b[0], b[1], b[-1], b[3], b[4]) for b, n in zip(boxes, names) if str(n) in kinds
+        ]
+
+    out[poly_mask(road_polygons)] = 1
+    out[poly_mask(walkway_polygons)] = 2
+    out[line_mask(centerlines)] = 3
+    out[poly_mask(box_polys(STATIC_OBJECT_NAMES))] = 4
+    out[poly_mask(box_polys(("vehicle",)))] = 5
+    out[poly_mask(box_polys(("pedestrian",)))] = 6
+    return out
+
+
+def map_geometry_for_bev(map_api, ego_pose, radius: float = 32.0):
+    """(road_polygons, walkway_polygons, centerlines) in the ego frame, as NAVSIM queries them.
+
+    Road = LANE + INTERSECTION polygons, walkways = WALKWAYS polygons, centerlines = baseline paths of
+    LANE + LANE_CONNECTOR objects, each within the square of half-size `radius` around the ego.
+    """
+    if map_api is None:
+        return [], [], []
+    xy = (float(ego_pose[0]), float(ego_pose[1]))
+    road_objs = map_api.get_proximal_map_objects(xy, radius, ["LANE", "INTERSECTION"])
+    walk_objs = map_api.get_proximal_map_objects(xy, radius, ["WALKWAYS"])
+    line_objs = map_api.get_proximal_map_objects(xy, radius, ["LANE", "LANE_CONNECTOR"])
+    road = [to_local_coords(o.polygon, ego_pose) for lay in ("LANE", "INTERSECTION") for o in road_objs[lay]
+            if o.polygon is not None]
+    walk = [to_local_coords(o.polygon, ego_pose) for o in walk_objs["WALKWAYS"] if o.polygon is not None]
+    lines = [to_local_coords(o.baseline_path, ego_pose) for lay in ("LANE", "LANE_CONNECTOR") for o in line_objs[lay]
+             if o.baseline_path is not None]
+    return road, walk, lines
+
+
+# =============================================================================================
+# Scene wrappers
+# =============================================================================================
+
+
+def _cfg(config, name, default):
+    return getattr(config, name, default) if config is not None else default
+
+
+def _current(scene):
+    return scene.frames[scene.current_index]
+
+
+def build_features(scene, config=None, *, with_camera: bool = True, with_lidar: bool = True) -> dict:
+    """Transfuser features of `scene` (see module docstring). `config` is a `DataConfig` (or None = NAVSIM).
+
+    Returns dict(camera float32 [H, W, 3], lidar_bev float32 [R, R, 1], ego_status float32 [8]).
+    Sensor files are read here (lazily from the Scene); errors name the scene token and the file.
+    """
+    frame = _current(scene)
+    out = {}
+    if with_camera:
+        imgs = []
+        for name in ("CAM_L0", "CAM_F0", "CAM_R0"):
+            try:
+                imgs.append(frame.load_camera(name))
+            except Exception as e:  # noqa: BLE001 - re-raised with the scene token
+                raise FeatureError(f"scene {scene.token}: camera {name}: {e}") from e
+        try:
+            out["camera"] = camera_feature(
+                *imgs, height=_cfg(config, "camera_height", 256), width=_cfg(config, "camera_width", 1024)
+            )
+        except FeatureError as e:
+            raise FeatureError(f"scene {scene.token}: {e}") from e
+    if with_lidar:
+        try:
+            pc = frame.load_lidar()
+        except Exception as e:  # noqa: BLE001
+            raise FeatureError(f"scene {scene.token}: lidar: {e}") from e
+        if pc.ndim != 2 or pc.shape[0] < 3:
+            raise FeatureError(f"scene {scene.token}: lidar {frame.lidar_path}: expected [6, N], got {pc.shape}")
+        out["lidar_bev"] = lidar_bev_histogram(
+            pc[:3].T,
+            resolution=_cfg(config, "lidar_resolution", 256),
+            range_m=_cfg(config, "lidar_range_m", 32.0),
+            split_height=_cfg(config, "lidar_split_height_m", 0.2),
+            max_height=_cfg(config, "lidar_max_height_m", 100.0),
+            hist_max_per_pixel=_cfg(config, "lidar_hist_max_per_pixel", 5),
+        )
+    out["ego_status"] = ego_status_feature(frame.driving_command, frame.ego_velocity, frame.ego_acceleration)
+    return out
+
+
+def build_targets(scene, config=None, *, num_poses: int = 8) -> dict:
+    """Transfuser targets of `scene`: trajectory [8, 3], agent_states [A, 5], agent_labels [A], bev_semantic."""
+    frame = _current(scene)
+    range_m = _cfg(config, "lidar_range_m", 32.0)
+    bev_h, bev_w = _cfg(config, "bev_height", 128), _cfg(config, "bev_width", 256)
+    pixel = 2.0 * range_m / bev_w
+    ann = frame.annotations
+    if ann is None:
+        raise FeatureError(f"scene {scene.token}: the current frame has no annotations ('anns'), targets need them")
+    traj = trajectory_target(scene.global_ego_poses, scene.current_index, num_poses)
+    states, labels = agent_targets(ann.boxes, ann.names, _cfg(config, "num_agents", 30), range_m)
+    road, walk, lines = map_geometry_for_bev(scene.map_api, frame.ego_pose, _cfg(config, "bev_radius_m", 32.0))
+    bev = bev_semantic_map(road, walk, lines, ann.boxes, ann.names, bev_h, bev_w, pixel)
+    return {"trajectory": traj, "agent_states": states, "agent_labels": labels, "bev_semantic": bev}
+
+
+def build_sample(scene, config=None) -> dict:
+    """Features and targets of one scene in one dict (+ `token`), the pipeline's per-sample record."""
+    out = build_features(scene, config)
+    out.update(build_targets(scene, config))
+    return out
