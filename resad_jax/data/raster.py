@@ -3,13 +3,13 @@
 NAVSIM's Transfuser BEV semantic target is painted with `cv2.fillPoly(mask, [pts], 255)` (road,
 walkways, boxes) and `cv2.polylines(mask, [pts], isClosed=False, color=255, thickness=2)`
 (centerlines) on a uint8 mask with integer vertices (LINE_8, shift 0). This module re-implements
-the integer algorithms of OpenCV 4.x `modules/imgproc/src/drawing.cpp` (the version with clipped
-poly-edges, as in opencv 4.10 that produced the fixtures), so masks agree pixel for pixel:
+the integer algorithms of OpenCV 4.x `modules/imgproc/src/drawing.cpp` (as in opencv 4.10, which
+produced the fixtures: clipped poly-edges, +0.5 rounding of unclipped edges), so masks agree pixel for pixel:
 
 - `line8`: Bresenham `LineIterator` (8-connected, left to right) with `clipLine`.
 - `fill_poly`: `CollectPolyEdges` (edge outlines drawn with `line8`, edges clipped to the image)
-  followed by `FillEdgeCollection` (even-odd scanline fill, 16.16 fixed point, span
-  [ceil(x_left), floor(x_right)]). Vectorised over scanlines.
+  followed by `FillEdgeCollection` (even-odd scanline fill, 16.16 fixed point; unclipped edges start
+  at vertex x + 0.5 and spans are [floor(x_left), floor(x_right)]). Vectorised over scanlines.
 - `polylines`: `PolyLine` -> `ThickLine`: for thickness > 1 each segment is a 16.16 fixed-point quad
   filled by `FillConvexPoly` (outlined with `Line2`) plus filled `Circle` caps at the joints.
 
@@ -160,13 +160,15 @@ def _collect_poly_edges(mask, pts, value, edges):
         t0x, t0y, t1x, t1y = px0, py0, px1, py1
         xs, ys = line8_pixels(w, h, t0x, t0y, t1x, t1y)
         mask[ys, xs] = value
-        c0y, c1y = py0, py1
+        c0x, c0y, c1x, c1y = px0 << XY_SHIFT, py0, px1 << XY_SHIFT, py1
         if not (0 <= t0x < w and 0 <= t1x < w and 0 <= t0y < h and 0 <= t1y < h):
+            # "use clipped endpoints to create a more accurate PolyEdge" (only when they differ in y)
             _, t0x, t0y, t1x, t1y = clip_line(w, h, t0x, t0y, t1x, t1y)
             if t0y != t1y:
-                c0y, c1y = t0y, t1y
-        c0x = t0x << XY_SHIFT
-        c1x = t1x << XY_SHIFT
+                c0x, c0y, c1x, c1y = t0x << XY_SHIFT, t0y, t1x << XY_SHIFT, t1y
+        else:
+            c0x += XY_ONE >> 1
+            c1x += XY_ONE >> 1
         if py0 != py1:
             dx = _cdiv(c1x - c0x, c1y - c0y)
             if py0 < py1:
@@ -177,7 +179,7 @@ def _collect_poly_edges(mask, pts, value, edges):
 
 
 def _fill_edge_collection(mask, edges, value):
-    """FillEdgeCollection (non-antialiased): even-odd spans [ceil(xl), floor(xr)] per scanline."""
+    """FillEdgeCollection (LINE_8): even-odd spans [floor(xl), floor(xr)] per scanline (x in 16.16)."""
     h, w = mask.shape[:2]
     if len(edges) < 2:
         return
@@ -205,7 +207,7 @@ def _fill_edge_collection(mask, edges, value):
         xa = xs[:, j]
         xb = np.where(ok, xs[:, j + 1], 0)
         xa = np.where(ok, xa, 0)
-        x1 = (xa + XY_ONE - 1) >> XY_SHIFT
+        x1 = xa >> XY_SHIFT  # delta = 0 for LINE_8 (x already carries +0.5 from CollectPolyEdges)
         x2 = xb >> XY_SHIFT
         good = ok & (x1 < w) & (x2 >= 0)
         x1 = np.maximum(x1, 0)
