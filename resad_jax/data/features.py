@@ -110,22 +110,26 @@ def _linear_coeffs(src: int, dst: int):
     return s, s1, w0, w1
 
 
-def _resize_rows_cols(rows0, rows1, b0, b1, cols0, cols1, a0, a1, gather) -> np.ndarray:
-    """Shared fixed-point arithmetic: horizontal pass (int), vertical pass as OpenCV's SIMD path."""
-    need_rows = np.unique(np.concatenate([rows0, rows1]))
-    need_cols = np.unique(np.concatenate([cols0, cols1]))
-    sub = gather(need_rows, need_cols).astype(np.int32)  # [r, c, 3]
-    ri0 = np.searchsorted(need_rows, rows0)
-    ri1 = np.searchsorted(need_rows, rows1)
-    ci0 = np.searchsorted(need_cols, cols0)
-    ci1 = np.searchsorted(need_cols, cols1)
-    # Horizontal: int sums S[x0]*a0 + S[x1]*a1 (HResizeLinear<uchar, int, short>).
-    h = sub[:, ci0] * a0[None, :, None].astype(np.int32) + sub[:, ci1] * a1[None, :, None].astype(np.int32)
-    # Vertical (VResizeLinearVec_32s8u): ((S0 >> 4) * b0 >> 16) + ((S1 >> 4) * b1 >> 16), then (+2) >> 2.
-    s0 = (h[ri0] >> 4).astype(np.int64)
-    s1 = (h[ri1] >> 4).astype(np.int64)
-    v = ((s0 * b0[:, None, None]) >> 16) + ((s1 * b1[:, None, None]) >> 16)
-    return np.clip((v + 2) >> 2, 0, 255).astype(np.uint8)
+def _resize_from_rows(rows_img, ri0, ri1, b0, b1, col_take) -> np.ndarray:
+    """Fixed-point arithmetic of cv2's 8-bit INTER_LINEAR on pre-gathered source rows.
+
+    rows_img: uint8 [r, W, 3] holding the needed source rows; ri0 / ri1 index it per output row;
+    col_take(rows, which) returns the uint8 [r, out_w, 3] columns x0 (which=0) or x1 (which=1) with
+    weights a0 / a1 folded in by the caller. Horizontal pass: int S[x0]*a0 + S[x1]*a1
+    (HResizeLinear<uchar, int, short>); vertical pass as VResizeLinearVec_32s8u:
+    (((S0 >> 4) * b0) >> 16) + (((S1 >> 4) * b1) >> 16), then (v + 2) >> 2.
+    """
+    h = col_take(rows_img)  # int32 [r, out_w, 3]
+    h >>= 4
+    v = ((h[ri0] * b0[:, None, None].astype(np.int32)) >> 16) + ((h[ri1] * b1[:, None, None].astype(np.int32)) >> 16)
+    v += 2
+    v >>= 2
+    return np.clip(v, 0, 255).astype(np.uint8)
+
+
+def _row_plan(r0, r1):
+    need = np.unique(np.concatenate([r0, r1]))
+    return need, np.searchsorted(need, r0), np.searchsorted(need, r1)
 
 
 def resize_bilinear_u8(img: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
@@ -138,7 +142,14 @@ def resize_bilinear_u8(img: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
         raise FeatureError(f"resize_bilinear_u8 expects uint8 [H, W, C], got {img.dtype} {img.shape}")
     r0, r1, b0, b1 = _linear_coeffs(img.shape[0], out_h)
     c0, c1, a0, a1 = _linear_coeffs(img.shape[1], out_w)
-    return _resize_rows_cols(r0, r1, b0, b1, c0, c1, a0, a1, lambda rr, cc: img[np.ix_(rr, cc)])
+    need, ri0, ri1 = _row_plan(r0, r1)
+    a0 = a0.astype(np.int32)[None, :, None]
+    a1 = a1.astype(np.int32)[None, :, None]
+
+    def col_take(rows):
+        return np.take(rows, c0, axis=1).astype(np.int32) * a0 + np.take(rows, c1, axis=1).astype(np.int32) * a1
+
+    return _resize_from_rows(img[need], ri0, ri1, b0, b1, col_take)
 
 
 def camera_feature(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: int = 256, width: int = 1024) -> np.ndarray:
@@ -160,17 +171,17 @@ def camera_feature(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: int =
     starts = np.cumsum([0] + widths)
     r0_, r1_, b0, b1 = _linear_coeffs(hc, height)
     c0_, c1_, a0, a1 = _linear_coeffs(int(starts[-1]), width)
-
-    def gather(rows, cols):
-        out = np.empty((len(rows), len(cols), 3), dtype=np.uint8)
-        for k, (img, box) in enumerate(zip(imgs, boxes)):
-            sel = (cols >= starts[k]) & (cols < starts[k + 1])
-            if sel.any():
-                cc = cols[sel] - starts[k] + box[2]
-                out[:, sel] = img[np.ix_(rows + box[0], cc)]
-        return out
-
-    u8 = _resize_rows_cols(r0_, r1_, b0, b1, c0_, c1_, a0, a1, gather)
+    need, ri0, ri1 = _row_plan(r0_, r1_)
+    h = np.zeros((len(need), width, 3), dtype=np.int32)
+    for k, (img, box) in enumerate(zip(imgs, boxes)):
+        rows = img[need + box[0]]  # [r, W, 3] contiguous row copy
+        for cols, wts in ((c0_, a0), (c1_, a1)):
+            lo, hi = np.searchsorted(cols, [starts[k], starts[k + 1]])  # cols is non-decreasing
+            if hi > lo:
+                part = np.take(rows, cols[lo:hi] - starts[k] + box[2], axis=1).astype(np.int32)
+                part *= wts[lo:hi].astype(np.int32)[None, :, None]
+                h[:, lo:hi] += part
+    u8 = _resize_from_rows(h, ri0, ri1, b0, b1, lambda x: x)
     return u8.astype(np.float32) / np.float32(255.0)
 
 

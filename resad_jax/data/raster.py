@@ -259,19 +259,37 @@ def _line2(mask, x1, y1, x2, y2, value):
         ecount = (y2 - y1) >> XY_SHIFT
     x1 += XY_ONE >> 1
     y1 += XY_ONE >> 1
-    px = [(x2 + (XY_ONE >> 1)) >> XY_SHIFT]
-    py = [(y2 + (XY_ONE >> 1)) >> XY_SHIFT]
-    k = np.arange(ecount + 1, dtype=np.int64)
+    px = (x2 + (XY_ONE >> 1)) >> XY_SHIFT
+    py = (y2 + (XY_ONE >> 1)) >> XY_SHIFT
+    if 0 <= px < w and 0 <= py < h:
+        mask[py, px] = value
+    if ecount > 64:  # long line: vectorised
+        k = np.arange(ecount + 1, dtype=np.int64)
+        if ax > ay:
+            xs = (x1 >> XY_SHIFT) + k
+            ys = (y1 + k * y_step) >> XY_SHIFT
+        else:
+            ys = (y1 >> XY_SHIFT) + k
+            xs = (x1 + k * x_step) >> XY_SHIFT
+        ok = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+        mask[ys[ok], xs[ok]] = value
+        return
     if ax > ay:
-        xs = (x1 >> XY_SHIFT) + k
-        ys = (y1 + k * y_step) >> XY_SHIFT
+        x = x1 >> XY_SHIFT
+        for _ in range(ecount + 1):
+            yy = y1 >> XY_SHIFT
+            if 0 <= x < w and 0 <= yy < h:
+                mask[yy, x] = value
+            x += 1
+            y1 += y_step
     else:
-        ys = (y1 >> XY_SHIFT) + k
-        xs = (x1 + k * x_step) >> XY_SHIFT
-    xs = np.concatenate([np.asarray(px, np.int64), xs])
-    ys = np.concatenate([np.asarray(py, np.int64), ys])
-    ok = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-    mask[ys[ok], xs[ok]] = value
+        y = y1 >> XY_SHIFT
+        for _ in range(ecount + 1):
+            xx = x1 >> XY_SHIFT
+            if 0 <= xx < w and 0 <= y < h:
+                mask[y, xx] = value
+            y += 1
+            x1 += x_step
 
 
 def _hline(mask, y, x1, x2, value):
