@@ -1,0 +1,461 @@
+"""PDM-Closed reference planner in jnp (NAVSIM's metric-cache planner), used to normalise EP.
+
+NAVSIM builds the reference trajectory of every metric cache with PDM-Closed
+(`metric_caching/metric_cache_processor.py`, `pdm_planner/abstract_pdm_closed_planner.py`,
+`proposal/pdm_generator.py`, `proposal/batch_idm_policy.py`, `observation/pdm_observation.py`).
+This module re-implements that planner as pure jnp code:
+
+1. Paths: the route centerline (the scene's PDMPath) and two parallel paths at lateral offsets
+   -1 m (right) and +1 m (left) (each vertex moved along its heading + pi/2). Proposal order is
+   path-major: [centre x 5 speeds, -1 m x 5, +1 m x 5] (NAVSIM's PDMProposalManager order; ties in
+   the final argmax go to the lowest index, as `np.argmax`).
+2. Longitudinal IDM policies with target speed = [0.2, 0.4, 0.6, 0.8, 1.0] x the speed limit of the
+   starting lane (15 m/s fallback), min gap 1 m, headway 1.5 s, a_max 1.5, d_max 3.0, exponent 10,
+   Euler steps of 0.1 s over 40 steps (4 s). The initial IDM state is the rear axle projected onto
+   the path, with the ego's longitudinal rear-axle speed; poses are read off the path by linear
+   interpolation of (x, y, unwrapped heading) at the IDM progress (clipped to [1e-5, length]).
+3. Leading agents (NAVSIM's `_update_leading_agents`), refreshed at even steps only (odd steps copy
+   the previous step; step 1 therefore sees an all-zero leading state, which makes the first step
+   brake at d_max whenever the ego moves - an official quirk reproduced here):
+   the objects of the constant-velocity forecast (agents move along +-heading at their speed, static
+   objects and red-light areas stay put) whose polygon intersects the driving corridor (the path
+   vertices between the ego's initial progress and that + max target speed x 5 s, buffered by half
+   the ego width with square caps), not collided at t = 0, and whose centroid projects ahead of the
+   proposal's current progress. The nearest by ego-footprint-to-polygon distance gives
+   progress = ego progress + distance and, unless it is a red light, the speed projected on the ego
+   heading; with nothing ahead, progress = path length and rear length = ego length / 2. As in NAVSIM
+   the leading-state buffer is shared by the five proposals of one path within one refresh, so a
+   field not written for one proposal keeps the previous proposal's value.
+4. The 15 proposals (41 poses at 10 Hz incl. the projected start pose) are simulated with the same
+   LQR + bicycle model as candidates and scored with the same metrics against the forecast
+   observation (v1: NC*DAC*(5EP+5TTC+2C)/12; v2: NC*DAC*DDC*TLC*(5EP+5TTC+2LK+2HC)/14 with HC = 1,
+   as PDM-Closed passes no ego history); EP is normalised among the 15. The best proposal's IDM
+   poses (not its simulated states) are the reference trajectory.
+
+Everything is computed in the ego frame at t = 0 (so float32 suffices even for scenes kilometres
+from the map origin); the output `poses` are ego-frame rear-axle poses `[41, 3]`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+
+# --- NAVSIM PDM-Closed parameters (metric_cache_processor.py) ---------------------------------------
+SPEED_LIMIT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+FALLBACK_TARGET_VELOCITY = 15.0  # [m/s]
+MIN_GAP_TO_LEAD_AGENT = 1.0  # [m]
+HEADWAY_TIME = 1.5  # [s]
+ACCEL_MAX = 1.5  # [m/s^2]
+DECEL_MAX = 3.0  # [m/s^2]
+ACCELERATION_EXPONENT = 10
+LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # centerline first, then lateral_offsets=[-1.0, 1.0]
+NUM_POSES = 40  # proposal_sampling: 40 x 0.1 s
+DT = 0.1
+TRAJECTORY_POSES = 50  # trajectory_sampling (corridor length uses it)
+LEADING_AGENT_UPDATE_RATE = 2
+MAP_RADIUS = 100.0
+
+# --- nuPlan Pacifica --------------------------------------------------------------------------------
+EGO_WIDTH = 2.297
+EGO_FRONT = 4.049  # rear axle -> front bumper
+EGO_REAR = 1.127  # rear axle -> rear bumper
+EGO_LENGTH = EGO_FRONT + EGO_REAR
+REAR_TO_CENTER = 1.461
+
+
+class Obstacles(NamedTuple):
+    """PDM-Closed's t = 0 observation, in the ego frame at t = 0.
+
+    boxes: `[N, 5]` box centre (x, y, heading, length, width) at t = 0.
+    dxy: `[N, 2]` forecast velocity (m/s) of the polygon (zero for static objects).
+    speed: `[N]` speed magnitude (m/s, agents; 0 for static objects).
+    is_agent: `[N]` bool (vehicle / pedestrian / bicycle).
+    valid: `[N]` bool, observed at t = 0 and within 100 m of the ego centre.
+    red_polygons: `[R, V, 2]` red-light areas (on-route lane connectors red at t = 0).
+    red_vertex_mask: `[R, V]`; red_valid: `[R]`.
+    """
+
+    boxes: jnp.ndarray
+    dxy: jnp.ndarray
+    speed: jnp.ndarray
+    is_agent: jnp.ndarray
+    valid: jnp.ndarray
+    red_polygons: jnp.ndarray
+    red_vertex_mask: jnp.ndarray
+    red_valid: jnp.ndarray
+
+
+# =====================================================================================================
+# Small geometry helpers (jnp)
+# =====================================================================================================
+
+
+def _wrap(a):
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def box_corners(boxes):
+    """`[..., 5]` (x, y, heading, length, width) -> `[..., 4, 2]` FL, RL, RR, FR."""
+    c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
+    hl, hw = boxes[..., 3] / 2.0, boxes[..., 4] / 2.0
+    lx = jnp.stack([hl, -hl, -hl, hl], axis=-1)
+    ly = jnp.stack([hw, hw, -hw, -hw], axis=-1)
+    x = boxes[..., 0:1] + c[..., None] * lx - s[..., None] * ly
+    y = boxes[..., 1:2] + s[..., None] * lx + c[..., None] * ly
+    return jnp.stack([x, y], axis=-1)
+
+
+def ego_corners(rear_pose):
+    """Ego footprint corners `[..., 4, 2]` from rear-axle poses `[..., 3]`."""
+    c, s = jnp.cos(rear_pose[..., 2]), jnp.sin(rear_pose[..., 2])
+    centre = jnp.stack(
+        [rear_pose[..., 0] + REAR_TO_CENTER * c, rear_pose[..., 1] + REAR_TO_CENTER * s, rear_pose[..., 2]], -1
+    )
+    dims = jnp.broadcast_to(jnp.array([EGO_LENGTH, EGO_WIDTH], rear_pose.dtype), rear_pose.shape[:-1] + (2,))
+    return box_corners(jnp.concatenate([centre, dims], -1))
+
+
+def _edges(poly, mask):
+    """Edges (start, end, valid) of a padded closed polygon/polyline `[..., V, 2]`, valid first."""
+    V = poly.shape[-2]
+    count = jnp.sum(mask, axis=-1)
+    idx = jnp.arange(V)
+    nxt = jnp.where(idx + 1 < count[..., None], idx + 1, 0)
+    end = jnp.take_along_axis(poly, jnp.broadcast_to(nxt[..., None], poly.shape), axis=-2)
+    return poly, end, mask
+
+
+def _point_segment_dist2(p, a, b):
+    ab = b - a
+    denom = jnp.sum(ab * ab, -1)
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    d = p - (a + t[..., None] * ab)
+    return jnp.sum(d * d, -1)
+
+
+def _cross(o, a, b):
+    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+
+
+def _segments_cross(p1, p2, q1, q2):
+    d1, d2 = _cross(q1, q2, p1), _cross(q1, q2, p2)
+    d3, d4 = _cross(p1, p2, q1), _cross(p1, p2, q2)
+    return (((d1 > 0) & (d2 < 0)) | ((d1 < 0) & (d2 > 0))) & (((d3 > 0) & (d4 < 0)) | ((d3 < 0) & (d4 > 0)))
+
+
+def segment_distance(p1, p2, q1, q2):
+    """Distance between segments p1-p2 and q1-q2 (broadcast `[..., 2]`)."""
+    d2 = jnp.minimum(
+        jnp.minimum(_point_segment_dist2(p1, q1, q2), _point_segment_dist2(p2, q1, q2)),
+        jnp.minimum(_point_segment_dist2(q1, p1, p2), _point_segment_dist2(q2, p1, p2)),
+    )
+    return jnp.where(_segments_cross(p1, p2, q1, q2), 0.0, jnp.sqrt(d2))
+
+
+def points_in_polygon(points, poly, mask):
+    """Even-odd test, points `[..., N, 2]`, polygon `[..., V, 2]` + mask -> `[..., N]`."""
+    a, b, m = _edges(poly, mask)
+    x1, y1 = a[..., None, :, 0], a[..., None, :, 1]
+    x2, y2 = b[..., None, :, 0], b[..., None, :, 1]
+    px, py = points[..., :, None, 0], points[..., :, None, 1]
+    crosses = (y1 > py) != (y2 > py)
+    dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
+    x_at = x1 + (py - y1) * (x2 - x1) / dy
+    hit = crosses & (px < x_at) & m[..., None, :]
+    return (jnp.sum(hit, axis=-1) % 2) == 1
+
+
+def polygon_distance(a, mask_a, b, mask_b):
+    """Shapely-style distance between two padded polygons (0 if they overlap). `[..., V, 2]`."""
+    a1, a2, ma = _edges(a, mask_a)
+    b1, b2, mb = _edges(b, mask_b)
+    d = segment_distance(a1[..., :, None, :], a2[..., :, None, :], b1[..., None, :, :], b2[..., None, :, :])
+    d = jnp.where(ma[..., :, None] & mb[..., None, :], d, jnp.inf)
+    dmin = jnp.min(d, axis=(-2, -1))
+    inside = points_in_polygon(a[..., :1, :], b, mask_b)[..., 0] | points_in_polygon(b[..., :1, :], a, mask_a)[..., 0]
+    return jnp.where(inside, 0.0, dmin)
+
+
+def polygon_centroid(poly, mask):
+    """Area centroid of a padded simple polygon `[..., V, 2]` (vertex mean if degenerate)."""
+    a, b, m = _edges(poly, mask)
+    cr = jnp.where(m, a[..., 0] * b[..., 1] - b[..., 0] * a[..., 1], 0.0)
+    area = 0.5 * jnp.sum(cr, -1)
+    cx = jnp.sum((a[..., 0] + b[..., 0]) * cr, -1) / jnp.where(area != 0, 6.0 * area, 1.0)
+    cy = jnp.sum((a[..., 1] + b[..., 1]) * cr, -1) / jnp.where(area != 0, 6.0 * area, 1.0)
+    n = jnp.maximum(jnp.sum(m, -1), 1)
+    mean = jnp.sum(jnp.where(m[..., None], poly, 0.0), -2) / n[..., None]
+    return jnp.where((area != 0)[..., None], jnp.stack([cx, cy], -1), mean)
+
+
+# =====================================================================================================
+# Paths (PDMPath)
+# =====================================================================================================
+
+
+class Path(NamedTuple):
+    """A padded discrete path: `xyh [P, 3]` (heading unwrapped), `mask [P]`, `progress [P]`
+    (cumulative arc length; padded entries repeat the length), `length` scalar."""
+
+    xyh: jnp.ndarray
+    mask: jnp.ndarray
+    progress: jnp.ndarray
+    length: jnp.ndarray
+
+
+def make_path(xyh, mask, offset=0.0):
+    """Parallel path at a lateral `offset` (NAVSIM `parallel_discrete_path`) as a `Path`.
+
+    xyh: `[P, 3]` discrete centerline (valid points first), mask `[P]`.
+    """
+    n = jnp.sum(mask)
+    last = jnp.maximum(n - 1, 0)
+    xyh = jnp.where(mask[:, None], xyh, xyh[last])  # pad with the last valid point
+    th = xyh[:, 2] + np.pi / 2
+    x = xyh[:, 0] + jnp.cos(th) * offset
+    y = xyh[:, 1] + jnp.sin(th) * offset
+    h = jnp.unwrap(xyh[:, 2])
+    seg = jnp.hypot(jnp.diff(x), jnp.diff(y))
+    progress = jnp.concatenate([jnp.zeros((1,), x.dtype), jnp.cumsum(seg)])
+    return Path(jnp.stack([x, y, h], -1), mask, progress, progress[last])
+
+
+def path_interpolate(path: Path, distances):
+    """(x, y, heading) at `distances` along the path (scipy interp1d on progress, clipped to
+    [1e-5, length]); heading normalised to [-pi, pi]."""
+    d = jnp.clip(distances, 1e-5, path.length)
+    n = jnp.sum(path.mask)
+    # interp1d: index of the first progress >= d (searchsorted left), interval (lo, hi].
+    hi = jnp.clip(jnp.searchsorted(path.progress, d, side="left"), 1, jnp.maximum(n - 1, 1))
+    lo = hi - 1
+    p_lo, p_hi = path.progress[lo], path.progress[hi]
+    w = (d - p_lo) / jnp.where(p_hi > p_lo, p_hi - p_lo, 1.0)
+    v = path.xyh[lo] + w[..., None] * (path.xyh[hi] - path.xyh[lo])
+    return v.at[..., 2].set(_wrap(v[..., 2]))
+
+
+def path_project(path: Path, points):
+    """Shapely `LineString.project`: arc length of the nearest point of the path to `points [..., 2]`."""
+    a, b = path.xyh[:-1, :2], path.xyh[1:, :2]
+    seg_valid = path.mask[1:]
+    ab = b - a
+    denom = jnp.sum(ab * ab, -1)
+    p = points[..., None, :]
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    q = a + t[..., None] * ab
+    d2 = jnp.sum((p - q) ** 2, -1)
+    d2 = jnp.where(seg_valid, d2, jnp.inf)
+    k = jnp.argmin(d2, axis=-1)
+    seg_len = jnp.sqrt(denom)
+    along = jnp.take_along_axis(t * seg_len, k[..., None], -1)[..., 0]
+    return path.progress[k] + along
+
+
+def corridor_polyline(path: Path, start, end):
+    """NAVSIM `PDMPath.substring(start, end)`: the path vertices with progress in [start, end]
+    when there are at least two, else the exact sub-line (start point, inner vertex, end point).
+
+    Returns points `[P + 2, 2]` compacted (valid first) and their mask.
+    """
+    start = jnp.clip(start, 0.0, path.length)
+    end = jnp.clip(end, 0.0, path.length)
+    in_iv = path.mask & (path.progress >= start) & (path.progress <= end)
+    fast = jnp.sum(in_iv) > 1
+    p_start = path_interpolate(path, start)[:2]
+    p_end = path_interpolate(path, end)[:2]
+    inner = path.mask & (path.progress > start) & (path.progress < end)
+    pts = jnp.concatenate([p_start[None], path.xyh[:, :2], p_end[None]], 0)
+    mask = jnp.concatenate([~fast[None], jnp.where(fast, in_iv, inner), ~fast[None]], 0)
+    order = jnp.argsort(~mask, stable=True)
+    return pts[order], mask[order]
+
+
+def corridor_rectangles(points, mask, half_width):
+    """The buffered corridor (square caps, round joins) as rectangles `[S, 4, 2]` + valid `[S]` and
+    joint discs (centres `[S+1, 2]`, valid) of radius `half_width`."""
+    n = jnp.sum(mask)
+    a, b = points[:-1], points[1:]
+    seg_valid = jnp.arange(points.shape[0] - 1) < n - 1
+    d = b - a
+    ln = jnp.hypot(d[:, 0], d[:, 1])
+    u = d / jnp.where(ln > 0, ln, 1.0)[:, None]
+    u = jnp.where((ln > 0)[:, None], u, jnp.array([1.0, 0.0], points.dtype))
+    first = jnp.arange(a.shape[0]) == 0
+    lastseg = jnp.arange(a.shape[0]) == n - 2
+    a_ext = a - jnp.where(first[:, None], half_width * u, 0.0)
+    b_ext = b + jnp.where(lastseg[:, None], half_width * u, 0.0)
+    nrm = jnp.stack([-u[:, 1], u[:, 0]], -1) * half_width
+    rect = jnp.stack([b_ext + nrm, a_ext + nrm, a_ext - nrm, b_ext - nrm], 1)
+    joint_valid = (jnp.arange(points.shape[0]) > 0) & (jnp.arange(points.shape[0]) < n - 1)
+    # A single-point corridor (degenerate) is a square around the point.
+    return rect, seg_valid, points, joint_valid
+
+
+def intersects_corridor(poly, pmask, corridor):
+    """Whether polygons `[..., V, 2]` intersect the buffered corridor."""
+    rect, rvalid, joints, jvalid = corridor
+    rmask = jnp.ones(rect.shape[:2], bool)
+    # polygon vs each rectangle
+    dist_r = polygon_distance(poly[..., None, :, :], pmask[..., None, :], rect, rmask)  # [..., S]
+    hit_r = jnp.any((dist_r <= 0.0) & rvalid, -1)
+    # polygon vs joint discs
+    a, b, m = _edges(poly, pmask)
+    d2 = _point_segment_dist2(joints[:, None, :], a[..., None, :, :], b[..., None, :, :])  # [..., J, V]
+    d2 = jnp.where(m[..., None, :], d2, jnp.inf)
+    jin = points_in_polygon(joints, poly, pmask)  # [..., J]
+    half_w2 = (EGO_WIDTH / 2.0) ** 2
+    hit_j = jnp.any(((jnp.min(d2, -1) <= half_w2) | jin) & jvalid, -1)
+    return hit_r | hit_j
+
+
+# =====================================================================================================
+# IDM generator
+# =====================================================================================================
+
+
+def _idm_step(state, lead, target_v):
+    """BatchIDMPolicy.propagate: state [..., 2] (progress, v), lead [..., 3] (progress, v, rear len)."""
+    x, v = state[..., 0], state[..., 1]
+    x_lead, v_lead, l_r = lead[..., 0], lead[..., 1], lead[..., 2]
+    s_star = MIN_GAP_TO_LEAD_AGENT + v * HEADWAY_TIME + (v * (v - v_lead)) / (2.0 * np.sqrt(ACCEL_MAX * DECEL_MAX))
+    s_alpha = jnp.maximum(x_lead - x - l_r, MIN_GAP_TO_LEAD_AGENT)
+    a = ACCEL_MAX * (1.0 - (v / target_v) ** ACCELERATION_EXPONENT - (s_star / s_alpha) ** 2)
+    a = jnp.clip(a, -DECEL_MAX, ACCEL_MAX)
+    return jnp.stack([x + DT * v, v + DT * a], -1)
+
+
+def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_velocity, obstacles: Obstacles,
+                collided):
+    """Unrolls the 5 IDM policies along one path.
+
+    Args:
+      path: the `Path` (ego frame).
+      ego_pose: `[3]` rear-axle pose (ego frame, so ~0).
+      ego_speed: scalar, longitudinal rear-axle speed.
+      target_velocities: `[L]`; max_target_velocity: scalar.
+      obstacles: `Obstacles`; collided: `[N]` bool (objects overlapping the ego at t = 0).
+    Returns:
+      poses `[L, 41, 3]`, idm states `[L, 41, 2]`.
+    """
+    L = target_velocities.shape[0]
+    progress0 = path_project(path, ego_pose[:2])
+    pose0 = path_interpolate(path, progress0)
+    corridor_pts, corridor_mask = corridor_polyline(
+        path, progress0, progress0 + jnp.abs(max_target_velocity) * TRAJECTORY_POSES * DT
+    )
+    corridor = corridor_rectangles(corridor_pts, corridor_mask, EGO_WIDTH / 2.0)
+
+    N = obstacles.boxes.shape[0]
+    R = obstacles.red_polygons.shape[0]
+    red_inter = intersects_corridor(obstacles.red_polygons, obstacles.red_vertex_mask, corridor) & obstacles.red_valid
+    red_centroid = polygon_centroid(obstacles.red_polygons, obstacles.red_vertex_mask)
+    red_progress = path_project(path, red_centroid) if R > 0 else jnp.zeros((0,))
+    box_mask = jnp.ones((N, 4), bool)
+
+    def leading(t, states_prev, idm_prev):
+        # forecast observation at time t (even): polygons translated by dxy * t * dt
+        delta = (t // LEADING_AGENT_UPDATE_RATE) * LEADING_AGENT_UPDATE_RATE * DT
+        corners = box_corners(obstacles.boxes) + obstacles.dxy[:, None, :] * delta  # [N, 4, 2]
+        centroid = obstacles.boxes[:, :2] + obstacles.dxy * delta
+        inter = intersects_corridor(corners, box_mask, corridor) & obstacles.valid & ~collided
+        obj_progress = path_project(path, centroid) if N > 0 else jnp.zeros((0,))
+        buf = jnp.zeros((3,), states_prev.dtype)
+        out = []
+        for p in range(L):  # sequential: NAVSIM shares the buffer between proposals
+            ego_prog = idm_prev[p, 0]
+            ego_c = ego_corners(states_prev[p])
+            ahead_b = inter & (obj_progress > ego_prog)
+            ahead_r = red_inter & (red_progress > ego_prog)
+            d_b = polygon_distance(ego_c[None], jnp.ones((1, 4), bool), corners, box_mask) if N > 0 else jnp.zeros((0,))
+            d_r = (
+                polygon_distance(ego_c[None], jnp.ones((1, 4), bool), obstacles.red_polygons, obstacles.red_vertex_mask)
+                if R > 0 else jnp.zeros((0,))
+            )
+            # candidates in NAVSIM order: static + dynamic objects, then red lights
+            dist = jnp.concatenate([jnp.where(ahead_b, d_b, jnp.inf), jnp.where(ahead_r, d_r, jnp.inf)])
+            any_ahead = jnp.any(jnp.concatenate([ahead_b, ahead_r]))
+            k = jnp.argmin(dist) if dist.shape[0] > 0 else 0
+            is_red = k >= N
+            kb = jnp.minimum(k, max(N - 1, 0))
+            if N > 0:
+                rel = obstacles.boxes[kb, 2] - states_prev[p, 2]
+                v_proj = jnp.where(obstacles.is_agent[kb], obstacles.speed[kb] * jnp.cos(_wrap(rel)), 0.0)
+            else:
+                v_proj = 0.0
+            nearest_d = dist[k] if dist.shape[0] > 0 else 0.0
+            with_agent = buf.at[0].set(ego_prog + nearest_d)
+            with_agent = jnp.where(is_red, with_agent, with_agent.at[1].set(v_proj))
+            free = buf.at[0].set(path.length).at[2].set(EGO_LENGTH / 2.0)
+            buf = jnp.where(any_ahead, with_agent, free)
+            out.append(buf)
+        return jnp.stack(out)
+
+    idm0 = jnp.broadcast_to(jnp.stack([progress0, ego_speed]), (L, 2))
+    states0 = jnp.broadcast_to(pose0, (L, 3))
+    lead0 = jnp.zeros((L, 3), idm0.dtype)
+
+    def step(carry, t):
+        idm_prev, states_prev, lead_prev = carry
+        lead = jax.lax.cond(
+            t % LEADING_AGENT_UPDATE_RATE == 0,
+            lambda: leading(t, states_prev, idm_prev),
+            lambda: lead_prev,
+        )
+        idm = _idm_step(idm_prev, lead, target_velocities)
+        states = path_interpolate(path, idm[:, 0])
+        return (idm, states, lead), (idm, states)
+
+    _, (idms, states) = jax.lax.scan(step, (idm0, states0, lead0), jnp.arange(1, NUM_POSES + 1))
+    poses = jnp.concatenate([states0[None], states], 0).transpose(1, 0, 2)
+    idm_all = jnp.concatenate([idm0[None], idms], 0).transpose(1, 0, 2)
+    return poses, idm_all
+
+
+def collided_at_start(obstacles: Obstacles):
+    """Objects overlapping the ego footprint at t = 0 (ignored by PDM-Closed afterwards); red-light
+    areas count only if the ego lies completely within them. Returns (boxes `[N]`, red `[R]`)."""
+    ego_c = ego_corners(jnp.zeros((3,), obstacles.boxes.dtype))
+    N = obstacles.boxes.shape[0]
+    box_c = box_corners(obstacles.boxes)
+    d = polygon_distance(ego_c[None], jnp.ones((1, 4), bool), box_c, jnp.ones((N, 4), bool)) if N > 0 else jnp.zeros((0,))
+    boxes_hit = (d <= 0.0) & obstacles.valid
+    within = jnp.all(points_in_polygon(ego_c, obstacles.red_polygons, obstacles.red_vertex_mask), -1)
+    red_hit = within & obstacles.red_valid
+    return boxes_hit, red_hit
+
+
+def generate_proposals(centerline_xyh, centerline_mask, ego_speed, speed_limit, obstacles: Obstacles):
+    """All 15 PDM-Closed proposals (ego frame).
+
+    Args:
+      centerline_xyh: `[P, 3]` centerline (x, y, heading) in the ego frame at t = 0, mask `[P]`.
+      ego_speed: scalar, rear-axle longitudinal speed (m/s).
+      speed_limit: scalar (m/s), NaN -> 15 m/s fallback.
+      obstacles: `Obstacles` in the ego frame.
+    Returns:
+      dict(poses `[15, 41, 3]`, idm `[15, 41, 2]`, collided `[N]`, collided_red `[R]`).
+    """
+    dtype = centerline_xyh.dtype
+    fr = jnp.asarray(SPEED_LIMIT_FRACTIONS, dtype)
+    limit = jnp.where(jnp.isfinite(speed_limit), speed_limit, FALLBACK_TARGET_VELOCITY)
+    target = fr * limit
+    collided, collided_red = collided_at_start(obstacles)
+    obs = obstacles._replace(red_valid=obstacles.red_valid & ~collided_red)
+    ego_pose = jnp.zeros((3,), dtype)
+    all_poses, all_idm = [], []
+    for off in LATERAL_OFFSETS:
+        path = make_path(centerline_xyh, centerline_mask, off)
+        poses, idm = unroll_path(path, ego_pose, ego_speed, target, jnp.max(target), obs, collided)
+        all_poses.append(poses)
+        all_idm.append(idm)
+    return dict(
+        poses=jnp.concatenate(all_poses, 0),
+        idm=jnp.concatenate(all_idm, 0),
+        collided=collided,
+        collided_red=collided_red,
+    )
