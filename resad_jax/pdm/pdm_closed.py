@@ -38,6 +38,7 @@ from the map origin); the output `poses` are ego-frame rear-axle poses `[41, 3]`
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import numpy as np
@@ -458,4 +459,86 @@ def generate_proposals(centerline_xyh, centerline_mask, ego_speed, speed_limit, 
         idm=jnp.concatenate(all_idm, 0),
         collided=collided,
         collided_red=collided_red,
+    )
+
+
+# =====================================================================================================
+# ScoringScene adapters
+# =====================================================================================================
+
+
+def _red_connectors_t0(scene):
+    """Lane connectors of the route whose light is red at t = 0: `[L]` bool."""
+    return scene.lane_red[:, 0] & scene.lane_valid & scene.lane_on_route & scene.lane_is_connector
+
+
+def _in_observation_t0(scene):
+    """PDM-Closed's observation: objects present at t = 0 whose centre is within 100 m of the ego
+    centre (NAVSIM `_get_object_manager`)."""
+    ego_centre = jnp.array([REAR_TO_CENTER, 0.0], scene.agent_boxes.dtype)
+    d = jnp.hypot(*(scene.agent_boxes[0, :, :2] - ego_centre).T)
+    return scene.agent_valid[0] & (d <= MAP_RADIUS)
+
+
+def obstacles_from_scene(scene) -> Obstacles:
+    """The constant-velocity forecast inputs of PDM-Closed from a `ScoringScene` (ego frame).
+
+    Agents (vehicle / pedestrian / bicycle) move at their t = 0 speed along their heading, or
+    against it when their velocity points backwards (NAVSIM `PDMObjectManager.add_object`); static
+    objects stay put. Red-light areas: on-route lane connectors red at t = 0.
+    """
+    boxes = scene.agent_boxes[0]
+    vel = scene.agent_velocity[0]
+    speed = jnp.hypot(vel[:, 0], vel[:, 1])
+    vel_angle = jnp.arctan2(vel[:, 1], vel[:, 0])
+    forward = jnp.abs(_wrap(boxes[:, 2] - vel_angle)) < np.pi / 2
+    th = jnp.where(forward, boxes[:, 2], _wrap(boxes[:, 2] + np.pi))
+    is_agent = scene.agent_is_agent
+    dxy = jnp.where(is_agent[:, None], jnp.stack([jnp.cos(th) * speed, jnp.sin(th) * speed], -1), 0.0)
+    return Obstacles(
+        boxes=boxes,
+        dxy=dxy,
+        speed=jnp.where(is_agent, speed, 0.0),
+        is_agent=is_agent,
+        valid=_in_observation_t0(scene),
+        red_polygons=scene.lane_polygons,
+        red_vertex_mask=scene.lane_vertex_mask,
+        red_valid=_red_connectors_t0(scene),
+    )
+
+
+def forecast_scene(scene, collided=None):
+    """A copy of `scene` whose observation is PDM-Closed's forecast (what its scorer sees).
+
+    At 10 Hz step t the objects sit at their t = 0 box moved by dxy * 0.2 * floor(t / 2) s (NAVSIM
+    keeps one forecast map per 0.2 s, `observation_sample_res=2`); objects outside the 100 m radius
+    or overlapping the ego at t = 0 (`collided`, ignored by PDM-Closed's NC / TTC) are dropped; red
+    lights keep their t = 0 state over the horizon. Velocities / first-observed states are the
+    t = 0 ones.
+    """
+    obs = obstacles_from_scene(scene)
+    T = scene.agent_boxes.shape[0]
+    t = jnp.arange(T)
+    delta = (t // LEADING_AGENT_UPDATE_RATE) * LEADING_AGENT_UPDATE_RATE * DT  # [T]
+    xy = obs.boxes[None, :, :2] + delta[:, None, None] * obs.dxy[None]
+    boxes = jnp.broadcast_to(obs.boxes, (T,) + obs.boxes.shape).at[..., :2].set(xy)
+    valid = obs.valid if collided is None else obs.valid & ~collided
+    vel0 = scene.agent_velocity[0]
+    return dataclasses.replace(
+        scene,
+        agent_boxes=boxes,
+        agent_velocity=jnp.broadcast_to(vel0, (T,) + vel0.shape),
+        agent_valid=jnp.broadcast_to(valid, (T,) + valid.shape),
+        agent_first_velocity=vel0,
+        agent_first_heading=obs.boxes[:, 2],
+        agent_exists=valid,
+        agent_overlaps_ego_at_start=jnp.zeros_like(valid),
+        lane_red=jnp.broadcast_to(_red_connectors_t0(scene)[:, None], scene.lane_red.shape),
+    )
+
+
+def proposals_from_scene(scene):
+    """The 15 IDM proposals of a `ScoringScene`: dict(poses `[15, 41, 3]` ego frame, idm, collided)."""
+    return generate_proposals(
+        scene.centerline, scene.centerline_mask, scene.ego_state[3], scene.speed_limit, obstacles_from_scene(scene)
     )

@@ -1,0 +1,208 @@
+"""NAVSIM-style result tables: per-scene CSV with an average row, and the paper's P_m.
+
+CSV layout (UTF-8, comma separated, one line per scene):
+
+    # resad_jax PDM results
+    # metric_version: v2
+    # scenes: 12 (failed: 1, excluded from the average)
+    # config_hash: 0123abcd
+    token,nc,dac,ddc,tlc,ep,ttc,lk,hc,ec,score
+    <token>,1,1,1,1,0.9517338356286039,1,1,1,nan,0.9827620841530729
+    ...
+    average,...
+
+* Columns: `token`, the sub-metrics of the version (v1: nc, dac, ddc, ep, ttc, c; v2: nc, dac,
+  ddc, tlc, ep, ttc, lk, hc, ec) and `score` (PDMS / EPDMS). Floats are written with Python's
+  shortest round-trip `repr` (integers as `0` / `1`) so that reading the file back gives the same float64 numbers; NaN is `nan`.
+* A scene *failed* when its score is NaN (e.g. the scene could not be built or scored). As in
+  NAVSIM's `run_pdm_score.py` (pandas `mean(skipna=True)`), failed scenes are excluded from the
+  average row and counted in the header. Within the average, each column is the mean over the
+  non-failed scenes of its non-NaN values (so a missing EC, NaN without a previous frame, is
+  skipped rather than counted as 0).
+* NAVSIM reports the column means x 100; the CSV keeps fractions in [0, 1].
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+METRICS = {
+    "v1": ("nc", "dac", "ddc", "ep", "ttc", "c"),
+    "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),
+}
+SCORE_KEY = {"v1": "pdms", "v2": "epdms"}
+AVERAGE_TOKEN = "average"
+
+
+class TableError(ValueError):
+    """Malformed table input or file; the message names the file / field."""
+
+
+def _fmt(x) -> str:
+    x = float(x)
+    if math.isnan(x):
+        return "nan"
+    if x == int(x) and abs(x) < 1e15:
+        return str(int(x))
+    return repr(x)
+
+
+def _columns(version: str) -> tuple[str, ...]:
+    if version not in METRICS:
+        raise TableError(f"metric version: expected one of {sorted(METRICS)}, got {version!r}")
+    return METRICS[version]
+
+
+def scene_rows(tokens: Sequence[str], results: Mapping[str, Sequence[float]], version: str) -> list[dict]:
+    """Rows from per-scene arrays: `results[key]` has one value per token; the score is read from
+    `score`, `pdms` (v1) or `epdms` (v2)."""
+    cols = _columns(version)
+    score_key = "score" if "score" in results else SCORE_KEY[version]
+    missing = [k for k in cols + (score_key,) if k not in results]
+    if missing:
+        raise TableError(f"results: missing keys {missing} for metric version {version}")
+    rows = []
+    for i, tok in enumerate(tokens):
+        row = {"token": str(tok)}
+        for k in cols:
+            row[k] = float(np.asarray(results[k])[i])
+        row["score"] = float(np.asarray(results[score_key])[i])
+        rows.append(row)
+    return rows
+
+
+def average_row(rows: Iterable[Mapping], version: str) -> tuple[dict, int, int]:
+    """(average row, number of scenes, number of failed scenes)."""
+    cols = _columns(version) + ("score",)
+    rows = list(rows)
+    ok = [r for r in rows if not math.isnan(float(r["score"]))]
+    avg = {"token": AVERAGE_TOKEN}
+    for k in cols:
+        vals = np.array([float(r[k]) for r in ok], dtype=np.float64)
+        vals = vals[~np.isnan(vals)]
+        avg[k] = float(vals.mean()) if vals.size else float("nan")
+    return avg, len(rows), len(rows) - len(ok)
+
+
+def write_csv(path, rows: Iterable[Mapping], version: str, config_hash: str = "", overwrite: bool = False) -> dict:
+    """Writes the per-scene table and its average row; returns the average row.
+
+    Raises FileExistsError if `path` exists and `overwrite` is False.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists; pass overwrite=True to replace it")
+    cols = _columns(version)
+    rows = list(rows)
+    for i, r in enumerate(rows):
+        missing = [k for k in ("token",) + cols + ("score",) if k not in r]
+        if missing:
+            raise TableError(f"row {i}: missing fields {missing}")
+        if "," in str(r["token"]) or "\n" in str(r["token"]):
+            raise TableError(f"row {i}: token {r['token']!r} contains a comma or newline")
+    avg, n, failed = average_row(rows, version)
+    lines = [
+        "# resad_jax PDM results",
+        f"# metric_version: {version}",
+        f"# scenes: {n} (failed: {failed}, excluded from the average)",
+        f"# config_hash: {config_hash}",
+        ",".join(("token",) + cols + ("score",)),
+    ]
+    for r in rows + [avg]:
+        lines.append(",".join([str(r["token"])] + [_fmt(r[k]) for k in cols + ("score",)]))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return avg
+
+
+def read_csv(path) -> dict:
+    """Reads a table written by `write_csv`.
+
+    Returns dict(version, scenes, failed, config_hash, columns, rows (list of dicts, floats),
+    average (dict)).
+    """
+    path = Path(path)
+    meta = {}
+    header = None
+    rows, average = [], None
+    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        if line.startswith("#"):
+            body = line[1:].strip()
+            if ":" in body:
+                k, v = body.split(":", 1)
+                meta[k.strip()] = v.strip()
+            continue
+        fields = line.split(",")
+        if header is None:
+            header = fields
+            if header[0] != "token" or header[-1] != "score":
+                raise TableError(f"{path}:{lineno}: expected a header 'token,...,score', got {line!r}")
+            continue
+        if len(fields) != len(header):
+            raise TableError(f"{path}:{lineno}: expected {len(header)} fields, got {len(fields)}")
+        try:
+            row = {"token": fields[0], **{k: float(v) for k, v in zip(header[1:], fields[1:])}}
+        except ValueError as e:
+            raise TableError(f"{path}:{lineno}: {e}") from None
+        if row["token"] == AVERAGE_TOKEN:
+            average = row
+        else:
+            rows.append(row)
+    if header is None or "metric_version" not in meta:
+        raise TableError(f"{path}: not a resad_jax PDM table (missing header lines)")
+    version = meta["metric_version"]
+    scenes_field = meta.get("scenes", "")
+    try:
+        scenes = int(scenes_field.split()[0])
+        failed = int(scenes_field.split("failed:")[1].split(",")[0])
+    except (IndexError, ValueError):
+        raise TableError(f"{path}: malformed '# scenes:' line {scenes_field!r}") from None
+    return dict(
+        version=version,
+        scenes=scenes,
+        failed=failed,
+        config_hash=meta.get("config_hash", ""),
+        columns=header,
+        rows=rows,
+        average=average,
+    )
+
+
+def p_m(scores, valid=None) -> dict:
+    """P_m, the paper's mean score over a model's multimodal candidates.
+
+    Args:
+      scores: `[S, K]` candidate scores (PDMS or EPDMS) of S scenes x K candidates (array or nested
+        lists; a ragged list of per-scene lists is accepted).
+      valid: optional `[S, K]` bool mask of real candidates (padding excluded).
+    Returns:
+      dict(per_scene `[S]` float64 (NaN for a scene without candidates), mean float: the average of
+      the per-scene means over scenes with candidates).
+    """
+    if isinstance(scores, (list, tuple)) and scores and np.ndim(scores[0]) == 1 and valid is None:
+        lens = {len(s) for s in scores}
+        if len(lens) > 1:  # ragged
+            K = max(lens)
+            arr = np.full((len(scores), K), np.nan)
+            mask = np.zeros((len(scores), K), bool)
+            for i, s in enumerate(scores):
+                arr[i, : len(s)] = s
+                mask[i, : len(s)] = True
+            scores, valid = arr, mask
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 2:
+        raise TableError(f"p_m: scores must be [scenes, candidates], got shape {s.shape}")
+    m = np.ones(s.shape, bool) if valid is None else np.asarray(valid, bool)
+    if m.shape != s.shape:
+        raise TableError(f"p_m: valid shape {m.shape} != scores shape {s.shape}")
+    m = m & ~np.isnan(s)
+    cnt = m.sum(1)
+    per_scene = np.where(cnt > 0, np.where(m, s, 0.0).sum(1) / np.maximum(cnt, 1), np.nan)
+    ok = cnt > 0
+    return dict(per_scene=per_scene, mean=float(per_scene[ok].mean()) if ok.any() else float("nan"))
