@@ -484,42 +484,9 @@ class SceneLoader:
 
 
 # --------------------------------------------------------------------------------------------------
-# Driving command (OpenScene helpers/driving_command.py semantics)
+# Driving command: resad_jax.data.route (OpenScene semantics); re-exported here.
 # --------------------------------------------------------------------------------------------------
 
+from resad_jax.data.route import driving_command, driving_command_from_path, route_centerline  # noqa: E402,F401
 
-def driving_command_from_centerline(centerline, ego_pose, distance: float = 20.0, lateral_offset: float = 2.0):
-    """One-hot int64 [4] (left, forward, right, unknown) from a route centreline [P, 2] (global).
-
-    Projects the ego position onto the polyline, walks `distance` metres along it, and expresses that
-    point in the ego frame (x forward, y left); y >= lateral_offset -> left, y <= -lateral_offset ->
-    right, else forward; unknown if the centreline has < 2 points. Beyond the end, the last segment
-    is extrapolated. (OpenScene expresses the look-ahead point in the frame of the ego pose.)
-    """
-    cl = np.asarray(centerline, dtype=np.float64)
-    cmd = np.zeros(4, dtype=np.int64)
-    if cl.ndim != 2 or cl.shape[0] < 2:
-        cmd[3] = 1
-        return cmd
-    seg = cl[1:] - cl[:-1]
-    seglen = np.linalg.norm(seg, axis=1)
-    keep = seglen > 0
-    if not np.any(keep):
-        cmd[3] = 1
-        return cmd
-    a = cl[:-1][keep]
-    seg = seg[keep]
-    seglen = seglen[keep]
-    p = np.asarray(ego_pose[:2], dtype=np.float64)
-    t = np.clip(np.sum((p - a) * seg, axis=1) / seglen**2, 0.0, 1.0)
-    proj = a + t[:, None] * seg
-    k = int(np.argmin(np.sum((proj - p) ** 2, axis=1)))
-    cum = np.concatenate([[0.0], np.cumsum(seglen)])
-    s = cum[k] + t[k] * seglen[k] + distance
-    j = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seglen) - 1))
-    target = a[j] + (s - cum[j]) / seglen[j] * seg[j]
-    c, sn = np.cos(ego_pose[2]), np.sin(ego_pose[2])
-    d = target - p
-    y = -sn * d[0] + c * d[1]
-    cmd[0 if y >= lateral_offset else 2 if y <= -lateral_offset else 1] = 1
-    return cmd
+driving_command_from_centerline = driving_command_from_path
