@@ -153,10 +153,15 @@ def resize_bilinear_u8(img: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
 
 
 def camera_feature(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: int = 256, width: int = 1024) -> np.ndarray:
-    """float32 [height, width, 3] in [0, 1]: resize(l0 | f0 | r0 crops) / 255 (NAVSIM camera_feature, NHWC).
+    """float32 [height, width, 3] in [0, 1]: resize(l0 | f0 | r0 crops) / 255 (NAVSIM camera_feature, NHWC)."""
+    return camera_feature_u8(l0, f0, r0, height, width).astype(np.float32) / np.float32(255.0)
+
+
+def camera_feature_u8(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: int = 256, width: int = 1024) -> np.ndarray:
+    """uint8 [height, width, 3]: the resized l0 | f0 | r0 stitch (camera_feature before / 255).
 
     Computes only the source pixels the bilinear resize reads (no full stitched copy); the result
-    equals `resize_bilinear_u8(stitch_cameras(l0, f0, r0), height, width) / 255` exactly.
+    equals `resize_bilinear_u8(stitch_cameras(l0, f0, r0), height, width)` exactly.
     """
     imgs = (l0, f0, r0)
     for name, img in zip(("CAM_L0", "CAM_F0", "CAM_R0"), imgs):
@@ -181,8 +186,7 @@ def camera_feature(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: int =
                 part = np.take(rows, cols[lo:hi] - starts[k] + box[2], axis=1).astype(np.int32)
                 part *= wts[lo:hi].astype(np.int32)[None, :, None]
                 h[:, lo:hi] += part
-    u8 = _resize_from_rows(h, ri0, ri1, b0, b1, lambda x: x)
-    return u8.astype(np.float32) / np.float32(255.0)
+    return _resize_from_rows(h, ri0, ri1, b0, b1, lambda x: x)
 
 
 # =============================================================================================
@@ -205,9 +209,29 @@ def lidar_bev_histogram(
     np.histogramdd semantics (right-open bins, the last bin closed; points outside are dropped),
     clips at `hist_max_per_pixel` and divides by it.
     """
+    counts = lidar_bev_counts(points, resolution, range_m, split_height, max_height, hist_max_per_pixel)
+    return lidar_counts_to_feature(counts, hist_max_per_pixel)
+
+
+def lidar_counts_to_feature(counts: np.ndarray, hist_max_per_pixel: int = 5) -> np.ndarray:
+    """uint8 clipped counts [R, R] -> float32 [R, R, 1] = counts / hist_max (float64 division, as NAVSIM)."""
+    return (counts.astype(np.float64) / hist_max_per_pixel).astype(np.float32)[:, :, None]
+
+
+def lidar_bev_counts(
+    points: np.ndarray,
+    resolution: int = 256,
+    range_m: float = 32.0,
+    split_height: float = 0.2,
+    max_height: float = 100.0,
+    hist_max_per_pixel: int = 5,
+) -> np.ndarray:
+    """uint8 [R, R]: per-cell point counts clipped at `hist_max_per_pixel` (see `lidar_bev_histogram`)."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise FeatureError(f"lidar points: expected [N, >=3] (x, y, z), got shape {pts.shape}")
+    if not 0 < hist_max_per_pixel < 256:
+        raise FeatureError(f"lidar_hist_max_per_pixel must be in 1..255, got {hist_max_per_pixel}")
     dt = pts.dtype if np.issubdtype(pts.dtype, np.floating) else np.float64
     z = pts[:, 2]
     pts = pts[z < np.asarray(max_height, dtype=dt)]
@@ -222,9 +246,8 @@ def lidar_bev_histogram(
         keep &= (i >= 1) & (i <= resolution)
         idx.append(i - 1)
     flat = idx[0][keep] * resolution + idx[1][keep]
-    hist = np.bincount(flat, minlength=resolution * resolution).astype(np.float64).reshape(resolution, resolution)
-    hist = np.minimum(hist, hist_max_per_pixel) / hist_max_per_pixel
-    return hist.astype(np.float32)[:, :, None]
+    hist = np.bincount(flat, minlength=resolution * resolution).reshape(resolution, resolution)
+    return np.minimum(hist, hist_max_per_pixel).astype(np.uint8)
 
 
 # =============================================================================================
@@ -407,6 +430,12 @@ def build_features(scene, config=None, *, with_camera: bool = True, with_lidar: 
     Returns dict(camera float32 [H, W, 3], lidar_bev float32 [R, R, 1], ego_status float32 [8]).
     Sensor files are read here (lazily from the Scene); errors name the scene token and the file.
     """
+    return expand_record(compact_features(scene, config, with_camera=with_camera, with_lidar=with_lidar), config)
+
+
+def compact_features(scene, config=None, *, with_camera: bool = True, with_lidar: bool = True) -> dict:
+    """Like `build_features` but camera as uint8 [H, W, 3] (`camera_u8`) and LiDAR as uint8 clipped
+    counts [R, R] (`lidar_counts`): the exact, 4x / 4x smaller form the feature cache stores."""
     frame = _current(scene)
     out = {}
     if with_camera:
@@ -417,7 +446,7 @@ def build_features(scene, config=None, *, with_camera: bool = True, with_lidar: 
             except Exception as e:  # noqa: BLE001 - re-raised with the scene token
                 raise FeatureError(f"scene {scene.token}: camera {name}: {e}") from e
         try:
-            out["camera"] = camera_feature(
+            out["camera_u8"] = camera_feature_u8(
                 *imgs, height=_cfg(config, "camera_height", 256), width=_cfg(config, "camera_width", 1024)
             )
         except FeatureError as e:
@@ -429,7 +458,7 @@ def build_features(scene, config=None, *, with_camera: bool = True, with_lidar: 
             raise FeatureError(f"scene {scene.token}: lidar: {e}") from e
         if pc.ndim != 2 or pc.shape[0] < 3:
             raise FeatureError(f"scene {scene.token}: lidar {frame.lidar_path}: expected [6, N], got {pc.shape}")
-        out["lidar_bev"] = lidar_bev_histogram(
+        out["lidar_counts"] = lidar_bev_counts(
             pc[:3].T,
             resolution=_cfg(config, "lidar_resolution", 256),
             range_m=_cfg(config, "lidar_range_m", 32.0),
@@ -438,6 +467,22 @@ def build_features(scene, config=None, *, with_camera: bool = True, with_lidar: 
             hist_max_per_pixel=_cfg(config, "lidar_hist_max_per_pixel", 5),
         )
     out["ego_status"] = ego_status_feature(frame.driving_command, frame.ego_velocity, frame.ego_acceleration)
+    return out
+
+
+def expand_record(rec: dict, config=None) -> dict:
+    """Compact record (camera_u8, lidar_counts, ...) -> the model's feature dict (camera, lidar_bev, ...).
+
+    Other keys pass through unchanged; the conversion reproduces `build_features` bit for bit.
+    """
+    out = {}
+    for k, v in rec.items():
+        if k == "camera_u8":
+            out["camera"] = v.astype(np.float32) / np.float32(255.0)
+        elif k == "lidar_counts":
+            out["lidar_bev"] = lidar_counts_to_feature(v, _cfg(config, "lidar_hist_max_per_pixel", 5))
+        else:
+            out[k] = v
     return out
 
 
@@ -458,8 +503,13 @@ def build_targets(scene, config=None, *, num_poses: int = 8) -> dict:
 
 
 def build_sample(scene, config=None) -> dict:
-    """Features and targets of one scene in one dict (+ `token`), the pipeline's per-sample record."""
-    out = build_features(scene, config)
+    """Features and targets of one scene in one dict (model key names)."""
+    return expand_record(compact_sample(scene, config), config)
+
+
+def compact_sample(scene, config=None) -> dict:
+    """`compact_features` + `build_targets` (what the feature cache stores per scene)."""
+    out = compact_features(scene, config)
     out.update(build_targets(scene, config))
     return out
 
