@@ -297,3 +297,17 @@ def test_driving_command_recomputed_from_route_matches_logs(loader):
             assert cl.shape[1] == 3 and cl.shape[0] >= 2
     assert seen == {0, 1}  # the fixture has forward and left commands
     np.testing.assert_array_equal(driving_command(m, [], np.zeros(3)), [0, 0, 0, 1])
+
+
+def test_from_config_and_source_files(mini):
+    import dataclasses
+
+    from resad_jax.config import DataConfig
+
+    cfg = dataclasses.replace(DataConfig(), data_root=str(mini / "dataset"), test_split="test")
+    loader = SceneLoader.from_config(cfg, "test")
+    assert sorted(loader.tokens) == _official_tokens(mini)
+    files = loader.source_files(loader.tokens[0])
+    assert files[0].suffix == ".pkl" and files[1].name == "map.gpkg" and len(files) == 2 + 9
+    assert all(f.is_file() for f in files)
+    assert len(loader.source_files(loader.tokens[0], "history")) == 2 + 4 * 9

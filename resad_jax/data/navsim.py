@@ -391,6 +391,18 @@ class SceneLoader:
         self._build_index()
         self.tokens = list(self._index)
 
+    @classmethod
+    def from_config(cls, data_config, which: str = "train", **kwargs) -> "SceneLoader":
+        """From `Config.data` (resad_jax.config.DataConfig): which = "train" | "val" | "test" picks
+        `<which>_split` and (train / test) `<which>_scene_filter` (a file; "" = all scenes)."""
+        split = getattr(data_config, f"{which}_split")
+        filt_file = getattr(data_config, f"{which}_scene_filter", "") or ""
+        fields = dict(num_history_frames=data_config.num_history_frames,
+                      num_future_frames=data_config.num_future_frames,
+                      frame_interval=data_config.frame_interval, has_route=data_config.has_route)
+        sf = SceneFilter.from_file(filt_file, **fields) if filt_file else SceneFilter(**fields)
+        return cls(data_config.data_root, split, sf, **kwargs)
+
     def _build_index(self) -> None:
         sf = self.scene_filter
         n, step, cur = sf.num_frames, sf.interval, sf.num_history_frames - 1
@@ -455,6 +467,23 @@ class SceneLoader:
                            f"(with this scene filter; {len(self.tokens)} scenes)")
         path, start = self._index[token]
         return self._log(path)[start : start + self.scene_filter.num_frames]
+
+    def source_files(self, token: str, frames: str = "current") -> list:
+        """Files a scene is built from: the log pickle, the map GeoPackage (when load_map) and the sensor
+        files (cameras + lidar) of `frames` = "current" | "history" | "all" frames of the window.
+        For cache keys (e.g. hash of paths + sizes + mtimes)."""
+        path, start = self._index[token]
+        dicts = self.scene_frame_dicts(token)
+        nh = self.scene_filter.num_history_frames
+        pick = {"current": dicts[nh - 1 : nh], "history": dicts[:nh], "all": dicts}[frames]
+        out = [path]
+        if self.load_map:
+            out.append(resolve_map_path(self.maps_root, str(dicts[nh - 1]["map_location"]), self.map_version))
+        for d in pick:
+            out += [self.sensor_root / c["data_path"] for c in d.get("cams", {}).values() if c.get("data_path")]
+            if d.get("lidar_path"):
+                out.append(self.sensor_root / d["lidar_path"])
+        return out
 
     def get_map(self, location: str) -> NuPlanMap:
         return get_map(resolve_map_path(self.maps_root, location, self.map_version), location)

@@ -44,6 +44,7 @@ class VerifyReport:
     num_frames: int = 0
     num_scenes: int = 0
     scenes_per_log: dict = dataclasses.field(default_factory=dict)
+    log_names: list = dataclasses.field(default_factory=list)
     sensor_files_checked: int = 0
     sensor_files_decoded: int = 0
     maps_checked: list = dataclasses.field(default_factory=list)
@@ -69,10 +70,17 @@ class VerifyReport:
             out.append("error: the split has no scenes")
         return out
 
+    def _per_log(self) -> str:
+        counts = [self.scenes_per_log.get(k, 0) for k in self.log_names] or [0]
+        zero = sum(c == 0 for c in counts)
+        return (f"  scenes per log: min {min(counts)}, median {int(np.median(counts))}, max {max(counts)}; "
+                f"{zero} log(s) without scenes")
+
     def summary(self, max_lines: int = 50) -> str:
         lines = [
             f"NAVSIM split {self.split!r} under {self.data_root}",
             f"  logs: {self.num_logs}   frames: {self.num_frames}   scenes: {self.num_scenes}",
+            self._per_log(),
             f"  sensor files: {self.sensor_files_checked} checked, {self.sensor_files_decoded} decoded",
             f"  maps: {', '.join(self.maps_checked) or '-'}",
         ]
@@ -140,6 +148,7 @@ def verify_split(
         return report
     log_paths = sorted(logs_dir.glob("*.pkl"))
     report.num_logs = len(log_paths)
+    report.log_names = [p.stem for p in log_paths]
     if not log_paths:
         report.errors.append(f"{logs_dir}: no log pickles (*.pkl)")
         return report
