@@ -241,3 +241,15 @@ def test_writer_reproduces_fixture_files(fixtures_dir, tmp_path):
     loader = SceneLoader(ds, "test", SceneFilter(), load_map=False)
     for f in loader.load(loader.tokens[0]).frames:
         _deep_equal(f.info, writer.frame_to_dict(f, loader.sensor_root))
+
+
+def test_log_pickles_are_numpy1_compatible(toy_ds):
+    """Logs name numpy globals numpy.core.* (numpy 1.26 cannot import numpy._core; numpy 2 reads both)."""
+    root, info = toy_ds
+    for name, frames in info["logs"].items():
+        raw = (root / "navsim_logs" / "test" / f"{name}.pkl").read_bytes()
+        assert b"numpy._core" not in raw and b"numpy.core.multiarray" in raw
+    frames = [dict(f) for f in next(iter(info["logs"].values()))[:2]]
+    frames[0]["scalar"] = np.float32(1.5)
+    back = __import__("pickle").loads(writer.log_pickle_bytes(frames))
+    _deep_equal(frames, back)

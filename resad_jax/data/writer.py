@@ -287,10 +287,37 @@ def link_frames(frames: list) -> list:
     return frames
 
 
+class _Numpy1Pickler(pickle._Pickler):
+    """Pickler that names numpy globals by their numpy-1 module (`numpy.core...` instead of numpy 2's
+    `numpy._core...`), so logs written here load with NAVSIM's numpy 1.26 as well as with numpy 2
+    (numpy 1.x cannot import `numpy._core`, numpy/numpy#28340; numpy 2 maps `numpy.core` to `numpy._core`,
+    as it does for the official OpenScene pickles)."""
+
+    def save_global(self, obj, name=None):
+        mod = getattr(obj, "__module__", None) or ""
+        if mod == "numpy._core" or mod.startswith("numpy._core."):
+            self.save("numpy.core" + mod[len("numpy._core"):])
+            self.save(name or obj.__qualname__)
+            self.write(pickle.STACK_GLOBAL)
+            self.memoize(obj)
+            return
+        super().save_global(obj, name)
+
+
+def log_pickle_bytes(frames: list) -> bytes:
+    """Pickle (protocol 4) of a list of frame dicts, numpy-1 compatible module names."""
+    import io
+
+    buf = io.BytesIO()
+    _Numpy1Pickler(buf, protocol=4).dump(list(frames))
+    return buf.getvalue()
+
+
 def write_log(data_root, split: str, log_name: str, frames: list, overwrite: bool = False, strict: bool = True) -> Path:
     """Pickle `frames` (list of frame dicts, time order, 2 Hz) to navsim_logs/<split>/<log_name>.pkl.
 
     strict: require every key of the format note (ALL_FRAME_KEYS); otherwise only the keys NAVSIM reads.
+    The pickle names numpy globals `numpy.core.*` (readable by numpy 1.26 and 2.x, like OpenScene's logs).
     """
     keys = ALL_FRAME_KEYS if strict else REQUIRED_FRAME_KEYS
     for i, f in enumerate(frames):
@@ -308,8 +335,7 @@ def write_log(data_root, split: str, log_name: str, frames: list, overwrite: boo
         raise ValueError(f"log {log_name}: timestamps are not strictly increasing")
     path = _prepare(Path(data_root) / "navsim_logs" / split / f"{log_name}.pkl", overwrite)
     tmp = path.with_suffix(".pkl.tmp")
-    with open(tmp, "wb") as fh:
-        pickle.dump(list(frames), fh, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.write_bytes(log_pickle_bytes(frames))
     os.replace(tmp, path)
     return path
 
