@@ -40,6 +40,7 @@ Scoring scenes: `scene_to_json_dict(scene)` writes the PDM scenario-JSON schema
 
 from __future__ import annotations
 
+import ctypes
 import math
 from typing import Any
 
@@ -161,11 +162,12 @@ def camera_feature_u8(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: in
     """uint8 [height, width, 3]: the resized l0 | f0 | r0 stitch (camera_feature before / 255).
 
     Computes only the source pixels the bilinear resize reads (no full stitched copy); the result
-    equals `resize_bilinear_u8(stitch_cameras(l0, f0, r0), height, width)` exactly.
+    equals `resize_bilinear_u8(stitch_cameras(l0, f0, r0), height, width)` exactly. Images may carry
+    a 4th (ignored) channel, as the zero-copy JPEG view does.
     """
     imgs = (l0, f0, r0)
     for name, img in zip(("CAM_L0", "CAM_F0", "CAM_R0"), imgs):
-        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        if img.ndim != 3 or img.shape[2] not in (3, 4) or img.dtype != np.uint8:
             raise FeatureError(f"{name}: expected uint8 [H, W, 3] RGB, got {img.dtype} {img.shape}")
     boxes = [camera_crop_box(img.shape[0], img.shape[1], side) for img, side in zip(imgs, (True, False, True))]
     heights = {b[1] - b[0] for b in boxes}
@@ -183,10 +185,83 @@ def camera_feature_u8(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: in
         for cols, wts in ((c0_, a0), (c1_, a1)):
             lo, hi = np.searchsorted(cols, [starts[k], starts[k + 1]])  # cols is non-decreasing
             if hi > lo:
-                part = np.take(rows, cols[lo:hi] - starts[k] + box[2], axis=1).astype(np.int32)
+                part = np.take(rows, cols[lo:hi] - starts[k] + box[2], axis=1)[:, :, :3].astype(np.int32)
                 part *= wts[lo:hi].astype(np.int32)[None, :, None]
                 h[:, lo:hi] += part
     return _resize_from_rows(h, ri0, ri1, b0, b1, lambda x: x)
+
+
+class _ArrowSchema(ctypes.Structure):
+    pass
+
+
+_ArrowSchema._fields_ = [
+    ("format", ctypes.c_char_p), ("name", ctypes.c_char_p), ("metadata", ctypes.c_char_p),
+    ("flags", ctypes.c_int64), ("n_children", ctypes.c_int64),
+    ("children", ctypes.POINTER(ctypes.POINTER(_ArrowSchema))), ("dictionary", ctypes.POINTER(_ArrowSchema)),
+    ("release", ctypes.c_void_p), ("private_data", ctypes.c_void_p),
+]
+
+
+class _ArrowArray(ctypes.Structure):
+    pass
+
+
+_ArrowArray._fields_ = [
+    ("length", ctypes.c_int64), ("null_count", ctypes.c_int64), ("offset", ctypes.c_int64),
+    ("n_buffers", ctypes.c_int64), ("n_children", ctypes.c_int64), ("buffers", ctypes.POINTER(ctypes.c_void_p)),
+    ("children", ctypes.POINTER(ctypes.POINTER(_ArrowArray))), ("dictionary", ctypes.POINTER(_ArrowArray)),
+    ("release", ctypes.c_void_p), ("private_data", ctypes.c_void_p),
+]
+_capsule_ptr = ctypes.pythonapi.PyCapsule_GetPointer
+_capsule_ptr.restype = ctypes.c_void_p
+_capsule_ptr.argtypes = [ctypes.py_object, ctypes.c_char_p]
+
+
+def _pil_rgb_view(im):
+    """Zero-copy uint8 [H, W, 4] (RGB + padding) view of a decoded PIL RGB image (Pillow's Arrow
+    export of its 4-byte-per-pixel storage), plus the objects that keep the memory alive; None if
+    unavailable."""
+    try:
+        sc, ac = im.__arrow_c_array__()
+        schema = _ArrowSchema.from_address(_capsule_ptr(sc, b"arrow_schema"))
+        arr = _ArrowArray.from_address(_capsule_ptr(ac, b"arrow_array"))
+        w, h = im.size
+        if schema.format != b"+w:4" or arr.n_children != 1 or arr.length != w * h or arr.offset != 0:
+            return None
+        child = arr.children[0].contents
+        if child.n_buffers != 2 or child.length != 4 * w * h or child.offset != 0:
+            return None
+        buf = (ctypes.c_uint8 * (4 * w * h)).from_address(child.buffers[1])
+        view = np.frombuffer(buf, dtype=np.uint8).reshape(h, w, 4)  # RGBX; channel 3 is padding
+        return view, (im, sc, ac, buf)
+    except Exception:  # noqa: BLE001 - older Pillow / other storage: caller falls back
+        return None
+
+
+def read_camera_rgb(frame, name: str):
+    """(uint8 [H, W, 3 or 4] with RGB in channels 0..2, keepalive) of camera `name` of `frame`.
+
+    Fast path: PIL decode + zero-copy view of Pillow's pixel storage (saves the ~15 ms RGBX -> RGB
+    packing of np.asarray per 1080p image); identical pixels. Falls back to `frame.load_camera`
+    (resad_jax.data.navsim.read_jpeg, which names the file in its errors) for anything unusual.
+    """
+    cam = frame.cameras.get(name)
+    path = getattr(cam, "path", None)
+    if path is not None:
+        try:
+            from PIL import Image
+
+            im = Image.open(path)
+            if im.format == "JPEG" and im.mode == "RGB":
+                im.load()
+                got = _pil_rgb_view(im)
+                if got is not None:
+                    return got
+        except Exception:  # noqa: BLE001 - the fallback reports the error with the file name
+            pass
+    arr = frame.load_camera(name)
+    return arr, None
 
 
 # =============================================================================================
@@ -439,12 +514,14 @@ def compact_features(scene, config=None, *, with_camera: bool = True, with_lidar
     frame = _current(scene)
     out = {}
     if with_camera:
-        imgs = []
+        imgs, keep = [], []
         for name in ("CAM_L0", "CAM_F0", "CAM_R0"):
             try:
-                imgs.append(frame.load_camera(name))
+                img, k = read_camera_rgb(frame, name)
             except Exception as e:  # noqa: BLE001 - re-raised with the scene token
                 raise FeatureError(f"scene {scene.token}: camera {name}: {e}") from e
+            imgs.append(img)
+            keep.append(k)
         try:
             out["camera_u8"] = camera_feature_u8(
                 *imgs, height=_cfg(config, "camera_height", 256), width=_cfg(config, "camera_width", 1024)
