@@ -311,3 +311,40 @@ def test_from_config_and_source_files(mini):
     assert files[0].suffix == ".pkl" and files[1].name == "map.gpkg" and len(files) == 2 + 9
     assert all(f.is_file() for f in files)
     assert len(loader.source_files(loader.tokens[0], "history")) == 2 + 4 * 9
+
+
+def test_geometry_predicates_agree_with_shapely(tmp_path):
+    """Cross-check (test only) of the own WKB decoder and the square-patch test against shapely, which nuPlan uses."""
+    shapely = pytest.importorskip("shapely")
+    from shapely import geometry as sg
+    from shapely import wkb
+
+    rng = np.random.default_rng(0)
+    geoms = []
+    for _ in range(150):
+        c = rng.uniform(-30, 30, 2)
+        k = rng.integers(3, 9)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        rad = rng.uniform(1, 15, k)
+        ring = np.stack([c[0] + rad * np.cos(ang), c[1] + rad * np.sin(ang)], 1)
+        geoms.append(("Polygon", [np.concatenate([ring, ring[:1]])], sg.Polygon(ring)))
+        line = c + np.cumsum(rng.normal(0, 5, (rng.integers(2, 6), 2)), axis=0)
+        geoms.append(("LineString", line, sg.LineString(line)))
+    agree = hits = 0
+    for _ in range(40):
+        x, y, r = *rng.uniform(-30, 30, 2), rng.uniform(1, 20)
+        box = (x - r, y - r, x + r, y + r)
+        patch = sg.box(*box)
+        for kind, data, sh in geoms:
+            mine = geometry_intersects_box(Geometry(kind, data), box)
+            assert mine == sh.intersects(patch), (kind, box)
+            agree += 1
+            hits += mine
+    assert 0.1 * agree < hits < 0.9 * agree
+    # WKB: shapely-encoded blobs (with a GPKG header) decode to the same coordinates
+    poly = sg.Polygon([(0, 0), (4, 0), (4, 3), (0, 3)], [[(1, 1), (1, 2), (2, 2), (2, 1)]])
+    for g in (poly, sg.LineString([(0, 0), (1, 2), (3, 3)]), sg.Point(1.5, -2.5), sg.MultiPolygon([poly])):
+        for big in (False, True):
+            raw = wkb.dumps(g, big_endian=big)
+            dec, _ = decode_gpkg_geometry(b"GP\x00\x01" + struct.pack("<i", 1) + raw)
+            np.testing.assert_array_equal(dec.all_points(), shapely.get_coordinates(g))

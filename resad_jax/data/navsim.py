@@ -24,6 +24,7 @@ import dataclasses
 import json
 import pickle
 import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +162,9 @@ def read_log(path) -> list:
     """A per-log pickle -> list of frame dicts. Raises naming the file on a missing / truncated / wrong file."""
     path = Path(path)
     try:
-        with open(path, "rb") as f:
+        with open(path, "rb") as f, warnings.catch_warnings():
+            # OpenScene logs were pickled with numpy 1.x (numpy.core.*); numpy 2 warns on that name.
+            warnings.filterwarnings("ignore", message=r"numpy\.core", category=DeprecationWarning)
             frames = pickle.load(f)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: log pickle not found (expected navsim_logs/<split>/<log>.pkl)") from None
