@@ -131,7 +131,7 @@ def toy_map_layers() -> dict:
                 c = p0 + t[0] * d0
                 s = np.linspace(0, 1, 11)[:, None]
                 line = (1 - s) ** 2 * p0 + 2 * s * (1 - s) * c + s**2 * p1
-                turn = 1 if np.cross(d0, d1) > 0 else 2
+                turn = 1 if d0[0] * d1[1] - d0[1] * d1[0] > 0 else 2
             cid, gcid = connector_id(a, b), lane_group_connector_id(a, b)
             L["lane_connectors"].append({
                 "fid": cid, "geometry": line, "exit_lane_fid": lane_id(a, True), "entry_lane_fid": lane_id(b, False),
