@@ -253,3 +253,18 @@ def test_log_pickles_are_numpy1_compatible(toy_ds):
     frames[0]["scalar"] = np.float32(1.5)
     back = __import__("pickle").loads(writer.log_pickle_bytes(frames))
     _deep_equal(frames, back)
+
+
+def test_write_maps_keeps_other_maps(tmp_path):
+    import json
+
+    first = writer.write_maps(tmp_path, {"us-ma-boston": toy.toy_map_layers()})
+    assert set(first) == set(writer.MAP_VERSIONS)
+    # adding another location later does not touch (or fail on) the existing maps
+    second = writer.write_maps(tmp_path, {"sg-one-north": toy.toy_map_layers()}, versions={"sg-one-north": "9.9.9"})
+    assert set(second) == {"sg-one-north"}
+    meta = json.loads((tmp_path / "nuplan-maps-v1.0.json").read_text())
+    assert meta["sg-one-north"]["version"] == "9.9.9" and meta["us-ma-boston"]["version"] == "9.12.1817"
+    assert len(NuPlanMap(first["us-ma-boston"]).load_layer("lanes_polygons")) == 8
+    with pytest.raises(FileExistsError):
+        writer.write_maps(tmp_path, {"us-ma-boston": toy.toy_map_layers()})

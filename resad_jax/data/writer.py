@@ -572,19 +572,25 @@ def _sql_value(v):
 def write_maps(maps_root, maps: dict, versions: dict | None = None, map_version: str = "nuplan-maps-v1.0",
                overwrite: bool = False) -> dict:
     """Write maps/<location>/<version>/map.gpkg for each {location: layers}, stub maps (meta + empty
-    lane_connectors, which nuPlan's GPKGMapsDB opens on start-up) for the other nuPlan locations, and
-    maps/<map_version>.json listing all four. Returns {location: path}."""
+    lane_connectors, which nuPlan's GPKGMapsDB opens on start-up) for the other nuPlan locations that have
+    no map yet, and maps/<map_version>.json listing all of them (entries of an existing json are kept
+    unless a written map replaces them). Returns {location: path} of the files written."""
     maps_root = Path(maps_root)
-    versions = {**MAP_VERSIONS, **(versions or {})}
+    meta_path = maps_root / f"{map_version}.json"
+    listing = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    versions = {**MAP_VERSIONS, **{k: v["version"] for k, v in listing.items()}, **(versions or {})}
     out = {}
     for loc in sorted(set(MAP_LOCATIONS) | set(maps)):
-        crs = MAP_CRS.get(loc, "EPSG:32611")
         p = maps_root / loc / versions.get(loc, "1.0") / "map.gpkg"
+        if loc not in maps and p.exists():
+            continue  # an existing map of another location is left alone
         layers = maps.get(loc, {"lane_connectors": []})
-        out[loc] = write_map(p, layers, crs=crs, meta={"location": loc}, overwrite=overwrite)
-    meta = _prepare(maps_root / f"{map_version}.json", overwrite=True)
-    meta.write_text(json.dumps({loc: {"layers": {}, "version": versions.get(loc, "1.0")} for loc in sorted(out)},
-                               indent=2, sort_keys=True))
+        out[loc] = write_map(p, layers, crs=MAP_CRS.get(loc, "EPSG:32611"), meta={"location": loc},
+                             overwrite=overwrite)
+    for loc in set(out) | set(MAP_LOCATIONS):
+        listing[loc] = {"layers": listing.get(loc, {}).get("layers", {}), "version": versions.get(loc, "1.0")}
+    maps_root.mkdir(parents=True, exist_ok=True)
+    meta_path.write_text(json.dumps(listing, indent=2, sort_keys=True))
     return out
 
 
