@@ -348,3 +348,22 @@ def test_geometry_predicates_agree_with_shapely(tmp_path):
             raw = wkb.dumps(g, big_endian=big)
             dec, _ = decode_gpkg_geometry(b"GP\x00\x01" + struct.pack("<i", 1) + raw)
             np.testing.assert_array_equal(dec.all_points(), shapely.get_coordinates(g))
+
+
+def test_index_cache(mini, tmp_path, monkeypatch):
+    import resad_jax.data.navsim as nv
+
+    cache = tmp_path / "index.json"
+    sf = SceneFilter(frame_interval=1)
+    a = SceneLoader(mini / "dataset", "test", sf, index_cache=cache, load_map=False)
+    assert cache.is_file()
+    calls = []
+    monkeypatch.setattr(nv, "read_log", lambda p: calls.append(p) or [])
+    b = SceneLoader(mini / "dataset", "test", sf, index_cache=cache, load_map=False)
+    assert b.tokens == a.tokens and calls == []  # served from the cache, no log read
+    c = SceneLoader(mini / "dataset", "test", SceneFilter(frame_interval=1, tokens=a.tokens[:3]),
+                    index_cache=cache, load_map=False)
+    assert c.tokens == a.tokens[:3] and calls == []
+    # different window parameters -> rebuilt (the monkeypatched reader returns empty logs)
+    d = SceneLoader(mini / "dataset", "test", SceneFilter(frame_interval=2), index_cache=cache, load_map=False)
+    assert len(calls) == 2 and d.tokens == []

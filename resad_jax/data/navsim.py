@@ -352,6 +352,8 @@ class SceneLoader:
     scene_filter: `SceneFilter`, or a path to a scene-filter file (yaml / json / token list).
     sensor_root / maps_root override <data_root>/sensor_blobs/<split> and <data_root>/maps.
     load_map: attach the location's `NuPlanMap` (process-wide cache, lazy layers) to each Scene.
+    index_cache: optional JSON file caching each log's windows (keyed by log size + mtime and the
+    window parameters), so large splits are not re-read on every start; rewritten when stale.
 
     `.tokens` (list, log-name order then window order), `.load(token) -> Scene`, `len()`, `[i]`.
     Pickle-able: workers get the index and re-read logs / maps themselves.
@@ -368,6 +370,7 @@ class SceneLoader:
         map_version: str = "nuplan-maps-v1.0",
         load_map: bool = True,
         log_cache_size: int = 4,
+        index_cache=None,
     ):
         self.data_root = Path(data_root)
         self.split = split
@@ -382,6 +385,7 @@ class SceneLoader:
         self.map_version = map_version
         self.load_map = load_map
         self.log_cache_size = log_cache_size
+        self.index_cache = Path(index_cache) if index_cache is not None else None
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
         if not self.logs_dir.is_dir():
@@ -406,28 +410,65 @@ class SceneLoader:
         sf = SceneFilter.from_file(filt_file, **fields) if filt_file else SceneFilter(**fields)
         return cls(data_config.data_root, split, sf, **kwargs)
 
-    def _build_index(self) -> None:
+    def _log_windows(self, path: Path) -> list:
+        """[(token, start, has_route)] of every full-length window of one log (before token filters)."""
         sf = self.scene_filter
         n, step, cur = sf.num_frames, sf.interval, sf.num_history_frames - 1
+        frames = self._log(path)
+        out = []
+        for start in range(0, len(frames), step):
+            if len(frames) - start < n:
+                continue
+            current = frames[start + cur]
+            if "roadblock_ids" not in current or "token" not in current:
+                check_frame_keys(current, f"{path} frame {start + cur}")
+            out.append((str(current["token"]), start, len(current["roadblock_ids"]) > 0))
+        return out
+
+    def _read_index_cache(self) -> dict:
+        sf = self.scene_filter
+        params = [sf.num_frames, sf.interval, sf.num_history_frames - 1]
+        if self.index_cache is None or not self.index_cache.is_file():
+            return {"version": 1, "params": params, "logs": {}}
+        try:
+            data = json.loads(self.index_cache.read_text())
+        except ValueError:
+            return {"version": 1, "params": params, "logs": {}}
+        if data.get("version") != 1 or data.get("params") != params:
+            return {"version": 1, "params": params, "logs": {}}
+        return data
+
+    def _build_index(self) -> None:
+        sf = self.scene_filter
         wanted = set(sf.tokens) if sf.tokens is not None else None
+        cache = self._read_index_cache()
+        dirty = False
         for path in self.log_paths:
-            frames = self._log(path)
-            for start in range(0, len(frames), step):
-                window = frames[start : start + n]
-                if len(window) < n:
+            st = path.stat()
+            entry = cache["logs"].get(path.name)
+            if entry is not None and entry["size"] == st.st_size and entry["mtime_ns"] == st.st_mtime_ns:
+                windows = entry["windows"]
+            else:
+                windows = self._log_windows(path)
+                cache["logs"][path.name] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "windows": windows}
+                dirty = True
+            done = False
+            for token, start, routed in windows:
+                if sf.has_route and not routed:
                     continue
-                current = window[cur]
-                where = f"{path} frame {start + cur}"
-                if "roadblock_ids" not in current or "token" not in current:
-                    check_frame_keys(current, where)
-                if sf.has_route and len(current["roadblock_ids"]) == 0:
-                    continue
-                token = str(current["token"])
                 if wanted is not None and token not in wanted:
                     continue
-                self._index[token] = (path, start)
+                self._index[token] = (path, int(start))
                 if sf.max_scenes is not None and len(self._index) >= sf.max_scenes:
-                    return
+                    done = True
+                    break
+            if done:
+                break
+        if dirty and self.index_cache is not None:
+            self.index_cache.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.index_cache.with_name(self.index_cache.name + ".tmp")
+            tmp.write_text(json.dumps(cache))
+            tmp.replace(self.index_cache)
 
     def _log(self, path: Path) -> list:
         with self._lock:

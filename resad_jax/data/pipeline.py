@@ -17,9 +17,11 @@ Order and sharding
   partition every global batch; batches drop the remainder.
 - Eval: scenes in token order; host h takes scenes h, h + P, ...; every host gets the same number of
   batches (ceil(N / P) rounded up to the batch size), missing slots are zero samples with mask False.
-- Workers: grain `mp_prefetch` with `num_workers` processes (0 = in-process). The iterator state
-  (`get_state` / `set_state`) records the next position, so a restored iterator yields the next
-  sample after the last one consumed, with the same worker count.
+- Workers: grain `mp_prefetch` with `num_workers` processes (0 = in-process); each worker builds
+  whole batches, so batches do not depend on the worker count (except with skip_bad_scenes, where
+  skipping happens per element before batching). The iterator state (`get_state` / `set_state`)
+  records the next position, so a restored iterator yields the batch after the last one consumed
+  (restore with the same worker count).
 
 Feature cache (`cache_dir`): one `.npz` per scene under `<cache_dir>/<feature key>/`, where the key
 hashes the feature-relevant config fields and FEATURES_VERSION; each entry stores a hash of its
@@ -435,10 +437,12 @@ def make_pipeline(
         num_batches = length // bs
         ds = grain.MapDataset.range(length).map(_EvalPositions(n, process_index, process_count))
     ds = ds.map(_LoadSample(loader, tokens, d, str(cache_dir) if cache_dir else None, bool(skip)))
-    it = ds.to_iter_dataset()
     if skip:
-        it = it.filter(_not_none)
-    it = it.batch(bs, drop_remainder=train)
+        # Filtering happens on the element stream, so batch composition then depends on num_workers.
+        it = ds.to_iter_dataset().filter(_not_none).batch(bs, drop_remainder=train)
+    else:
+        # Batches are formed on the index domain: identical batches for any num_workers.
+        it = ds.batch(bs, drop_remainder=train).to_iter_dataset()
     if num_workers and num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=int(num_workers),
                                                          per_worker_buffer_size=max(1, int(prefetch))))
