@@ -316,3 +316,60 @@ def test_scene_wrappers_error_names_token(mini):
     scene2 = dataclasses.replace(scene, frames=[bad if f is frame else f for f in scene.frames])
     with pytest.raises(F.FeatureError, match=f"scene {scene.token}.*CAM_F0"):
         F.build_features(scene2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scoring scene (PDM scenario JSON)
+# ---------------------------------------------------------------------------------------------
+
+
+def test_scene_to_json_dict_against_official_loader(mini):
+    root, loader = mini
+    tok = loader.tokens[3]
+    scene = loader.load(tok)
+    ref = np.load(root / "official_loader" / f"{tok}.npz")
+    d = F.scene_to_json_dict(scene)
+    g = ref["scene_global_ego_pose"]
+    assert d["name"] == tok
+    np.testing.assert_allclose([d["ego"][k] for k in ("x", "y", "heading")], g[3], atol=1e-9)
+    np.testing.assert_allclose([[e[k] for k in ("x", "y", "heading")] for e in d["ego_history"]], g[:3], atol=1e-9)
+    np.testing.assert_allclose(d["ego"]["vx"], ref["agent_ego_velocity"][3, 0], rtol=1e-6)
+    np.testing.assert_allclose(d["human_trajectory"], ref["future_trajectory_10"][:8], atol=1e-9)
+    assert d["route_roadblock_ids"] == [str(r) for r in ref["roadblock_ids"]]
+    # Agents: t = 0 state = the current box moved to the global frame (box centre).
+    agents = {a["token"]: a for a in d["agents"]}
+    x0, y0, h0 = g[3]
+    for box, name, tok_a, vel in zip(ref["current_boxes"], ref["current_names"], ref["current_track_tokens"],
+                                     ref["current_velocity_3d"]):
+        a = agents[str(tok_a)]
+        assert a["type"] == name and len(a["states"]) == 11
+        gx = x0 + math.cos(h0) * box[0] - math.sin(h0) * box[1]
+        gy = y0 + math.sin(h0) * box[0] + math.cos(h0) * box[1]
+        gvx = math.cos(h0) * vel[0] - math.sin(h0) * vel[1]
+        np.testing.assert_allclose(a["states"][0][:2], [gx, gy], atol=1e-6)
+        np.testing.assert_allclose(a["states"][0][3], gvx, atol=1e-6)
+        assert abs(math.remainder(a["states"][0][2] - (box[6] + h0), 2 * math.pi)) < 1e-9
+    # Traffic lights: the current frame's red flags are entry 0.
+    lights = {t["lane_connector_id"]: t["red"] for t in d["traffic_lights"]}
+    for lc, red in ref["traffic_lights"]:
+        assert lights[str(lc)][0] == bool(red) and len(lights[str(lc)]) == 9
+    # Map: every lane the BEV query found is there, successors point to known lanes.
+    lane_ids = {ln["id"] for ln in d["map"]["lanes"]}
+    assert set(ref["map_ids_LANE"]) <= lane_ids
+    assert all(s in lane_ids for ln in d["map"]["lanes"] for s in ln["successors"])
+    assert any(rb["is_connector"] for rb in d["map"]["roadblocks"]) and d["map"]["intersections"]
+    import json
+
+    json.dumps(d)  # plain JSON types only
+
+
+def test_build_scoring_scene(mini):
+    pytest.importorskip("resad_jax.pdm.scene", reason="the PDM scene module (branch pdm) is not merged")
+    from resad_jax.config import ScoringConfig
+
+    _, loader = mini
+    scene = loader.load(loader.tokens[0])
+    s = F.build_scoring_scene(scene, ScoringConfig(max_polygon_vertices=128))
+    assert bool(np.asarray(s.has_human)) and int(np.asarray(s.centerline_mask).sum()) > 10
+    np.testing.assert_allclose(np.asarray(s.human_trajectory), scene.get_future_trajectory(8), atol=1e-4)
+    assert int(np.asarray(s.agent_exists).sum()) == len(F.scene_to_json_dict(scene)["agents"])
