@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from resad_jax.data import toy, writer
-from resad_jax.data.gpkg import NuPlanMap
+from resad_jax.data.gpkg import MapLayerError, NuPlanMap
 from resad_jax.data.navsim import SceneFilter, SceneLoader, read_jpeg, read_log, read_pcd
 from resad_jax.data.scene import CAMERA_NAMES, quaternion_yaw
 
@@ -268,3 +268,43 @@ def test_write_maps_keeps_other_maps(tmp_path):
     assert len(NuPlanMap(first["us-ma-boston"]).load_layer("lanes_polygons")) == 8
     with pytest.raises(FileExistsError):
         writer.write_maps(tmp_path, {"us-ma-boston": toy.toy_map_layers()})
+
+
+def test_utm_projection_against_proj():
+    """Reference values from PROJ 9.5.1 (pyproj 3.7.2, EPSG:4326 -> EPSG:326xx, always_xy), computed once."""
+    from resad_jax.data.crs import lonlat_to_utm, utm_to_lonlat
+
+    np.testing.assert_allclose(lonlat_to_utm([-115.1728, 36.1147], 32611), [664450.9750620188, 3998216.3353241864],
+                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(lonlat_to_utm([103.7865, 1.2990], 32648), [364992.1512791089, 143611.1918190068],
+                               rtol=0, atol=1e-6)
+    # central meridian on the equator -> false easting / northing exactly
+    np.testing.assert_allclose(lonlat_to_utm([-117.0, 0.0], 32611), [500000.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(lonlat_to_utm([-117.0, 0.0], 32711), [500000.0, 10000000.0], atol=1e-9)
+    rng = np.random.default_rng(1)
+    ll = np.stack([-71.0 + rng.uniform(-2, 2, 200), 42.3 + rng.uniform(-1, 1, 200)], 1)
+    np.testing.assert_allclose(utm_to_lonlat(lonlat_to_utm(ll, 32619), 32619), ll, rtol=0, atol=1e-11)
+    with pytest.raises(ValueError, match="not a WGS84 / UTM zone"):
+        lonlat_to_utm(ll, 3857)
+
+
+def test_map_stored_in_lonlat_reads_back_in_utm(tmp_path):
+    layers = toy.toy_map_layers()
+    m_utm = NuPlanMap(writer.write_map(tmp_path / "utm.gpkg", layers))
+    m_ll = NuPlanMap(writer.write_map(tmp_path / "ll.gpkg", layers, storage_crs="EPSG:4326"))
+    raw = m_ll._connect().execute("SELECT srs_id FROM gpkg_geometry_columns WHERE table_name='lanes_polygons'").fetchone()
+    assert raw[0] == 4326 and m_ll.crs == "EPSG:32611"
+    for t in ("lanes_polygons", "lane_connectors", "traffic_lights", "generic_drivable_areas"):
+        for a, b in zip(m_utm.load_layer(t).geometries, m_ll.load_layer(t).geometries):
+            np.testing.assert_allclose(b.all_points(), a.all_points(), rtol=0, atol=1e-6)
+    ids = lambda m: m.get_proximal_map_ids(toy.ORIGIN, 20.0, ["LANE", "LANE_CONNECTOR", "WALKWAYS"])  # noqa: E731
+    assert ids(m_ll) == ids(m_utm)
+    # a layer in any other srs is refused, naming it
+    import sqlite3
+
+    con = sqlite3.connect(tmp_path / "ll.gpkg")
+    con.execute("UPDATE gpkg_geometry_columns SET srs_id = 3857 WHERE table_name = 'walkways'")
+    con.commit()
+    con.close()
+    with pytest.raises(MapLayerError, match=r"layer 'walkways' is in srs 3857, the map's CRS is EPSG:32611"):
+        NuPlanMap(tmp_path / "ll.gpkg").load_layer("walkways")

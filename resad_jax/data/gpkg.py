@@ -12,9 +12,10 @@ LANE_CONNECTOR proximity is tested on the `lane_connectors` linestrings (as nuPl
 connector's `.polygon` comes from `gen_lane_connectors_scaled_width_polygons`.
 DRIVABLE_AREA = road_segments + intersections + generic_drivable_areas + carpark_areas.
 
-Coordinates are returned as stored (nuPlan reprojects to the CRS in `meta.projectedCoordSystem`;
-the layers are already in that CRS, so this is the identity; a layer whose srs_id differs from the
-meta CRS raises instead of being silently reprojected).
+Coordinates come back in the CRS named by `meta.projectedCoordSystem`, as nuPlan's `to_crs` gives
+them: layers stored in that CRS (or with an undefined srs -1 / 0) are returned as stored; layers in
+EPSG:4326 (lon, lat) are projected to the UTM zone with `crs.lonlat_to_utm` (agrees with PROJ to
+~1e-8 m); any other srs raises `MapLayerError`.
 
 Maps are loaded once per process: `get_map(path)` caches `NuPlanMap` objects by resolved path, layers
 are read lazily on first use, and pickling a map (to a worker process) sends only its path.
@@ -31,6 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from resad_jax.data.crs import lonlat_to_utm
 
 
 class DataFormatError(ValueError):
@@ -214,6 +217,20 @@ def decode_gpkg_geometry(blob: bytes) -> tuple[Geometry, int]:
             return Geometry("Empty", None), srs_id
     g, _ = _read_wkb(blob, off)
     return g, srs_id
+
+
+def _map_coords(geom: Geometry, fn) -> Geometry:
+    """Apply fn([V, 2]) -> [V, 2] to every coordinate array of a geometry."""
+    k, d = geom.kind, geom.data
+    if k == "Empty":
+        return geom
+    if k == "Point":
+        return Geometry(k, fn(d[None])[0])
+    if k == "LineString":
+        return Geometry(k, fn(d))
+    if k == "Polygon":
+        return Geometry(k, [fn(r) for r in d])
+    return Geometry(k, [_map_coords(Geometry(k[5:], p), fn).data for p in d])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -575,6 +592,18 @@ class NuPlanMap:
                     ) from e
                 geoms.append(g)
                 bounds.append(g.bounds())
+        src = int(geo[2]) if geo else -1
+        if gi is not None and src not in (-1, 0):
+            target = self.crs
+            tcode = int(target.split(":")[1]) if target.upper().startswith("EPSG:") else None
+            if src != tcode:
+                if src != 4326 or tcode is None or tcode // 100 not in (326, 327):
+                    raise MapLayerError(
+                        f"{self.path}: layer {table!r} is in srs {src}, the map's CRS is {target} (expected the layer "
+                        f"in {target} or in EPSG:4326 to be projected to a UTM zone)"
+                    )
+                geoms = [_map_coords(g, lambda xy: lonlat_to_utm(xy, tcode)) for g in geoms]
+                bounds = [g.bounds() for g in geoms]
         return VectorLayer(
             name=table,
             fids=np.asarray(fids, dtype=np.int64),

@@ -450,7 +450,8 @@ def gpkg_geometry(gtype: str, geom, srs_id: int) -> tuple[bytes, np.ndarray]:
     return b"GP\x00\x03" + struct.pack("<i", srs_id) + env + wkb, pts
 
 
-def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = None, overwrite: bool = False) -> Path:
+def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = None, overwrite: bool = False,
+              storage_crs: str | None = None) -> Path:
     """Write a nuPlan-style GeoPackage.
 
     layers: {table name: [feature dict]}; a feature is {"geometry": ..., "fid": int (optional; ids
@@ -459,11 +460,20 @@ def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = N
     POINT -> [2]. Known nuPlan tables (LAYER_SCHEMAS) get all their columns (missing values NULL);
     other tables get the columns found in their features and the geometry type in
     feature["geometry_type"] (default POLYGON). `meta` adds key/value rows to the `meta` table
-    (projectedCoordSystem = crs is always written).
+    (projectedCoordSystem = crs is always written). Coordinates are given in `crs`; with
+    storage_crs="EPSG:4326" they are stored as (lon, lat) (the reader projects them back to `crs`).
     """
     if not crs.upper().startswith("EPSG:"):
         raise ValueError(f"crs {crs!r} (expected 'EPSG:<code>')")
     code = int(crs.split(":")[1])
+    store = code
+    if storage_crs not in (None, crs):
+        if storage_crs.upper() != "EPSG:4326":
+            raise ValueError(f"storage_crs {storage_crs!r} (expected None or 'EPSG:4326')")
+        from resad_jax.data.crs import utm_to_lonlat, utm_zone
+
+        utm_zone(code)  # raises unless crs is a UTM zone
+        store = 4326
     path = _prepare(path, overwrite)
     if path.exists():
         path.unlink()
@@ -526,7 +536,10 @@ def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = N
             for f in feats:
                 if "geometry" not in f:
                     raise ValueError(f"layer {table!r}: feature {f.get('fid')} has no 'geometry'")
-                blob, pts = gpkg_geometry(gtype, f["geometry"], code)
+                geom = f["geometry"]
+                if store != code:
+                    geom = _project_geometry(gtype, geom, lambda xy: utm_to_lonlat(xy, code))
+                blob, pts = gpkg_geometry(gtype, geom, store)
                 allpts.append(pts)
                 names = ["fid", "geom"] + [n for n, _ in cols]
                 vals = [None if f.get("fid") is None else int(f["fid"]), blob] + [_sql_value(f.get(n)) for n, _ in cols]
@@ -538,14 +551,25 @@ def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = N
             else:
                 bbox = (None, None, None, None)
             c.execute("INSERT INTO gpkg_contents VALUES (?, 'features', ?, '', ?, ?, ?, ?, ?, ?)",
-                      (table, table, stamp, bbox[0], bbox[1], bbox[2], bbox[3], code))
-            c.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (table, gtype, code))
+                      (table, table, stamp, bbox[0], bbox[1], bbox[2], bbox[3], store))
+            c.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (table, gtype, store))
             c.execute("INSERT INTO gpkg_ogr_contents VALUES (?, ?)", (table, len(feats)))
         con.commit()
     finally:
         con.close()
     os.replace(tmp, path)
     return path
+
+
+def _project_geometry(gtype: str, geom, fn):
+    if gtype == "POINT":
+        return fn(np.asarray(geom, dtype=np.float64).reshape(1, 2))[0]
+    if gtype == "LINESTRING":
+        return fn(np.asarray(geom, dtype=np.float64).reshape(-1, 2))
+    rings = [geom] if np.ndim(geom) == 2 and not isinstance(geom, list) else list(geom)
+    if rings and np.ndim(rings[0]) == 1:
+        rings = [np.asarray(rings)]
+    return [fn(np.asarray(r, dtype=np.float64).reshape(-1, 2)) for r in rings]
 
 
 def _sql_type(values) -> str:
