@@ -222,3 +222,22 @@ def test_ablation_switches_plan(tiny, heads, sections):
         ref = np.asarray(ctx["ego_status"][:, 4:6])[:, None, :] * times[:, None]
         want = ref + np.asarray(residual_lib.denormalize(raw[..., :2], resad.default_prnorm(c)))
         np.testing.assert_allclose(np.asarray(out["trajectory"][..., :2]), want, rtol=1e-5, atol=1e-4)
+
+
+def test_train_forward_shapes(tiny):
+    """The training-mode forward (BatchNorm batch stats, dropout) traces with the contract's shapes."""
+    b, k, t = 2, 3, tiny.model.num_poses
+    v = jax.eval_shape(lambda key: resad.init(tiny, key), jax.random.key(0))
+    feats = jax.tree.map(jnp.asarray, resad.example_features(tiny, b))
+    z = jnp.zeros((b, k, t, 2))
+    ts = jnp.zeros((b, k), jnp.int32)
+    out, updates = jax.eval_shape(
+        lambda vv: resad.train_forward(vv, feats, z, ts, z, resad.default_prnorm(tiny), jax.random.key(1)), v)
+    nl = tiny.model.decoder.num_layers
+    assert out["decoder"]["residual"].shape == (b, k, nl, t, 2)
+    assert out["decoder"]["heading"].shape == (b, k, nl, t) and out["decoder"]["logit"].shape == (b, k, nl)
+    assert out["agent_states"].shape == (b, tiny.data.num_agents, 5)
+    assert out["bev_semantic_logits"].shape == (b, tiny.data.bev_height, tiny.data.bev_width, tiny.data.bev_num_classes)
+    assert jax.tree.structure(updates["batch_stats"]) == jax.tree.structure(v["batch_stats"])
+    ctx, upd = jax.eval_shape(lambda vv: resad.encode(vv, feats, train=True, key=jax.random.key(2)), v)
+    assert ctx["ego_token"].shape == (b, 1, tiny.model.d_model) and "batch_stats" in upd
