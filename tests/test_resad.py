@@ -168,16 +168,16 @@ def test_reference_switches(tiny):
     status = jnp.array([[0, 1, 0, 0, 8.0, 0.5, 0, 0]], jnp.float32)
     key = jax.random.key(0)
     times = residual_lib.default_times()
-    refs = np.asarray(resad._references(tiny, status, key, 5))
+    refs = np.asarray(resad.make_references(tiny, status, key, 5))
     assert refs.shape == (1, 5, 8, 2) and np.std(refs[0, :, -1, 0]) > 0.1
-    no_irp = np.asarray(resad._references(_replace(tiny, residual=dict(use_perturbation=False)), status, key, 5))
+    no_irp = np.asarray(resad.make_references(_replace(tiny, residual=dict(use_perturbation=False)), status, key, 5))
     np.testing.assert_allclose(no_irp, np.broadcast_to(np.array([8.0, 0.5]) * times[:, None], (1, 5, 8, 2)), rtol=1e-6)
-    vx_only = np.asarray(resad._references(_replace(tiny, residual=dict(use_perturbation=False, lateral_velocity=False)),
+    vx_only = np.asarray(resad.make_references(_replace(tiny, residual=dict(use_perturbation=False, lateral_velocity=False)),
                                            status, key, 2))
     np.testing.assert_allclose(vx_only[..., 1], 0.0)
-    off = np.asarray(resad._references(_replace(tiny, model=dict(residual_modelling=False)), status, key, 3))
+    off = np.asarray(resad.make_references(_replace(tiny, model=dict(residual_modelling=False)), status, key, 3))
     np.testing.assert_array_equal(off, 0.0)
-    keep0 = np.asarray(resad._references(_replace(tiny, residual=dict(keep_unperturbed_mode0=True)), status, key, 3))
+    keep0 = np.asarray(resad.make_references(_replace(tiny, residual=dict(keep_unperturbed_mode0=True)), status, key, 3))
     np.testing.assert_allclose(keep0[0, 0], np.array([8.0, 0.5]) * times[:, None], rtol=1e-6)
     # Normalization bounds: per point (PRNorm), per axis (PRNorm off), vanilla trajectory (residual off).
     per_point = resad.default_prnorm(tiny)

@@ -15,6 +15,7 @@ static argument, a second call with the same shapes compiles nothing):
   plan(variables, features, key, ...)    -> trajectory [B, 8, 3], index [B], scores [B, K], candidates,
                                             references, residuals, logits (per metric), mode_logits
   example_features(config, batch_size)   -> numpy inputs of the right shapes and dtypes
+  make_references(config, ego_status, key, num_modes) -> [B, K, 8, 2] (perturbed) inertial references
   train_forward(variables, features, z_t, t, references, prnorm, key)
                                          -> (outputs, new batch_stats), for the training step
 
@@ -263,8 +264,14 @@ def _decode_step(variables, z_t, t, references, context, prnorm):
             "logit": layers["logit"][:, :, -1], "layers": layers}
 
 
-def _references(config, ego_status, key, num_modes):
-    """[B, K, T, 2] inertial references (IRP if enabled; zeros if residual modelling is off)."""
+def make_references(config, ego_status, key, num_modes):
+    """Inertial references for ego_status [B, 8]: [B, K, T, 2] metres, ego frame.
+
+    v0 = ego_status[:, 4:6] (vx, vy; vy zeroed if `residual.lateral_velocity` is False); with IRP
+    (`residual.use_perturbation`) v0 + N(0, diag(sigma_v^2)) per mode (mode 0 kept if
+    `keep_unperturbed_mode0`), else K copies of v0; p(t) = v t. All zeros when
+    `model.residual_modelling` is False. The training step uses the same function for its targets.
+    """
     r = config.residual
     velocity = ego_status[:, 4:6].astype(jnp.float32)
     times = residual_lib.default_times(r.horizon_s, r.interval_s)
@@ -287,7 +294,7 @@ def _sample_from_context(variables, context, key, num_modes, num_steps, noise, p
     t_poses = c.model.num_poses
     k_ref, k_noise = jax.random.split(key)
     if c.model.trajectory_head == "mlp":
-        refs = _references(dataclasses.replace(c, residual=dataclasses.replace(c.residual, use_perturbation=False)),
+        refs = make_references(dataclasses.replace(c, residual=dataclasses.replace(c.residual, use_perturbation=False)),
                            context["ego_status"], k_ref, 1)
         out = _module(c).apply(_flax_vars(variables), context, method=ResAD.mlp)
         traj = out["trajectory"] if isinstance(out, dict) else out  # [B, T, 3]
@@ -297,7 +304,7 @@ def _sample_from_context(variables, context, key, num_modes, num_steps, noise, p
         cand = jnp.concatenate([refs[:, 0] + xy, traj[..., 2:3]], axis=-1)[:, None]
         return {"candidates": cand, "references": refs, "residuals": cand[..., :2] - refs,
                 "mode_logits": jnp.zeros((b, 1), jnp.float32)}
-    refs = _references(c, context["ego_status"], k_ref, num_modes)
+    refs = make_references(c, context["ego_status"], k_ref, num_modes)
     shape = (b, num_modes, t_poses, 2)
     if noise is None:
         x = jax.random.normal(k_noise, shape, jnp.float32)
