@@ -116,17 +116,18 @@ def test_vmap_over_modes_equals_loop_and_jit_equals_eager(tiny, decoder_setup):
     module, params, (z, ts, refs, ctx, prn), _, out = decoder_setup
     ego_fused = dec.EgoAgentBlock(tiny.model.d_model, tiny.model.decoder.dropout).apply(
         {"params": params["params"]["ego_agent_block"]}, ctx["ego_token"], ctx["agent_tokens"])[:, 0]
+    ego_kv = ego_fused[:, None]  # the layers' cross-ego attention attends to ego' (author branch)
     one = jax.jit(dec.ModeDecoder(tiny).apply)  # the un-vmapped one-mode module, same params
     p_one = {"params": params["params"]["mode_decoder"]}
     for bi in range(z.shape[0]):
         for ki in range(z.shape[1]):
             o = one(p_one, z[bi, ki], ts[bi, ki], refs[bi, ki], ctx["bev_feature"][bi],
-                    ctx["agent_tokens"][bi], ctx["ego_token"][bi], ego_fused[bi], prn)
+                    ctx["agent_tokens"][bi], ego_kv[bi], ego_fused[bi], prn)
             for name in ("residual", "heading", "logit"):
                 np.testing.assert_allclose(np.asarray(out[name][bi, ki]), np.asarray(o[name]), rtol=2e-4, atol=2e-5)
     # jit == eager (one mode; the eager vmapped module is the same code and only slower).
     eager = dec.ModeDecoder(tiny).apply(p_one, z[1, 2], ts[1, 2], refs[1, 2], ctx["bev_feature"][1],
-                                        ctx["agent_tokens"][1], ctx["ego_token"][1], ego_fused[1], prn)
+                                        ctx["agent_tokens"][1], ego_kv[1], ego_fused[1], prn)
     for name in ("residual", "heading", "logit"):
         np.testing.assert_allclose(np.asarray(eager[name]), np.asarray(out[name][1, 2]), rtol=2e-4, atol=2e-5)
 

@@ -10,7 +10,8 @@ Layer (DiffusionDrive `CustomTransformerDecoderLayer`, author branch `speedancho
      value = ReLU(conv3x3(bev)); per-mode weights = softmax over the T points of Dense(T)(f)
      (zero-initialised); bilinear `grid_sample` (PyTorch align_corners=False, zero padding) of value at
      (u, v) = (y / R, x / R), R = `data.lidar_range_m`; weighted sum -> Dense(D) (xavier) -> dropout -> + f.
-  b. f = LN(f + dropout(MHA(f, agents)))    c. f = LN(f + dropout(MHA(f, ego)))
+  b. f = LN(f + dropout(MHA(f, agents)))    c. f = LN(f + dropout(MHA(f, ego')))  (ego' below, as the
+     author branch passes it; DiffusionDrive used the raw ego token)
   d. f = LN(FFN(f))   (no residual around the FFN, as in the original)
   e. modulation: (scale, shift) = Dense(2D)(Mish(c)); f = f * (1 + scale) + shift
   f. heads: reg = Dense-ReLU-Dense-ReLU-Dense(T*3): normalized residual (x, y) and heading tanh*pi;
@@ -265,7 +266,8 @@ class ModeDecoder(nn.Module):
       residual_m: [T, 2] noisy residual in metres (already clipped and denormalized).
       t: [] int diffusion timestep.
       reference: [T, 2] inertial reference in metres (zeros when residual modelling is off).
-      bev: [H, W, D] cross-attention BEV map; agents: [A, D]; ego: [1, D] ego token;
+      bev: [H, W, D] cross-attention BEV map; agents: [A, D]; ego: [1, D] key/value of the cross-ego
+        attention (DiffusionDecoder passes ego', as the author branch);
       ego_fused: [D] the ego token after attending to the agents (shared by all modes).
       prnorm: `residual.PRNormStats` used to map each layer's prediction back to metres.
     Returns: dict of per-layer stacks: residual [L, T, 2] (normalized), heading [L, T], logit [L].
@@ -322,8 +324,12 @@ class DiffusionDecoder(nn.Module):
         bev = context["bev_feature"].astype(dt)
         agents = context["agent_tokens"].astype(dt)
         ego = context["ego_token"].astype(dt)
-        ego_fused = EgoAgentBlock(c.model.d_model, c.model.decoder.dropout, self.deterministic, dt,
-                                  name="ego_agent_block")(ego, agents)[:, 0]
+        ego_fused_tokens = EgoAgentBlock(c.model.d_model, c.model.decoder.dropout, self.deterministic, dt,
+                                         name="ego_agent_block")(ego, agents)
+        ego_fused = ego_fused_tokens[:, 0]
+        # The author branch feeds ego' (not the raw ego token) to the layers' cross-ego attention too
+        # (it passes the repeated ego' to the decoder; attention over K identical keys = over one).
+        ego = ego_fused_tokens
         over_k = nn.vmap(ModeDecoder, variable_axes={"params": None}, split_rngs={"params": False, "dropout": True},
                          in_axes=(0, 0, 0, None, None, None, None, None), out_axes=0)
         over_bk = nn.vmap(over_k, variable_axes={"params": None}, split_rngs={"params": False, "dropout": True},
