@@ -104,7 +104,8 @@ class DecoderConfig:
     num_layers: int = 2
     d_ffn: int = 1024
     dropout: float = 0.1
-    pos_embed_dim: int = 64  # sine embedding per coordinate
+    pos_embed_dim: int = 64  # sine embedding size per waypoint (half for y, half for x; DiffusionDrive hidden_dim)
+    ego_attention: Literal["fused", "raw"] = "fused"  # cross-ego attention keys: ego' (author train path) or raw ego token
 
 
 @dataclasses.dataclass(frozen=True)

@@ -125,6 +125,16 @@ def test_vmap_over_modes_equals_loop_and_jit_equals_eager(tiny, decoder_setup):
                     ctx["agent_tokens"][bi], ego_kv[bi], ego_fused[bi], prn)
             for name in ("residual", "heading", "logit"):
                 np.testing.assert_allclose(np.asarray(out[name][bi, ki]), np.asarray(o[name]), rtol=2e-4, atol=2e-5)
+    # model.decoder.ego_attention="raw": the layers attend to the raw ego token instead of ego'.
+    import dataclasses
+
+    raw_cfg = dataclasses.replace(tiny, model=dataclasses.replace(
+        tiny.model, decoder=dataclasses.replace(tiny.model.decoder, ego_attention="raw")))
+    raw = jax.jit(dec.DiffusionDecoder(raw_cfg).apply)(params, z, ts, refs, ctx, prn)
+    o = one(p_one, z[0, 1], ts[0, 1], refs[0, 1], ctx["bev_feature"][0], ctx["agent_tokens"][0],
+            ctx["ego_token"][0], ego_fused[0], prn)
+    np.testing.assert_allclose(np.asarray(raw["residual"][0, 1]), np.asarray(o["residual"]), rtol=2e-4, atol=2e-5)
+    assert np.abs(np.asarray(raw["residual"]) - np.asarray(out["residual"])).max() > 1e-5
     # jit == eager (one mode; the eager vmapped module is the same code and only slower).
     eager = dec.ModeDecoder(tiny).apply(p_one, z[1, 2], ts[1, 2], refs[1, 2], ctx["bev_feature"][1],
                                         ctx["agent_tokens"][1], ego_kv[1], ego_fused[1], prn)

@@ -11,7 +11,8 @@ Layer (DiffusionDrive `CustomTransformerDecoderLayer`, author branch `speedancho
      (zero-initialised); bilinear `grid_sample` (PyTorch align_corners=False, zero padding) of value at
      (u, v) = (y / R, x / R), R = `data.lidar_range_m`; weighted sum -> Dense(D) (xavier) -> dropout -> + f.
   b. f = LN(f + dropout(MHA(f, agents)))    c. f = LN(f + dropout(MHA(f, ego')))  (ego' below, as the
-     author branch passes it; DiffusionDrive used the raw ego token)
+     author branch's training path; `model.decoder.ego_attention="raw"` uses the raw ego token, as
+     DiffusionDrive and the branch's test path)
   d. f = LN(FFN(f))   (no residual around the FFN, as in the original)
   e. modulation: (scale, shift) = Dense(2D)(Mish(c)); f = f * (1 + scale) + shift
   f. heads: reg = Dense-ReLU-Dense-ReLU-Dense(T*3): normalized residual (x, y) and heading tanh*pi;
@@ -327,9 +328,11 @@ class DiffusionDecoder(nn.Module):
         ego_fused_tokens = EgoAgentBlock(c.model.d_model, c.model.decoder.dropout, self.deterministic, dt,
                                          name="ego_agent_block")(ego, agents)
         ego_fused = ego_fused_tokens[:, 0]
-        # The author branch feeds ego' (not the raw ego token) to the layers' cross-ego attention too
-        # (it passes the repeated ego' to the decoder; attention over K identical keys = over one).
-        ego = ego_fused_tokens
+        # `model.decoder.ego_attention`: "fused" feeds ego' to the layers' cross-ego attention, as the
+        # author branch's TRAINING path does (it passes the repeated ego'; attention over K identical keys
+        # equals attention over one); its test path passes the raw ego token ("raw", as DiffusionDrive).
+        if c.model.decoder.ego_attention == "fused":
+            ego = ego_fused_tokens
         over_k = nn.vmap(ModeDecoder, variable_axes={"params": None}, split_rngs={"params": False, "dropout": True},
                          in_axes=(0, 0, 0, None, None, None, None, None), out_axes=0)
         over_bk = nn.vmap(over_k, variable_axes={"params": None}, split_rngs={"params": False, "dropout": True},
