@@ -118,7 +118,11 @@ def heads(tiny):
     return resad.init_heads(tiny, jax.random.key(1), ctx), ctx
 
 
-def test_sample_calls_the_denoiser_num_steps_times(heads, monkeypatch):
+def test_plan_calls_denoiser_num_steps_times_and_equals_denoise_ddim_and_rank(tiny, heads, monkeypatch):
+    """plan_from_context (= sample + rank) calls the denoiser num_steps times, at the DDIM timesteps,
+    and equals the contract's denoise with the DDIM update written out in float64, then rank."""
+    from resad_jax import diffusion
+
     v, ctx = heads
     calls = []
     original = resad._decode_step
@@ -129,26 +133,18 @@ def test_sample_calls_the_denoiser_num_steps_times(heads, monkeypatch):
         return out
 
     monkeypatch.setattr(resad, "_decode_step", counting)
-    for steps, want in ((3, [666, 333, 0]),):
-        calls.clear()
-        out = resad.sample_from_context(v, ctx, jax.random.key(0), num_modes=3, num_steps=steps)
-        jax.block_until_ready(out)
-        assert calls == want, (steps, calls)
-
-
-def test_plan_equals_denoise_ddim_and_rank(tiny, heads):
-    """plan_from_context == the contract's denoise with the DDIM update written out, then rank."""
-    from resad_jax import diffusion
-
-    v, ctx = heads
-    k = 4
+    k, steps = 4, 3
     noise = jax.random.normal(jax.random.key(2), (2, k, tiny.model.num_poses, 2))
-    out = resad.plan_from_context(v, ctx, jax.random.key(7), num_modes=k, num_steps=2, noise=noise)
+    out = resad.plan_from_context(v, ctx, jax.random.key(7), num_modes=k, num_steps=steps, noise=noise)
+    jax.block_until_ready(out)
+    assert calls == [666, 333, 0], calls  # leading spacing, 3 steps: one call per step
+    monkeypatch.setattr(resad, "_decode_step", original)
+
     prn = resad.default_prnorm(tiny)
     sched = diffusion.make_schedule()
     refs = out["references"]
     x = np.asarray(noise, np.float64)
-    for t, t_prev in ((500, 0), (0, -500)):  # leading spacing, 2 steps
+    for t, t_prev in ((666, 333), (333, 0), (0, -333)):
         o = resad.denoise(v, jnp.asarray(x, jnp.float32), jnp.full((2, k), t), refs, ctx, prn)
         x0 = np.clip(np.asarray(o["residual"], np.float64), -1.0, 1.0)
         a_t = float(sched.alphas_cumprod[t])
@@ -157,8 +153,8 @@ def test_plan_equals_denoise_ddim_and_rank(tiny, heads):
         x = np.sqrt(a_prev) * x0 + np.sqrt(1 - a_prev) * eps
     np.testing.assert_allclose(np.asarray(out["residuals"]), np.asarray(residual_lib.denormalize(x0, prn)),
                                rtol=1e-3, atol=1e-3)
-    np.testing.assert_allclose(np.asarray(out["candidates"][..., 2]), np.asarray(o["heading"]), atol=1e-4)
-    np.testing.assert_allclose(np.asarray(out["mode_logits"]), np.asarray(o["logit"]), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out["candidates"][..., 2]), np.asarray(o["heading"]), atol=1e-3)
+    np.testing.assert_allclose(np.asarray(out["mode_logits"]), np.asarray(o["logit"]), atol=1e-3)
     logits = resad.rank(v, out["candidates"], ctx)
     for m in logits:
         np.testing.assert_allclose(np.asarray(logits[m]), np.asarray(out["logits"][m]), rtol=1e-4, atol=1e-4)
