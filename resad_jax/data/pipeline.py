@@ -17,7 +17,8 @@ Order and sharding
   partition every global batch; batches drop the remainder.
 - Eval: scenes in token order; host h takes scenes h, h + P, ...; every host gets the same number of
   batches (ceil(N / P) rounded up to the batch size), missing slots are zero samples with mask False.
-- Workers: grain `mp_prefetch` with `num_workers` processes (0 = in-process); each worker builds
+- Workers: grain `mp_prefetch` with `num_workers` processes (0 = in-process; either way each
+  process reads with `read_threads` threads, which overlap JPEG decoding); each worker builds
   whole batches, so batches do not depend on the worker count (except with skip_bad_scenes, where
   skipping happens per element before batching). The iterator state (`get_state` / `set_state`)
   records the next position, so a restored iterator yields the batch after the last one consumed
@@ -381,6 +382,7 @@ def make_pipeline(
     skip_bad_scenes: bool | None = None,
     process_index: int | None = None,
     process_count: int | None = None,
+    read_threads: int | None = None,
 ) -> Pipeline:
     """The grain pipeline for `split` ("train" or one of the config's split names; see module docstring).
 
@@ -388,7 +390,8 @@ def make_pipeline(
     split == data.train_split). batch_size: global batch (default data.batch_size), divided by
     process_count. loader / tokens: override the SceneLoader / the scene list. Others default to
     config.data fields. process_index / process_count default to jax.process_index() / process_count().
-    Raises EmptyDatasetError when no scene is selected.
+    read_threads: grain read threads per process (default 2; each worker process has its own),
+    prefetching `prefetch_buffer_size` batches. Raises EmptyDatasetError when no scene is selected.
     """
     import grain
 
@@ -437,12 +440,15 @@ def make_pipeline(
         num_batches = length // bs
         ds = grain.MapDataset.range(length).map(_EvalPositions(n, process_index, process_count))
     ds = ds.map(_LoadSample(loader, tokens, d, str(cache_dir) if cache_dir else None, bool(skip)))
+    threads = 2 if read_threads is None else max(1, int(read_threads))
     if skip:
         # Filtering happens on the element stream, so batch composition then depends on num_workers.
-        it = ds.to_iter_dataset().filter(_not_none).batch(bs, drop_remainder=train)
+        read = grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(1, int(prefetch)) * bs)
+        it = ds.to_iter_dataset(read).filter(_not_none).batch(bs, drop_remainder=train)
     else:
         # Batches are formed on the index domain: identical batches for any num_workers.
-        it = ds.batch(bs, drop_remainder=train).to_iter_dataset()
+        read = grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(1, int(prefetch)))
+        it = ds.batch(bs, drop_remainder=train).to_iter_dataset(read)
     if num_workers and num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=int(num_workers),
                                                          per_worker_buffer_size=max(1, int(prefetch))))
