@@ -160,9 +160,12 @@ def test_camera_crop_scales_with_image_size():
     assert F.camera_crop_box(1080, 1920, False) == (28, 1052, 0, 1920)
     assert F.camera_crop_box(540, 960, True) == (14, 526, 208, 752)
     small = [np.random.default_rng(i).integers(0, 256, (540, 960, 3), dtype=np.uint8) for i in range(3)]
-    cam = F.camera_feature(*small, height=256, width=1024)
-    ref = F.resize_bilinear_u8(F.stitch_cameras(*small), 256, 1024).astype(np.float32) / 255
-    np.testing.assert_array_equal(cam, ref)
+    # 2x (half-pixel fast path), 1.5x / 7.3x (generic fixed-point path): all equal the generic resize
+    # of the explicit stitch.
+    for h, w in ((256, 1024), (340, 1360), (70, 280)):
+        cam = F.camera_feature(*small, height=h, width=w)
+        ref = F.resize_bilinear_u8(F.stitch_cameras(*small), h, w).astype(np.float32) / 255
+        np.testing.assert_array_equal(cam, ref)
 
 
 def _bilinear_float(img, out_h, out_w):

@@ -133,6 +133,67 @@ def _row_plan(r0, r1):
     return need, np.searchsorted(need, r0), np.searchsorted(need, r1)
 
 
+def _arith(a: np.ndarray):
+    """(start, step) when `a` is an arithmetic progression with step >= 1, else None."""
+    if len(a) == 1:
+        return int(a[0]), 1
+    d = np.diff(a)
+    if d[0] >= 1 and (d == d[0]).all():
+        return int(a[0]), int(d[0])
+    return None
+
+
+def _half_pixel_plan(r0, r1, b0, b1, c0, c1, a0, a1, starts):
+    """Slices for the even-integer downscale case (every weight 1024/2048, so the 11-bit arithmetic
+    reduces exactly to (p00 + p01 + p10 + p11 + 2) >> 2); None when it does not apply."""
+    half = _RESIZE_SCALE // 2
+    if not ((a0 == half).all() and (a1 == half).all() and (b0 == half).all() and (b1 == half).all()):
+        return None
+    if not ((r1 == r0 + 1).all() and (c1 == c0 + 1).all()):
+        return None
+    rows = _arith(r0)
+    if rows is None:
+        return None
+    segs = []
+    for k in range(len(starts) - 1):
+        lo, hi = np.searchsorted(c0, [starts[k], starts[k + 1]])
+        if hi == lo:
+            segs.append(None)
+            continue
+        if c1[hi - 1] >= starts[k + 1]:  # a 2-pixel footprint straddles two cameras
+            return None
+        ar = _arith(c0[lo:hi] - starts[k])
+        if ar is None:
+            return None
+        segs.append((int(lo), int(hi), ar))
+    return rows, segs, len(r0)
+
+
+def _resize_half_pixel(imgs, boxes, starts, plan):
+    (r_start, r_step), segs, n_rows = plan
+    width = max(s[1] for s in segs if s)
+    out = np.empty((n_rows, width, 3), dtype=np.uint8)
+    for img, box, seg in zip(imgs, boxes, segs):
+        if seg is None:
+            continue
+        lo, hi, (c_start, c_step) = seg
+        r = box[0] + r_start
+        c = box[2] + c_start
+        rs = slice(r, r + r_step * (n_rows - 1) + 1, r_step)
+        rs1 = slice(r + 1, r + 1 + r_step * (n_rows - 1) + 1, r_step)
+        n = hi - lo
+        cs = slice(c, c + c_step * (n - 1) + 1, c_step)
+        cs1 = slice(c + 1, c + 1 + c_step * (n - 1) + 1, c_step)
+        acc = img[rs, cs, :3].astype(np.uint16)
+        acc += img[rs, cs1, :3]
+        acc += img[rs1, cs, :3]
+        acc += img[rs1, cs1, :3]
+        acc += 2
+        acc >>= 2
+        out[:, lo:hi] = acc
+    return out
+
+
 def resize_bilinear_u8(img: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
     """uint8 [H, W, C] -> uint8 [out_h, out_w, C], matching cv2.resize(img, (out_w, out_h)) INTER_LINEAR.
 
@@ -178,6 +239,9 @@ def camera_feature_u8(l0: np.ndarray, f0: np.ndarray, r0: np.ndarray, height: in
     starts = np.cumsum([0] + widths)
     r0_, r1_, b0, b1 = _linear_coeffs(hc, height)
     c0_, c1_, a0, a1 = _linear_coeffs(int(starts[-1]), width)
+    fast = _half_pixel_plan(r0_, r1_, b0, b1, c0_, c1_, a0, a1, starts)
+    if fast is not None:
+        return _resize_half_pixel(imgs, boxes, starts, fast)
     need, ri0, ri1 = _row_plan(r0_, r1_)
     h = np.zeros((len(need), width, 3), dtype=np.int32)
     for k, (img, box) in enumerate(zip(imgs, boxes)):
