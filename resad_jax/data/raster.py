@@ -435,6 +435,8 @@ def _thick_line(mask, p0, p1, thickness, flags, value):
 
 def polylines(mask: np.ndarray, polylines_pts, is_closed: bool = False, value=255, thickness: int = 1) -> None:
     """`cv2.polylines(mask, polylines_pts, is_closed, value, thickness)` (LINE_8, shift 0)."""
+    h, w = mask.shape[:2]
+    margin = thickness + 2  # a segment's quad and round caps stay within this many pixels of it
     for pts in polylines_pts:
         pts = np.asarray(pts).reshape(-1, 2).astype(np.int64)
         n = len(pts)
@@ -442,9 +444,11 @@ def polylines(mask: np.ndarray, polylines_pts, is_closed: bool = False, value=25
             continue
         i = n - 1 if is_closed else 0
         flags = 2 + (0 if is_closed else 1)
-        p0 = pts[i]
+        p0 = tuple(int(v) for v in pts[i])
         for i in range(0 if is_closed else 1, n):
-            p = pts[i]
-            _thick_line(mask, p0, p, thickness, flags, value)
+            p = (int(pts[i][0]), int(pts[i][1]))
+            if not (max(p0[0], p[0]) < -margin or min(p0[0], p[0]) >= w + margin
+                    or max(p0[1], p[1]) < -margin or min(p0[1], p[1]) >= h + margin):
+                _thick_line(mask, p0, p, thickness, flags, value)
             p0 = p
             flags = 2
