@@ -8,7 +8,9 @@ NAVSIM), else a toy dataset with 1920x1080 cameras written to a temporary folder
 (configs/resad_tiny.py). For 0 (in-process), 1 and 2 grain workers it times `--batches` batches after
 one warm-up batch (worker start-up excluded; prefetch 1 batch, `--threads` read threads per process,
 default 1) and prints samples/s; a last row per config reads the
-same samples back from the on-disk feature cache. Also prints per-stage milliseconds of one sample.
+same samples back from the on-disk feature cache. In-process rows also report samples per CPU-second
+of the process (a per-core rate that does not depend on what else loads the machine). Also prints
+per-stage milliseconds of one sample.
 Runs on the CPU; the table states the host's CPU count and load average (other processes share it).
 """
 
@@ -77,13 +79,15 @@ def _throughput(cfg, loader, workers, batches, batch_size, cache_dir=None, threa
                            prefetch_buffer_size=1, read_threads=threads)
     it = iter(pipe)
     next(it)  # warm-up: worker start-up, first map load
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(batches):
         next(it)
-    dt = time.perf_counter() - t
+    dt, dc = time.perf_counter() - t, time.process_time() - c
     del it
     gc.collect()
-    return batches * batch_size / dt
+    n = batches * batch_size
+    # CPU time of this process only: meaningful per core for the in-process rows.
+    return n / dt, (n / dc if workers == 0 and dc > 0 else float("nan"))
 
 
 def main(argv=None):
@@ -114,19 +118,19 @@ def main(argv=None):
         print(f"\n[{name}] camera {d.camera_height}x{d.camera_width}, lidar {d.lidar_resolution}^2, "
               f"bev {d.bev_height}x{d.bev_width}; one sample, ms: " + ", ".join(f"{k} {v:.1f}" for k, v in st.items()))
         for w in workers:
-            rows.append((name, f"{w} worker(s)" if w else "in-process", _throughput(cfg, loader, w, args.batches, args.batch_size,
-                                                                                                         threads=args.threads)))
-            print(f"  {rows[-1][1]:>14}: {rows[-1][2]:7.1f} samples/s", flush=True)
+            rows.append((name, f"{w} worker(s)" if w else "in-process",
+                         *_throughput(cfg, loader, w, args.batches, args.batch_size, threads=args.threads)))
+            print(f"  {rows[-1][1]:>17}: {rows[-1][2]:7.1f} samples/s", flush=True)
         with tempfile.TemporaryDirectory() as cdir:
             from resad_jax.data import pipeline as P
 
             P.build_cache(cfg, "test", loader=loader, cache_dir=cdir, verbose=False)
             rows.append((name, "cache, in-process",
-                         _throughput(cfg, loader, 0, args.batches, args.batch_size, cdir, threads=args.threads)))
-            print(f"  {rows[-1][1]:>14}: {rows[-1][2]:7.1f} samples/s", flush=True)
-    print("\n| config | workers | samples/s |\n|---|---|---|")
+                         *_throughput(cfg, loader, 0, args.batches, args.batch_size, cdir, threads=args.threads)))
+            print(f"  {rows[-1][1]:>17}: {rows[-1][2]:7.1f} samples/s", flush=True)
+    print("\n| config | workers | samples/s (wall) | samples/s per core (CPU time, in-process) |\n|---|---|---|---|")
     for r in rows:
-        print(f"| {r[0]} | {r[1]} | {r[2]:.1f} |")
+        print(f"| {r[0]} | {r[1]} | {r[2]:.1f} | {'' if r[3] != r[3] else f'{r[3]:.1f}'} |")
     print(f"\nload average at end: {os.getloadavg()[0]:.1f}")
 
 

@@ -25,9 +25,11 @@ Order and sharding
   (restore with the same worker count).
 
 Feature cache (`cache_dir`): one `.npz` per scene under `<cache_dir>/<feature key>/`, where the key
-hashes the feature-relevant config fields and FEATURES_VERSION; each entry stores a hash of its
-source files (log pickle, camera JPEGs, point cloud, map: path, size, mtime) and is rebuilt when they
-change. Entries are written atomically when first built; `build_cache` fills a cache incrementally
+hashes the feature-relevant config fields and FEATURES_VERSION; each entry stores its source files
+(log pickle, camera JPEGs, point cloud, map) and a hash of their (path, size, mtime), and is rebuilt
+when they change. A valid entry is read without opening the log pickle, so shuffled training from
+the cache does not re-read logs (uncached shuffled reading loads a log pickle for most samples:
+build the cache first for NAVSIM-scale data, as NAVSIM's own training does). Entries are written atomically when first built; `build_cache` fills a cache incrementally
 and reports built / reused / rebuilt / failed counts.
 
 Bad input: an error while loading or featurising raises `SceneDataError` naming the scene token,
@@ -137,29 +139,36 @@ class FeatureCache:
     def path(self, token: str) -> Path:
         return self.dir / f"{token}.npz"
 
-    def load(self, token: str, src_hash: str) -> dict | None:
-        """The cached record, or None when absent, unreadable or built from other source files."""
+    def load(self, token: str, log_path=None) -> dict | None:
+        """The cached record, or None when absent, unreadable, or any of its source files changed.
+
+        Validation stats the source files recorded in the entry (no log pickle is read); an entry
+        built from another log file than `log_path` is stale too.
+        """
         p = self.path(token)
         if not p.exists():
             return None
         try:
             with np.load(p, allow_pickle=False) as z:
-                if str(z["__source_hash__"]) != src_hash:
+                files = [str(f) for f in z["__source_files__"].tolist()]
+                if log_path is not None and str(log_path) not in files:
+                    return None
+                if str(z["__source_hash__"]) != source_hash(files):
                     return None
                 return {k: z[k] for k in z.files if not k.startswith("__")}
         except Exception:  # noqa: BLE001 - a corrupt entry is rebuilt
             return None
 
-    def status(self, token: str, src_hash: str) -> str:
-        """'missing', 'stale' (other source files / unreadable) or 'valid'."""
-        p = self.path(token)
-        if not p.exists():
+    def status(self, token: str, log_path=None) -> str:
+        """'missing', 'stale' (source files changed / unreadable) or 'valid'."""
+        if not self.path(token).exists():
             return "missing"
-        return "valid" if self.load(token, src_hash) is not None else "stale"
+        return "valid" if self.load(token, log_path) is not None else "stale"
 
-    def save(self, token: str, src_hash: str, record: dict) -> None:
+    def save(self, token: str, files: Sequence, record: dict) -> None:
         arrays = {k: np.asarray(v) for k, v in record.items()}
-        arrays["__source_hash__"] = np.asarray(src_hash)
+        arrays["__source_files__"] = np.asarray([str(f) for f in files])
+        arrays["__source_hash__"] = np.asarray(source_hash(files))
         fd, tmp = tempfile.mkstemp(dir=self.dir, prefix=f".{token}.", suffix=".npz")
         try:
             with os.fdopen(fd, "wb") as f:
@@ -197,18 +206,17 @@ def load_record(loader, token: str, data_config, cache: FeatureCache | None = No
     """
     log = _scene_log_path(loader, token)
     try:
-        scene = loader.load(token)
-        src = source_hash(scene_source_files(loader, scene)) if cache is not None else ""
+        what = "built"
         if cache is not None:
-            rec = cache.load(token, src)
+            rec = cache.load(token, log)
             if rec is not None:
                 return rec, "reused"
-            what = "rebuilt" if cache.path(token).exists() else "built"
-        else:
-            what = "built"
+            if cache.path(token).exists():
+                what = "rebuilt"
+        scene = loader.load(token)
         rec = F.compact_sample(scene, data_config)
         if cache is not None:
-            cache.save(token, src, rec)
+            cache.save(token, scene_source_files(loader, scene), rec)
         return rec, what
     except SceneDataError:
         raise
