@@ -1,0 +1,124 @@
+"""`score_trajectories`: the NAVSIM PDM score of K candidate trajectories in one scene (jnp).
+
+Pipeline (NAVSIM v1.1 `evaluate/pdm_score.py`): candidate poses -> 41 interpolated poses ->
+LQR + kinematic bicycle simulation from the true initial state; the PDM-Closed reference is
+simulated the same way and scored next to each candidate (it only normalises EP). Pure jnp,
+jit-able, vmappable over scenes (stack `ScoringScene`s built with the same config).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from resad_jax.pdm import metrics as M
+from resad_jax.pdm.simulate import simulate_poses, simulate_trajectories
+
+V1_KEYS = ("nc", "dac", "ep", "ttc", "c", "pdms")
+
+
+def _have_module(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def reference_states(scene, version: str = "v1"):
+    """Simulated PDM-Closed reference states `[41, 11]` for `scene` (hook for pdm_closed.py).
+
+    Contract: `resad_jax.pdm.pdm_closed.reference_poses(scene, version) -> [41, 3]` ego-frame
+    poses at 10 Hz (pose 0 = PDM-Closed's own first state, as the metric cache holds); they are
+    simulated here with the same tracker as the candidates.
+    """
+    if not _have_module("resad_jax.pdm.pdm_closed"):
+        raise NotImplementedError(
+            "score_trajectories: PDM-Closed is not available (resad_jax/pdm/pdm_closed.py missing); "
+            "pass pdm_closed_states= (e.g. the fixture's pdm_closed.poses_10hz)"
+        )
+    from resad_jax.pdm import pdm_closed
+
+    poses = pdm_closed.reference_poses(scene, version)
+    return simulate_poses(poses, scene.ego_state)
+
+
+def _as_reference_states(scene, pdm_closed_states, version):
+    if pdm_closed_states is None:
+        return reference_states(scene, version)
+    ref = jnp.asarray(pdm_closed_states, jnp.float32)
+    if ref.shape[-1] == 3:  # poses at 10 Hz -> simulate (NAVSIM simulates proposal 0 too)
+        return simulate_poses(ref, scene.ego_state)
+    if ref.shape[-1] == 11:
+        return ref
+    raise ValueError(f"pdm_closed_states: expected [41, 3] poses or [41, 11] states, got shape {ref.shape}")
+
+
+def evaluate_states_v1(scene, states):
+    """All v1 per-proposal quantities for simulated states `[K, 41, 11]` (no EP normalisation).
+
+    Returns dict of `[K]`: nc, dac, ddc, ttc, c, progress (raw, m).
+    """
+    coords = M.ego_coords(states)
+    areas = M.ego_areas(scene, coords)
+    in_inter = M.rear_axle_in_intersection(scene, states)
+    nc = M.no_at_fault_collision(scene, states, coords, areas)
+    dac = M.drivable_area_compliance(areas)
+    ddc = M.driving_direction_compliance(coords, areas)
+    ttc = M.time_to_collision(scene, states, areas, in_inter)
+    c = M.comfort_v1(states)
+    progress = M.raw_progress(scene, coords)
+    return dict(nc=nc, dac=dac, ddc=ddc, ttc=ttc, c=c, progress=progress)
+
+
+def score_states_v1(scene, states, ref_states):
+    """v1 scores of simulated candidate states `[K, 41, 11]` against simulated PDM-Closed states `[41, 11]`."""
+    cand = evaluate_states_v1(scene, states)
+    ref = evaluate_states_v1(scene, ref_states[None])
+    multiplier = cand["nc"] * cand["dac"]
+    ref_mult = ref["nc"] * ref["dac"]
+    ep = M.ego_progress_v1(cand["progress"], multiplier, ref["progress"], ref_mult)
+    pdms = M.pdms_v1(cand["nc"], cand["dac"], ep, cand["ttc"], cand["c"])
+    out = dict(nc=cand["nc"], dac=cand["dac"], ep=ep, ttc=cand["ttc"], c=cand["c"], pdms=pdms)
+    out["ddc"] = cand["ddc"]
+    out["progress"] = cand["progress"]
+    return out
+
+
+def score_trajectories(scene, trajectories, version: str = "v1", previous_trajectories=None,
+                       pdm_closed_states=None):
+    """PDM sub-scores of candidate trajectories in one scene.
+
+    Args:
+      scene: `ScoringScene` (ego frame at t = 0).
+      trajectories: `[K, 8, 3]` ego-frame rear-axle poses (x, y, heading) at t = 0.5 ... 4.0 s.
+      version: "v1" (PDMS) or "v2" (EPDMS, delegated to `resad_jax.pdm.metrics_v2`).
+      previous_trajectories: v2 only (EC): `[K, 8, 3]` in the frame of `scene.previous_ego`.
+      pdm_closed_states: PDM-Closed reference, `[41, 3]` ego-frame poses at 10 Hz (e.g. the
+        fixture's `pdm_closed.poses_10hz`; simulated here) or `[41, 11]` simulated states;
+        None: computed by :func:`reference_states`.
+    Returns:
+      v1: dict of `[K]` float32: nc, dac, ep, ttc, c, pdms (+ ddc, weight 0, and raw progress in m).
+      v2: the keys of `metrics_v2` (nc, dac, ddc, tlc, ep, ttc, lk, hc, ec, epdms).
+    """
+    trajectories = jnp.asarray(trajectories, jnp.float32)
+    if trajectories.ndim != 3 or trajectories.shape[-2:] != (8, 3):
+        raise ValueError(f"trajectories: expected [K, 8, 3], got shape {trajectories.shape}")
+    if version == "v2":
+        if not _have_module("resad_jax.pdm.metrics_v2"):
+            raise NotImplementedError("score_trajectories(version='v2'): resad_jax/pdm/metrics_v2.py is missing")
+        from resad_jax.pdm import metrics_v2
+
+        return metrics_v2.score_trajectories_v2(
+            scene, trajectories, previous_trajectories=previous_trajectories, pdm_closed_states=pdm_closed_states
+        )
+    if version != "v1":
+        raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
+    ref = _as_reference_states(scene, pdm_closed_states, version)
+    states = simulate_trajectories(trajectories, scene.ego_state)
+    return score_states_v1(scene, states, ref)
+
+
+score_trajectories_jit = jax.jit(score_trajectories, static_argnames=("version",))
