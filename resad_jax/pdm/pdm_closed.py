@@ -542,3 +542,82 @@ def proposals_from_scene(scene):
     return generate_proposals(
         scene.centerline, scene.centerline_mask, scene.ego_state[3], scene.speed_limit, obstacles_from_scene(scene)
     )
+
+
+# =====================================================================================================
+# Scoring the proposals and picking the best (PDMScorer inside PDM-Closed)
+# =====================================================================================================
+
+
+def score_proposals(scene, poses, version="v1"):
+    """Scores PDM-Closed proposals as its own PDMScorer does (against `scene`'s observation).
+
+    Args:
+      scene: the scene to score against (PDM-Closed uses `forecast_scene(scene, collided)`).
+      poses: `[K, 41, 3]` proposal poses (ego frame).
+      version: "v1" (NC*DAC*(5EP+5TTC+2C)/12) or "v2" (NC*DAC*DDC*TLC*(5EP+5TTC+2LK+2HC)/14,
+        HC = 1: PDM-Closed passes no human history; EC is not part of the proposal score).
+    Returns:
+      dict of `[K]` arrays (sub-metrics and `score`) and `states` `[K, 41, 11]`.
+    """
+    from resad_jax.pdm import metrics as M
+    from resad_jax.pdm.simulate import simulate_poses
+
+    states = simulate_poses(poses, scene.ego_state)
+    coords = M.ego_coords(states)
+    areas = M.ego_areas(scene, coords)
+    nc = M.no_at_fault_collision(scene, states, coords, areas)
+    dac = M.drivable_area_compliance(areas)
+    progress = M.raw_progress(scene, coords)
+    rear_in_isec = M.rear_axle_in_intersection(scene, states)
+    out = dict(nc=nc, dac=dac, states=states, progress=progress)
+    if version == "v1":
+        multiplier = nc * dac
+        ttc = M.time_to_collision(scene, states, areas, rear_in_isec)
+        c = M.comfort_v1(states)
+        out.update(ttc=ttc, c=c)
+    elif version == "v2":
+        from resad_jax.pdm import metrics_v2 as M2
+
+        centre_in_isec = M2.centre_in_intersection(scene, coords)
+        ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
+        tlc = M2.traffic_light_compliance(scene, coords)
+        multiplier = nc * dac * ddc * tlc
+        ttc = M.time_to_collision(scene, states, areas, rear_in_isec, num_start_steps=M2.TTC_START_STEPS)
+        lk = M2.lane_keeping(scene, coords, centre_in_isec)
+        out.update(ddc=ddc, tlc=tlc, ttc=ttc, lk=lk, hc=jnp.ones_like(nc))
+    else:
+        raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
+    # EP normalised among the proposals (PDMScorer._aggregate_scores)
+    masked = progress * multiplier
+    top = jnp.max(masked)
+    ep = jnp.where(top > 5.0, masked / jnp.where(top > 0, top, 1.0), jnp.where(multiplier == 0.0, 0.0, 1.0))
+    out["ep"] = ep
+    if version == "v1":
+        score = multiplier * (5.0 * ep + 5.0 * out["ttc"] + 2.0 * out["c"]) / 12.0
+    else:
+        score = multiplier * (5.0 * ep + 5.0 * out["ttc"] + 2.0 * out["lk"] + 2.0 * out["hc"]) / 14.0
+    out["score"] = score
+    return out
+
+
+def pdm_closed(scene, version="v1"):
+    """Runs PDM-Closed on a `ScoringScene` (jit-able, vmappable over scenes).
+
+    Returns:
+      dict(poses `[41, 3]` ego-frame rear-axle poses at t = 0 ... 4 s of the best proposal (its IDM
+      poses, pose 0 = the ego projected on the chosen path), index `[]` int (0-4 centerline, 5-9
+      -1 m, 10-14 +1 m; speed fraction 0.2 ... 1.0 within each), scores `[15]`,
+      proposals `[15, 41, 3]`).
+    """
+    gen = proposals_from_scene(scene)
+    fscene = forecast_scene(scene, gen["collided"])
+    scored = score_proposals(fscene, gen["poses"], version)
+    idx = jnp.argmax(scored["score"])
+    return dict(poses=gen["poses"][idx], index=idx, scores=scored["score"], proposals=gen["poses"])
+
+
+def pdm_closed_poses(scene, version="v1"):
+    """The hook for `score.reference_states`: PDM-Closed's 41 ego-frame poses `[41, 3]` (t = 0 ... 4 s,
+    10 Hz). Simulate them with `simulate.simulate_poses(poses, scene.ego_state)` as proposal 0."""
+    return pdm_closed(scene, version)["poses"]

@@ -1,0 +1,311 @@
+"""NAVSIM v2.2 EPDMS sub-metrics in jnp and `score_v2`.
+
+Built on the v1 helpers of :mod:`resad_jax.pdm.metrics` (ego footprint, ego areas, NC, DAC, DDC,
+TTC, progress, Savitzky-Golay matrices) and :mod:`resad_jax.pdm.simulate`. Inputs are simulated
+states `[K, 41, 11]` (NAVSIM `StateIndex` layout, ego frame at t = 0) and a `ScoringScene` built
+with `version="v2"`. Definitions (NAVSIM v2.2 `pdm_scorer.py`, `pdm_comfort_metrics.py`,
+`evaluate/pdm_score.py`, `run_pdm_score_one_stage.py`):
+
+* DDC (multiplier {0, 0.5, 1}): v1's driving-direction compliance, with steps whose box centre is
+  inside an INTERSECTION polygon contributing no distance.
+* TLC (multiplier {0, 1}): 0 if the ego box touches a red-light area (on-route lane connector whose
+  light is red at that step) at any of the 41 steps.
+* EP: raw progress / max(masked progress of PDM-Closed, masked progress of the candidate), clipped
+  to [0, 1], if that max exceeds 5 m, else 1 (the numerator is *not* masked in v2).
+* TTC: v1's TTC over start steps 0 ... 31 only (the v2 observation ends at 4 s).
+* LK (weight 2): 0 once the box centre has been > 0.5 m from the centerline for 20 consecutive
+  steps (2 s); steps with the centre inside an intersection are skipped without resetting the count.
+* HC (weight 2): the six comfort bounds on [ego history t = -1.5 ... -0.2 s (14 states at 10 Hz) +
+  the 41 simulated states], treated as evenly spaced at 0.1 s; lon / lat acceleration at the box
+  centre (nuPlan's `get_acceleration_shifted`: a_x + d (w^2 + w_dot), a_y unchanged, d = 1.461 m),
+  SG window 8; jerk: window-8-smoothed acceleration differentiated with window 15 (magnitude jerk on
+  the rear-axle acceleration magnitude, lon jerk on the centre one); yaw rate / accel window 5
+  (poly 2 / poly 3).
+* EC (weight 2): two-frame extended comfort between the current simulation without its last 5
+  steps and the previous frame's simulation (same model, 0.5 s earlier, simulated from
+  `previous_ego`) without its first 5 steps: RMS differences of acceleration magnitude (window 8),
+  jerk magnitude (8 / 15), yaw rate (5, poly 2) and yaw acceleration (5, **poly 2**) must be
+  <= 0.7 m/s^2, 0.5 m/s^3, 0.1 rad/s, 0.1 rad/s^2. NaN without a previous frame.
+* Human filter (original scenes, `scene.has_human`): the logged human trajectory is simulated and
+  scored alone; every one of NC, DAC, DDC, TLC, TTC, LK on which it scores 0 is set to 1 for all
+  candidates (its EP and HC are always 1). EP is normalised before the filter (as the scorer
+  does); the products and the weighted sum are recomputed after it.
+* EPDMS = NC DAC DDC TLC (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16, or with EC and its weight
+  dropped (/ 14) where EC is NaN, as NAVSIM's one-stage evaluation. (The ResAD paper writes a
+  variant with weights / 22 including v1's C; NAVSIM's code defines the benchmark.)
+
+Deviations: float32 and no 8-decimal rounding of the comfort signals (below float32 resolution);
+shapely boundary cases (a corner exactly on an edge) may fall either way.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from resad_jax import geometry as geo
+from resad_jax.pdm import metrics as M
+from resad_jax.pdm.scene import AREA_INTERSECTION, EGO_REAR_AXLE_TO_CENTER
+from resad_jax.pdm.simulate import ANG_ACC, ANG_VEL, AX, AY, HEADING, simulate_poses, simulate_trajectories
+
+DT = 0.1
+TTC_START_STEPS = 32  # range(40 - 9 + 1)
+LK_DEVIATION_LIMIT = 0.5  # [m]
+LK_STEPS = 20  # ceil(2.0 s / 0.1 s)
+HISTORY_STEPS = 14  # t = -1.5 ... -0.2 s
+EC_SHIFT = 5  # 0.5 s between frames
+EC_ACCEL, EC_JERK, EC_YAW_RATE, EC_YAW_ACCEL = 0.7, 0.5, 0.1, 0.1
+MAX_RED_LANES = 16  # red-light areas tested per scene (the most often red on-route connectors)
+WEIGHTS = dict(ep=5.0, ttc=5.0, lk=2.0, hc=2.0, ec=2.0)
+V2_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms")
+FILTERED = ("nc", "dac", "ddc", "tlc", "ttc", "lk")
+
+
+# --------------------------------------------------------------------------
+# Map-based metrics
+# --------------------------------------------------------------------------
+
+
+def centre_in_intersection(scene, coords):
+    """`[K, T]` bool: the ego box centre lies in an INTERSECTION polygon."""
+    pts = coords[..., M.CENTER : M.CENTER + 1, :]  # [K, T, 1, 2]
+    inside = M.points_in_polygons(
+        pts, scene.area_polygons, scene.area_vertex_mask, scene.area_valid & (scene.area_kind == AREA_INTERSECTION)
+    )
+    return jnp.any(inside[..., 0, :], axis=-1)
+
+
+def _box_touches_polygon(corners, poly, vmask):
+    """Ego boxes `[..., 4, 2]` vs one padded polygon `[V, 2]` -> `[...]` bool (overlap or touch)."""
+    corners_in = geo.points_in_polygon(corners, poly, vmask)  # [..., 4]
+    # polygon vertices inside the box (box is convex: all edge cross products >= 0, CCW corners)
+    a = corners
+    b = jnp.roll(corners, -1, axis=-2)
+    e = b - a  # [..., 4, 2]
+    d = poly[(None,) * (corners.ndim - 2) + (slice(None), None, slice(None))] - a[..., None, :, :]  # [..., V, 4, 2]
+    cross = e[..., None, :, 0] * d[..., 1] - e[..., None, :, 1] * d[..., 0]
+    vert_in = jnp.all(cross >= 0, axis=-1) & vmask
+    # edge crossings
+    p2 = geo._edges(poly, vmask, jnp)[1]
+    hit = geo.segments_intersect(a[..., :, None, :], b[..., :, None, :], poly, p2) & vmask
+    return jnp.any(corners_in, -1) | jnp.any(vert_in, -1) | jnp.any(hit, axis=(-2, -1))
+
+
+def traffic_light_compliance(scene, coords):
+    """TLC `[K]`: 0 if the ego box touches a red-light area at any step (t = 0 ... T-1).
+
+    Red-light areas are the lane polygons with `scene.lane_red[:, t]`; only the `MAX_RED_LANES`
+    lanes that are red most often are tested (all of them in any realistic scene)."""
+    K, T = coords.shape[0], coords.shape[1]
+    red = scene.lane_red[:, :T] & scene.lane_valid[:, None]  # [L, T]
+    n_red = jnp.sum(red, axis=1)
+    R = min(MAX_RED_LANES, red.shape[0])
+    _, idx = jax.lax.top_k(n_red.astype(jnp.float32), R)
+    corners = coords[..., M.CORNERS, :]  # [K, T, 4, 2]
+
+    def one(i):
+        touch = _box_touches_polygon(corners, scene.lane_polygons[i], scene.lane_vertex_mask[i])  # [K, T]
+        return jnp.any(touch & red[i][None, :], axis=-1)
+
+    hit = jnp.any(jax.vmap(one)(idx), axis=0)
+    return jnp.where(hit, 0.0, 1.0)
+
+
+def centerline_distance(scene, points):
+    """Distance of `points [..., 2]` to the centerline polyline (shapely `distance`)."""
+    cl = scene.centerline[:, :2]
+    a, b = cl[:-1], cl[1:]
+    ab = b - a
+    L2 = jnp.sum(ab * ab, axis=-1)
+    p = points[..., None, :]
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    d2 = jnp.sum((p - (a + t[..., None] * ab)) ** 2, -1)
+    d2 = jnp.where(scene.centerline_mask[1:], d2, jnp.inf)
+    return jnp.sqrt(jnp.min(d2, axis=-1))
+
+
+def lane_keeping(scene, coords, in_intersection):
+    """LK `[K]`: 0 once the centre is > 0.5 m off the centerline for 20 consecutive
+    non-intersection steps (intersection steps neither count nor reset)."""
+    far = centerline_distance(scene, coords[..., M.CENTER, :]) > LK_DEVIATION_LIMIT  # [K, T]
+
+    def body(count, x):
+        far_t, isec_t = x
+        count = jnp.where(isec_t, count, jnp.where(far_t, count + 1, 0))
+        return count, count >= LK_STEPS
+
+    K = coords.shape[0]
+    _, fail = jax.lax.scan(body, jnp.zeros((K,), jnp.int32), (far.T, in_intersection.T))
+    return jnp.where(jnp.any(fail, axis=0), 0.0, 1.0)
+
+
+def ego_progress_v2(progress, multiplier, ref_progress, ref_multiplier):
+    """v2 EP `[K]`: clip(raw / max(masked ref, masked candidate), 0, 1) if that max > 5 m, else 1."""
+    top = jnp.maximum(progress * multiplier, ref_progress * ref_multiplier)
+    safe = jnp.where(top > 0, top, 1.0)
+    return jnp.where(top > M.PROGRESS_DISTANCE_THRESHOLD, jnp.clip(progress / safe, 0.0, 1.0), 1.0)
+
+
+# --------------------------------------------------------------------------
+# Comfort (HC, EC)
+# --------------------------------------------------------------------------
+
+
+def centre_acceleration(states):
+    """nuPlan `get_acceleration_shifted` to the box centre: (a_x + d (w^2 + w_dot), a_y)."""
+    w, wd = states[..., ANG_VEL], states[..., ANG_ACC]
+    return states[..., AX] + EGO_REAR_AXLE_TO_CENTER * (w * w + wd), states[..., AY]
+
+
+def history_comfort_signals(states):
+    """The six v2 comfort signals `[K, T]` of `states [K, T, 11]` (evenly spaced at 0.1 s)."""
+    ax_c, ay_c = centre_acceleration(states)
+    mag = jnp.hypot(states[..., AX], states[..., AY])
+    heading = M.phase_unwrap(states[..., HEADING])
+    return dict(
+        lon_accel=M.savgol(ax_c, 8, 2),
+        lat_accel=M.savgol(ay_c, 8, 2),
+        jerk=M.savgol(M.savgol(mag, 8, 2), 15, 2, deriv=1, delta=DT),
+        lon_jerk=M.savgol(M.savgol(ax_c, 8, 2), 15, 2, deriv=1, delta=DT),
+        yaw_rate=M.savgol(heading, 5, 2, deriv=1, delta=DT),
+        yaw_accel=M.savgol(heading, 5, 3, deriv=2, delta=DT),
+    )
+
+
+def history_comfort(scene, states):
+    """HC `[K]`: comfort on the 14 history states (t = -1.5 ... -0.2 s) followed by the 41 simulated
+    states. `scene.ego_history_10hz [16, 11]` holds t = -1.5 ... 0.0 s."""
+    K = states.shape[0]
+    hist = jnp.broadcast_to(scene.ego_history_10hz[:HISTORY_STEPS], (K, HISTORY_STEPS, states.shape[-1]))
+    padded = jnp.concatenate([hist.astype(states.dtype), states], axis=1)
+    checks = M.comfort_checks(history_comfort_signals(padded))
+    ok = functools.reduce(jnp.logical_and, checks.values())
+    return jnp.where(ok, 1.0, 0.0)
+
+
+def extended_comfort_features(states):
+    """EC features `[K, T]`: acceleration magnitude, jerk magnitude, yaw rate, yaw acceleration."""
+    acc = M.savgol(jnp.hypot(states[..., AX], states[..., AY]), 8, 2)
+    heading = M.phase_unwrap(states[..., HEADING])
+    return dict(
+        acceleration=acc,
+        jerk=M.savgol(acc, 15, 2, deriv=1, delta=DT),
+        yaw_rate=M.savgol(heading, 5, 2, deriv=1, delta=DT),
+        yaw_accel=M.savgol(heading, 5, 2, deriv=2, delta=DT),
+    )
+
+
+def two_frame_extended_comfort(states, previous_states):
+    """EC `[K]` in {0, 1}: current `[K, 41, 11]` without its last 5 steps vs previous `[K, 41, 11]`
+    (0.5 s earlier) without its first 5 steps."""
+    cur = extended_comfort_features(states[:, :-EC_SHIFT])
+    prev = extended_comfort_features(previous_states[:, EC_SHIFT:])
+    rms = {k: jnp.sqrt(jnp.mean((cur[k] - prev[k]) ** 2, axis=-1)) for k in cur}
+    ok = (
+        (rms["acceleration"] <= EC_ACCEL)
+        & (rms["jerk"] <= EC_JERK)
+        & (rms["yaw_rate"] <= EC_YAW_RATE)
+        & (rms["yaw_accel"] <= EC_YAW_ACCEL)
+    )
+    return jnp.where(ok, 1.0, 0.0)
+
+
+def simulate_previous(scene, previous_trajectories):
+    """Simulates the previous frame's plans `[K, 8, 3]` (ego frame of `previous_ego`, 0.5 ... 4.0 s
+    after it) from `scene.previous_ego`, in the current ego frame -> `[K, 41, 11]`."""
+    prev_pose = scene.previous_ego[:3]
+    poses = geo.se2_compose(jnp.broadcast_to(prev_pose, previous_trajectories.shape), previous_trajectories)
+    return simulate_trajectories(poses, scene.previous_ego)
+
+
+# --------------------------------------------------------------------------
+# Scoring
+# --------------------------------------------------------------------------
+
+
+def v2_submetrics(scene, states):
+    """NC, DAC, DDC, TLC, TTC, LK and raw progress `[K]` of simulated states `[K, 41, 11]`."""
+    coords = M.ego_coords(states)
+    areas = M.ego_areas(scene, coords)
+    centre_isec = centre_in_intersection(scene, coords)
+    rear_isec = M.rear_axle_in_intersection(scene, states)
+    return dict(
+        nc=M.no_at_fault_collision(scene, states, coords, areas),
+        dac=M.drivable_area_compliance(areas),
+        ddc=M.driving_direction_compliance(coords, areas, centre_isec),
+        tlc=traffic_light_compliance(scene, coords),
+        ttc=M.time_to_collision(scene, states, areas, rear_isec, num_start_steps=TTC_START_STEPS),
+        lk=lane_keeping(scene, coords, centre_isec),
+        progress=M.raw_progress(scene, coords),
+    )
+
+
+def epdms(d):
+    """EPDMS `[K]` from a dict of sub-metrics; EC NaN -> EC and its weight dropped (/ 14)."""
+    mult = d["nc"] * d["dac"] * d["ddc"] * d["tlc"]
+    base = WEIGHTS["ep"] * d["ep"] + WEIGHTS["ttc"] * d["ttc"] + WEIGHTS["lk"] * d["lk"] + WEIGHTS["hc"] * d["hc"]
+    has_ec = ~jnp.isnan(d["ec"])
+    with_ec = (base + WEIGHTS["ec"] * jnp.where(has_ec, d["ec"], 0.0)) / 16.0
+    return mult * jnp.where(has_ec, with_ec, base / 14.0)
+
+
+def human_penalty_filter(scene, metrics, human=None):
+    """Sets every sub-metric in FILTERED on which the human trajectory scores 0 to 1 (only when
+    `scene.has_human`). `human`: dict of the human's scalar sub-metrics (computed if None)."""
+    if human is None:
+        hs = simulate_trajectories(scene.human_trajectory[None], scene.ego_state)
+        human = {k: v[0] for k, v in v2_submetrics(scene, hs).items()}
+    out = dict(metrics)
+    for k in FILTERED:
+        out[k] = jnp.where(scene.has_human & (human[k] == 0.0), 1.0, metrics[k])
+    return out, human
+
+
+def score_v2(scene, trajectories, previous_trajectories=None, previous_mask=None, reference_poses=None,
+             human_filter=True):
+    """EPDMS sub-metrics of K candidates (NAVSIM v2.2, one-stage, non-reactive agents).
+
+    Args:
+      scene: `ScoringScene` built with version "v2".
+      trajectories: `[K, 8, 3]` ego-frame rear-axle poses at 0.5 ... 4.0 s.
+      previous_trajectories: optional `[K, 8, 3]` the same model's plans one frame earlier, in the
+        frame of `scene.previous_ego`; without them EC is NaN.
+      previous_mask: optional `[K]` bool, which candidates have a previous frame (EC NaN elsewhere).
+      reference_poses: optional `[41, 3]` PDM-Closed poses (ego frame, 10 Hz); default: computed
+        with :func:`resad_jax.pdm.pdm_closed.pdm_closed_poses` (v2 ranking).
+      human_filter: apply the human penalty filter on scenes with a human trajectory (NAVSIM's
+        default `human_penalty_filter: True`).
+    Returns:
+      dict of `[K]` float32: nc, dac, ddc, tlc, ep, ttc, lk, hc, ec (NaN without a previous frame),
+      epdms. Pure jnp: jit-able and vmappable over (padded) scenes.
+    """
+    trajectories = jnp.asarray(trajectories, jnp.float32)
+    K = trajectories.shape[0]
+    if reference_poses is None:
+        from resad_jax.pdm.pdm_closed import pdm_closed_poses
+
+        reference_poses = pdm_closed_poses(scene, "v2")
+    cand_states = simulate_trajectories(trajectories, scene.ego_state)  # [K, 41, 11]
+    ref_states = simulate_poses(jnp.asarray(reference_poses, jnp.float32)[None], scene.ego_state)
+    states = jnp.concatenate([ref_states, cand_states], axis=0)
+    sub = v2_submetrics(scene, states)
+    mult = sub["nc"] * sub["dac"] * sub["ddc"] * sub["tlc"]
+    ep = ego_progress_v2(sub["progress"][1:], mult[1:], sub["progress"][0], mult[0])
+    d = {k: sub[k][1:] for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk")}
+    d["ep"] = ep
+    d["hc"] = history_comfort(scene, cand_states)
+    if previous_trajectories is None:
+        d["ec"] = jnp.full((K,), jnp.nan, jnp.float32)
+    else:
+        prev_states = simulate_previous(scene, jnp.asarray(previous_trajectories, jnp.float32))
+        ec = two_frame_extended_comfort(cand_states, prev_states)
+        if previous_mask is not None:
+            ec = jnp.where(jnp.asarray(previous_mask), ec, jnp.nan)
+        d["ec"] = ec
+    if human_filter:
+        d, _ = human_penalty_filter(scene, d)
+    d["epdms"] = epdms(d)
+    return {k: d[k] for k in V2_KEYS}
