@@ -434,7 +434,7 @@ def make_pipeline(
             length = 2**62 // process_count
             num_batches = None
         else:
-            length = (n * num_epochs - process_index + process_count - 1) // process_count
+            length = (n * num_epochs) // process_count  # same on every host (tail < P samples dropped)
             num_batches = length // bs
             if num_batches == 0:
                 raise EmptyDatasetError(
