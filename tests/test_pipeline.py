@@ -175,3 +175,14 @@ def test_bad_scene_names_token_and_skip(cfg, tmp_path, capfd):
     assert (rep.built, rep.failed) == (9, 1) and rep.failures[0][0] == tok
     with pytest.raises(P.SceneDataError, match=tok):
         P.build_cache(cfg, "test", loader=ld, cache_dir=tmp_path / "c2", verbose=False)
+
+
+def test_finite_epochs_equal_batches_per_host(cfg, loader):
+    counts, seen = [], []
+    for h in range(3):
+        pipe = _pipe(cfg, loader, batch_size=3, seed=0, num_epochs=1, process_index=h, process_count=3)
+        batches = list(pipe)
+        counts.append((len(pipe), len(batches)))
+        seen += [i for b in batches for i in b["index"].tolist()]
+    assert counts == [(3, 3)] * 3  # floor(10 / 3) = 3 samples per host, batch 1 per host
+    assert len(set(seen)) == 9
