@@ -120,11 +120,11 @@ def test_multiprocess_workers_same_batches_and_resume(cfg, loader):
     it = iter(_pipe(cfg, loader, batch_size=2, seed=2, num_workers=2))
     got = [next(it)["index"].tolist() for _ in range(3)]
     state = it.get_state()
-    del it
+    it.close()
     it2 = iter(_pipe(cfg, loader, batch_size=2, seed=2, num_workers=2))
     it2.set_state(state)
     got.append(next(it2)["index"].tolist())
-    del it2
+    it2.close()
     gc.collect()
     assert got == ref
 
@@ -186,3 +186,12 @@ def test_finite_epochs_equal_batches_per_host(cfg, loader):
         seen += [i for b in batches for i in b["index"].tolist()]
     assert counts == [(3, 3)] * 3  # floor(10 / 3) = 3 samples per host, batch 1 per host
     assert len(set(seen)) == 9
+
+
+def test_process_defaults_from_jax(cfg, loader):
+    pipe = P.make_pipeline(cfg, "test", train=False, loader=loader, batch_size=4, num_workers=0)
+    assert len(pipe) == 3  # jax.process_index() = 0 of jax.process_count() = 1 on this host
+    with pytest.raises(ValueError, match="process_index 2"):
+        _pipe(cfg, loader, batch_size=2, process_index=2, process_count=2)
+    with pytest.raises(ValueError, match="not divisible"):
+        _pipe(cfg, loader, batch_size=3, process_index=0, process_count=2)

@@ -83,6 +83,7 @@ def _throughput(cfg, loader, workers, batches, batch_size, cache_dir=None, threa
     for _ in range(batches):
         next(it)
     dt, dc = time.perf_counter() - t, time.process_time() - c
+    it.close()  # stop workers / prefetch threads now, not at interpreter exit
     del it
     gc.collect()
     n = batches * batch_size
