@@ -26,21 +26,13 @@ BINARY = {"v1": ("NC", "DAC", "TTC", "C"), "v2": ("NC", "DAC", "DDC", "TLC", "TT
 CONTINUOUS = {"v1": ("EP", "PDMS"), "v2": ("EP", "EPDMS")}
 FINAL = {"v1": "PDMS", "v2": "EPDMS"}
 
-_JIT_CACHE = {}
-
-
 def _scorer(version):
-    if version not in _JIT_CACHE:
-        import jax
+    from resad_jax.pdm.score import score_trajectories_jit
 
-        from resad_jax.pdm.score import score_trajectories
+    def run(scene, trajs, prev, pdm):
+        return score_trajectories_jit(scene, trajs, version=version, previous_trajectories=prev, pdm_closed_states=pdm)
 
-        _JIT_CACHE[version] = jax.jit(
-            lambda scene, trajs, prev, pdm: score_trajectories(
-                scene, trajs, version=version, previous_trajectories=prev, pdm_closed_states=pdm
-            )
-        )
-    return _JIT_CACHE[version]
+    return run
 
 
 def _pad(a, k):
