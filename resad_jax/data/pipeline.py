@@ -521,3 +521,37 @@ def build_cache(config, split: str | None = None, *, loader=None, tokens=None, c
     if verbose:
         print(rep, flush=True)
     return rep
+
+
+# =============================================================================================
+# CLI: python -m resad_jax.data.pipeline --config configs/resad_navsim.py --split trainval
+# =============================================================================================
+
+
+def main(argv=None) -> int:
+    """Build / refresh the feature cache of a split and print the report (exit 1 on failures)."""
+    import argparse
+
+    from resad_jax.config import load_config
+
+    ap = argparse.ArgumentParser(prog="python -m resad_jax.data.pipeline",
+                                 description="Fill the on-disk feature cache of a split incrementally.")
+    ap.add_argument("--config", required=True, help="config file (configs/*.py or a .json)")
+    ap.add_argument("--split", default=None, help="split name (default: data.train_split)")
+    ap.add_argument("--eval", action="store_true", help="use the test scene filter (data.test_scene_filter)")
+    ap.add_argument("--cache-dir", default=None, help="default: data.cache_dir")
+    ap.add_argument("--skip-bad-scenes", action="store_true")
+    ap.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. data.data_root=/data/navsim")
+    args = ap.parse_args(argv)
+    config = load_config(args.config, args.overrides)
+    try:
+        rep = build_cache(config, args.split, cache_dir=args.cache_dir, train=not args.eval,
+                          skip_bad_scenes=args.skip_bad_scenes or None)
+    except (EmptyDatasetError, SceneDataError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 1 if rep.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
