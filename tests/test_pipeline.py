@@ -195,3 +195,15 @@ def test_process_defaults_from_jax(cfg, loader):
         _pipe(cfg, loader, batch_size=2, process_index=2, process_count=2)
     with pytest.raises(ValueError, match="not divisible"):
         _pipe(cfg, loader, batch_size=3, process_index=0, process_count=2)
+
+
+def test_cache_cli(loader, tmp_path, capsys):
+    root = loader.data_root
+    args = ["--config", "configs/resad_tiny.py", "--split", "test", "--cache-dir", str(tmp_path),
+            f"data.data_root={root}"]
+    assert P.main(args) == 0
+    assert P.main(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert "10 built" in out[0] and "10 reused" in out[1]
+    assert P.main(["--config", "configs/resad_tiny.py", "--split", "nope", f"data.data_root={root}",
+                   "--cache-dir", str(tmp_path)]) == 1
