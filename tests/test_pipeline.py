@@ -2,6 +2,7 @@
 
 import gc
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -199,11 +200,12 @@ def test_process_defaults_from_jax(cfg, loader):
 
 def test_cache_cli(loader, tmp_path, capsys):
     root = loader.data_root
-    args = ["--config", "configs/resad_tiny.py", "--split", "test", "--cache-dir", str(tmp_path),
+    cfg_file = str(Path(__file__).resolve().parents[1] / "configs" / "resad_tiny.py")
+    args = ["--config", cfg_file, "--split", "test", "--cache-dir", str(tmp_path),
             f"data.data_root={root}"]
     assert P.main(args) == 0
     assert P.main(args) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert "10 built" in out[0] and "10 reused" in out[1]
-    assert P.main(["--config", "configs/resad_tiny.py", "--split", "nope", f"data.data_root={root}",
+    assert P.main(["--config", cfg_file, "--split", "nope", f"data.data_root={root}",
                    "--cache-dir", str(tmp_path)]) == 1
