@@ -29,8 +29,9 @@ FINAL = {"v1": "PDMS", "v2": "EPDMS"}
 def _scorer(version):
     from resad_jax.pdm.score import score_trajectories_jit
 
-    def run(scene, trajs, prev, pdm):
-        return score_trajectories_jit(scene, trajs, version=version, previous_trajectories=prev, pdm_closed_states=pdm)
+    def run(scene, trajs, prev, pdm, prev_mask=None):
+        return score_trajectories_jit(scene, trajs, version=version, previous_trajectories=prev,
+                                      pdm_closed_states=pdm, previous_mask=prev_mask)
 
     return run
 
@@ -56,7 +57,7 @@ def score_scenario(path, version="v1", pdm_closed_poses=None, config=None):
     pdm = None if pdm_closed_poses is None else np.asarray(pdm_closed_poses, np.float32)
     prev_arg = _pad(prev, k) if version == "v2" else None
     if version == "v2":
-        out = _scorer(version)(scene, _pad(poses, k), prev_arg, pdm)
+        out = _scorer(version)(scene, _pad(poses, k), prev_arg, pdm, _pad(has_prev, k))
     else:
         out = _scorer(version)(scene, _pad(poses, k), None, pdm)
     res = {key: np.asarray(v)[:k] for key, v in out.items()}

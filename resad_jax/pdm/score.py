@@ -27,13 +27,10 @@ def _have_module(name: str) -> bool:
         return False
 
 
-def reference_states(scene, version: str = "v1"):
-    """Simulated PDM-Closed reference states `[41, 11]` for `scene` (hook for pdm_closed.py).
-
-    Contract: `resad_jax.pdm.pdm_closed.reference_poses(scene, version) -> [41, 3]` ego-frame
-    poses at 10 Hz (pose 0 = PDM-Closed's own first state, as the metric cache holds); they are
-    simulated here with the same tracker as the candidates.
-    """
+def reference_poses(scene, version: str = "v1"):
+    """PDM-Closed's 41 ego-frame poses `[41, 3]` (10 Hz, pose 0 = its own first state) for `scene`,
+    from `resad_jax.pdm.pdm_closed.pdm_closed_poses(scene, version)` (ranked with the metrics of
+    `version`)."""
     if not _have_module("resad_jax.pdm.pdm_closed"):
         raise NotImplementedError(
             "score_trajectories: PDM-Closed is not available (resad_jax/pdm/pdm_closed.py missing); "
@@ -41,8 +38,13 @@ def reference_states(scene, version: str = "v1"):
         )
     from resad_jax.pdm import pdm_closed
 
-    poses = pdm_closed.reference_poses(scene, version)
-    return simulate_poses(poses, scene.ego_state)
+    return pdm_closed.pdm_closed_poses(scene, version)
+
+
+def reference_states(scene, version: str = "v1"):
+    """Simulated PDM-Closed reference states `[41, 11]` for `scene`: :func:`reference_poses`
+    tracked with the same LQR + bicycle model as the candidates (NAVSIM simulates it as proposal 0)."""
+    return simulate_poses(reference_poses(scene, version), scene.ego_state)
 
 
 def _as_reference_states(scene, pdm_closed_states, version):
@@ -88,20 +90,21 @@ def score_states_v1(scene, states, ref_states):
 
 
 def score_trajectories(scene, trajectories, version: str = "v1", previous_trajectories=None,
-                       pdm_closed_states=None):
+                       pdm_closed_states=None, previous_mask=None):
     """PDM sub-scores of candidate trajectories in one scene.
 
     Args:
-      scene: `ScoringScene` (ego frame at t = 0).
+      scene: `ScoringScene` (ego frame at t = 0), built for `version` (agent presence differs).
       trajectories: `[K, 8, 3]` ego-frame rear-axle poses (x, y, heading) at t = 0.5 ... 4.0 s.
-      version: "v1" (PDMS) or "v2" (EPDMS, delegated to `resad_jax.pdm.metrics_v2`).
-      previous_trajectories: v2 only (EC): `[K, 8, 3]` in the frame of `scene.previous_ego`.
+      version: "v1" (PDMS) or "v2" (EPDMS, computed by `resad_jax.pdm.metrics_v2.score_v2`).
+      previous_trajectories: v2 only (EC): `[K, 8, 3]` in the frame of `scene.previous_ego`;
+        `previous_mask` `[K]` bool says which candidates have one.
       pdm_closed_states: PDM-Closed reference, `[41, 3]` ego-frame poses at 10 Hz (e.g. the
-        fixture's `pdm_closed.poses_10hz`; simulated here) or `[41, 11]` simulated states;
-        None: computed by :func:`reference_states`.
+        fixture's `pdm_closed.poses_10hz`; simulated here) or, v1 only, `[41, 11]` already
+        simulated states; None: computed by :func:`reference_states` (PDM-Closed in jnp).
     Returns:
       v1: dict of `[K]` float32: nc, dac, ep, ttc, c, pdms (+ ddc, weight 0, and raw progress in m).
-      v2: the keys of `metrics_v2` (nc, dac, ddc, tlc, ep, ttc, lk, hc, ec, epdms).
+      v2: nc, dac, ddc, tlc, ep, ttc, lk, hc, ec, epdms.
     """
     trajectories = jnp.asarray(trajectories, jnp.float32)
     if trajectories.ndim != 3 or trajectories.shape[-2:] != (8, 3):
@@ -111,9 +114,13 @@ def score_trajectories(scene, trajectories, version: str = "v1", previous_trajec
             raise NotImplementedError("score_trajectories(version='v2'): resad_jax/pdm/metrics_v2.py is missing")
         from resad_jax.pdm import metrics_v2
 
-        return metrics_v2.score_trajectories_v2(
-            scene, trajectories, previous_trajectories=previous_trajectories, pdm_closed_states=pdm_closed_states
-        )
+        ref = None
+        if pdm_closed_states is not None:
+            ref = jnp.asarray(pdm_closed_states, jnp.float32)
+            if ref.shape[-1] != 3:
+                raise ValueError(f"pdm_closed_states: v2 expects [41, 3] poses, got shape {ref.shape}")
+        return metrics_v2.score_v2(scene, trajectories, previous_trajectories=previous_trajectories,
+                                   previous_mask=previous_mask, reference_poses=ref)
     if version != "v1":
         raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
     ref = _as_reference_states(scene, pdm_closed_states, version)
