@@ -101,9 +101,8 @@ def ego_areas(scene, coords):
     Returns:
       dict of `[..., T]` bool: `multiple_lanes` (corners in > 1 lane / lane-connector polygon and
       no single one holds all 4), `non_drivable` (some corner in no roadblock / intersection /
-      car-park polygon), `oncoming` (centre in no on-route lane or lane connector),
-      `in_intersection` (rear axle in an intersection polygon; needs `rear_axle` coords, so it is
-      computed by :func:`rear_axle_in_intersection`) is not included here.
+      car-park polygon), `oncoming` (centre in no on-route lane or lane connector). The rear-axle
+      intersection test of TTC is :func:`rear_axle_in_intersection`.
     """
     in_lane = points_in_polygons(coords, scene.lane_polygons, scene.lane_vertex_mask, scene.lane_valid)  # [..., T, 5, L]
     in_area = points_in_polygons(coords, scene.area_polygons, scene.area_vertex_mask, scene.area_valid)  # [..., T, 5, P]
