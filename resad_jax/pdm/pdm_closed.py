@@ -60,6 +60,7 @@ DT = 0.1
 TRAJECTORY_POSES = 50  # trajectory_sampling (corridor length uses it)
 LEADING_AGENT_UPDATE_RATE = 2
 MAP_RADIUS = 100.0
+MAX_RED_AREAS = 8  # red-light lane connectors considered by the IDM (red at t = 0, on route)
 
 # --- nuPlan Pacifica --------------------------------------------------------------------------------
 EGO_WIDTH = 2.297
@@ -293,13 +294,44 @@ def corridor_rectangles(points, mask, half_width):
     nrm = jnp.stack([-u[:, 1], u[:, 0]], -1) * half_width
     rect = jnp.stack([b_ext + nrm, a_ext + nrm, a_ext - nrm, b_ext - nrm], 1)
     joint_valid = (jnp.arange(points.shape[0]) > 0) & (jnp.arange(points.shape[0]) < n - 1)
-    # A single-point corridor (degenerate) is a square around the point.
-    return rect, seg_valid, points, joint_valid
+    centre = 0.5 * (a_ext + b_ext)
+    rect_box = jnp.concatenate(
+        [centre, jnp.arctan2(u[:, 1:2], u[:, 0:1]), jnp.hypot(*(b_ext - a_ext).T)[:, None],
+         jnp.full((a.shape[0], 1), 2.0 * half_width, points.dtype)], -1)
+    return rect, seg_valid, points, joint_valid, rect_box
+
+
+def _boxes_overlap(a, b):
+    """SAT overlap (touching counts) of oriented boxes `[..., 5]` (broadcast)."""
+    ca, cb = box_corners(a), box_corners(b)
+    ca, cb = jnp.broadcast_arrays(ca, cb)
+    sep = jnp.zeros(ca.shape[:-2], bool)
+    for h in (a[..., 2], b[..., 2]):
+        for ang in (h, h + np.pi / 2):
+            ax = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)[..., None, :]
+            pa, pb = jnp.sum(ca * ax, -1), jnp.sum(cb * ax, -1)
+            sep = sep | (jnp.max(pa, -1) < jnp.min(pb, -1)) | (jnp.max(pb, -1) < jnp.min(pa, -1))
+    return ~sep
+
+
+def box_intersects_corridor(boxes, corridor):
+    """Whether oriented boxes `[N, 5]` intersect the buffered corridor (rectangles by SAT, joint
+    discs by point-to-box distance)."""
+    _, rvalid, joints, jvalid, rect_box = corridor
+    hit_r = jnp.any(_boxes_overlap(boxes[:, None, :], rect_box[None]) & rvalid[None], -1)
+    c, s = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
+    d = joints[None] - boxes[:, None, :2]  # [N, J, 2]
+    lx = c[:, None] * d[..., 0] + s[:, None] * d[..., 1]
+    ly = -s[:, None] * d[..., 0] + c[:, None] * d[..., 1]
+    ex = jnp.maximum(jnp.abs(lx) - boxes[:, None, 3] / 2, 0.0)
+    ey = jnp.maximum(jnp.abs(ly) - boxes[:, None, 4] / 2, 0.0)
+    hit_j = jnp.any((ex * ex + ey * ey <= (EGO_WIDTH / 2.0) ** 2) & jvalid[None], -1)
+    return hit_r | hit_j
 
 
 def intersects_corridor(poly, pmask, corridor):
     """Whether polygons `[..., V, 2]` intersect the buffered corridor."""
-    rect, rvalid, joints, jvalid = corridor
+    rect, rvalid, joints, jvalid, _ = corridor
     rmask = jnp.ones(rect.shape[:2], bool)
     # polygon vs each rectangle
     dist_r = polygon_distance(poly[..., None, :, :], pmask[..., None, :], rect, rmask)  # [..., S]
@@ -363,38 +395,38 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
         delta = (t // LEADING_AGENT_UPDATE_RATE) * LEADING_AGENT_UPDATE_RATE * DT
         corners = box_corners(obstacles.boxes) + obstacles.dxy[:, None, :] * delta  # [N, 4, 2]
         centroid = obstacles.boxes[:, :2] + obstacles.dxy * delta
-        inter = intersects_corridor(corners, box_mask, corridor) & obstacles.valid & ~collided
+        moved = obstacles.boxes.at[:, :2].set(centroid)
+        inter = box_intersects_corridor(moved, corridor) & obstacles.valid & ~collided
         obj_progress = path_project(path, centroid) if N > 0 else jnp.zeros((0,))
-        buf = jnp.zeros((3,), states_prev.dtype)
-        out = []
-        for p in range(L):  # sequential: NAVSIM shares the buffer between proposals
-            ego_prog = idm_prev[p, 0]
-            ego_c = ego_corners(states_prev[p])
-            ahead_b = inter & (obj_progress > ego_prog)
-            ahead_r = red_inter & (red_progress > ego_prog)
-            d_b = polygon_distance(ego_c[None], jnp.ones((1, 4), bool), corners, box_mask) if N > 0 else jnp.zeros((0,))
-            d_r = (
-                polygon_distance(ego_c[None], jnp.ones((1, 4), bool), obstacles.red_polygons, obstacles.red_vertex_mask)
-                if R > 0 else jnp.zeros((0,))
-            )
-            # candidates in NAVSIM order: static + dynamic objects, then red lights
-            dist = jnp.concatenate([jnp.where(ahead_b, d_b, jnp.inf), jnp.where(ahead_r, d_r, jnp.inf)])
-            any_ahead = jnp.any(jnp.concatenate([ahead_b, ahead_r]))
-            k = jnp.argmin(dist) if dist.shape[0] > 0 else 0
-            is_red = k >= N
-            kb = jnp.minimum(k, max(N - 1, 0))
-            if N > 0:
-                rel = obstacles.boxes[kb, 2] - states_prev[p, 2]
-                v_proj = jnp.where(obstacles.is_agent[kb], obstacles.speed[kb] * jnp.cos(_wrap(rel)), 0.0)
-            else:
-                v_proj = 0.0
-            nearest_d = dist[k] if dist.shape[0] > 0 else 0.0
-            with_agent = buf.at[0].set(ego_prog + nearest_d)
-            with_agent = jnp.where(is_red, with_agent, with_agent.at[1].set(v_proj))
+        # per-proposal candidates (vectorised), then NAVSIM's buffer shared across proposals (scan)
+        ego_prog = idm_prev[:, 0]  # [L]
+        ego_c = ego_corners(states_prev)  # [L, 4, 2]
+        ones4 = jnp.ones((L, 1, 4), bool)
+        ahead_b = inter[None] & (obj_progress[None] > ego_prog[:, None])  # [L, N]
+        ahead_r = red_inter[None] & (red_progress[None] > ego_prog[:, None])  # [L, R]
+        d_b = polygon_distance(ego_c[:, None], ones4, corners[None], box_mask[None])  # [L, N]
+        d_r = polygon_distance(ego_c[:, None], ones4, obstacles.red_polygons[None], obstacles.red_vertex_mask[None])
+        # candidates in NAVSIM order: static + dynamic objects, then red lights
+        dist = jnp.concatenate([jnp.where(ahead_b, d_b, jnp.inf), jnp.where(ahead_r, d_r, jnp.inf)], -1)
+        any_ahead = jnp.any(jnp.concatenate([ahead_b, ahead_r], -1), -1)  # [L]
+        k = jnp.argmin(dist, -1)
+        is_red = k >= N
+        kb = jnp.minimum(k, N - 1)
+        rel = obstacles.boxes[kb, 2] - states_prev[:, 2]
+        v_proj = jnp.where(obstacles.is_agent[kb], obstacles.speed[kb] * jnp.cos(_wrap(rel)), 0.0)
+        nearest_d = jnp.take_along_axis(dist, k[:, None], -1)[:, 0]
+
+        def per_proposal(buf, x):
+            any_a, red_a, prog_a, v_a = x
+            with_agent = buf.at[0].set(prog_a)
+            with_agent = jnp.where(red_a, with_agent, with_agent.at[1].set(v_a))
             free = buf.at[0].set(path.length).at[2].set(EGO_LENGTH / 2.0)
-            buf = jnp.where(any_ahead, with_agent, free)
-            out.append(buf)
-        return jnp.stack(out)
+            buf = jnp.where(any_a, with_agent, free)
+            return buf, buf
+
+        _, out = jax.lax.scan(per_proposal, jnp.zeros((3,), states_prev.dtype),
+                              (any_ahead, is_red, ego_prog + nearest_d, v_proj))
+        return out
 
     idm0 = jnp.broadcast_to(jnp.stack([progress0, ego_speed]), (L, 2))
     states0 = jnp.broadcast_to(pose0, (L, 3))
@@ -448,15 +480,15 @@ def generate_proposals(centerline_xyh, centerline_mask, ego_speed, speed_limit, 
     collided, collided_red = collided_at_start(obstacles)
     obs = obstacles._replace(red_valid=obstacles.red_valid & ~collided_red)
     ego_pose = jnp.zeros((3,), dtype)
-    all_poses, all_idm = [], []
-    for off in LATERAL_OFFSETS:
+
+    def one_path(off):
         path = make_path(centerline_xyh, centerline_mask, off)
-        poses, idm = unroll_path(path, ego_pose, ego_speed, target, jnp.max(target), obs, collided)
-        all_poses.append(poses)
-        all_idm.append(idm)
+        return unroll_path(path, ego_pose, ego_speed, target, jnp.max(target), obs, collided)
+
+    all_poses, all_idm = jax.vmap(one_path)(jnp.asarray(LATERAL_OFFSETS, dtype))
     return dict(
-        poses=jnp.concatenate(all_poses, 0),
-        idm=jnp.concatenate(all_idm, 0),
+        poses=all_poses.reshape((-1,) + all_poses.shape[2:]),
+        idm=all_idm.reshape((-1,) + all_idm.shape[2:]),
         collided=collided,
         collided_red=collided_red,
     )
@@ -494,6 +526,9 @@ def obstacles_from_scene(scene) -> Obstacles:
     forward = jnp.abs(_wrap(boxes[:, 2] - vel_angle)) < np.pi / 2
     th = jnp.where(forward, boxes[:, 2], _wrap(boxes[:, 2] + np.pi))
     is_agent = scene.agent_is_agent
+    red = _red_connectors_t0(scene)
+    R = min(MAX_RED_AREAS, red.shape[0])
+    _, red_idx = jax.lax.top_k(red.astype(jnp.float32), R)  # the red ones first (lowest index on ties)
     dxy = jnp.where(is_agent[:, None], jnp.stack([jnp.cos(th) * speed, jnp.sin(th) * speed], -1), 0.0)
     return Obstacles(
         boxes=boxes,
@@ -501,9 +536,9 @@ def obstacles_from_scene(scene) -> Obstacles:
         speed=jnp.where(is_agent, speed, 0.0),
         is_agent=is_agent,
         valid=_in_observation_t0(scene),
-        red_polygons=scene.lane_polygons,
-        red_vertex_mask=scene.lane_vertex_mask,
-        red_valid=_red_connectors_t0(scene),
+        red_polygons=scene.lane_polygons[red_idx],
+        red_vertex_mask=scene.lane_vertex_mask[red_idx],
+        red_valid=red[red_idx],
     )
 
 
