@@ -91,11 +91,14 @@ def _states(x0, v, y=0.0, n=41):
     return st
 
 
+_tlc = jax.jit(lambda sc, st: M2.traffic_light_compliance(sc, M.ego_coords(st)))
+
+
 def test_tlc_zero_and_one(hand):
     trajs = jnp.asarray(np.stack([_states(20.0, 8.0), _states(0.0, 2.0)]))  # enters x >= 40 / stays out
     for key, expect in (("red", [0.0, 1.0]), ("plain", [1.0, 1.0])):
         sc = hand[key]
-        np.testing.assert_array_equal(np.asarray(M2.traffic_light_compliance(sc, M.ego_coords(trajs))), expect)
+        np.testing.assert_array_equal(np.asarray(_tlc(sc, trajs)), expect)
     # red only from step 20 on: the slow plan (front bumper past 40 m only late) depends on timing
     sc = hand["red"]
     lane_red = np.asarray(sc.lane_red).copy()
@@ -104,16 +107,23 @@ def test_tlc_zero_and_one(hand):
     sc_late = dataclasses.replace(sc, lane_red=jnp.asarray(lane_red))
     early = jnp.asarray(_states(34.0, 2.0)[None])  # front bumper 38.0 -> 46.0, inside from ~step 5
     stopped = jnp.asarray(_states(40.0, 0.0, n=41)[None])  # standing in the connector all the time
-    assert float(M2.traffic_light_compliance(sc_late, M.ego_coords(stopped))[0]) == 0.0
-    assert float(M2.traffic_light_compliance(sc_late, M.ego_coords(early))[0]) == 0.0
+    assert float(_tlc(sc_late, jnp.concatenate([stopped, stopped]))[0]) == 0.0
+    assert float(_tlc(sc_late, jnp.concatenate([early, early]))[0]) == 0.0
     before = jnp.asarray(_states(20.0, 1.0)[None])  # front bumper 24 -> 28 m: never reaches 40 m
-    assert float(M2.traffic_light_compliance(sc_late, M.ego_coords(before))[0]) == 1.0
+    assert float(_tlc(sc_late, jnp.concatenate([before, before]))[0]) == 1.0
+
+
+@jax.jit
+def _ddc_jit(sc, st):
+    coords = M.ego_coords(st)
+    areas = M.ego_areas(sc, coords)
+    return M.driving_direction_compliance(coords, areas, M2.centre_in_intersection(sc, coords))
 
 
 def _ddc(sc, st):
-    coords = M.ego_coords(jnp.asarray(st))
-    areas = M.ego_areas(sc, coords)
-    return np.asarray(M.driving_direction_compliance(coords, areas, M2.centre_in_intersection(sc, coords)))
+    st = np.asarray(st)
+    pad = np.concatenate([st, np.repeat(st[-1:], 4 - len(st), 0)], 0)  # one compiled shape
+    return np.asarray(_ddc_jit(sc, jnp.asarray(pad)))[: len(st)]
 
 
 def test_ddc_one_half_zero(hand):
@@ -166,10 +176,14 @@ def test_centre_acceleration_and_history_comfort(hand):
     st[0, :, AX] = 1.0
     ax_c, ay_c = M2.centre_acceleration(jnp.asarray(st))
     np.testing.assert_allclose(np.asarray(ax_c), 1.0 + 1.461 * (0.25 + 0.2), rtol=1e-6)
-    states = _sim(sc, np.stack([_straight(8.0), _straight(8.0) * np.array([0.5, 1, 1], np.float32)]))
-    hc = np.asarray(M2.history_comfort(sc, states))
-    assert hc[0] == 1.0  # constant speed, history at constant speed
-    assert hc[1] == 0.0  # halving the speed: braking far beyond -4.05 m/s^2
+    states = jnp.asarray(np.stack([_states(0.0, 8.0)]))
+    hc = jax.jit(M2.history_comfort)
+    assert float(hc(sc, states)[0]) == 1.0  # constant speed, history at constant speed
+    # an uncomfortable history (braking at 6 m/s^2 until t = -0.2 s) fails HC for the same plan
+    hist = np.asarray(sc.ego_history_10hz).copy()
+    hist[:, AX] = -6.0
+    sc_bad = dataclasses.replace(sc, ego_history_10hz=jnp.asarray(hist))
+    assert float(hc(sc_bad, states)[0]) == 0.0
     # signals vs scipy savgol on a random signal (windows 8 / 15, poly 2)
     scipy_signal = pytest.importorskip("scipy.signal")
     rng = np.random.default_rng(0)
@@ -186,28 +200,41 @@ def test_centre_acceleration_and_history_comfort(hand):
     np.testing.assert_allclose(np.asarray(sig["yaw_accel"]), ya, atol=5e-3)
 
 
+_REF = np.stack([np.arange(41) * 0.8, np.zeros(41), np.zeros(41)], -1).astype(np.float32)
+
+
+@jax.jit
+def _score(sc, trajs, prev, mask):
+    """One compiled score_v2 (K = 2, previous frame given, fixed reference) for all hand-built tests."""
+    return M2.score_v2(sc, trajs, prev, mask, reference_poses=jnp.asarray(_REF))
+
+
 def test_extended_comfort_with_and_without_previous(hand):
     sc = hand["plain"]
     traj = _straight(8.0)
     # the same constant-speed plan seen 0.5 s earlier (from previous_ego, in its frame) -> EC 1;
     # a plan that brakes hard in the previous frame -> EC 0
-    same_prev = _straight(8.0)
     brake_prev = _straight(8.0) * np.array([0.4, 1, 1], np.float32)
     trajs = jnp.asarray(np.stack([traj, traj]))
-    prev = jnp.asarray(np.stack([same_prev, brake_prev]))
-    ref = jnp.asarray(np.stack([np.arange(41) * 0.8, np.zeros(41), np.zeros(41)], -1), jnp.float32)
-    out = M2.score_v2(sc, trajs, prev, jnp.array([True, True]), reference_poses=ref)
+    prev = jnp.asarray(np.stack([_straight(8.0), brake_prev]))
+    out = _score(sc, trajs, prev, jnp.array([True, True]))
     np.testing.assert_array_equal(np.asarray(out["ec"]), [1.0, 0.0])
-    # EPDMS with EC: /16 including 2 EC
     d = {k: np.asarray(v) for k, v in out.items()}
     w = 5 * d["ep"] + 5 * d["ttc"] + 2 * d["lk"] + 2 * d["hc"]
     mult = d["nc"] * d["dac"] * d["ddc"] * d["tlc"]
-    np.testing.assert_allclose(d["epdms"], mult * (w + 2 * d["ec"]) / 16, rtol=1e-6)
-    # without a previous frame (or masked): EC NaN and EPDMS drops EC and its weight (/14)
-    for kw in (dict(), dict(previous_trajectories=prev, previous_mask=jnp.array([False, False]))):
-        o2 = M2.score_v2(sc, trajs, reference_poses=ref, **kw)
-        assert np.isnan(np.asarray(o2["ec"])).all()
-        np.testing.assert_allclose(np.asarray(o2["epdms"]), mult * w / 14, rtol=1e-6)
+    np.testing.assert_allclose(d["epdms"], mult * (w + 2 * d["ec"]) / 16, rtol=1e-6)  # /16 with EC
+    # without a previous frame: EC NaN and EPDMS drops EC and its weight (/14)
+    o2 = _score(sc, trajs, prev, jnp.array([False, True]))
+    assert np.isnan(float(o2["ec"][0])) and float(o2["ec"][1]) == 0.0
+    np.testing.assert_allclose(float(o2["epdms"][0]), mult[0] * w[0] / 14, rtol=1e-6)
+    # EC features on a constant-speed straight: zero differences -> EC 1 directly
+    st = jnp.asarray(np.stack([_states(0.0, 8.0)]))
+    assert float(M2.two_frame_extended_comfort(st, st)[0]) == 1.0
+    nan_ec = {k: jnp.ones(1) for k in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")}
+    nan_ec["ec"] = jnp.array([jnp.nan])
+    assert float(M2.epdms(nan_ec)[0]) == pytest.approx(1.0)
+    nan_ec["ec"] = jnp.array([0.0])
+    assert float(M2.epdms(nan_ec)[0]) == pytest.approx(14 / 16)
 
 
 def test_ep_v2_unmasked_numerator():
@@ -227,16 +254,15 @@ def test_human_filter(hand):
     sc = scene_from_json(_scene_dict(human=human), version="v2")
     offset = _straight(8.0, 1.0, (0.0, 0.5))
     trajs = jnp.asarray(np.stack([offset, _straight(8.0)]))
-    ref = jnp.asarray(np.stack([np.arange(41) * 0.8, np.zeros(41), np.zeros(41)], -1), jnp.float32)
-    with_f = M2.score_v2(sc, trajs, reference_poses=ref)
-    without = M2.score_v2(sc, trajs, reference_poses=ref, human_filter=False)
+    prev = trajs
+    mask = jnp.array([False, False])
+    with_f = _score(sc, trajs, prev, mask)
+    without = _score(dataclasses.replace(sc, has_human=jnp.asarray(False)), trajs, prev, mask)  # synthetic scene
     assert float(without["lk"][0]) == 0.0 and float(with_f["lk"][0]) == 1.0
-    assert float(with_f["epdms"][0]) > float(without["epdms"][0])
-    _, h = M2.human_penalty_filter(sc, {k: with_f[k] for k in M2.FILTERED})
-    assert float(h["lk"]) == 0.0 and float(h["nc"]) == 1.0
-    # no human trajectory -> no filter
-    sc_syn = hand["plain"]
-    np.testing.assert_array_equal(np.asarray(M2.score_v2(sc_syn, trajs, reference_poses=ref)["lk"]), [0.0, 1.0])
+    assert float(with_f["epdms"][0]) == pytest.approx(float(without["epdms"][0]) + 2.0 / 14, abs=1e-6)
+    _, h = jax.jit(M2.human_penalty_filter)(sc, {k: with_f[k] for k in M2.FILTERED})
+    assert float(h["lk"]) == 0.0 and float(h["nc"]) == 1.0 and float(h["dac"]) == 1.0
+    np.testing.assert_array_equal(np.asarray(_score(hand["plain"], trajs, prev, mask)["lk"]), [0.0, 1.0])
 
 
 # ------------------------------------------------------------------ fixture agreement (v2)
