@@ -176,6 +176,9 @@ class ScoringConfig:
     max_lanes: int = 64
     max_agents: int = 64
     max_centerline_points: int = 256
+    # Polygon edges in blocks of 8 (scene.EDGE_BLOCK) for the fast point-in-polygon tests.
+    max_lane_edge_blocks: int = 192
+    max_area_edge_blocks: int = 96
 
 
 @dataclasses.dataclass(frozen=True)

@@ -85,12 +85,33 @@ def ego_boxes(states):
 
 
 def points_in_polygons(points, polygons, vertex_mask, valid):
-    """`points [..., N, 2]` vs `polygons [P, V, 2]` -> `[..., N, P]` bool (invalid polygons False)."""
+    """`points [..., N, 2]` vs padded `polygons [P, V, 2]` -> `[..., N, P]` bool (invalid polygons
+    False). Even-odd rule; reference implementation (the scorer uses :func:`points_in_edge_blocks`)."""
     lead = points.shape[:-1]
     flat = points.reshape(-1, 2)
     inside = jax.vmap(lambda poly, m: geo.points_in_polygon(flat, poly, m), out_axes=-1)(polygons, vertex_mask)
     inside = inside & valid[None, :]
     return inside.reshape(lead + (polygons.shape[0],))
+
+
+def points_in_edge_blocks(points, blocks, owner, num_polygons, valid=None):
+    """Even-odd point-in-polygon from edge blocks: `points [..., 2]`, `blocks [B, 8, 4]`,
+    `owner [B]` (polygon index, -1 = padding) -> `[..., P]` bool. Crossings are counted per block
+    and summed per polygon with a one-hot matmul (exact in float32)."""
+    lead = points.shape[:-1]
+    p = points.reshape(-1, 1, 1, 2)
+    x1, y1, x2, y2 = (blocks[None, ..., i] for i in range(4))  # [1, B, 8]
+    px, py = p[..., 0], p[..., 1]
+    crosses = (y1 > py) != (y2 > py)
+    dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
+    x_at = x1 + (py - y1) * (x2 - x1) / dy
+    hits = jnp.sum((crosses & (px < x_at)).astype(jnp.float32), axis=-1)  # [N, B]
+    onehot = (owner[:, None] == jnp.arange(num_polygons)[None, :]).astype(jnp.float32)  # [B, P]
+    counts = hits @ onehot
+    inside = jnp.mod(counts, 2.0) == 1.0
+    if valid is not None:
+        inside = inside & valid
+    return inside.reshape(lead + (num_polygons,))
 
 
 def ego_areas(scene, coords):
@@ -104,8 +125,9 @@ def ego_areas(scene, coords):
       car-park polygon), `oncoming` (centre in no on-route lane or lane connector). The rear-axle
       intersection test of TTC is :func:`rear_axle_in_intersection`.
     """
-    in_lane = points_in_polygons(coords, scene.lane_polygons, scene.lane_vertex_mask, scene.lane_valid)  # [..., T, 5, L]
-    in_area = points_in_polygons(coords, scene.area_polygons, scene.area_vertex_mask, scene.area_valid)  # [..., T, 5, P]
+    L, P = scene.lane_polygons.shape[0], scene.area_polygons.shape[0]
+    in_lane = points_in_edge_blocks(coords, scene.lane_edge_blocks, scene.lane_block_owner, L, scene.lane_valid)  # [..., T, 5, L]
+    in_area = points_in_edge_blocks(coords, scene.area_edge_blocks, scene.area_block_owner, P, scene.area_valid)  # [..., T, 5, P]
     corners_lane = in_lane[..., CORNERS, :]
     n_lanes_touched = jnp.sum(jnp.any(corners_lane, axis=-2), axis=-1)
     any_lane_all4 = jnp.any(jnp.all(corners_lane, axis=-2), axis=-1)
@@ -117,10 +139,9 @@ def ego_areas(scene, coords):
 
 def rear_axle_in_intersection(scene, states):
     """`[..., T]` bool: rear axle inside an INTERSECTION polygon (TTC's `is_in_layer`)."""
-    pts = states[..., None, :2]
-    inside = points_in_polygons(pts, scene.area_polygons, scene.area_vertex_mask,
-                                scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
-    return jnp.any(inside[..., 0, :], axis=-1)
+    inside = points_in_edge_blocks(states[..., :2], scene.area_edge_blocks, scene.area_block_owner,
+                                   scene.area_polygons.shape[0], scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
+    return jnp.any(inside, axis=-1)
 
 
 # --------------------------------------------------------------------------
@@ -128,12 +149,42 @@ def rear_axle_in_intersection(scene, states):
 # --------------------------------------------------------------------------
 
 
-def _relative_angle(ego_xy, ego_heading, agent_xy):
-    """nuPlan get_agent_relative_angle: arccos(<ego dir, unit(agent - ego)>)."""
+def _relative_cos(ego_xy, ego_heading, agent_xy):
+    """cos of nuPlan's get_agent_relative_angle (the angle between the ego heading and the
+    ego -> agent vector); NaN when the points coincide, where every angle test is False (as nuPlan)."""
     d = agent_xy - ego_xy
     n = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    dot = (jnp.cos(ego_heading) * d[..., 0] + jnp.sin(ego_heading) * d[..., 1]) / n
-    return jnp.arccos(jnp.clip(dot, -1.0, 1.0))  # NaN when the centroid coincides (as nuPlan)
+    return (jnp.cos(ego_heading) * d[..., 0] + jnp.sin(ego_heading) * d[..., 1]) / n
+
+
+COS_AHEAD = float(np.cos(AHEAD_ANGLE))  # angle < 30 deg  <=>  cos > cos(30 deg)
+COS_BEHIND = float(np.cos(BEHIND_ANGLE))  # angle > 150 deg <=>  cos < cos(150 deg)
+
+
+def _box_frame(boxes):
+    """Corners `[..., 4, 2]` and unit axes `[..., 2, 2]` of boxes `[..., 5]`."""
+    c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
+    axes = jnp.stack([jnp.stack([c, s], -1), jnp.stack([-s, c], -1)], -2)
+    hl, hw = boxes[..., 3] / 2, boxes[..., 4] / 2
+    sx = jnp.array([1.0, -1.0, -1.0, 1.0])
+    sy = jnp.array([1.0, 1.0, -1.0, -1.0])
+    corners = (boxes[..., None, :2] + (sx * hl[..., None])[..., None] * axes[..., None, 0, :]
+               + (sy * hw[..., None])[..., None] * axes[..., None, 1, :])
+    return corners, axes
+
+
+def sat_overlap(ca, axa, cb, axb):
+    """Separating-axis test from precomputed corners `[..., 4, 2]` / axes `[..., 2, 2]` (broadcast);
+    touching counts as overlapping (shapely `intersects`)."""
+    sep = None
+    for axes in (axa, axb):
+        for i in range(2):
+            ax = axes[..., i, :]
+            pa = jnp.sum(ca * ax[..., None, :], -1)
+            pb = jnp.sum(cb * ax[..., None, :], -1)
+            s_ = (jnp.max(pa, -1) < jnp.min(pb, -1)) | (jnp.max(pb, -1) < jnp.min(pa, -1))
+            sep = s_ if sep is None else sep | s_
+    return ~sep
 
 
 def _segment_hits_box(p1, p2, box):
@@ -159,13 +210,14 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
     """
     ego_box = ego_boxes(states_t)  # [K, 5]
     agents = scene.agent_boxes[t]  # [A, 5]
-    overlap = geo.boxes_overlap(ego_box[:, None, :], agents[None, :, :]) & scene.agent_valid[t][None, :]
+    ce, ae = _box_frame(ego_box)
+    ca, aa = _box_frame(agents)
+    overlap = sat_overlap(ce[:, None], ae[:, None], ca[None], aa[None]) & scene.agent_valid[t][None, :]
     speed = jnp.hypot(states_t[:, VX], states_t[:, VY])
     ego_stopped = (speed <= STOPPED_SPEED_COLLISION)[:, None]
     track_speed = jnp.hypot(scene.agent_first_velocity[:, 0], scene.agent_first_velocity[:, 1])
     track_stopped = (~scene.agent_is_agent | (track_speed <= STOPPED_SPEED_COLLISION))[None, :]
-    angle = _relative_angle(states_t[:, None, :2], states_t[:, None, HEADING], agents[None, :, :2])
-    behind = angle > BEHIND_ANGLE
+    behind = _relative_cos(states_t[:, None, :2], states_t[:, None, HEADING], agents[None, :, :2]) < COS_BEHIND
     front = _segment_hits_box(coords_t[:, None, 0], coords_t[:, None, 3], agents[None])
     lateral_fault = (multi_t | nondrive_t)[:, None]
     at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral_fault)))
@@ -185,25 +237,22 @@ def no_at_fault_collision(scene, states, coords, areas):
     the ego's front bumper touches it, or (lateral) the ego is in multiple lanes / off the
     drivable area; never when the ego is stopped (<= 0.05 m/s) or the agent is > 150 deg behind.
     At fault: 0 for vehicles / pedestrians / bicycles, 0.5 for static objects. A not-at-fault
-    collision puts the agent on the ignore list for the rest of the horizon.
+    collision puts the agent on the ignore list for the rest of the horizon (at-fault ones do
+    not), so an agent counts iff its first at-fault overlap comes before its first not-at-fault
+    one: evaluated for all steps at once, then reduced in time order.
     """
-    K, T = states.shape[0], states.shape[1]
-    A = scene.agent_boxes.shape[1]
-    penalty = jnp.where(scene.agent_is_agent, 0.0, 0.5)
-
-    def body(carry, t):
-        ignored, score = carry
-        overlap, at_fault = collision_classes(
-            scene, states[:, t], coords[:, t], areas["multiple_lanes"][:, t], areas["non_drivable"][:, t], t
-        )
-        hit = overlap & ~ignored
-        score = jnp.minimum(score, jnp.min(jnp.where(hit & at_fault, penalty[None], 1.0), axis=-1))
-        ignored = ignored | (hit & ~at_fault)
-        return (ignored, score), None
-
-    init = (jnp.zeros((K, A), bool), jnp.ones((K,), jnp.float32))
-    (_, score), _ = jax.lax.scan(body, init, jnp.arange(T))
-    return score
+    T = states.shape[1]
+    ts = jnp.arange(T)
+    overlap, at_fault = jax.vmap(
+        lambda st, co, mu, nd, t: collision_classes(scene, st, co, mu, nd, t), in_axes=(1, 1, 1, 1, 0)
+    )(states, coords, areas["multiple_lanes"], areas["non_drivable"], ts)  # [T, K, A]
+    big = jnp.int32(T + 1)
+    tt = ts[:, None, None]
+    first_fault = jnp.min(jnp.where(overlap & at_fault, tt, big), axis=0)  # [K, A]
+    first_clear = jnp.min(jnp.where(overlap & ~at_fault, tt, big), axis=0)
+    counts = first_fault < first_clear
+    penalty = jnp.where(scene.agent_is_agent, 0.0, 0.5)[None, :]
+    return jnp.min(jnp.where(counts, penalty, 1.0), axis=-1)
 
 
 def drivable_area_compliance(areas):
@@ -295,27 +344,31 @@ def time_to_collision(scene, states, areas, in_intersection, num_start_steps=Non
     dxy = jnp.stack([jnp.cos(states[..., HEADING]), jnp.sin(states[..., HEADING])], axis=-1) * speed[..., None]
     flag = areas["multiple_lanes"] | areas["non_drivable"] | in_intersection  # [K, T]
     pairs = np.array([(t, s) for t in range(n_start) for s in TTC_FUTURE_STEPS if t + s < n_obs], np.int32)
+    pt, ps = pairs[:, 0], pairs[:, 1]  # event order = NAVSIM's loop order (t outer, s inner)
 
-    def body(carry, ts):
-        ignored, score = carry
-        t, s = ts[0], ts[1]
+    ego_c, ego_ax = _box_frame(boxes)  # [K, T, 4, 2], [K, T, 2, 2]
+    ag_c, ag_ax = _box_frame(scene.agent_boxes)  # [n_obs, A, 4, 2], [n_obs, A, 2, 2]
+
+    def event(t, s):
         obs = t + s
-        box = boxes[:, t]
-        box = box.at[:, :2].add(dxy[:, t] * (s.astype(jnp.float32) * DT))
-        agents = scene.agent_boxes[obs]
-        overlap = geo.boxes_overlap(box[:, None, :], agents[None]) & scene.agent_valid[obs][None]
-        active = overlap & ~ignored & (speed[:, t] >= STOPPED_SPEED_TTC)[:, None]
-        angle = _relative_angle(states[:, t, None, :2], states[:, t, None, HEADING], agents[None, :, :2])
-        ahead = angle < AHEAD_ANGLE
-        behind = angle > BEHIND_ANGLE
-        counts = ahead | (flag[:, t][:, None] & ~behind)
-        score = jnp.where(jnp.any(active & counts, axis=-1), 0.0, score)
-        ignored = ignored | (active & ~counts)
-        return (ignored, score), None
+        shift = dxy[:, t] * (s.astype(jnp.float32) * DT)  # [K, 2]
+        ce = ego_c[:, t] + shift[:, None, :]
+        overlap = sat_overlap(ce[:, None], ego_ax[:, t, None], ag_c[obs][None], ag_ax[obs][None])
+        overlap = overlap & scene.agent_valid[obs][None]
+        active = overlap & (speed[:, t] >= STOPPED_SPEED_TTC)[:, None]
+        cos = _relative_cos(states[:, t, None, :2], states[:, t, None, HEADING], scene.agent_boxes[obs][None, :, :2])
+        counts = (cos > COS_AHEAD) | (flag[:, t][:, None] & ~(cos < COS_BEHIND))
+        return active, counts
 
-    init = (jnp.zeros((K, A), bool), jnp.ones((K,), jnp.float32))
-    (_, score), _ = jax.lax.scan(body, init, jnp.asarray(pairs))
-    return score
+    active, counts = jax.lax.map(lambda ts: event(ts[0], ts[1]), jnp.stack([jnp.asarray(pt), jnp.asarray(ps)], -1))  # [E, K, A]
+    # An agent whose first active event does not count is ignored from then on; one whose first
+    # active event counts sets TTC = 0 (NAVSIM's sequential ignore list, reduced in event order).
+    order = jnp.arange(len(pairs))[:, None, None]
+    big = jnp.int32(len(pairs) + 1)
+    first_count = jnp.min(jnp.where(active & counts, order, big), axis=0)
+    first_skip = jnp.min(jnp.where(active & ~counts, order, big), axis=0)
+    violated = jnp.any(first_count < first_skip, axis=-1)
+    return jnp.where(violated, 0.0, 1.0)
 
 
 # --------------------------------------------------------------------------

@@ -45,6 +45,7 @@ STATIC_TYPES = ("traffic_cone", "barrier", "czone_sign", "generic_object")
 ALL_TYPES = AGENT_TYPES + STATIC_TYPES
 AREA_ROADBLOCK, AREA_INTERSECTION, AREA_CARPARK = 0, 1, 2
 DEFAULT_SPEED_LIMIT = 15.0  # [m/s] PDM-Closed fallback
+EDGE_BLOCK = 8  # polygon edges are also stored in blocks of this many (fast point-in-polygon)
 MAP_RADIUS = 100.0  # [m] drivable-area map: objects touching the 200 m square around the ego centre
 
 # nuPlan Chrysler Pacifica
@@ -80,6 +81,10 @@ class ScoringScene:
       lane_on_route [L] (lane of a corrected-route roadblock; DDC's "on-route lanes"),
       lane_is_connector [L], lane_speed_limit [L] (m/s, 15 when unknown),
       lane_red [L, T] bool (on-route -- given-route -- lane connector whose light is red at step t).
+    The same polygons' edges in blocks of EDGE_BLOCK (= 8) edges, for the point-in-polygon tests:
+      area_edge_blocks [BA, 8, 4] / lane_edge_blocks [BL, 8, 4] (x1, y1, x2, y2; padding edges lie at
+      y = 1e9 and never cross), area_block_owner [BA] / lane_block_owner [BL] int32 (polygon index,
+      -1 for padding blocks). BA = config.max_area_edge_blocks, BL = config.max_lane_edge_blocks.
     Centerline (route-corrected Dijkstra path of baseline paths, as NAVSIM's PDMPath):
       centerline [C, 3] (x, y, unwrapped heading), centerline_mask [C], centerline_progress [C] (m).
       speed_limit [] : the starting lane's speed limit (15 m/s when null), for PDM-Closed.
@@ -108,6 +113,10 @@ class ScoringScene:
     lane_is_connector: Any
     lane_speed_limit: Any
     lane_red: Any
+    area_edge_blocks: Any
+    area_block_owner: Any
+    lane_edge_blocks: Any
+    lane_block_owner: Any
     centerline: Any
     centerline_mask: Any
     centerline_progress: Any
@@ -147,6 +156,10 @@ class ScoringScene:
             "lane_is_connector": (L,),
             "lane_speed_limit": (L,),
             "lane_red": (L, T),
+            "area_edge_blocks": (np.shape(self.area_edge_blocks)[-3], EDGE_BLOCK, 4),
+            "area_block_owner": (np.shape(self.area_edge_blocks)[-3],),
+            "lane_edge_blocks": (np.shape(self.lane_edge_blocks)[-3], EDGE_BLOCK, 4),
+            "lane_block_owner": (np.shape(self.lane_edge_blocks)[-3],),
             "centerline": (C, 3),
             "centerline_mask": (C,),
             "centerline_progress": (C,),
@@ -181,7 +194,7 @@ class ScoringScene:
             dt = np.asarray(value).dtype if not isinstance(value, jax.Array) else value.dtype
             if name in bools and dt != np.bool_:
                 raise SceneError(f"ScoringScene.{name}: expected bool, got {dt}")
-            if name in ("area_kind", "agent_type") and not np.issubdtype(dt, np.integer):
+            if name in ("area_kind", "agent_type", "area_block_owner", "lane_block_owner") and not np.issubdtype(dt, np.integer):
                 raise SceneError(f"ScoringScene.{name}: expected an integer dtype, got {dt}")
         if T != NUM_OBS_STEPS:
             raise SceneError(f"ScoringScene.agent_boxes: expected {NUM_OBS_STEPS} time steps, got {T}")
@@ -719,6 +732,29 @@ def _pad_polys(polys, max_n, max_v, field_n, field_v):
     return arr, mask, valid
 
 
+def _edge_blocks(polys, max_blocks, field):
+    """Polygon edges in blocks of EDGE_BLOCK: ([B, EDGE_BLOCK, 4], owner [B])."""
+    blocks, owner = [], []
+    for i, p in enumerate(polys):
+        nxt = np.roll(p, -1, axis=0)
+        edges = np.concatenate([p, nxt], axis=1)  # [n, 4]
+        n_blocks = -(-len(edges) // EDGE_BLOCK)
+        pad = np.tile([0.0, 1e9, 0.0, 1e9], (n_blocks * EDGE_BLOCK - len(edges), 1))
+        edges = np.concatenate([edges, pad], axis=0).reshape(n_blocks, EDGE_BLOCK, 4)
+        blocks.extend(edges)
+        owner.extend([i] * n_blocks)
+    if len(blocks) > max_blocks:
+        raise SceneError(
+            f"{field}: the scene's polygons need {len(blocks)} edge blocks; raise scoring.{field} to at least {len(blocks)}"
+        )
+    out = np.tile(np.array([0.0, 1e9, 0.0, 1e9]), (max_blocks, EDGE_BLOCK, 1))
+    own = np.full(max_blocks, -1, dtype=np.int32)
+    if blocks:
+        out[: len(blocks)] = np.stack(blocks)
+        own[: len(blocks)] = owner
+    return out, own
+
+
 def _load(path_or_dict) -> dict:
     if isinstance(path_or_dict, dict):
         return path_or_dict
@@ -808,6 +844,8 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     lanes_l = [_to_local(p, origin) for p in lanes]
     area_polygons, area_vertex_mask, area_valid = _pad_polys(areas_l, P, V, "max_polygons", "max_polygon_vertices")
     lane_polygons, lane_vertex_mask, lane_valid = _pad_polys(lanes_l, L, V, "max_lanes", "max_polygon_vertices")
+    area_edge_blocks, area_block_owner = _edge_blocks(areas_l, config.max_area_edge_blocks, "max_area_edge_blocks")
+    lane_edge_blocks, lane_block_owner = _edge_blocks(lanes_l, config.max_lane_edge_blocks, "max_lane_edge_blocks")
     area_kind = np.full(P, -1, dtype=np.int32)
     area_kind[: len(kinds)] = kinds
     lane_on_route = np.zeros(L, dtype=bool)
@@ -959,6 +997,8 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         lane_polygons=f32(lane_polygons), lane_vertex_mask=b(lane_vertex_mask), lane_valid=b(lane_valid),
         lane_on_route=b(lane_on_route), lane_is_connector=b(lane_is_connector),
         lane_speed_limit=f32(lane_speed_limit), lane_red=b(lane_red),
+        area_edge_blocks=f32(area_edge_blocks), area_block_owner=jnp.asarray(area_block_owner),
+        lane_edge_blocks=f32(lane_edge_blocks), lane_block_owner=jnp.asarray(lane_block_owner),
         centerline=f32(centerline), centerline_mask=b(centerline_mask),
         centerline_progress=f32(centerline_progress), speed_limit=f32(speed_limit),
         agent_boxes=f32(agent_boxes), agent_velocity=f32(agent_velocity), agent_valid=b(agent_valid),
