@@ -2,6 +2,7 @@
 
 import gc
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -120,11 +121,11 @@ def test_multiprocess_workers_same_batches_and_resume(cfg, loader):
     it = iter(_pipe(cfg, loader, batch_size=2, seed=2, num_workers=2))
     got = [next(it)["index"].tolist() for _ in range(3)]
     state = it.get_state()
-    del it
+    it.close()
     it2 = iter(_pipe(cfg, loader, batch_size=2, seed=2, num_workers=2))
     it2.set_state(state)
     got.append(next(it2)["index"].tolist())
-    del it2
+    it2.close()
     gc.collect()
     assert got == ref
 
@@ -175,3 +176,36 @@ def test_bad_scene_names_token_and_skip(cfg, tmp_path, capfd):
     assert (rep.built, rep.failed) == (9, 1) and rep.failures[0][0] == tok
     with pytest.raises(P.SceneDataError, match=tok):
         P.build_cache(cfg, "test", loader=ld, cache_dir=tmp_path / "c2", verbose=False)
+
+
+def test_finite_epochs_equal_batches_per_host(cfg, loader):
+    counts, seen = [], []
+    for h in range(3):
+        pipe = _pipe(cfg, loader, batch_size=3, seed=0, num_epochs=1, process_index=h, process_count=3)
+        batches = list(pipe)
+        counts.append((len(pipe), len(batches)))
+        seen += [i for b in batches for i in b["index"].tolist()]
+    assert counts == [(3, 3)] * 3  # floor(10 / 3) = 3 samples per host, batch 1 per host
+    assert len(set(seen)) == 9
+
+
+def test_process_defaults_from_jax(cfg, loader):
+    pipe = P.make_pipeline(cfg, "test", train=False, loader=loader, batch_size=4, num_workers=0)
+    assert len(pipe) == 3  # jax.process_index() = 0 of jax.process_count() = 1 on this host
+    with pytest.raises(ValueError, match="process_index 2"):
+        _pipe(cfg, loader, batch_size=2, process_index=2, process_count=2)
+    with pytest.raises(ValueError, match="not divisible"):
+        _pipe(cfg, loader, batch_size=3, process_index=0, process_count=2)
+
+
+def test_cache_cli(loader, tmp_path, capsys):
+    root = loader.data_root
+    cfg_file = str(Path(__file__).resolve().parents[1] / "configs" / "resad_tiny.py")
+    args = ["--config", cfg_file, "--split", "test", "--cache-dir", str(tmp_path),
+            f"data.data_root={root}"]
+    assert P.main(args) == 0
+    assert P.main(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert "10 built" in out[0] and "10 reused" in out[1]
+    assert P.main(["--config", cfg_file, "--split", "nope", f"data.data_root={root}",
+                   "--cache-dir", str(tmp_path)]) == 1
