@@ -137,7 +137,8 @@ def test_plan_calls_denoiser_num_steps_times_and_equals_denoise_ddim_and_rank(ti
     noise = jax.random.normal(jax.random.key(2), (2, k, tiny.model.num_poses, 2))
     out = resad.plan_from_context(v, ctx, jax.random.key(7), num_modes=k, num_steps=steps, noise=noise)
     jax.block_until_ready(out)
-    assert calls == [666, 333, 0], calls  # leading spacing, 3 steps: one call per step
+    # leading spacing, 3 steps: one call per step (sorted: unordered debug callbacks may interleave)
+    assert sorted(calls, reverse=True) == [666, 333, 0], calls
     monkeypatch.setattr(resad, "_decode_step", original)
 
     prn = resad.default_prnorm(tiny)
