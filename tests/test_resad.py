@@ -228,8 +228,10 @@ def test_train_forward_shapes(tiny):
     feats = jax.tree.map(jnp.asarray, resad.example_features(tiny, b))
     z = jnp.zeros((b, k, t, 2))
     ts = jnp.zeros((b, k), jnp.int32)
+    cand = jnp.zeros((b, 5, t, 3))
     out, updates = jax.eval_shape(
-        lambda vv: resad.train_forward(vv, feats, z, ts, z, resad.default_prnorm(tiny), jax.random.key(1)), v)
+        lambda vv: resad.train_forward(vv, feats, z, ts, z, resad.default_prnorm(tiny), jax.random.key(1), cand), v)
+    assert out["ranker"]["imi"].shape == (b, 5)
     nl = tiny.model.decoder.num_layers
     assert out["decoder"]["residual"].shape == (b, k, nl, t, 2)
     assert out["decoder"]["heading"].shape == (b, k, nl, t) and out["decoder"]["logit"].shape == (b, k, nl)

@@ -537,13 +537,14 @@ def plan_from_context(variables, context, key, num_modes: int | None = None, num
                                         num_steps=s)
 
 
-def train_forward(variables, features, z_t, t, references, prnorm, key, *, config=None):
+def train_forward(variables, features, z_t, t, references, prnorm, key, candidates=None, *, config=None):
     """Training-mode forward (BatchNorm batch stats, dropout): for the loss of the train step.
 
     Returns (outputs, {"batch_stats": ...}); outputs = the context (aux heads included) plus
     "decoder": per-layer dict residual [B, K, L, T, 2] / heading [B, K, L, T] / logit [B, K, L]
     (diffusion head; z_t normalized, clipped and denormalized as in `denoise`) or "mlp" (the MLP
-    head's output). Not jitted here: call it inside the jitted train step.
+    head's output), plus "ranker" (logits dict, training mode) when `candidates` [B, K', T, 3] are given
+    and the ranker is enabled. Not jitted here: call it inside the jitted train step.
     """
     variables = _bound(variables, config)
     c = _config(variables)
@@ -558,6 +559,8 @@ def train_forward(variables, features, z_t, t, references, prnorm, key, *, confi
             out["decoder"] = module.decode(residual_lib.denormalize(z, prnorm), t, references, context, prnorm)
         else:
             out["mlp"] = module.mlp(context)
+        if candidates is not None and c.ranker.enabled:
+            out["ranker"] = module.rank(candidates, context)
         return out
 
     return nn.apply(fwd, m, mutable=["batch_stats"])(_flax_vars(variables), rngs={"dropout": key})
