@@ -133,12 +133,12 @@ def test_generator_free_road_and_stop_for_obstacle():
     np.testing.assert_allclose(poses[10:15, :, 1], 1.0, atol=1e-5)
     # v0 = 10 = speed limit; step 1 brakes at 3 m/s^2 (zero leading state), then re-accelerates
     idm = np.asarray(free["idm"])
-    np.testing.assert_allclose(idm[4, 1], [1.0, 9.7], atol=1e-5)
+    np.testing.assert_allclose(idm[4, 1], [21.0, 9.7], atol=1e-5)  # path starts at x = -20
     assert np.all(np.diff(idm[:5, -1, 0]) > 0)  # faster policies progress further
     # a static box 30 m ahead on the centre path: the IDM stops behind it
     blocked = gen(cl, m, 10.0, 10.0, _straight_obstacles([(30.0, 0.0, 0.0, 4.0, 2.0)]))
     idm_b = np.asarray(blocked["idm"])
-    front = idm_b[4, :, 0] + pc.EGO_FRONT  # IDM progress is the rear axle
+    front = idm_b[4, :, 0] - 20.0 + pc.EGO_FRONT  # IDM progress (rear axle) from x = -20
     assert front.max() < 28.0 and idm_b[4, -1, 1] < 2.0
     # ... and the +1 m path (box half width 1 + ego half width 1.15 > 1 m offset) too, while an
     # object 6 m to the side does not matter
@@ -151,7 +151,7 @@ def test_generator_red_light_stop():
     red = [np.array([[44.0, 2.0], [40.0, 2.0], [40.0, -2.0], [44.0, -2.0]])]
     out = jax.jit(pc.generate_proposals)(cl, m, 8.0, 10.0, _straight_obstacles(red=red))
     idm = np.asarray(out["idm"])
-    assert (idm[4, :, 0] + pc.EGO_FRONT).max() < 40.0  # stops before the red connector
+    assert (idm[4, :, 0] - 20.0 + pc.EGO_FRONT).max() < 40.0  # stops before the red connector
     assert not bool(np.asarray(out["collided_red"]).any())
 
 
