@@ -5,7 +5,9 @@
 DIR/scenarios (or DIR itself), compares with DIR/reference_<version>.json, prints per-metric
 agreement and the worst cases, and exits 1 when the agreement bar is missed:
 NC, DAC, TTC, C equal on >= 98 % of candidates; |dEP| <= 0.02 on >= 95 %;
-|dPDMS| <= 0.02 on >= 95 % and mean |dPDMS| <= 0.01 (v2: the same with EPDMS and the v2 metrics).
+|dPDMS| <= 0.02 on >= 95 % and mean |dPDMS| <= 0.01 (v2: the same with EPDMS and the v2 metrics;
+for candidates without previous poses, our EPDMS is recomputed with EC := 1 for the comparison,
+since metrics_v2 drops EC and its weight there while the reference's final EPDMS assumes EC = 1).
 """
 
 from __future__ import annotations
@@ -66,6 +68,13 @@ def score_scenario(path, version="v1", pdm_closed_poses=None, config=None):
     return names, res
 
 
+def _epdms_ec1(out, k):
+    """EPDMS of candidate k with EC := 1 (the reference's convention without a previous frame)."""
+    g = lambda key: float(out[key][k])
+    mult = g("nc") * g("dac") * g("ddc") * g("tlc")
+    return mult * (5 * g("ep") + 5 * g("ttc") + 2 * g("lk") + 2 * g("hc") + 2.0) / 16.0
+
+
 def _load_reference(directory: Path, version: str):
     ref_path = directory / f"reference_{version}.json"
     if not ref_path.exists():
@@ -110,6 +119,10 @@ def compare_reference(directory, version="v1", reference_pdm_closed=False, verbo
                 if theirs is None:  # EC without previous_poses
                     continue
                 mine = float(out[key][k])
+                if version == "v2" and col == "EPDMS" and rc.get("ec_assumed"):
+                    # metrics_v2 drops EC and its weight (/ 14) without a previous frame; the
+                    # reference's final EPDMS assumes EC = 1 there: compare in that convention
+                    mine = _epdms_ec1(out, k)
                 diffs[col].append(abs(mine - float(theirs)))
                 rows.append((name, cand, col, mine, float(theirs)))
     stats = {}
