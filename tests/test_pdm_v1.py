@@ -423,3 +423,68 @@ def test_fixture_agreement_bar_v1(fixtures_dir):
     assert st["EP"]["within_frac"] >= 0.95, st["EP"]
     assert st["PDMS"]["within_frac"] >= 0.95 and st["PDMS"]["mean_abs"] <= 0.01, st["PDMS"]
     assert res["passed"]
+
+
+def _sequential_ignore_list(active, counts):
+    """NAVSIM's loops, literally: events in order; skip ignored agents; an infraction scores 0,
+    anything else puts the agent on the ignore list. Returns score [K]."""
+    E, K, A = active.shape
+    score = np.ones(K)
+    for k in range(K):
+        ignored = set()
+        for e in range(E):
+            for a in range(A):
+                if not active[e, k, a] or a in ignored:
+                    continue
+                if counts[e, k, a]:
+                    score[k] = 0.0
+                else:
+                    ignored.add(a)
+    return score
+
+
+def test_vectorised_ignore_lists_match_sequential_loops():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        active = rng.random((30, 5, 4)) < 0.15
+        counts = rng.random((30, 5, 4)) < 0.3
+        want = _sequential_ignore_list(active, counts)
+        a, c = jnp.asarray(active), jnp.asarray(counts)
+        order = jnp.arange(30)[:, None, None]
+        first_count = jnp.min(jnp.where(a & c, order, 99), axis=0)
+        first_skip = jnp.min(jnp.where(a & ~c, order, 99), axis=0)
+        got = np.where(np.asarray(jnp.any(first_count < first_skip, axis=-1)), 0.0, 1.0)
+        np.testing.assert_array_equal(got, want)
+
+
+def test_ttc_and_nc_match_sequential_loops_on_fixture(fixtures_dir):
+    """Scorer output == NAVSIM's sequential loops applied to our per-event geometry (a crowded scene)."""
+    f = fixtures_dir / "pdm_reference" / "scenarios" / "pub_006_intersection.json"
+    scene = scene_from_json(f)
+    _, poses, _, _ = candidate_arrays(f)
+
+    @jax.jit
+    def run(sc, tr):
+        st = S.simulate_trajectories(tr, sc.ego_state)
+        co = M.ego_coords(st)
+        ar = M.ego_areas(sc, co)
+        inter = M.rear_axle_in_intersection(sc, st)
+        return (M.ttc_events(sc, st, ar, inter), M.time_to_collision(sc, st, ar, inter),
+                M.collision_events(sc, st, co, ar), M.no_at_fault_collision(sc, st, co, ar))
+
+    (act, cnt), ttc, (ov, fault), nc = run(scene, poses)
+    np.testing.assert_array_equal(np.asarray(ttc), _sequential_ignore_list(np.asarray(act), np.asarray(cnt)))
+    ov, fault = np.asarray(ov), np.asarray(fault)
+    pen = np.where(np.asarray(scene.agent_is_agent), 0.0, 0.5)
+    want = np.ones(ov.shape[1])
+    for k in range(ov.shape[1]):
+        ignored = set()
+        for t in range(ov.shape[0]):
+            for a in range(ov.shape[2]):
+                if ov[t, k, a] and a not in ignored:
+                    if fault[t, k, a]:
+                        want[k] = min(want[k], pen[a])  # at-fault hits are not ignored afterwards
+                    else:
+                        ignored.add(a)
+    np.testing.assert_array_equal(np.asarray(nc), want)
+    assert np.asarray(act).any() and (np.asarray(ttc) == 0).any()  # the scene exercises the logic

@@ -229,6 +229,14 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
 # --------------------------------------------------------------------------
 
 
+def collision_events(scene, states, coords, areas):
+    """`collision_classes` at every step: overlap, at_fault `[T, K, A]` bool."""
+    T = states.shape[1]
+    return jax.vmap(
+        lambda st, co, mu, nd, t: collision_classes(scene, st, co, mu, nd, t), in_axes=(1, 1, 1, 1, 0)
+    )(states, coords, areas["multiple_lanes"], areas["non_drivable"], jnp.arange(T))
+
+
 def no_at_fault_collision(scene, states, coords, areas):
     """NC `[K]` in {0, 0.5, 1} (NAVSIM `_calculate_no_at_fault_collision`).
 
@@ -243,9 +251,7 @@ def no_at_fault_collision(scene, states, coords, areas):
     """
     T = states.shape[1]
     ts = jnp.arange(T)
-    overlap, at_fault = jax.vmap(
-        lambda st, co, mu, nd, t: collision_classes(scene, st, co, mu, nd, t), in_axes=(1, 1, 1, 1, 0)
-    )(states, coords, areas["multiple_lanes"], areas["non_drivable"], ts)  # [T, K, A]
+    overlap, at_fault = collision_events(scene, states, coords, areas)  # [T, K, A]
     big = jnp.int32(T + 1)
     tt = ts[:, None, None]
     first_fault = jnp.min(jnp.where(overlap & at_fault, tt, big), axis=0)  # [K, A]
@@ -325,16 +331,10 @@ def ego_progress_v1(progress, multiplier, ref_progress, ref_multiplier):
 # --------------------------------------------------------------------------
 
 
-def time_to_collision(scene, states, areas, in_intersection, num_start_steps=None):
-    """TTC `[K]` in {0, 1} (NAVSIM `_calculate_ttc`).
-
-    For start steps t (all T in v1) and projections s in (0, 3, 6, 9) steps, in that order, the ego
-    box moved by speed * s * 0.1 s along its heading is tested against the agents at step t + s.
-    Skipped while the ego speed < 5e-3 m/s or for an agent on the ignore list. An overlap counts
-    (TTC = 0) if the agent's centroid is within 30 deg of the ego heading seen from the rear axle,
-    or if the ego is in multiple lanes / off the drivable area / with its rear axle in an
-    intersection and the agent is not > 150 deg behind; otherwise the agent is ignored from then on.
-    """
+def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
+    """TTC events in NAVSIM's loop order (start step t outer, projection s in (0, 3, 6, 9) inner):
+    `active` (projected ego box touches a valid agent while the ego moves >= 5e-3 m/s) and
+    `counts` (the overlap is an infraction), each `[E, K, A]` bool."""
     K, T = states.shape[0], states.shape[1]
     A = scene.agent_boxes.shape[1]
     n_obs = scene.agent_boxes.shape[0]
@@ -360,11 +360,25 @@ def time_to_collision(scene, states, areas, in_intersection, num_start_steps=Non
         counts = (cos > COS_AHEAD) | (flag[:, t][:, None] & ~(cos < COS_BEHIND))
         return active, counts
 
-    active, counts = jax.lax.map(lambda ts: event(ts[0], ts[1]), jnp.stack([jnp.asarray(pt), jnp.asarray(ps)], -1))  # [E, K, A]
+    return jax.lax.map(lambda ts: event(ts[0], ts[1]), jnp.stack([jnp.asarray(pt), jnp.asarray(ps)], -1))  # [E, K, A]
+
+
+def time_to_collision(scene, states, areas, in_intersection, num_start_steps=None):
+    """TTC `[K]` in {0, 1} (NAVSIM `_calculate_ttc`).
+
+    For start steps t (all T in v1) and projections s in (0, 3, 6, 9) steps, in that order, the ego
+    box moved by speed * s * 0.1 s along its heading is tested against the agents at step t + s.
+    Skipped while the ego speed < 5e-3 m/s or for an agent on the ignore list. An overlap counts
+    (TTC = 0) if the agent's centroid is within 30 deg of the ego heading seen from the rear axle,
+    or if the ego is in multiple lanes / off the drivable area / with its rear axle in an
+    intersection and the agent is not > 150 deg behind; otherwise the agent is ignored from then on.
+    """
+    active, counts = ttc_events(scene, states, areas, in_intersection, num_start_steps)
+    n_events = active.shape[0]
     # An agent whose first active event does not count is ignored from then on; one whose first
     # active event counts sets TTC = 0 (NAVSIM's sequential ignore list, reduced in event order).
-    order = jnp.arange(len(pairs))[:, None, None]
-    big = jnp.int32(len(pairs) + 1)
+    order = jnp.arange(n_events)[:, None, None]
+    big = jnp.int32(n_events + 1)
     first_count = jnp.min(jnp.where(active & counts, order, big), axis=0)
     first_skip = jnp.min(jnp.where(active & ~counts, order, big), axis=0)
     violated = jnp.any(first_count < first_skip, axis=-1)
