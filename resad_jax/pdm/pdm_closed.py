@@ -329,6 +329,60 @@ def box_intersects_corridor(boxes, corridor):
     return hit_r | hit_j
 
 
+def _moving_boxes_vs_corridor(boxes, dxy, corridor):
+    """Precomputes the SAT test of translating boxes `[N, 5]` (velocity `dxy [N, 2]`, heading
+    fixed) against the corridor; returns `hits(delta) -> [N]` for a time offset `delta` (s)."""
+    _, rvalid, joints, jvalid, rect_box = corridor
+    ha, hb = boxes[:, None, 2], rect_box[None, :, 2]
+    ang = jnp.stack(jnp.broadcast_arrays(ha, ha + np.pi / 2, hb, hb + np.pi / 2), -1)  # [N, S, 4]
+    axes = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [N, S, 4, 2]
+    ca = box_corners(boxes)  # [N, 4, 2]
+    cb = box_corners(rect_box)  # [S, 4, 2]
+    pa = jnp.einsum("ncd,nsjd->nsjc", ca, axes)
+    pb = jnp.einsum("scd,nsjd->nsjc", cb, axes)
+    amin, amax = pa.min(-1), pa.max(-1)
+    bmin, bmax = pb.min(-1), pb.max(-1)
+    vel = jnp.einsum("nd,nsjd->nsj", dxy, axes)  # projected velocity [N, S, 4]
+    c, s_ = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
+
+    def hits(delta):
+        sh = vel * delta
+        sep = jnp.any((amax + sh < bmin) | (bmax < amin + sh), -1)  # [N, S]
+        hit_r = jnp.any(~sep & rvalid[None], -1)
+        d = joints[None] - (boxes[:, None, :2] + dxy[:, None, :] * delta)  # [N, J, 2]
+        lx = c[:, None] * d[..., 0] + s_[:, None] * d[..., 1]
+        ly = -s_[:, None] * d[..., 0] + c[:, None] * d[..., 1]
+        ex = jnp.maximum(jnp.abs(lx) - boxes[:, None, 3] / 2, 0.0)
+        ey = jnp.maximum(jnp.abs(ly) - boxes[:, None, 4] / 2, 0.0)
+        hit_j = jnp.any((ex * ex + ey * ey <= (EGO_WIDTH / 2.0) ** 2) & jvalid[None], -1)
+        return hit_r | hit_j
+
+    return hits
+
+
+def polygons_near_polyline(poly, pmask, points, mask, half_width):
+    """Whether padded polygons `[R, V, 2]` intersect the polyline `points [Q, 2]` (valid first)
+    buffered by `half_width` (end segments extended by `half_width`, so the square caps become
+    slightly larger rounded ones -- a cheaper stand-in for the exact corridor, used for the
+    red-light areas)."""
+    n = jnp.sum(mask)
+    a, b = points[:-1], points[1:]
+    seg_valid = jnp.arange(a.shape[0]) < n - 1
+    d = b - a
+    ln = jnp.hypot(d[:, 0], d[:, 1])
+    u = d / jnp.where(ln > 0, ln, 1.0)[:, None]
+    first = jnp.arange(a.shape[0]) == 0
+    last = jnp.arange(a.shape[0]) == n - 2
+    a = a - jnp.where(first[:, None], half_width * u, 0.0)
+    b = b + jnp.where(last[:, None], half_width * u, 0.0)
+    e1, e2, em = _edges(poly, pmask)  # [R, V, 2]
+    dist = segment_distance(e1[:, :, None], e2[:, :, None], a[None, None], b[None, None])  # [R, V, S]
+    dist = jnp.where(em[:, :, None] & seg_valid[None, None], dist, jnp.inf)
+    near = jnp.min(dist, axis=(-2, -1)) <= half_width
+    inside = points_in_polygon(points[:1], poly, pmask)[..., 0]
+    return near | inside
+
+
 def intersects_corridor(poly, pmask, corridor):
     """Whether polygons `[..., V, 2]` intersect the buffered corridor."""
     rect, rvalid, joints, jvalid, _ = corridor
@@ -385,18 +439,20 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
 
     N = obstacles.boxes.shape[0]
     R = obstacles.red_polygons.shape[0]
-    red_inter = intersects_corridor(obstacles.red_polygons, obstacles.red_vertex_mask, corridor) & obstacles.red_valid
+    red_inter = polygons_near_polyline(
+        obstacles.red_polygons, obstacles.red_vertex_mask, corridor_pts, corridor_mask, EGO_WIDTH / 2.0
+    ) & obstacles.red_valid
     red_centroid = polygon_centroid(obstacles.red_polygons, obstacles.red_vertex_mask)
     red_progress = path_project(path, red_centroid) if R > 0 else jnp.zeros((0,))
     box_mask = jnp.ones((N, 4), bool)
+    moving_box_hits = _moving_boxes_vs_corridor(obstacles.boxes, obstacles.dxy, corridor)
 
     def leading(t, states_prev, idm_prev):
         # forecast observation at time t (even): polygons translated by dxy * t * dt
         delta = (t // LEADING_AGENT_UPDATE_RATE) * LEADING_AGENT_UPDATE_RATE * DT
         corners = box_corners(obstacles.boxes) + obstacles.dxy[:, None, :] * delta  # [N, 4, 2]
         centroid = obstacles.boxes[:, :2] + obstacles.dxy * delta
-        moved = obstacles.boxes.at[:, :2].set(centroid)
-        inter = box_intersects_corridor(moved, corridor) & obstacles.valid & ~collided
+        inter = moving_box_hits(delta) & obstacles.valid & ~collided
         obj_progress = path_project(path, centroid) if N > 0 else jnp.zeros((0,))
         # per-proposal candidates (vectorised), then NAVSIM's buffer shared across proposals (scan)
         ego_prog = idm_prev[:, 0]  # [L]
@@ -432,18 +488,20 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
     states0 = jnp.broadcast_to(pose0, (L, 3))
     lead0 = jnp.zeros((L, 3), idm0.dtype)
 
-    def step(carry, t):
+    def step(carry, i):
+        # steps t = 2i + 1 (odd: keeps the previous leading state; all zeros before the first
+        # refresh) and t = 2i + 2 (even: refreshed from the states at t - 1)
         idm_prev, states_prev, lead_prev = carry
-        lead = jax.lax.cond(
-            t % LEADING_AGENT_UPDATE_RATE == 0,
-            lambda: leading(t, states_prev, idm_prev),
-            lambda: lead_prev,
-        )
-        idm = _idm_step(idm_prev, lead, target_velocities)
-        states = path_interpolate(path, idm[:, 0])
-        return (idm, states, lead), (idm, states)
+        idm1 = _idm_step(idm_prev, lead_prev, target_velocities)
+        states1 = path_interpolate(path, idm1[:, 0])
+        lead = leading(2 * i + 2, states1, idm1)
+        idm2 = _idm_step(idm1, lead, target_velocities)
+        states2 = path_interpolate(path, idm2[:, 0])
+        return (idm2, states2, lead), (jnp.stack([idm1, idm2]), jnp.stack([states1, states2]))
 
-    _, (idms, states) = jax.lax.scan(step, (idm0, states0, lead0), jnp.arange(1, NUM_POSES + 1))
+    _, (idms, states) = jax.lax.scan(step, (idm0, states0, lead0), jnp.arange(NUM_POSES // 2))
+    idms = idms.reshape((NUM_POSES,) + idms.shape[2:])
+    states = states.reshape((NUM_POSES,) + states.shape[2:])
     poses = jnp.concatenate([states0[None], states], 0).transpose(1, 0, 2)
     idm_all = jnp.concatenate([idm0[None], idms], 0).transpose(1, 0, 2)
     return poses, idm_all
