@@ -1,3 +1,5 @@
-"""jnp PDM score (NAVSIM v1 PDMS; v2 EPDMS in metrics_v2) -- see resad_jax/pdm/README.md."""
+"""jnp NAVSIM PDM score: v1 PDMS (scene, simulate, metrics, score) and v2 EPDMS (metrics_v2),
+with PDM-Closed (pdm_closed) as the EP reference. See resad_jax/pdm/README.md."""
 
-from resad_jax.pdm.scene import ScoringScene, SceneError, scene_from_json, stack_scenes  # noqa: F401
+from resad_jax.pdm.scene import ScoringScene, SceneError, candidate_arrays, scene_from_json, stack_scenes  # noqa: F401
+from resad_jax.pdm.score import reference_states, score_trajectories, score_trajectories_jit  # noqa: F401
