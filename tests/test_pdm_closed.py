@@ -38,20 +38,20 @@ def test_path_interpolate_and_project_match_numpy(offset):
     pad = np.zeros((P, 3))
     pad[: len(cl)] = cl
     mask = np.arange(P) < len(cl)
-    path = pc.make_path(jnp.asarray(pad), jnp.asarray(mask), offset)
+    path = jax.jit(pc.make_path)(jnp.asarray(pad), jnp.asarray(mask), offset)
     ref_xyh, ref_prog = _np_path(cl, offset)
     np.testing.assert_allclose(np.asarray(path.progress)[: len(cl)], ref_prog, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(float(path.length), ref_prog[-1], rtol=1e-6)
     # interpolation (scipy interp1d on progress, clipped to [1e-5, length])
     d = np.array([-3.0, 0.0, 7.3, 21.0, 33.3, ref_prog[-1] + 5.0])
-    got = np.asarray(pc.path_interpolate(path, jnp.asarray(d)))
+    got = np.asarray(jax.jit(pc.path_interpolate)(path, jnp.asarray(d)))
     dc = np.clip(d, 1e-5, ref_prog[-1])
     exp = np.stack([np.interp(dc, ref_prog, ref_xyh[:, c]) for c in range(3)], -1)
     exp[:, 2] = np.arctan2(np.sin(exp[:, 2]), np.cos(exp[:, 2]))
     np.testing.assert_allclose(got, exp, atol=2e-4)
     # projection: brute force nearest point on the polyline
     pts = np.array([[5.0, 3.0], [30.0, -2.0], [-4.0, 1.0], [70.0, 20.0]])
-    got_p = np.asarray(pc.path_project(path, jnp.asarray(pts)))
+    got_p = np.asarray(jax.jit(pc.path_project)(path, jnp.asarray(pts)))
     for p, g in zip(pts, got_p):
         best, arc = np.inf, 0.0
         for i in range(len(cl) - 1):
@@ -65,15 +65,16 @@ def test_path_interpolate_and_project_match_numpy(offset):
 
 
 def test_polygon_distance_hand_values():
+    pdist = jax.jit(pc.polygon_distance)
     sq = lambda cx, cy, h: jnp.array([[cx + h, cy + h], [cx - h, cy + h], [cx - h, cy - h], [cx + h, cy - h]])
     m4 = jnp.ones(4, bool)
-    assert float(pc.polygon_distance(sq(0, 0, 1), m4, sq(5, 0, 1), m4)) == pytest.approx(3.0, abs=1e-6)
-    assert float(pc.polygon_distance(sq(0, 0, 1), m4, sq(3, 3, 1), m4)) == pytest.approx(math.sqrt(2.0), abs=1e-6)
-    assert float(pc.polygon_distance(sq(0, 0, 1), m4, sq(1.5, 0, 1), m4)) == 0.0  # overlap
-    assert float(pc.polygon_distance(sq(0, 0, 3), m4, sq(0, 0, 1), m4)) == 0.0  # containment
+    assert float(pdist(sq(0, 0, 1), m4, sq(5, 0, 1), m4)) == pytest.approx(3.0, abs=1e-6)
+    assert float(pdist(sq(0, 0, 1), m4, sq(3, 3, 1), m4)) == pytest.approx(math.sqrt(2.0), abs=1e-6)
+    assert float(pdist(sq(0, 0, 1), m4, sq(1.5, 0, 1), m4)) == 0.0  # overlap
+    assert float(pdist(sq(0, 0, 3), m4, sq(0, 0, 1), m4)) == 0.0  # containment
     # padded vertices are ignored
     tri = jnp.array([[4.0, -1.0], [6.0, 0.0], [4.0, 1.0], [99.0, 99.0]])
-    assert float(pc.polygon_distance(sq(0, 0, 1), m4, tri, jnp.array([1, 1, 1, 0], bool))) == pytest.approx(3.0)
+    assert float(pdist(sq(0, 0, 1), m4, tri, jnp.array([1, 1, 1, 0], bool))) == pytest.approx(3.0)
     c = pc.polygon_centroid(jnp.array([[0.0, 0.0], [4.0, 0.0], [4.0, 2.0], [0.0, 2.0], [0.0, 0.0]]),
                             jnp.array([1, 1, 1, 1, 0], bool))
     np.testing.assert_allclose(np.asarray(c), [2.0, 1.0], atol=1e-6)
