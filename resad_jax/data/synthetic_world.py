@@ -97,6 +97,8 @@ class Path:
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         t = polyline_tangents(self.xy)
         self.heading = np.arctan2(t[:, 1], t[:, 0])
+        self._hu = np.unwrap(self.heading)
+        self._cos, self._sin = np.cos(self.heading), np.sin(self.heading)
         self.length = float(self.s[-1])
         # curvature from heading change per arc length
         dh = np.angle(np.exp(1j * np.gradient(np.unwrap(self.heading))))
@@ -105,10 +107,16 @@ class Path:
 
     def interp(self, s):
         """Position [.., 2] and heading [..] at arc length ``s`` (clamped to the path)."""
+        if np.ndim(s) == 0:
+            s = min(max(float(s), 0.0), self.length)
+            x = np.interp(s, self.s, self.xy[:, 0])
+            y = np.interp(s, self.s, self.xy[:, 1])
+            h = float(np.interp(s, self.s, self._hu))
+            return np.array([x, y]), math.remainder(h, 2 * math.pi)
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)
         x = np.interp(s, self.s, self.xy[:, 0])
         y = np.interp(s, self.s, self.xy[:, 1])
-        h = np.interp(s, self.s, np.unwrap(self.heading))
+        h = np.interp(s, self.s, self._hu)
         return np.stack([x, y], axis=-1), np.angle(np.exp(1j * h))
 
     def curvature_at(self, s):
@@ -120,16 +128,17 @@ class Path:
         Returns (s [M], lateral [M] (left positive), index of the nearest vertex). Uses the nearest
         vertex and its tangent (vertices are <= 1 m apart)."""
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-        i0 = int(np.searchsorted(self.s, s_lo, side="left")) if np.isfinite(s_lo) else 0
-        i1 = int(np.searchsorted(self.s, s_hi, side="right")) if np.isfinite(s_hi) else len(self.s)
-        i0 = min(max(i0 - 1, 0), len(self.s) - 1)
-        i1 = max(min(i1 + 1, len(self.s)), i0 + 1)
+        n = len(self.s)
+        i0 = int(self.s.searchsorted(s_lo)) if s_lo > -1e300 else 0
+        i1 = int(self.s.searchsorted(s_hi, side="right")) if s_hi < 1e300 else n
+        i0 = min(max(i0 - 1, 0), n - 1)
+        i1 = max(min(i1 + 1, n), i0 + 1)
         seg = self.xy[i0:i1]
-        d2 = ((pts[:, None, :] - seg[None, :, :]) ** 2).sum(-1)
-        k = np.argmin(d2, axis=1) + i0
+        dx = pts[:, 0:1] - seg[None, :, 0]
+        dy = pts[:, 1:2] - seg[None, :, 1]
+        k = (dx * dx + dy * dy).argmin(axis=1) + i0
         rel = pts - self.xy[k]
-        h = self.heading[k]
-        c, sn = np.cos(h), np.sin(h)
+        c, sn = self._cos[k], self._sin[k]
         lon = rel[:, 0] * c + rel[:, 1] * sn
         lat = -rel[:, 0] * sn + rel[:, 1] * c
         return self.s[k] + lon, lat, k

@@ -1,0 +1,493 @@
+"""Synthetic NAVSIM-format datasets: a procedural driving world written through the NAVSIM writer.
+
+    python -m resad_jax.data.synthetic --out data/synthetic --train-logs 20 --test-logs 5 --seed 0 \\
+        [--image-size 480 270] [--frames-per-log 30] [--workers 2] [--stats] [--overwrite]
+
+Writes ``<out>/maps`` (one nuPlan GeoPackage for ``us-nv-las-vegas-strip`` + stubs),
+``<out>/navsim_logs/{train,test}/<log>.pkl`` (OpenScene frame dicts, 2 Hz),
+``<out>/sensor_blobs/{train,test}/<log>/{CAM_*,MergedPointCloud}/<token>.{jpg,pcd}``,
+``<out>/scene_filters/{navtrain,navtest}.yaml`` (NAVSIM scene filters: 4 history + 10 future
+frames, frame_interval 1, tokens of every window whose current frame has a route) and
+``<out>/synthetic_meta/<split>/<log>.json`` (per-frame behaviour tags, used by ``--stats``).
+
+Pieces: `synthetic_world.WorldMap` (road network -> GeoPackage layers), `synthetic_sim` (traffic +
+the ego expert, 10 Hz), `synthetic_render` (cameras, LiDAR). Deterministic: the map depends on
+``--seed`` only, log ``i`` of split ``k`` on (seed, k, i); the same arguments give byte-identical
+files (also with a different ``--workers``). Image size only changes the images and intrinsics.
+
+Deviations from real NAVSIM data (on purpose): one map location; 8 cameras of which CAM_L0, CAM_F0,
+CAM_R0 are rendered and the other five are plain sky/ground images (``--all-cameras`` renders them
+too); camera distortion is zero (images are rendered undistorted); one spinning LiDAR instead of
+five merged ones; ``anns`` cover objects within 70 m; annotated classes: vehicle, pedestrian,
+bicycle, traffic_cone, barrier.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from resad_jax.data import writer as W
+from resad_jax.data.navsim import driving_command_from_centerline
+from resad_jax.data.scene import CAMERA_NAMES
+from resad_jax.data.synthetic_render import (
+    COLORS, RENDERED_CAMERAS, CameraRenderer, CameraRig, GroundPainter, Lidar)
+from resad_jax.data.synthetic_sim import (
+    EGO_HEIGHT, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH, SCENARIO_WEIGHTS, SCENARIOS, simulate)
+from resad_jax.data.synthetic_world import TURN_LEFT, TURN_RIGHT, WorldMap
+
+LOCATION = "us-nv-las-vegas-strip"
+ANN_RADIUS = 70.0
+SPLIT_IDS = {"train": 1, "test": 2}
+BEHAVIOURS = ("red_light", "yield_pedestrian", "pass_obstacle", "cut_in", "lead_brake", "follow_cyclist",
+              "turn_left", "turn_right", "lane_change", "yield_left_turn", "follow_vehicle", "curve",
+              "start_from_stop", "stopped", "cruise")
+
+
+# --------------------------------------------------------------------------------------------------
+# World -> NAVSIM
+# --------------------------------------------------------------------------------------------------
+
+
+def map_layers(world: WorldMap) -> dict:
+    """The world's GeoPackage layers in the writer's format {table: [feature dict]}."""
+    out = {}
+    for name, tab in world.layer_tables().items():
+        rows = []
+        for r in tab["rows"]:
+            r = dict(r)
+            if tab["geometry_type"] == "POINT":
+                r["geometry"] = np.asarray(r["geometry"]).reshape(-1)[:2]
+            rows.append(r)
+        out[name] = rows
+    return out
+
+
+def route_elements(world: WorldMap, route_ids: list, element: int) -> list:
+    """Lane-level elements from `element` following the roadblock route (a lane that cannot make
+    the next roadblock connector continues from that connector's first connector)."""
+    out = [element]
+    rb = world.roadblock_of(element)
+    if rb not in route_ids:
+        return out
+    cur = element
+    for nxt in route_ids[route_ids.index(rb) + 1:]:
+        if cur in world.lanes:
+            gc = world.group_connectors.get(nxt)
+            if gc is None:
+                break
+            con = next((c for c in gc.connectors if world.connectors[c].exit_lane == cur), gc.connectors[0])
+            out.append(con)
+            cur = con
+        else:
+            lane = world.connectors[cur].entry_lane
+            if world.lanes[lane].group != nxt:
+                break
+            out.append(lane)
+            cur = lane
+    if cur in world.connectors:
+        out.append(world.connectors[cur].entry_lane)
+    return out
+
+
+def _log_name(rng, split_id: int, idx: int) -> str:
+    mo, d, h, mi, se = (int(rng.integers(1, 13)), int(rng.integers(1, 29)), int(rng.integers(6, 20)),
+                        int(rng.integers(0, 60)), int(rng.integers(0, 60)))
+    return f"2021.{mo:02d}.{d:02d}.{h:02d}.{mi:02d}.{se:02d}_veh-{10 + split_id:02d}_{idx:05d}_{int(rng.integers(0, 99999)):05d}"
+
+
+def _ego_frame_boxes(snap, world, ego_xy, ego_h):
+    """Render/LiDAR box dicts (ego frame) for agents, buildings and traffic lights."""
+    c, s = math.cos(ego_h), math.sin(ego_h)
+
+    def to_ego(xy):
+        d = np.asarray(xy, float) - ego_xy
+        return np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c])
+
+    boxes = []
+    for o in snap["objects"]:
+        b = o["box"]
+        if np.hypot(*(b[:2] - ego_xy)) > 150:
+            continue
+        p = to_ego(b[:2])
+        boxes.append(dict(center=(p[0], p[1], 0.0), yaw=b[2] - ego_h, l=b[3], w=b[4], h=o["height"],
+                          color=o["color"], intensity=0.5))
+    for bd in world.buildings:
+        if np.hypot(*(bd[:2] - ego_xy)) > 170:
+            continue
+        p = to_ego(bd[:2])
+        g = 150
+        boxes.append(dict(center=(p[0], p[1], 0.0), yaw=bd[2] - ego_h, l=bd[3], w=bd[4], h=bd[5],
+                          color=(g, g - 10, g - 25), intensity=0.3))
+    for lh in world.light_heads:
+        if np.hypot(*(lh["pos"] - ego_xy)) > 120:
+            continue
+        inter = world.intersections[lh["intersection"]]
+        st = inter.phase_state(lh["phase"], snap["t"] + snap["t0"])
+        col = {0: (40, 230, 80), 1: (250, 200, 30), 2: (240, 30, 30)}[st]
+        p = to_ego(lh["pos"])
+        yaw = lh["heading"] - ego_h
+        boxes.append(dict(center=(p[0], p[1], 0.0), yaw=yaw, l=0.25, w=0.25, h=4.6, color=(60, 60, 60),
+                          intensity=0.3))
+        boxes.append(dict(center=(p[0], p[1], 4.6), yaw=yaw, l=0.45, w=0.45, h=1.1, color=col,
+                          intensity=0.6))
+    return boxes
+
+
+def _plain_image(width: int, height: int) -> np.ndarray:
+    """A plain camera image: sky over ground."""
+    img = np.empty((height, width, 3), np.uint8)
+    img[: height // 2] = COLORS["sky_horizon"]
+    img[height // 2:] = COLORS["grass"]
+    return img
+
+
+def generate_log(args) -> dict:
+    """Simulate, render and write one log. Returns its metadata (tags, counts, timing)."""
+    (out, split, idx, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite, jpeg_q) = args
+    t_start = time.time()
+    world = _world_cache(seed)
+    ss = np.random.SeedSequence([seed, SPLIT_IDS.get(split, 9), idx])
+    rng = np.random.default_rng(ss.spawn(1)[0])
+    log_name = _log_name(rng, SPLIT_IDS.get(split, 9), idx)
+    scenario = SCENARIOS[int(rng.choice(len(SCENARIOS), p=np.asarray(SCENARIO_WEIGHTS) / sum(SCENARIO_WEIGHTS)))]
+    ep, snaps, tries, rejects = simulate(world, ss.spawn(2)[1], scenario, num_frames)
+    for sn in snaps:
+        sn["t0"] = ep.t0
+    route = [str(r) for r in ep.final_route()]
+    route_int = [int(r) for r in route]
+    rig = CameraRig(width, height)
+    cams_rendered = CAMERA_NAMES if all_cameras else RENDERED_CAMERAS
+    renderer = _renderer_cache(width, height, tuple(cams_rendered))
+    painter = _painter_cache(seed)
+    lidar = Lidar(**lidar_cfg)
+    sensor_root = Path(out) / "sensor_blobs" / split
+    log_token = "%016x" % int(rng.integers(0, 2 ** 63))
+    t0_us = 1_620_000_000_000_000 + int(rng.integers(0, 10 ** 9)) * 1000
+    plain = _plain_image(width, height)
+    frames, meta_frames = [], []
+    for k, sn in enumerate(snaps):
+        token = "%016x" % int(rng.integers(0, 2 ** 63))
+        ex, eh = sn["ego_xy"], sn["ego_heading"]
+        gxy = ex + world.origin
+        # dynamics in the ego frame (rear axle): vx, vy = 0, ax, ay = v^2 kappa
+        v, a = sn["ego_v"], sn["ego_a"]
+        dyn = (v, 0.0, a, v * v * sn["ego_curv"])
+        # annotations
+        c, s = math.cos(eh), math.sin(eh)
+        gt_boxes, names, vels, tracks = [], [], [], []
+        for o in sn["objects"]:
+            b = o["box"]
+            d = b[:2] - ex
+            if np.hypot(*d) > ANN_RADIUS:
+                continue
+            x, y = d[0] * c + d[1] * s, -d[0] * s + d[1] * c
+            vv = o["velocity"]
+            gt_boxes.append([x, y, o["height"] / 2, b[3], b[4], o["height"], math.remainder(b[2] - eh, 2 * math.pi)])
+            vels.append([vv[0] * c + vv[1] * s, -vv[0] * s + vv[1] * c, 0.0])
+            names.append(o["kind"])
+            tracks.append(o["track"])
+        anns = dict(gt_boxes=np.asarray(gt_boxes, float).reshape(-1, 7), gt_names=np.asarray(names, dtype=str),
+                    gt_velocity_3d=np.asarray(vels, float).reshape(-1, 3),
+                    instance_tokens=["%016x" % int(rng.integers(0, 2 ** 63)) for _ in names],
+                    track_tokens=tracks)
+        # driving command from the route centreline
+        elems = route_elements(world, route_int, sn["ego_element"])
+        cl = np.concatenate([world.element_path(e).xy for e in elems]) + world.origin
+        cmd = driving_command_from_centerline(cl, (gxy[0], gxy[1], eh))
+        lights = [(cid, st == 2) for cid, st in sorted(sn["lights"].items())]
+        # sensors
+        boxes = _ego_frame_boxes(sn, world, ex, eh)
+        tex = painter.texture(ex, eh)
+        cams = {}
+        for name in CAMERA_NAMES:
+            rel = W.sensor_path(log_name, name, token)
+            img = renderer.render(name, tex, boxes) if name in cams_rendered else plain
+            W.write_jpeg(sensor_root / rel, img, quality=jpeg_q, overwrite=overwrite)
+            cams[name] = dict(data_path=rel, **rig.calibration(name))
+        ego_box = dict(center=(EGO_REAR_TO_CENTER, 0.0, 0.0), yaw=0.0, l=EGO_LENGTH, w=EGO_WIDTH, h=EGO_HEIGHT)
+        lrng = np.random.default_rng(np.random.SeedSequence([seed, SPLIT_IDS.get(split, 9), idx, k, 7]))
+        pts = lidar.scan(boxes, lrng, ego_box=ego_box)
+        lrel = W.sensor_path(log_name, "MergedPointCloud", token)
+        W.write_pcd(sensor_root / lrel, pts, overwrite=overwrite)
+        fr = W.make_frame(token=token, timestamp=t0_us + k * 500_000, log_name=log_name,
+                          ego_pose=(gxy[0], gxy[1], eh), ego_dynamic_state=dyn, roadblock_ids=route,
+                          traffic_lights=lights, driving_command=cmd, cams=cams, lidar_path=lrel, anns=anns,
+                          frame_idx=k, map_location=LOCATION, log_token=log_token,
+                          scene_name=f"scene-{idx:04d}", scene_token=log_token, vehicle_name="veh-synthetic",
+                          angular_velocity=(0.0, 0.0, v * sn["ego_curv"]))
+        frames.append(fr)
+        meta_frames.append(dict(token=token, tags=sn.get("tags", []), limit=sn["ego_limit"],
+                                lane_change=sn["ego_lane_change"], lc_reason=sn["lc_reason"],
+                                element=int(sn["ego_element"]),
+                                turn=int(world.connectors[sn["ego_element"]].turn)
+                                if sn["ego_element"] in world.connectors else -1,
+                                curvature=float(sn["ego_curv"]), speed=float(v)))
+    W.link_frames(frames)
+    W.write_log(out, split, log_name, frames, overwrite=overwrite)
+    meta = dict(log_name=log_name, split=split, scenario=scenario, tries=tries, rejects=rejects,
+                rerouted=bool(ep.rerouted), frames=meta_frames, seconds=time.time() - t_start)
+    mp_ = Path(out) / "synthetic_meta" / split / f"{log_name}.json"
+    mp_.parent.mkdir(parents=True, exist_ok=True)
+    mp_.write_text(json.dumps({k: v for k, v in meta.items() if k != "seconds"}, indent=1, sort_keys=True))
+    return meta
+
+
+_CACHE = {}
+
+
+def _world_cache(seed):
+    if ("world", seed) not in _CACHE:
+        _CACHE[("world", seed)] = WorldMap(seed)
+    return _CACHE[("world", seed)]
+
+
+def _painter_cache(seed):
+    if ("painter", seed) not in _CACHE:
+        _CACHE[("painter", seed)] = GroundPainter(_world_cache(seed))
+    return _CACHE[("painter", seed)]
+
+
+def _renderer_cache(w, h, names):
+    key = ("renderer", w, h, names)
+    if key not in _CACHE:
+        _CACHE[key] = CameraRenderer(CameraRig(w, h), names)
+    return _CACHE[key]
+
+
+# --------------------------------------------------------------------------------------------------
+# Dataset
+# --------------------------------------------------------------------------------------------------
+
+
+def estimate_size_mb(n_logs, num_frames, width, height, all_cameras, lidar_cfg) -> float:
+    px = width * height
+    rendered = 8 if all_cameras else 3
+    jpg = rendered * px * 0.35 + (8 - rendered) * (2000 + px * 0.01)
+    rays = lidar_cfg["beams"] * lidar_cfg["azimuth_steps"]
+    pcd = 24 * rays * 0.7 + 300
+    pkl = 9000
+    return n_logs * num_frames * (jpg + pcd + pkl) / 1e6
+
+
+def _progress(done, total, t0, stream=sys.stderr):
+    n = 30
+    k = int(n * done / max(total, 1))
+    el = time.time() - t0
+    eta = el / done * (total - done) if done else 0.0
+    stream.write(f"\r[{'#' * k}{'.' * (n - k)}] {done}/{total} logs  {el:5.1f}s  eta {eta:5.1f}s")
+    if done == total:
+        stream.write("\n")
+    stream.flush()
+
+
+def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image_size=(480, 270),
+             num_frames: int = 30, workers: int = 2, all_cameras: bool = False, lidar_cfg=None,
+             overwrite: bool = False, jpeg_quality: int = 90, train_split: str = "train",
+             test_split: str = "test", progress: bool = True, stream=sys.stderr) -> dict:
+    """Write a synthetic dataset to `out` (see module docstring). Returns {split: [log metadata]}."""
+    out = Path(out)
+    if num_frames < 14:
+        raise ValueError(f"num_frames={num_frames}: a NAVSIM scene needs 14 frames (4 history + 10 future)")
+    lidar_cfg = {**dict(beams=32, azimuth_steps=360, max_range=80.0, noise_m=0.02), **(lidar_cfg or {})}
+    logs_dir = out / "navsim_logs"
+    if logs_dir.exists() and any(logs_dir.rglob("*.pkl")) and not overwrite:
+        raise FileExistsError(f"{logs_dir}: already has logs (pass --overwrite to replace them)")
+    width, height = int(image_size[0]), int(image_size[1])
+    n = train_logs + test_logs
+    est = estimate_size_mb(n, num_frames, width, height, all_cameras, lidar_cfg)
+    print(f"synthetic: {train_logs} train + {test_logs} test logs x {num_frames} frames, images {width}x{height}, "
+          f"seed {seed}: estimated size {est:.0f} MB -> {out}", file=stream)
+    world = _world_cache(seed)
+    W.write_maps(out / "maps", {LOCATION: map_layers(world)}, overwrite=True)
+    jobs = [(str(out), train_split, i, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite,
+             jpeg_quality) for i in range(train_logs)]
+    jobs += [(str(out), test_split, i, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite,
+              jpeg_quality) for i in range(test_logs)]
+    t0 = time.time()
+    metas = []
+    if progress:
+        _progress(0, len(jobs), t0, stream)
+    if workers > 1 and len(jobs) > 1:
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        with ctx.Pool(workers) as pool:
+            for m in pool.imap_unordered(generate_log, jobs):
+                metas.append(m)
+                if progress:
+                    _progress(len(metas), len(jobs), t0, stream)
+    else:
+        for j in jobs:
+            metas.append(generate_log(j))
+            if progress:
+                _progress(len(metas), len(jobs), t0, stream)
+    by_split = collections.defaultdict(list)
+    for m in sorted(metas, key=lambda m: (m["split"], m["log_name"])):
+        by_split[m["split"]].append(m)
+    # scene filters: every window (4 + 10 frames, stride 1) of every log; all frames have a route
+    for split, name in ((train_split, "navtrain"), (test_split, "navtest")):
+        tokens, logs = [], []
+        for m in by_split.get(split, []):
+            fr = m["frames"]
+            logs.append(m["log_name"])
+            tokens += [fr[i]["token"] for i in range(3, len(fr) - 10)]
+        W.write_scene_filter(out / "scene_filters" / f"{name}.yaml", tokens=tokens, log_names=logs,
+                             frame_interval=1, overwrite=True)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) / 1e6
+    print(f"synthetic: wrote {len(metas)} logs in {time.time() - t0:.1f}s ({size:.0f} MB; "
+          f"{sum(m['tries'] - 1 for m in metas)} rejected episodes regenerated)", file=stream)
+    return dict(by_split)
+
+
+# --------------------------------------------------------------------------------------------------
+# Stats
+# --------------------------------------------------------------------------------------------------
+
+
+def scene_behaviour(meta_frames: list, i: int) -> str:
+    """Behaviour label of the scene whose current frame is `i`, from the tags of frames i..i+8 (the
+    current frame and the 4 s future), by priority (BEHAVIOURS order)."""
+    win = meta_frames[i: i + 9]
+    tags = set()
+    for f in win:
+        tags.update(f["tags"])
+    speeds = [f["speed"] for f in win]
+    lab = set()
+    if "red_light" in tags:
+        lab.add("red_light")
+    if "pedestrian" in tags:
+        lab.add("yield_pedestrian")
+    if any(f["lc_reason"] == "pass" for f in win) or "static" in tags:
+        lab.add("pass_obstacle")
+    if "cut_in" in tags:
+        lab.add("cut_in")
+    if "lead_brake" in tags:
+        lab.add("lead_brake")
+    if "cyclist" in tags:
+        lab.add("follow_cyclist")
+    if any(f["turn"] == TURN_LEFT for f in win):
+        lab.add("turn_left")
+    if any(f["turn"] == TURN_RIGHT for f in win):
+        lab.add("turn_right")
+    if any(f["lane_change"] for f in win):
+        lab.add("lane_change")
+    if "yield_left" in tags:
+        lab.add("yield_left_turn")
+    if "vehicle" in tags:
+        lab.add("follow_vehicle")
+    if any(abs(f["curvature"]) > 0.01 for f in win) or "curve" in tags:
+        lab.add("curve")
+    if speeds[0] < 0.5 and max(speeds) > 2.0:
+        lab.add("start_from_stop")
+    if max(speeds) < 0.5:
+        lab.add("stopped")
+    for b in BEHAVIOURS:
+        if b in lab:
+            return b
+    return "cruise"
+
+
+def dataset_stats(out, splits=("train", "test")) -> dict:
+    """Statistics of a written dataset (reads the log pickles and synthetic_meta)."""
+    from resad_jax.data.navsim import read_log
+    from resad_jax.data.scene import absolute_to_relative_poses, quaternion_yaw
+    from resad_jax.residual import default_times, inertial_reference
+
+    out = Path(out)
+    res = {}
+    times = default_times()
+    for split in splits:
+        logs = sorted((out / "navsim_logs" / split).glob("*.pkl"))
+        if not logs:
+            continue
+        beh = collections.Counter()
+        cmd = collections.Counter()
+        speeds, finals = [], []
+        scen = collections.Counter()
+        n = 0
+        for lp in logs:
+            frames = read_log(lp)
+            meta = json.loads((out / "synthetic_meta" / split / f"{lp.stem}.json").read_text())
+            scen[meta["scenario"]] += 1
+            poses = np.array([[f["ego2global_translation"][0], f["ego2global_translation"][1],
+                               quaternion_yaw(f["ego2global_rotation"])] for f in frames])
+            for i in range(3, len(frames) - 10):
+                n += 1
+                beh[scene_behaviour(meta["frames"], i)] += 1
+                cmd[("left", "forward", "right", "unknown")[int(np.argmax(frames[i]["driving_command"]))]] += 1
+                vx, vy = frames[i]["ego_dynamic_state"][:2]
+                speeds.append(math.hypot(vx, vy))
+                traj = absolute_to_relative_poses(poses[i], poses[i + 1: i + 9])
+                ref = inertial_reference(np.array([vx, vy]), times)
+                finals.append(float(np.linalg.norm(traj[-1, :2] - ref[-1])))
+        speeds = np.array(speeds)
+        finals = np.array(finals)
+        edges = [0, 0.5, 3, 6, 9, 12, 100]
+        hist = np.histogram(speeds, bins=edges)[0]
+        res[split] = dict(
+            logs=len(logs), scenes=n, log_scenarios=dict(scen), behaviours=dict(beh.most_common()),
+            driving_command=dict(cmd),
+            speed_hist={f"{edges[j]}-{edges[j + 1]}": int(hist[j]) for j in range(len(hist))},
+            speed_mean=float(speeds.mean()) if n else 0.0,
+            final_residual_mean=float(finals.mean()) if n else 0.0,
+            final_residual_gt_1m=float((finals > 1.0).mean()) if n else 0.0,
+            final_residual_gt_3m=float((finals > 3.0).mean()) if n else 0.0)
+    return res
+
+
+def format_stats(st: dict) -> str:
+    lines = []
+    for split, s in st.items():
+        lines.append(f"== {split}: {s['logs']} logs, {s['scenes']} scenes")
+        lines.append(f"  log scenarios: {s['log_scenarios']}")
+        lines.append("  scene behaviours: " + ", ".join(f"{k} {v}" for k, v in s["behaviours"].items()))
+        lines.append(f"  driving command: {s['driving_command']}")
+        lines.append(f"  speed (m/s) histogram: {s['speed_hist']}  mean {s['speed_mean']:.2f}")
+        lines.append(f"  4 s final residual vs constant velocity: mean {s['final_residual_mean']:.2f} m, "
+                     f"> 1 m: {100 * s['final_residual_gt_1m']:.1f} %, > 3 m: {100 * s['final_residual_gt_3m']:.1f} %")
+        if "pdms" in s:
+            lines.append(f"  expert PDMS: {s['pdms']}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m resad_jax.data.synthetic", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--train-logs", type=int, default=20)
+    ap.add_argument("--test-logs", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--image-size", type=int, nargs=2, default=(480, 270), metavar=("W", "H"))
+    ap.add_argument("--full-size", action="store_true", help="1920x1080 images (NAVSIM size)")
+    ap.add_argument("--frames-per-log", type=int, default=30)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--all-cameras", action="store_true", help="render all 8 cameras (default: L0, F0, R0)")
+    ap.add_argument("--lidar-beams", type=int, default=32)
+    ap.add_argument("--lidar-azimuth-steps", type=int, default=360)
+    ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--train-split", default="train")
+    ap.add_argument("--test-split", default="test")
+    ap.add_argument("--stats", action="store_true", help="print dataset statistics after writing")
+    ap.add_argument("--stats-only", action="store_true", help="only print statistics of an existing dataset")
+    ap.add_argument("--overwrite", action="store_true")
+    a = ap.parse_args(argv)
+    if not a.stats_only:
+        size = (1920, 1080) if a.full_size else tuple(a.image_size)
+        if min(size) < 16:
+            ap.error(f"--image-size {size}: both sides must be >= 16 px")
+        generate(a.out, a.train_logs, a.test_logs, a.seed, size, a.frames_per_log, a.workers, a.all_cameras,
+                 dict(beams=a.lidar_beams, azimuth_steps=a.lidar_azimuth_steps), a.overwrite, a.jpeg_quality,
+                 a.train_split, a.test_split)
+    if a.stats or a.stats_only:
+        print(format_stats(dataset_stats(a.out, (a.train_split, a.test_split))))
+
+
+if __name__ == "__main__":
+    main()
