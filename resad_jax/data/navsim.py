@@ -24,6 +24,7 @@ import dataclasses
 import json
 import pickle
 import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +162,9 @@ def read_log(path) -> list:
     """A per-log pickle -> list of frame dicts. Raises naming the file on a missing / truncated / wrong file."""
     path = Path(path)
     try:
-        with open(path, "rb") as f:
+        with open(path, "rb") as f, warnings.catch_warnings():
+            # OpenScene logs were pickled with numpy 1.x (numpy.core.*); numpy 2 warns on that name.
+            warnings.filterwarnings("ignore", message=r"numpy\.core", category=DeprecationWarning)
             frames = pickle.load(f)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: log pickle not found (expected navsim_logs/<split>/<log>.pkl)") from None
@@ -349,6 +352,8 @@ class SceneLoader:
     scene_filter: `SceneFilter`, or a path to a scene-filter file (yaml / json / token list).
     sensor_root / maps_root override <data_root>/sensor_blobs/<split> and <data_root>/maps.
     load_map: attach the location's `NuPlanMap` (process-wide cache, lazy layers) to each Scene.
+    index_cache: optional JSON file caching each log's windows (keyed by log size + mtime and the
+    window parameters), so large splits are not re-read on every start; rewritten when stale.
 
     `.tokens` (list, log-name order then window order), `.load(token) -> Scene`, `len()`, `[i]`.
     Pickle-able: workers get the index and re-read logs / maps themselves.
@@ -365,6 +370,7 @@ class SceneLoader:
         map_version: str = "nuplan-maps-v1.0",
         load_map: bool = True,
         log_cache_size: int = 4,
+        index_cache=None,
     ):
         self.data_root = Path(data_root)
         self.split = split
@@ -379,6 +385,7 @@ class SceneLoader:
         self.map_version = map_version
         self.load_map = load_map
         self.log_cache_size = log_cache_size
+        self.index_cache = Path(index_cache) if index_cache is not None else None
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
         if not self.logs_dir.is_dir():
@@ -391,28 +398,77 @@ class SceneLoader:
         self._build_index()
         self.tokens = list(self._index)
 
-    def _build_index(self) -> None:
+    @classmethod
+    def from_config(cls, data_config, which: str = "train", **kwargs) -> "SceneLoader":
+        """From `Config.data` (resad_jax.config.DataConfig): which = "train" | "val" | "test" picks
+        `<which>_split` and (train / test) `<which>_scene_filter` (a file; "" = all scenes)."""
+        split = getattr(data_config, f"{which}_split")
+        filt_file = getattr(data_config, f"{which}_scene_filter", "") or ""
+        fields = dict(num_history_frames=data_config.num_history_frames,
+                      num_future_frames=data_config.num_future_frames,
+                      frame_interval=data_config.frame_interval, has_route=data_config.has_route)
+        sf = SceneFilter.from_file(filt_file, **fields) if filt_file else SceneFilter(**fields)
+        return cls(data_config.data_root, split, sf, **kwargs)
+
+    def _log_windows(self, path: Path) -> list:
+        """[(token, start, has_route)] of every full-length window of one log (before token filters)."""
         sf = self.scene_filter
         n, step, cur = sf.num_frames, sf.interval, sf.num_history_frames - 1
+        frames = self._log(path)
+        out = []
+        for start in range(0, len(frames), step):
+            if len(frames) - start < n:
+                continue
+            current = frames[start + cur]
+            if "roadblock_ids" not in current or "token" not in current:
+                check_frame_keys(current, f"{path} frame {start + cur}")
+            out.append((str(current["token"]), start, len(current["roadblock_ids"]) > 0))
+        return out
+
+    def _read_index_cache(self) -> dict:
+        sf = self.scene_filter
+        params = [sf.num_frames, sf.interval, sf.num_history_frames - 1]
+        if self.index_cache is None or not self.index_cache.is_file():
+            return {"version": 1, "params": params, "logs": {}}
+        try:
+            data = json.loads(self.index_cache.read_text())
+        except ValueError:
+            return {"version": 1, "params": params, "logs": {}}
+        if data.get("version") != 1 or data.get("params") != params:
+            return {"version": 1, "params": params, "logs": {}}
+        return data
+
+    def _build_index(self) -> None:
+        sf = self.scene_filter
         wanted = set(sf.tokens) if sf.tokens is not None else None
+        cache = self._read_index_cache()
+        dirty = False
         for path in self.log_paths:
-            frames = self._log(path)
-            for start in range(0, len(frames), step):
-                window = frames[start : start + n]
-                if len(window) < n:
+            st = path.stat()
+            entry = cache["logs"].get(path.name)
+            if entry is not None and entry["size"] == st.st_size and entry["mtime_ns"] == st.st_mtime_ns:
+                windows = entry["windows"]
+            else:
+                windows = self._log_windows(path)
+                cache["logs"][path.name] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "windows": windows}
+                dirty = True
+            done = False
+            for token, start, routed in windows:
+                if sf.has_route and not routed:
                     continue
-                current = window[cur]
-                where = f"{path} frame {start + cur}"
-                if "roadblock_ids" not in current or "token" not in current:
-                    check_frame_keys(current, where)
-                if sf.has_route and len(current["roadblock_ids"]) == 0:
-                    continue
-                token = str(current["token"])
                 if wanted is not None and token not in wanted:
                     continue
-                self._index[token] = (path, start)
+                self._index[token] = (path, int(start))
                 if sf.max_scenes is not None and len(self._index) >= sf.max_scenes:
-                    return
+                    done = True
+                    break
+            if done:
+                break
+        if dirty and self.index_cache is not None:
+            self.index_cache.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.index_cache.with_name(self.index_cache.name + ".tmp")
+            tmp.write_text(json.dumps(cache))
+            tmp.replace(self.index_cache)
 
     def _log(self, path: Path) -> list:
         with self._lock:
@@ -456,6 +512,23 @@ class SceneLoader:
         path, start = self._index[token]
         return self._log(path)[start : start + self.scene_filter.num_frames]
 
+    def source_files(self, token: str, frames: str = "current") -> list:
+        """Files a scene is built from: the log pickle, the map GeoPackage (when load_map) and the sensor
+        files (cameras + lidar) of `frames` = "current" | "history" | "all" frames of the window.
+        For cache keys (e.g. hash of paths + sizes + mtimes)."""
+        path, start = self._index[token]
+        dicts = self.scene_frame_dicts(token)
+        nh = self.scene_filter.num_history_frames
+        pick = {"current": dicts[nh - 1 : nh], "history": dicts[:nh], "all": dicts}[frames]
+        out = [path]
+        if self.load_map:
+            out.append(resolve_map_path(self.maps_root, str(dicts[nh - 1]["map_location"]), self.map_version))
+        for d in pick:
+            out += [self.sensor_root / c["data_path"] for c in d.get("cams", {}).values() if c.get("data_path")]
+            if d.get("lidar_path"):
+                out.append(self.sensor_root / d["lidar_path"])
+        return out
+
     def get_map(self, location: str) -> NuPlanMap:
         return get_map(resolve_map_path(self.maps_root, location, self.map_version), location)
 
@@ -484,42 +557,9 @@ class SceneLoader:
 
 
 # --------------------------------------------------------------------------------------------------
-# Driving command (OpenScene helpers/driving_command.py semantics)
+# Driving command: resad_jax.data.route (OpenScene semantics); re-exported here.
 # --------------------------------------------------------------------------------------------------
 
+from resad_jax.data.route import driving_command, driving_command_from_path, route_centerline  # noqa: E402,F401
 
-def driving_command_from_centerline(centerline, ego_pose, distance: float = 20.0, lateral_offset: float = 2.0):
-    """One-hot int64 [4] (left, forward, right, unknown) from a route centreline [P, 2] (global).
-
-    Projects the ego position onto the polyline, walks `distance` metres along it, and expresses that
-    point in the ego frame (x forward, y left); y >= lateral_offset -> left, y <= -lateral_offset ->
-    right, else forward; unknown if the centreline has < 2 points. Beyond the end, the last segment
-    is extrapolated. (OpenScene expresses the look-ahead point in the frame of the ego pose.)
-    """
-    cl = np.asarray(centerline, dtype=np.float64)
-    cmd = np.zeros(4, dtype=np.int64)
-    if cl.ndim != 2 or cl.shape[0] < 2:
-        cmd[3] = 1
-        return cmd
-    seg = cl[1:] - cl[:-1]
-    seglen = np.linalg.norm(seg, axis=1)
-    keep = seglen > 0
-    if not np.any(keep):
-        cmd[3] = 1
-        return cmd
-    a = cl[:-1][keep]
-    seg = seg[keep]
-    seglen = seglen[keep]
-    p = np.asarray(ego_pose[:2], dtype=np.float64)
-    t = np.clip(np.sum((p - a) * seg, axis=1) / seglen**2, 0.0, 1.0)
-    proj = a + t[:, None] * seg
-    k = int(np.argmin(np.sum((proj - p) ** 2, axis=1)))
-    cum = np.concatenate([[0.0], np.cumsum(seglen)])
-    s = cum[k] + t[k] * seglen[k] + distance
-    j = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seglen) - 1))
-    target = a[j] + (s - cum[j]) / seglen[j] * seg[j]
-    c, sn = np.cos(ego_pose[2]), np.sin(ego_pose[2])
-    d = target - p
-    y = -sn * d[0] + c * d[1]
-    cmd[0 if y >= lateral_offset else 2 if y <= -lateral_offset else 1] = 1
-    return cmd
+driving_command_from_centerline = driving_command_from_path

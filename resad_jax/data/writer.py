@@ -287,10 +287,37 @@ def link_frames(frames: list) -> list:
     return frames
 
 
+class _Numpy1Pickler(pickle._Pickler):
+    """Pickler that names numpy globals by their numpy-1 module (`numpy.core...` instead of numpy 2's
+    `numpy._core...`), so logs written here load with NAVSIM's numpy 1.26 as well as with numpy 2
+    (numpy 1.x cannot import `numpy._core`, numpy/numpy#28340; numpy 2 maps `numpy.core` to `numpy._core`,
+    as it does for the official OpenScene pickles)."""
+
+    def save_global(self, obj, name=None):
+        mod = getattr(obj, "__module__", None) or ""
+        if mod == "numpy._core" or mod.startswith("numpy._core."):
+            self.save("numpy.core" + mod[len("numpy._core"):])
+            self.save(name or obj.__qualname__)
+            self.write(pickle.STACK_GLOBAL)
+            self.memoize(obj)
+            return
+        super().save_global(obj, name)
+
+
+def log_pickle_bytes(frames: list) -> bytes:
+    """Pickle (protocol 4) of a list of frame dicts, numpy-1 compatible module names."""
+    import io
+
+    buf = io.BytesIO()
+    _Numpy1Pickler(buf, protocol=4).dump(list(frames))
+    return buf.getvalue()
+
+
 def write_log(data_root, split: str, log_name: str, frames: list, overwrite: bool = False, strict: bool = True) -> Path:
     """Pickle `frames` (list of frame dicts, time order, 2 Hz) to navsim_logs/<split>/<log_name>.pkl.
 
     strict: require every key of the format note (ALL_FRAME_KEYS); otherwise only the keys NAVSIM reads.
+    The pickle names numpy globals `numpy.core.*` (readable by numpy 1.26 and 2.x, like OpenScene's logs).
     """
     keys = ALL_FRAME_KEYS if strict else REQUIRED_FRAME_KEYS
     for i, f in enumerate(frames):
@@ -308,8 +335,7 @@ def write_log(data_root, split: str, log_name: str, frames: list, overwrite: boo
         raise ValueError(f"log {log_name}: timestamps are not strictly increasing")
     path = _prepare(Path(data_root) / "navsim_logs" / split / f"{log_name}.pkl", overwrite)
     tmp = path.with_suffix(".pkl.tmp")
-    with open(tmp, "wb") as fh:
-        pickle.dump(list(frames), fh, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.write_bytes(log_pickle_bytes(frames))
     os.replace(tmp, path)
     return path
 
@@ -424,7 +450,8 @@ def gpkg_geometry(gtype: str, geom, srs_id: int) -> tuple[bytes, np.ndarray]:
     return b"GP\x00\x03" + struct.pack("<i", srs_id) + env + wkb, pts
 
 
-def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = None, overwrite: bool = False) -> Path:
+def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = None, overwrite: bool = False,
+              storage_crs: str | None = None) -> Path:
     """Write a nuPlan-style GeoPackage.
 
     layers: {table name: [feature dict]}; a feature is {"geometry": ..., "fid": int (optional; ids
@@ -433,11 +460,20 @@ def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = N
     POINT -> [2]. Known nuPlan tables (LAYER_SCHEMAS) get all their columns (missing values NULL);
     other tables get the columns found in their features and the geometry type in
     feature["geometry_type"] (default POLYGON). `meta` adds key/value rows to the `meta` table
-    (projectedCoordSystem = crs is always written).
+    (projectedCoordSystem = crs is always written). Coordinates are given in `crs`; with
+    storage_crs="EPSG:4326" they are stored as (lon, lat) (the reader projects them back to `crs`).
     """
     if not crs.upper().startswith("EPSG:"):
         raise ValueError(f"crs {crs!r} (expected 'EPSG:<code>')")
     code = int(crs.split(":")[1])
+    store = code
+    if storage_crs not in (None, crs):
+        if storage_crs.upper() != "EPSG:4326":
+            raise ValueError(f"storage_crs {storage_crs!r} (expected None or 'EPSG:4326')")
+        from resad_jax.data.crs import utm_to_lonlat, utm_zone
+
+        utm_zone(code)  # raises unless crs is a UTM zone
+        store = 4326
     path = _prepare(path, overwrite)
     if path.exists():
         path.unlink()
@@ -500,7 +536,10 @@ def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = N
             for f in feats:
                 if "geometry" not in f:
                     raise ValueError(f"layer {table!r}: feature {f.get('fid')} has no 'geometry'")
-                blob, pts = gpkg_geometry(gtype, f["geometry"], code)
+                geom = f["geometry"]
+                if store != code:
+                    geom = _project_geometry(gtype, geom, lambda xy: utm_to_lonlat(xy, code))
+                blob, pts = gpkg_geometry(gtype, geom, store)
                 allpts.append(pts)
                 names = ["fid", "geom"] + [n for n, _ in cols]
                 vals = [None if f.get("fid") is None else int(f["fid"]), blob] + [_sql_value(f.get(n)) for n, _ in cols]
@@ -512,14 +551,25 @@ def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = N
             else:
                 bbox = (None, None, None, None)
             c.execute("INSERT INTO gpkg_contents VALUES (?, 'features', ?, '', ?, ?, ?, ?, ?, ?)",
-                      (table, table, stamp, bbox[0], bbox[1], bbox[2], bbox[3], code))
-            c.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (table, gtype, code))
+                      (table, table, stamp, bbox[0], bbox[1], bbox[2], bbox[3], store))
+            c.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (table, gtype, store))
             c.execute("INSERT INTO gpkg_ogr_contents VALUES (?, ?)", (table, len(feats)))
         con.commit()
     finally:
         con.close()
     os.replace(tmp, path)
     return path
+
+
+def _project_geometry(gtype: str, geom, fn):
+    if gtype == "POINT":
+        return fn(np.asarray(geom, dtype=np.float64).reshape(1, 2))[0]
+    if gtype == "LINESTRING":
+        return fn(np.asarray(geom, dtype=np.float64).reshape(-1, 2))
+    rings = [geom] if np.ndim(geom) == 2 and not isinstance(geom, list) else list(geom)
+    if rings and np.ndim(rings[0]) == 1:
+        rings = [np.asarray(rings)]
+    return [fn(np.asarray(r, dtype=np.float64).reshape(-1, 2)) for r in rings]
 
 
 def _sql_type(values) -> str:
@@ -546,19 +596,25 @@ def _sql_value(v):
 def write_maps(maps_root, maps: dict, versions: dict | None = None, map_version: str = "nuplan-maps-v1.0",
                overwrite: bool = False) -> dict:
     """Write maps/<location>/<version>/map.gpkg for each {location: layers}, stub maps (meta + empty
-    lane_connectors, which nuPlan's GPKGMapsDB opens on start-up) for the other nuPlan locations, and
-    maps/<map_version>.json listing all four. Returns {location: path}."""
+    lane_connectors, which nuPlan's GPKGMapsDB opens on start-up) for the other nuPlan locations that have
+    no map yet, and maps/<map_version>.json listing all of them (entries of an existing json are kept
+    unless a written map replaces them). Returns {location: path} of the files written."""
     maps_root = Path(maps_root)
-    versions = {**MAP_VERSIONS, **(versions or {})}
+    meta_path = maps_root / f"{map_version}.json"
+    listing = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    versions = {**MAP_VERSIONS, **{k: v["version"] for k, v in listing.items()}, **(versions or {})}
     out = {}
     for loc in sorted(set(MAP_LOCATIONS) | set(maps)):
-        crs = MAP_CRS.get(loc, "EPSG:32611")
         p = maps_root / loc / versions.get(loc, "1.0") / "map.gpkg"
+        if loc not in maps and p.exists():
+            continue  # an existing map of another location is left alone
         layers = maps.get(loc, {"lane_connectors": []})
-        out[loc] = write_map(p, layers, crs=crs, meta={"location": loc}, overwrite=overwrite)
-    meta = _prepare(maps_root / f"{map_version}.json", overwrite=True)
-    meta.write_text(json.dumps({loc: {"layers": {}, "version": versions.get(loc, "1.0")} for loc in sorted(out)},
-                               indent=2, sort_keys=True))
+        out[loc] = write_map(p, layers, crs=MAP_CRS.get(loc, "EPSG:32611"), meta={"location": loc},
+                             overwrite=overwrite)
+    for loc in set(out) | set(MAP_LOCATIONS):
+        listing[loc] = {"layers": listing.get(loc, {}).get("layers", {}), "version": versions.get(loc, "1.0")}
+    maps_root.mkdir(parents=True, exist_ok=True)
+    meta_path.write_text(json.dumps(listing, indent=2, sort_keys=True))
     return out
 
 
