@@ -301,6 +301,8 @@ class Episode:
             self.route = self._plan_route(lane.id)
             if len(self.route) >= 4:
                 break
+        need = self.required_lane_index(lane.group, lane.index)
+        lane = w.lanes[w.groups[lane.group].lanes[need]]
         self.ego_lane0 = lane.id
         ego = self._new_agent(VEHICLE, (EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT), color=(200, 200, 200))
         ego.idm = dataclasses.replace(EGO_IDM)
@@ -613,6 +615,8 @@ class Episode:
         if other is not None:
             why = {PEDESTRIAN: "pedestrian", BICYCLE: "cyclist", CONE: "static", BARRIER: "static",
                    GENERIC: "static"}.get(other.kind, "vehicle")
+            if other.static:
+                gap -= 3.0  # keep room to steer around a blockage
             if other.kind == VEHICLE and other.static:
                 why = "static"
             elif other.kind == VEHICLE and other.done:
@@ -646,7 +650,8 @@ class Episode:
         ag.v = v_new
         self._update_pose(ag)
 
-    def _lane_change_target_ok(self, ag: Agent, tgt_lane: int, obs, lc_len: float) -> bool:
+    def _lane_change_target_ok(self, ag: Agent, tgt_lane: int, obs, lc_len: float,
+                               relaxed: bool = False) -> bool:
         w = self.w
         tp = w.lanes[tgt_lane].path
         s_t = float(tp.project(ag.xy[None])[0][0])
@@ -666,8 +671,12 @@ class Episode:
                 continue
             other = obs["agents"][sel[j]]
             lo, hi = float(ss[j][inb[j]].min()), float(ss[j][inb[j]].max())
-            ahead_need = max(12.0, 1.2 * ag.v) + lc_len * 0.6
-            behind_need = 10.0 + max(0.0, other.v - ag.v) * 3.0 + (0.8 * other.v)
+            if relaxed:
+                ahead_need = 4.0 + lc_len * 0.5
+                behind_need = 7.0 + 2.0 * other.v
+            else:
+                ahead_need = max(12.0, 1.2 * ag.v) + lc_len * 0.6
+                behind_need = 10.0 + max(0.0, other.v - ag.v) * 3.0 + (0.8 * other.v)
             if hi > s_t - behind_need and lo < s_t + ahead_need:
                 return False
         return True
@@ -711,11 +720,11 @@ class Episode:
         if len(grp.lanes) < 2:
             return
         rem = lane.path.length - float(lane.path.project(ego.xy[None])[0][0])
-        lc_len = float(np.clip(2.6 * ego.v, 22.0, 40.0))
+        lc_len = float(np.clip(2.6 * ego.v, 10.0, 40.0))
         need = self.required_lane_index(lane.group, lane.index)
         tgt_idx = None
         why = None
-        if need != lane.index and rem > lc_len + 8:
+        if need != lane.index and rem > lc_len + 5:
             tgt_idx, why = need, "route"
         gap, vl, other = self._leader(ego, obstacles, horizon=50.0)
         blocked = other is not None and gap < 45 and (
@@ -723,14 +732,15 @@ class Episode:
                                                       and other.brake_phase == 0 and other.limit == "static"))
         if blocked and tgt_idx is None:
             cand = [i for i in (lane.index - 1, lane.index + 1) if 0 <= i < len(grp.lanes)]
-            if cand and rem > lc_len + 30:
+            if cand and rem > lc_len + 30 and gap > 0.6 * lc_len - 3.0:
                 tgt_idx, why = cand[0], "pass"
         if tgt_idx is None:
             return
         if why == "route" and other is not None and other.static and gap < 25:
             return
         tgt_lane = grp.lanes[tgt_idx]
-        if not self._lane_change_target_ok(ego, tgt_lane, obstacles, lc_len):
+        relaxed = ego.v < 1.5 and (rem < 40 or why == "pass")
+        if not self._lane_change_target_ok(ego, tgt_lane, obstacles, lc_len, relaxed=relaxed):
             return
         after = self._route_elements_from(tgt_lane)[1:]
         self._start_lane_change(ego, tgt_lane, lc_len, after)
