@@ -338,15 +338,24 @@ class Episode:
         return True
 
     def _spawn_vehicle_on(self, lane_id: int, s: float, v: float, kind=VEHICLE, lwh=None,
-                          random_route=True) -> Optional[Agent]:
+                          elements=None, force: bool = False) -> Optional[Agent]:
+        """A vehicle on `lane_id` at station `s`; `elements` (starting with lane_id) fixes its
+        route (default: random). force: remove moving agents within 8 m instead of giving up."""
         lwh = lwh or self._random_vehicle_dims()
         ag = self._new_agent(kind, lwh)
         ag.idm = IDMParams(speed_factor=float(self.rng.uniform(0.8, 1.05)), T=float(self.rng.uniform(1.0, 1.6)))
         ag.rear_to_center = lwh[0] * 0.5 - 0.9
-        elements = [lane_id]
-        self._extend_random(elements, 3)
-        self._set_path(ag, elements, s)
-        if not self._free_at(ag.box()[:2], lwh[0] / 2 + 6.0):
+        if elements is None:
+            elements = [lane_id]
+            self._extend_random(elements, 3)
+        self._set_path(ag, list(elements), s)
+        if force:
+            c = ag.box()[:2]
+            self.agents = [a for a in self.agents if a.static or a.xy is None
+                           or np.linalg.norm(a.box()[:2] - c) > lwh[0] / 2 + 6.0]
+            if np.linalg.norm(self.ego.box()[:2] - c) < lwh[0] / 2 + 4.0:
+                return None
+        elif not self._free_at(ag.box()[:2], lwh[0] / 2 + 6.0):
             return None
         ag.v = v
         self.agents.append(ag)
@@ -425,7 +434,8 @@ class Episode:
             s = ego.s + EGO_LENGTH + gap
             if s < ego_lane.path.length - 5:
                 ag = self._spawn_vehicle_on(self.ego_lane0, s, ego.v * float(rng.uniform(0.9, 1.1)),
-                                            lwh=(4.7, 1.9, 1.6))
+                                            lwh=(4.7, 1.9, 1.6), force=True,
+                                            elements=self._route_elements_from(self.ego_lane0))
                 if ag is not None:
                     ag.brake_at = self.warmup_s + float(rng.uniform(1.0, 6.0))
                     ag.brake_decel = float(rng.uniform(2.0, 3.8))
@@ -436,17 +446,17 @@ class Episode:
             if other:
                 ol = other[0]
                 clear_lane_ahead(ol, ego.s - 15, ego.s + 60)
-                s = ego.s + float(rng.uniform(6, 16))
+                s = ego.s + float(rng.uniform(10, 20))
                 if s < w.lanes[ol].path.length - 40:
-                    ag = self._spawn_vehicle_on(ol, s, ego.v * float(rng.uniform(0.75, 0.95)),
-                                                lwh=(4.6, 1.9, 1.55))
+                    ag = self._spawn_vehicle_on(ol, s, ego.v * float(rng.uniform(0.8, 0.95)),
+                                                lwh=(4.6, 1.9, 1.55), force=True)
                     if ag is not None:
-                        ag.cut_in_at = self.warmup_s + float(rng.uniform(0.5, 4.0))
+                        ag.cut_in_at = self.warmup_s + float(rng.uniform(0.3, 2.0))
         elif sc == "cyclist":
             ln = grp.lanes[-1]
             s = ego.s + float(rng.uniform(20, 45))
             if s < w.lanes[ln].path.length - 10:
-                ag = self._spawn_vehicle_on(ln, s, 4.5, kind=BICYCLE, lwh=(1.8, 0.7, 1.7))
+                ag = self._spawn_vehicle_on(ln, s, 4.5, kind=BICYCLE, lwh=(1.8, 0.7, 1.7), force=True)
                 if ag is not None:
                     ag.idm = IDMParams(speed_factor=float(rng.uniform(0.3, 0.45)), a_max=0.8)
                     ag.rear_to_center = 0.0
@@ -641,6 +651,8 @@ class Episode:
             j = 12.0 if emergency else 3.5
             a = float(np.clip(a, ag.a - j * DT, ag.a + j * DT))
             a = float(np.clip(a, -8.0, 2.0))
+            if not emergency and a < 0 and ag.v < 3.0:
+                a = max(a, -1.2 * ag.v - 0.3)  # ease off the brake when coming to a stop
         ag.limit = why
         ag.a = a
         v_new = max(ag.v + a * DT, 0.0)
@@ -763,9 +775,9 @@ class Episode:
                 my_rear = float(w.lanes[ego_e].path.project(ag.box()[None, :2])[0][0]) - ag.length / 2
                 if my_rear - ego_front_s > max(6.0, 0.7 * self.ego.v):
                     lc_len = float(np.clip(2.2 * ag.v, 18.0, 30.0))
-                    after = [ego_e]
-                    self._extend_random(after, 3)
+                    after = self._route_elements_from(ego_e)
                     self._start_lane_change(ag, ego_e, lc_len, after[1:])
+                    self.step_tags.add("cut_in")
                     ag.done = True
                     ag.cut_in_at = -1
             return
@@ -874,6 +886,7 @@ class Episode:
                 continue
             if ag.brake_phase == 0 and self.t >= ag.brake_at:
                 ag.brake_phase = 1
+                self.step_tags.add("lead_brake")
             if ag.brake_phase == 1 and ag.v <= ag.brake_target + 1e-3:
                 ag.brake_phase = 2
                 ag.brake_hold_until = self.t + ag.brake_hold

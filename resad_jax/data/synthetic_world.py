@@ -172,11 +172,53 @@ def bezier(p0, h0, p3, h3, n: int = 40) -> np.ndarray:
     return out
 
 
+def simplify(xy: np.ndarray, tol: float = 0.03) -> np.ndarray:
+    """Ramer-Douglas-Peucker simplification of an open polyline (end points kept)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if len(xy) <= 2:
+        return xy
+    keep = np.zeros(len(xy), bool)
+    keep[0] = keep[-1] = True
+    stack = [(0, len(xy) - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j <= i + 1:
+            continue
+        a, b = xy[i], xy[j]
+        d = b - a
+        n = math.hypot(d[0], d[1])
+        seg = xy[i + 1: j]
+        if n < 1e-12:
+            dist = np.linalg.norm(seg - a, axis=1)
+        else:
+            dist = np.abs(d[0] * (seg[:, 1] - a[1]) - d[1] * (seg[:, 0] - a[0])) / n
+        k = int(np.argmax(dist))
+        if dist[k] > tol:
+            m = i + 1 + k
+            keep[m] = True
+            stack += [(i, m), (m, j)]
+    return xy[keep]
+
+
+MAX_POLY_VERTICES = 60  # the PDM scorer pads polygons to 64 vertices (scoring.max_polygon_vertices)
+
+
 def band_polygon(center_xy: np.ndarray, d_left: float, d_right: float) -> np.ndarray:
-    """Polygon [V, 2] (counter-clockwise, open ring) between two offsets of a polyline."""
+    """Polygon [V, 2] (counter-clockwise, open ring) between two offsets of a polyline, each side
+    simplified (RDP, 3 cm, coarser if needed) to at most MAX_POLY_VERTICES vertices in all."""
     left = offset_polyline(center_xy, d_left)
     right = offset_polyline(center_xy, d_right)
-    return np.concatenate([right, left[::-1]], axis=0)
+    return side_polygon(right, left)
+
+
+def side_polygon(right: np.ndarray, left: np.ndarray) -> np.ndarray:
+    """Ring from a right boundary (travel order) and a left boundary (travel order), simplified."""
+    tol = 0.03
+    while True:
+        r, l = simplify(right, tol), simplify(left, tol)
+        if len(r) + len(l) <= MAX_POLY_VERTICES:
+            return np.concatenate([r, l[::-1]], axis=0)
+        tol *= 1.6
 
 
 def rect_polygon(cx, cy, heading, length, width) -> np.ndarray:
@@ -427,7 +469,7 @@ class WorldMap:
                 right = offset_polyline(cxy, -(k + 1) * LANE_W)
                 rb = gr if k == LANES_PER_DIR - 1 else self._boundary(right, 0)
                 lane = Lane(id=lid, group=gid, index=k, path=Path(cl), left=left, right=right,
-                            polygon=np.concatenate([right, left[::-1]]), speed_limit=speed,
+                            polygon=side_polygon(right, left), speed_limit=speed,
                             edge=eid, left_boundary=prev_right, right_boundary=rb)
                 if b is None:
                     lane.stub_out = forward
@@ -532,7 +574,7 @@ class WorldMap:
                     con = Connector(id=cid, exit_lane=li.id, entry_lane=lo.id, group_connector=gcid,
                                     intersection=inter.id, speed_limit=speed,
                                     stop_line=inter.stop_lines[arm], turn=turn, path=Path(xy),
-                                    polygon=np.concatenate([right, left[::-1]]), left=left,
+                                    polygon=side_polygon(right, left), left=left,
                                     right=right, axis=axis)
                     con.left_boundary = self._boundary(left, 3)
                     con.right_boundary = self._boundary(right, 3)
@@ -541,7 +583,7 @@ class WorldMap:
                     lo.predecessors.append(cid)
                     conns.append(cid)
                 first, last = self.connectors[conns[0]], self.connectors[conns[-1]]
-                poly = np.concatenate([last.right, first.left[::-1]])
+                poly = side_polygon(last.right, first.left)
                 self.group_connectors[gcid] = GroupConnector(
                     gcid, gin.id, gout.id, inter.id, conns, poly,
                     left_boundary=first.left_boundary, right_boundary=last.right_boundary)
@@ -619,7 +661,8 @@ class WorldMap:
         """All map layers as ``{layer: {"geometry_type": str, "rows": [dict]}}``.
 
         Each row has ``fid``, ``geometry`` (numpy [V, 2] global coordinates; polygons as open
-        rings, points as [1, 2]) and the nuPlan columns of that layer (see the fixture README)."""
+        rings, points as [1, 2]) and the nuPlan columns of that layer (see the fixture README).
+        Linestrings are simplified (RDP, 2 cm) so that the PDM scorer's padded sizes hold."""
         o = self.origin
 
         def g(xy):
@@ -641,7 +684,7 @@ class WorldMap:
         rows = []
         for c in self.connectors.values():
             gc = self.group_connectors[c.group_connector]
-            rows.append(dict(fid=c.id, geometry=g(c.path.xy), exit_lane_fid=c.exit_lane,
+            rows.append(dict(fid=c.id, geometry=g(simplify(c.path.xy, 0.02)), exit_lane_fid=c.exit_lane,
                              entry_lane_fid=c.entry_lane, exit_lane_group_fid=gc.from_group,
                              entry_lane_group_fid=gc.to_group, lane_group_connector_fid=gc.id,
                              intersection_fid=c.intersection, speed_limit_mps=c.speed_limit,
@@ -659,14 +702,14 @@ class WorldMap:
         rows = []
         bp = self._BASES["baseline"]
         for n, l in enumerate(self.lanes.values()):
-            rows.append(dict(fid=bp + n, geometry=g(l.path.xy), lane_fid=l.id,
+            rows.append(dict(fid=bp + n, geometry=g(simplify(l.path.xy, 0.02)), lane_fid=l.id,
                              lane_connector_fid=None, path_type_fid=0))
         n0 = len(rows)
         for n, c in enumerate(self.connectors.values()):
-            rows.append(dict(fid=bp + n0 + n, geometry=g(c.path.xy), lane_fid=None,
+            rows.append(dict(fid=bp + n0 + n, geometry=g(simplify(c.path.xy, 0.02)), lane_fid=None,
                              lane_connector_fid=c.id, path_type_fid=0))
         layer("baseline_paths", "LINESTRING", rows)
-        layer("boundaries", "LINESTRING", [dict(fid=b, geometry=g(xy), boundary_type_fid=t)
+        layer("boundaries", "LINESTRING", [dict(fid=b, geometry=g(simplify(xy, 0.02)), boundary_type_fid=t)
                                            for b, (xy, t) in self.boundaries.items()])
         layer("intersections", "POLYGON", [dict(fid=i.id, geometry=g(i.polygon),
                                                 intersection_type_fid=0)
