@@ -272,10 +272,10 @@ def _renderer_cache(w, h, names):
 def estimate_size_mb(n_logs, num_frames, width, height, all_cameras, lidar_cfg) -> float:
     px = width * height
     rendered = 8 if all_cameras else 3
-    jpg = rendered * px * 0.35 + (8 - rendered) * (2000 + px * 0.01)
+    jpg = rendered * (px * 0.13 + 2000) + (8 - rendered) * (1500 + px * 0.01)
     rays = lidar_cfg["beams"] * lidar_cfg["azimuth_steps"]
-    pcd = 24 * rays * 0.7 + 300
-    pkl = 9000
+    pcd = 24 * rays * 0.8 + 300
+    pkl = 7000
     return n_logs * num_frames * (jpg + pcd + pkl) / 1e6
 
 
@@ -443,6 +443,56 @@ def dataset_stats(out, splits=("train", "test")) -> dict:
     return res
 
 
+def expert_pdm_scores(out, split: str, max_scenes: int = 40) -> dict:
+    """PDM v1 scores of the logged expert trajectories on up to `max_scenes` evenly spaced scenes.
+
+    Uses the project's scorer (`resad_jax.pdm.score.score_trajectories`, scenes built by
+    `resad_jax.data.features.build_scoring_scene`). EP needs the PDM-Closed reference; when that is
+    not available (`resad_jax.pdm.pdm_closed.reference_poses` missing) the expert's own trajectory is
+    the reference, so EP = 1 by construction and only NC, DAC, TTC and C are really tested
+    (``ep_reference`` says which was used)."""
+    from resad_jax.config import Config
+    from resad_jax.data.features import build_scoring_scene
+    from resad_jax.data.navsim import SceneFilter, SceneLoader
+    from resad_jax.pdm.score import score_trajectories_jit
+
+    cfg = Config()
+    ld = SceneLoader(out, split, SceneFilter(frame_interval=1))
+    toks = ld.tokens
+    if not toks:
+        return {}
+    pick = sorted(set(np.linspace(0, len(toks) - 1, min(max_scenes, len(toks))).round().astype(int).tolist()))
+    rows, ref_kind, errors = [], "pdm_closed", []
+    for i in pick:
+        sc = ld.load(toks[i])
+        try:
+            ss = build_scoring_scene(sc, cfg)
+        except Exception as e:  # noqa: BLE001 - report, do not stop the stats
+            errors.append(f"{toks[i]}: {e}")
+            continue
+        traj = np.asarray(sc.get_future_trajectory(8), np.float32)
+        d = None
+        if ref_kind == "pdm_closed":
+            try:
+                d = score_trajectories_jit(ss, traj[None], version="v1")
+            except (AttributeError, NotImplementedError, ImportError):
+                ref_kind = "human"
+        if d is None:
+            full = np.concatenate([np.zeros((1, 3)), traj])
+            tt = np.arange(41) * 0.1
+            ref = np.stack([np.interp(tt, np.arange(9) * 0.5, np.unwrap(full[:, 2]) if k == 2 else full[:, k])
+                            for k in range(3)], 1).astype(np.float32)
+            d = score_trajectories_jit(ss, traj[None], version="v1", pdm_closed_states=ref)
+        rows.append({k: float(np.asarray(d[k])[0]) for k in ("nc", "dac", "ttc", "c", "ep", "pdms")})
+    if not rows:
+        return dict(scenes=0, errors=errors[:5])
+    p = np.array([r["pdms"] for r in rows])
+    return dict(scenes=len(rows), ep_reference=ref_kind, pdms_mean=float(p.mean()),
+                share_pdms_ge_0_9=float((p >= 0.9).mean()),
+                failures={k: int(sum(r[k] < 1.0 for r in rows)) for k in ("nc", "dac", "ttc", "c")},
+                errors=errors[:5])
+
+
 def format_stats(st: dict) -> str:
     lines = []
     for split, s in st.items():
@@ -453,8 +503,14 @@ def format_stats(st: dict) -> str:
         lines.append(f"  speed (m/s) histogram: {s['speed_hist']}  mean {s['speed_mean']:.2f}")
         lines.append(f"  4 s final residual vs constant velocity: mean {s['final_residual_mean']:.2f} m, "
                      f"> 1 m: {100 * s['final_residual_gt_1m']:.1f} %, > 3 m: {100 * s['final_residual_gt_3m']:.1f} %")
-        if "pdms" in s:
-            lines.append(f"  expert PDMS: {s['pdms']}")
+        if s.get("pdm"):
+            q = s["pdm"]
+            if q.get("scenes"):
+                lines.append(f"  expert PDMS on {q['scenes']} scenes (EP reference: {q['ep_reference']}): mean "
+                             f"{q['pdms_mean']:.3f}, >= 0.9: {100 * q['share_pdms_ge_0_9']:.1f} %, sub-score "
+                             f"failures {q['failures']}" + (f", errors {q['errors']}" if q["errors"] else ""))
+            else:
+                lines.append(f"  expert PDMS: no scene could be scored {q.get('errors')}")
     return "\n".join(lines)
 
 
@@ -476,6 +532,8 @@ def main(argv=None):
     ap.add_argument("--test-split", default="test")
     ap.add_argument("--stats", action="store_true", help="print dataset statistics after writing")
     ap.add_argument("--stats-only", action="store_true", help="only print statistics of an existing dataset")
+    ap.add_argument("--pdm-scenes", type=int, default=0,
+                    help="with --stats: score the expert on this many scenes per split with resad_jax.pdm")
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)
     if not a.stats_only:
@@ -486,7 +544,11 @@ def main(argv=None):
                  dict(beams=a.lidar_beams, azimuth_steps=a.lidar_azimuth_steps), a.overwrite, a.jpeg_quality,
                  a.train_split, a.test_split)
     if a.stats or a.stats_only:
-        print(format_stats(dataset_stats(a.out, (a.train_split, a.test_split))))
+        st = dataset_stats(a.out, (a.train_split, a.test_split))
+        if a.pdm_scenes > 0:
+            for split in st:
+                st[split]["pdm"] = expert_pdm_scores(a.out, split, a.pdm_scenes)
+        print(format_stats(st))
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ the sky is a gradient; boxes (agents, buildings, traffic-light poles and heads c
 state) are drawn as shaded cuboids, far to near (painter's algorithm), faces clipped at the near
 plane. LiDAR: ``beams`` elevation angles in [-25, 5] deg x ``azimuth_steps`` azimuths, each ray
 intersected with the ground plane and every box (slab test), nearest hit kept, range limit
-``max_range``, Gaussian range noise ``noise_m``; hits on the ego's own box are dropped.
+``max_range``, Gaussian range noise ``noise_m``; returns inside the ego footprint are dropped.
 """
 
 from __future__ import annotations
@@ -307,8 +307,9 @@ class Lidar:
     def scan(self, boxes: list, rng: np.random.Generator, ego_box=None) -> np.ndarray:
         """float32 [6, N] = x, y, z, intensity, ring, lidar_info (0) in the ego frame.
 
-        boxes: dicts like CameraRenderer.render's, with optional `intensity`. ego_box: a box dict
-        whose hits are dropped (self-occlusion)."""
+        boxes: dicts like CameraRenderer.render's, with optional `intensity`. ego_box: a box dict;
+        returns inside its footprint are dropped (the ego body; it does not occlude rays - the
+        real sensor sits above the roof)."""
         o, D = self.origin, self.dirs
         R = D.shape[0]
         t_best = np.full(R, np.inf)
@@ -317,7 +318,7 @@ class Lidar:
             tg = np.where(D[:, 2] < -1e-9, -o[2] / D[:, 2], np.inf)
         t_best = np.minimum(t_best, tg)
         inten[np.isfinite(tg)] = 0.08
-        allb = list(boxes) + ([dict(ego_box, intensity=-1.0)] if ego_box is not None else [])
+        allb = list(boxes)
         if allb:
             cx = np.array([b["center"][0] for b in allb])
             cy = np.array([b["center"][1] for b in allb])
@@ -358,9 +359,19 @@ class Lidar:
             closer = tb < t_best
             t_best = np.where(closer, tb, t_best)
             inten = np.where(closer, bi[idx][k], inten)
-        valid = np.isfinite(t_best) & (t_best <= self.max_range) & (inten >= 0)
+        valid = np.isfinite(t_best) & (t_best <= self.max_range)
         t = t_best[valid] + rng.normal(0.0, self.noise_m, int(valid.sum()))
         pts = o[None] + t[:, None] * D[valid]
+        if ego_box is not None:  # the ego's own body: no returns inside its footprint
+            c, s = math.cos(ego_box["yaw"]), math.sin(ego_box["yaw"])
+            lx = (pts[:, 0] - ego_box["center"][0]) * c + (pts[:, 1] - ego_box["center"][1]) * s
+            ly = -(pts[:, 0] - ego_box["center"][0]) * s + (pts[:, 1] - ego_box["center"][1]) * c
+            mine = (np.abs(lx) <= ego_box["l"] / 2) & (np.abs(ly) <= ego_box["w"] / 2)
+            keep = ~mine
+            valid_idx = np.nonzero(valid)[0][keep]
+            pts, t = pts[keep], t[keep]
+            valid = np.zeros_like(valid)
+            valid[valid_idx] = True
         out = np.zeros((6, len(t)), np.float32)
         out[:3] = pts.T
         out[3] = inten[valid] + rng.uniform(0, 0.05, len(t))
