@@ -316,7 +316,7 @@ class Episode:
             s_start = float(rng.uniform(5.0, max(L * 0.45, 6.0)))
         self._set_path(ego, self._route_elements_from(lane.id), s_start)
         v_lim = lane.speed_limit
-        ego.v = float(rng.uniform(0.45, 0.95)) * min(v_lim, float(ego.vmax[np.searchsorted(ego.path.s, s_start)]))
+        ego.v = float(rng.uniform(0.7, 1.0)) * min(v_lim, float(ego.vmax[np.searchsorted(ego.path.s, s_start)]))
         if sc == "red_light":
             # choose the log's light offset so that the ego's movement turns red before it arrives
             con = next((e for e, _ in ego.elements if e in w.connectors), None)

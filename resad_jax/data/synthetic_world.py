@@ -7,10 +7,10 @@ intersections); intersections on the grid border get straight dead-end stub road
 intersection has four arms. Right-hand traffic (US), lane index 0 = leftmost (next to the median).
 
 Geometry (all in metres, a local frame; ``WorldMap.origin`` is added when writing the GeoPackage):
-- lane width ``LANE_W`` = 3.5; an intersection is an octagon of half size ``INT_H`` = 15 whose
+- lane width ``LANE_W`` = 3.7; an intersection is an octagon of half size ``INT_H`` = 18 whose
   chamfered corners leave the arms exactly ``2 * LANE_W`` wide at the boundary;
-- per arm: a crosswalk over arm distance [15, 19], a traffic-light stop polygon over the incoming
-  lanes at arm distance [19, 20.5] (vehicles stop with their front bumper at 20.5);
+- per arm: a crosswalk over arm distance [18, 22], a traffic-light stop polygon over the incoming
+  lanes at arm distance [22, 23.5] (vehicles stop with their front bumper at 23.5);
 - lane connectors per incoming arm: straight (lane k -> lane k), left (lane 0 -> lane 0), right
   (lane 1 -> lane 1), quintic Bezier curves tangent to both lanes with zero end curvature;
 - walkways (3 m wide, 0.5 m from the kerb) along every road and around the intersection corners,
@@ -34,9 +34,9 @@ from typing import Optional
 
 import numpy as np
 
-LANE_W = 3.5
+LANE_W = 3.7
 LANES_PER_DIR = 2
-INT_H = 15.0  # intersection half size
+INT_H = 18.0  # intersection half size
 CROSSWALK_D = 4.0  # crosswalk depth along the arm
 STOP_D = 1.5  # stop polygon depth
 WALK_GAP = 0.5
