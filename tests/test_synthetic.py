@@ -220,3 +220,14 @@ def test_lidar_returns_lie_on_box_surface():
     assert np.abs(z[ground]).max() < 0.2
     r = np.linalg.norm(pts[:3].T - np.array([1.55, 0.0, 1.87]), axis=1)
     assert r.max() <= 80.0 + 0.1
+
+
+@pytest.mark.slow
+def test_expert_pdm_scores(dataset):
+    """The logged expert passes the project's PDM scorer (NC and DAC on every sampled scene)."""
+    pytest.importorskip("jax")
+    out, _ = dataset
+    st = syn.expert_pdm_scores(out, "test", max_scenes=3)
+    assert st["scenes"] == 3, st
+    assert st["failures"]["nc"] == 0 and st["failures"]["dac"] == 0, st
+    assert 0.0 <= st["pdms_mean"] <= 1.0

@@ -62,7 +62,7 @@ class IDMParams:
     a_min: float = -8.0
 
 
-EGO_IDM = IDMParams(a_max=1.4, b=2.0, s0=3.0, T=1.5, speed_factor=1.0, a_lat=2.2, a_min=-8.0)
+EGO_IDM = IDMParams(a_max=1.4, b=2.0, s0=3.0, T=1.5, speed_factor=1.0, a_lat=2.0, a_min=-8.0)
 
 
 @dataclasses.dataclass

@@ -7,8 +7,9 @@ intersections); intersections on the grid border get straight dead-end stub road
 intersection has four arms. Right-hand traffic (US), lane index 0 = leftmost (next to the median).
 
 Geometry (all in metres, a local frame; ``WorldMap.origin`` is added when writing the GeoPackage):
-- lane width ``LANE_W`` = 3.7; an intersection is an octagon of half size ``INT_H`` = 18 whose
-  chamfered corners leave the arms exactly ``2 * LANE_W`` wide at the boundary;
+- lane width ``LANE_W`` = 3.7 plus a 1.5 m paved shoulder (inside the roadblock polygon) right of
+  the rightmost lane; an intersection is an octagon of half size ``INT_H`` = 18 whose chamfered
+  corners leave the arms exactly as wide as the road at the boundary;
 - per arm: a crosswalk over arm distance [18, 22], a traffic-light stop polygon over the incoming
   lanes at arm distance [22, 23.5] (vehicles stop with their front bumper at 23.5);
 - lane connectors per incoming arm: straight (lane k -> lane k), left (lane 0 -> lane 0), right
@@ -42,7 +43,9 @@ STOP_D = 1.5  # stop polygon depth
 WALK_GAP = 0.5
 WALK_W = 3.0
 STUB_LEN = 70.0
-ROAD_HALF = LANES_PER_DIR * LANE_W
+LANE_HALF = LANES_PER_DIR * LANE_W  # lanes of one direction
+SHOULDER = 1.5  # paved shoulder right of the rightmost lane (part of the roadblock)
+ROAD_HALF = LANE_HALF + SHOULDER  # kerb offset from the median
 STOP_LINE_DIST = INT_H + CROSSWALK_D + STOP_D  # arm distance where a stopped front bumper is
 
 # Light phases (axis of the incoming arms); lefts are permissive (yield to oncoming traffic).
@@ -454,12 +457,27 @@ class WorldMap:
                     b_arm=OPPOSITE[arm] if b is not None else None, amplitude=amp,
                     stub_dir=arm if b is None else None)
         speed = float(rng.choice([11.18, 13.41, 15.65])) if b is not None else 11.18
+        # boundary polylines shared by neighbouring polygons, simplified once (forward order), so
+        # that adjacent lanes / roadblocks have identical edges (no slivers between them)
+        offs = [k * LANE_W for k in range(-LANES_PER_DIR, LANES_PER_DIR + 1)] + [ROAD_HALF, -ROAD_HALF]
+        tol = 0.02
+        while True:
+            B = {round(d, 6): simplify(offset_polyline(center, d), tol) for d in offs}
+            pairs = [(0.0, ROAD_HALF), (0.0, -ROAD_HALF), (ROAD_HALF, -ROAD_HALF)]
+            pairs += [(k * LANE_W, (k + 1) * LANE_W) for k in range(-LANES_PER_DIR, LANES_PER_DIR)]
+            if max(len(B[round(x, 6)]) + len(B[round(y, 6)]) for x, y in pairs) <= MAX_POLY_VERTICES:
+                break
+            tol *= 1.5
+
+        def bnd(d, forward):
+            return B[round(-d if forward else d, 6)] if forward else B[round(d, 6)][::-1]
+
         groups = []
         for forward in (True, False):
             cxy = center if forward else center[::-1]
             gid = self._new_id("group")
             gl = self._boundary(cxy, 3)
-            gr = self._boundary(offset_polyline(cxy, -ROAD_HALF), 2)
+            gr = self._boundary(offset_polyline(cxy, -LANE_HALF), 2)
             lanes = []
             prev_right = gl
             for k in range(LANES_PER_DIR):
@@ -469,7 +487,8 @@ class WorldMap:
                 right = offset_polyline(cxy, -(k + 1) * LANE_W)
                 rb = gr if k == LANES_PER_DIR - 1 else self._boundary(right, 0)
                 lane = Lane(id=lid, group=gid, index=k, path=Path(cl), left=left, right=right,
-                            polygon=side_polygon(right, left), speed_limit=speed,
+                            polygon=np.concatenate([bnd(-(k + 1) * LANE_W, forward),
+                                                    bnd(-k * LANE_W, forward)[::-1]]), speed_limit=speed,
                             edge=eid, left_boundary=prev_right, right_boundary=rb)
                 if b is None:
                     lane.stub_out = forward
@@ -477,7 +496,8 @@ class WorldMap:
                 prev_right = rb
                 self.lanes[lid] = lane
                 lanes.append(lid)
-            grp = LaneGroup(id=gid, lanes=lanes, polygon=band_polygon(cxy, 0.0, -ROAD_HALF),
+            grp = LaneGroup(id=gid, lanes=lanes,
+                            polygon=np.concatenate([bnd(-ROAD_HALF, forward), bnd(0.0, forward)[::-1]]),
                             edge=eid, forward=forward, left_boundary=gl, right_boundary=gr)
             ia = self.int_at[a]
             ib = self.int_at[b] if b is not None else None
@@ -496,7 +516,7 @@ class WorldMap:
                 self.intersections[grp.from_int].outgoing[grp.from_arm] = gid
         edge.groups = tuple(groups)
         self.edges[eid] = edge
-        self.road_segments.append(band_polygon(center, ROAD_HALF, -ROAD_HALF))
+        self.road_segments.append(np.concatenate([B[round(-ROAD_HALF, 6)], B[round(ROAD_HALF, 6)][::-1]]))
         for side in (1.0, -1.0):
             d0, d1 = side * (ROAD_HALF + WALK_GAP), side * (ROAD_HALF + WALK_GAP + WALK_W)
             self.walkways.append(band_polygon(center, max(d0, d1), min(d0, d1)))
@@ -521,7 +541,7 @@ class WorldMap:
             # heading -u has left normal -nrm, so its right side is +nrm.
             a0 = c + u * (INT_H + CROSSWALK_D)
             a1 = c + u * (INT_H + CROSSWALK_D + STOP_D)
-            sp = np.array([a0, a1, a1 + nrm * ROAD_HALF, a0 + nrm * ROAD_HALF])
+            sp = np.array([a0, a1, a1 + nrm * LANE_HALF, a0 + nrm * LANE_HALF])
             sid = self._new_id("stop")
             self.stop_lines[sid] = StopLine(sid, sp, list(self.groups[gin].lanes), inter.id)
             inter.stop_lines[arm] = sid
