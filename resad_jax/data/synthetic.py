@@ -438,6 +438,7 @@ def dataset_stats(out, splits=("train", "test")) -> dict:
             speed_hist={f"{edges[j]}-{edges[j + 1]}": int(hist[j]) for j in range(len(hist))},
             speed_mean=float(speeds.mean()) if n else 0.0,
             final_residual_mean=float(finals.mean()) if n else 0.0,
+            final_residual_median=float(np.median(finals)) if n else 0.0,
             final_residual_gt_1m=float((finals > 1.0).mean()) if n else 0.0,
             final_residual_gt_3m=float((finals > 3.0).mean()) if n else 0.0)
     return res
@@ -502,6 +503,7 @@ def format_stats(st: dict) -> str:
         lines.append(f"  driving command: {s['driving_command']}")
         lines.append(f"  speed (m/s) histogram: {s['speed_hist']}  mean {s['speed_mean']:.2f}")
         lines.append(f"  4 s final residual vs constant velocity: mean {s['final_residual_mean']:.2f} m, "
+                     f"median {s['final_residual_median']:.2f} m, "
                      f"> 1 m: {100 * s['final_residual_gt_1m']:.1f} %, > 3 m: {100 * s['final_residual_gt_3m']:.1f} %")
         if s.get("pdm"):
             q = s["pdm"]

@@ -461,11 +461,23 @@ class Episode:
                     ag.idm = IDMParams(speed_factor=float(rng.uniform(0.3, 0.45)), a_max=0.8)
                     ag.rear_to_center = 0.0
         elif sc == "blocked_lane":
-            # block the ego's lane 45-90 m ahead (not within 45 m of the lane end)
-            L = ego_lane.path.length
-            s_b = ego.s + float(rng.uniform(45, 90))
-            if s_b < L - 45 and len(grp.lanes) > 1:
-                (p, h) = ego_lane.path.interp(s_b)
+            # block the ego's planned lane 40-110 m ahead, at least 15 m after the lane's start and
+            # 45 m before its end (room to pass and, if the route needs it, to change back)
+            cands = []
+            for eid, s0 in ego.elements:
+                if eid not in w.lanes:
+                    continue
+                ln = w.lanes[eid]
+                if len(w.groups[ln.group].lanes) < 2:
+                    continue
+                lo = max(ego.s + 40.0, s0 + 15.0)
+                hi = min(ego.s + 110.0, s0 + ln.path.length - 45.0)
+                if hi > lo:
+                    cands.append((lo, hi))
+            if cands:
+                lo, hi = cands[0]
+                s_b = float(rng.uniform(lo, hi))
+                (p, h) = ego.path.interp(s_b)
                 fwd = np.array([math.cos(h), math.sin(h)])
                 left = np.array([-fwd[1], fwd[0]])
                 kind = rng.choice(["cones", "barrier", "broken_car"])
@@ -486,19 +498,24 @@ class Episode:
                     ag = self._new_agent(kd, lwh, color=col, static=True)
                     ag.xy, ag.heading = np.asarray(xy, float), float(hh)
                     self.agents.append(ag)
+                # no moving traffic parked inside the blockage
+                self.agents = [a for a in self.agents if a.static or a.xy is None
+                               or np.linalg.norm(a.xy - p) > 12.0]
         elif sc == "pedestrian":
-            # a pedestrian waiting at the first crosswalk on the route ahead
+            # a pedestrian waiting at the first crosswalk on the route ahead (mid-block ones first:
+            # at intersections the light often stops the ego anyway)
             best = None
             for k, cw in enumerate(w.crosswalks):
                 c = cw.polygon.mean(axis=0)
-                s_c, lat, _ = ego.path.project(c[None], ego.s + 15, ego.s + 110)
-                if abs(lat[0]) < 6 and ego.s + 15 < s_c[0] < ego.s + 110:
-                    if best is None or s_c[0] < best[0]:
-                        best = (s_c[0], cw)
+                s_c, lat, _ = ego.path.project(c[None], ego.s + 25, ego.s + 150)
+                if abs(lat[0]) < 7 and ego.s + 25 < s_c[0] < ego.s + 150:
+                    key = (cw.intersection is not None, s_c[0])
+                    if best is None or key < best[2]:
+                        best = (s_c[0], cw, key)
             if best is not None:
                 arrive = (best[0] - ego.s) / max(ego.v, 3.0)
                 for _ in range(int(rng.integers(1, 3))):
-                    self._spawn_pedestrian(best[1], wait=self.warmup_s + max(0.0, arrive - float(rng.uniform(2, 6))))
+                    self._spawn_pedestrian(best[1], wait=self.warmup_s + max(0.0, arrive - float(rng.uniform(4, 8))))
 
     # ------------------------------------------------------------------ perception
     def _obstacle_points(self, skip=None):

@@ -520,7 +520,7 @@ class WorldMap:
         for side in (1.0, -1.0):
             d0, d1 = side * (ROAD_HALF + WALK_GAP), side * (ROAD_HALF + WALK_GAP + WALK_W)
             self.walkways.append(band_polygon(center, max(d0, d1), min(d0, d1)))
-        if b is not None and amp == 0.0 and rng.uniform() < 0.5:
+        if b is not None and amp == 0.0 and rng.uniform() < 0.8:
             # mid-block crosswalk
             mid = 0.5 * (p0 + p1)
             cw = rect_polygon(mid[0], mid[1], math.atan2(u[1], u[0]), CROSSWALK_D,
