@@ -231,3 +231,24 @@ def test_expert_pdm_scores(dataset):
     assert st["scenes"] == 3, st
     assert st["failures"]["nc"] == 0 and st["failures"]["dac"] == 0, st
     assert 0.0 <= st["pdms_mean"] <= 1.0
+
+
+def test_map_polygons_contain_their_centrelines():
+    """Each lane's centreline lies inside its own lane polygon and its roadblock polygon, not in the
+    opposite direction's; connectors inside their polygons; polygons fit the PDM padding."""
+    w = WorldMap(2)
+    for lane in w.lanes.values():
+        mid = lane.path.xy[1:-1]
+        assert geo.points_in_polygon(mid, lane.polygon).all(), lane.id
+        assert geo.points_in_polygon(mid, w.groups[lane.group].polygon).all(), lane.id
+        other = [g for g in w.edges[lane.edge].groups if g != lane.group][0]
+        assert not geo.points_in_polygon(mid, w.groups[other].polygon).any(), lane.id
+        # travel direction: the polygon is counter-clockwise (right boundary first, in travel order)
+        p = lane.polygon
+        area = 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+        assert area > 0, lane.id
+    for c in w.connectors.values():
+        assert geo.points_in_polygon(c.path.xy[1:-1], c.polygon).all(), c.id
+    for tab in w.layer_tables().values():
+        if tab["geometry_type"] == "POLYGON":
+            assert all(len(r["geometry"]) <= 60 for r in tab["rows"])

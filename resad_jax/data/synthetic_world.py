@@ -470,7 +470,8 @@ class WorldMap:
             tol *= 1.5
 
         def bnd(d, forward):
-            return B[round(-d if forward else d, 6)] if forward else B[round(d, 6)][::-1]
+            """Boundary at offset d (left positive) of the forward / backward direction, in travel order."""
+            return B[round(d, 6)] if forward else B[round(-d, 6)][::-1]
 
         groups = []
         for forward in (True, False):
