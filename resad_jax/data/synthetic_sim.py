@@ -756,12 +756,15 @@ class Episode:
         if need != lane.index and rem > lc_len + 5:
             tgt_idx, why = need, "route"
         gap, vl, other = self._leader(ego, obstacles, horizon=50.0)
-        blocked = other is not None and gap < 45 and (
+        blocked = other is not None and gap < 60 and (
             other.static or other.kind == BICYCLE or (other.kind == VEHICLE and other.v < 0.5
                                                       and other.brake_phase == 0 and other.limit == "static"))
         if blocked and tgt_idx is None:
             cand = [i for i in (lane.index - 1, lane.index + 1) if 0 <= i < len(grp.lanes)]
-            if cand and rem > lc_len + 30 and gap > 0.6 * lc_len - 3.0:
+            # moving: finish the lane change 1 s before reaching the blockage (NAVSIM's TTC is
+            # checked while the ego straddles two lanes); nearly stopped: squeeze out behind it
+            room = (gap > lc_len + ego.v * 1.0 + 3.0) if ego.v > 2.0 else (gap > 0.6 * lc_len - 3.0)
+            if cand and rem > lc_len + 30 and room:
                 tgt_idx, why = cand[0], "pass"
         if tgt_idx is None:
             return
