@@ -1,0 +1,276 @@
+"""Orbax checkpoints: periodic saves, keep-last-n + best-by-validation, auto-resume, strict restore, export.
+
+Layout of a training workdir `W`:
+
+    W/checkpoints/<step>/   the last `training.keep_checkpoints` train states (state, data, meta)
+    W/best/<step>/          the one train state with the highest validation score (meta.score)
+    W/prnorm.json           PRNorm statistics fit on the train split (written by training.py)
+    W/metrics.jsonl         one JSON object per logged step / validation
+
+A train state is saved as a nested dict of arrays (`state`), the data iterator position as JSON
+(`data`) and a JSON `meta` (step, stage, config hash, score). Restoring is strict: the saved tree is
+compared with the target tree (what the current code and config build) and any missing key,
+unexpected key or shape/dtype mismatch raises :class:`CheckpointMismatchError` listing them all.
+
+An export (`export(...)`) is a self-contained inference checkpoint folder:
+
+    E/variables/   orbax tree {"params", "batch_stats", "prnorm"}
+    E/config.json  the resolved training config (resad_jax.config.to_json)
+    E/export.json  code version, step, config hash, validation score, PRNorm stats (readable)
+
+`export` refuses to write into an existing folder unless `overwrite=True`.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from resad_jax import config as config_lib
+
+
+class CheckpointMismatchError(ValueError):
+    """The saved tree and the target tree differ. `.missing`, `.unexpected`, `.mismatched` list the keys."""
+
+    def __init__(self, where: str, missing, unexpected, mismatched):
+        self.missing, self.unexpected, self.mismatched = list(missing), list(unexpected), list(mismatched)
+        lines = [f"checkpoint {where} does not match the model/optimizer built from the config:"]
+        for title, items in (("missing in the checkpoint", self.missing),
+                             ("unexpected in the checkpoint", self.unexpected),
+                             ("shape/dtype mismatch (checkpoint vs expected)", self.mismatched)):
+            if items:
+                lines.append(f"  {title} ({len(items)}):")
+                lines += [f"    {k}" for k in items[:50]]
+                if len(items) > 50:
+                    lines.append(f"    ... and {len(items) - 50} more")
+        super().__init__("\n".join(lines))
+
+
+# --------------------------------------------------------------------------
+# Plain nested-dict form of any pytree (orbax-friendly, comparable across code versions)
+# --------------------------------------------------------------------------
+
+
+def _key_name(k) -> str:
+    for attr in ("key", "name", "idx"):
+        if hasattr(k, attr):
+            return str(getattr(k, attr))
+    return str(k)
+
+
+def flatten_paths(tree) -> dict[str, Any]:
+    """{'params/encoder/kernel': leaf, ...} in tree order (None leaves are dropped)."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {"/".join(_key_name(k) for k in path): leaf for path, leaf in leaves}
+
+
+def _nest(flat: Mapping[str, Any]) -> dict:
+    out: dict = {}
+    for path, leaf in flat.items():
+        node = out
+        parts = path.split("/")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = leaf
+    return out
+
+
+def to_plain(tree) -> dict:
+    """Nested dict of numpy-compatible leaves keyed by the path names (namedtuples/lists -> dicts)."""
+    return _nest(flatten_paths(tree))
+
+
+def _describe(x) -> str:
+    return f"{tuple(np.shape(x))} {np.asarray(x).dtype if not hasattr(x, 'dtype') else x.dtype}"
+
+
+def from_plain(plain: Mapping, target, where: str = "") :
+    """Rebuilds `target`'s structure from a restored plain dict, strictly (raises CheckpointMismatchError)."""
+    saved = flatten_paths(plain)
+    expected = flatten_paths(target)
+    missing = [k for k in expected if k not in saved]
+    unexpected = [k for k in saved if k not in expected]
+    mismatched = []
+    for k, t in expected.items():
+        if k in saved:
+            s = saved[k]
+            if tuple(np.shape(s)) != tuple(np.shape(t)) or np.dtype(s.dtype) != np.dtype(t.dtype):
+                mismatched.append(f"{k}: {_describe(s)} vs {_describe(t)}")
+    if missing or unexpected or mismatched:
+        raise CheckpointMismatchError(where, missing, unexpected, mismatched)
+    treedef = jax.tree_util.tree_structure(target)
+    return jax.tree_util.tree_unflatten(treedef, [saved[k] for k in expected])
+
+
+# --------------------------------------------------------------------------
+# Train-state manager
+# --------------------------------------------------------------------------
+
+
+def _json_safe(state):
+    if state is None:
+        return {}
+    if isinstance(state, bytes):
+        return {"__bytes__": state.decode("utf-8")}
+    return state
+
+
+def _json_unsafe(state):
+    if isinstance(state, dict) and "__bytes__" in state:
+        return state["__bytes__"].encode("utf-8")
+    return state
+
+
+class CheckpointManager:
+    """Keeps the last `keep` train states and the best one by validation score in `workdir`.
+
+    Args:
+      workdir: the training workdir.
+      keep: how many periodic checkpoints to keep (>= 1).
+    """
+
+    def __init__(self, workdir: str | Path, keep: int = 3):
+        self.workdir = Path(workdir).absolute()
+        if keep < 1:
+            raise ValueError(f"training.keep_checkpoints must be >= 1, got {keep}")
+        opts = dict(enable_async_checkpointing=False, create=True)
+        self._latest = ocp.CheckpointManager(
+            self.workdir / "checkpoints", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts),
+            item_names=("state", "data", "meta"))
+        self._best = ocp.CheckpointManager(
+            self.workdir / "best",
+            options=ocp.CheckpointManagerOptions(max_to_keep=1, best_fn=lambda m: m["score"], best_mode="max", **opts),
+            item_names=("state", "data", "meta"))
+
+    def latest_step(self) -> int | None:
+        return self._latest.latest_step()
+
+    def best_step(self) -> int | None:
+        steps = self._best.all_steps()
+        return max(steps) if steps else None
+
+    def save(self, step: int, state, data_state=None, meta: Mapping | None = None,
+             score: float | None = None) -> None:
+        """Saves a periodic checkpoint; with `score`, also offers it to the best-checkpoint slot."""
+        plain = to_plain(jax.device_get(state))
+        meta = dict(meta or {}, step=int(step))
+        args = ocp.args.Composite(state=ocp.args.StandardSave(plain), data=ocp.args.JsonSave(_json_safe(data_state)),
+                                  meta=ocp.args.JsonSave(meta))
+        if step not in self._latest.all_steps():
+            self._latest.save(step, args=args, force=True)
+        if score is not None:
+            meta = dict(meta, score=float(score))
+            best_args = ocp.args.Composite(state=ocp.args.StandardSave(plain),
+                                           data=ocp.args.JsonSave(_json_safe(data_state)), meta=ocp.args.JsonSave(meta))
+            if step not in self._best.all_steps():
+                self._best.save(step, args=best_args, metrics={"score": float(score)}, force=True)
+
+    def _restore(self, mgr, step, target):
+        where = f"{mgr.directory}/{step}"
+        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), data=ocp.args.JsonRestore(),
+                                                        meta=ocp.args.JsonRestore()))
+        state = from_plain(out["state"], target, where)
+        return state, _json_unsafe(out["data"] or None), dict(out["meta"] or {})
+
+    def restore(self, target, step: int | None = None, best: bool = False):
+        """Restores (state, data_state, meta); `target` gives the structure, shapes and dtypes."""
+        mgr = self._best if best else self._latest
+        if step is None:
+            step = self.best_step() if best else self.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint in {mgr.directory}")
+        return self._restore(mgr, step, target)
+
+    def read_meta(self, step: int | None = None, best: bool = False) -> dict:
+        mgr = self._best if best else self._latest
+        step = (self.best_step() if best else self.latest_step()) if step is None else step
+        out = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        return dict(out["meta"])
+
+    def close(self):
+        self._latest.close()
+        self._best.close()
+
+
+# --------------------------------------------------------------------------
+# Inference export
+# --------------------------------------------------------------------------
+
+
+def code_version() -> str:
+    """`resad_jax <version> (<git sha>[+dirty])`, the git part when the package is a git checkout."""
+    import resad_jax
+
+    version = getattr(resad_jax, "__version__", "0")
+    root = Path(__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        if sha:
+            return f"resad_jax {version} ({sha}{'+dirty' if dirty else ''})"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return f"resad_jax {version}"
+
+
+def export(path: str | Path, config, params, batch_stats, prnorm, *, step: int, score: float | None = None,
+           extra: Mapping | None = None, overwrite: bool = False) -> Path:
+    """Writes an inference checkpoint folder (see the module docstring). Returns its path.
+
+    Raises FileExistsError when `path` exists and `overwrite` is False."""
+    path = Path(path).absolute()
+    if path.exists():
+        if not overwrite:
+            raise FileExistsError(f"export folder {path} already exists; pass --overwrite (overwrite=True) to replace it")
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    tree = {"params": params, "batch_stats": batch_stats, "prnorm": prnorm}
+    ckptr = ocp.StandardCheckpointer()
+    ckptr.save(path / "variables", to_plain(jax.device_get(tree)))
+    ckptr.wait_until_finished()
+    ckptr.close()
+    (path / "config.json").write_text(config_lib.to_json(config))
+    info = {
+        "code_version": code_version(),
+        "step": int(step),
+        "config_name": config.name,
+        "config_hash": config_lib.config_hash(config),
+        "score": None if score is None else float(score),
+        "prnorm": {k: np.asarray(v).tolist() for k, v in flatten_paths(jax.device_get(prnorm)).items()},
+    }
+    info.update(extra or {})
+    (path / "export.json").write_text(json.dumps(info, indent=2))
+    return path
+
+
+def is_export(path: str | Path) -> bool:
+    p = Path(path)
+    return (p / "export.json").is_file() and (p / "variables").is_dir() and (p / "config.json").is_file()
+
+
+def load_export(path: str | Path, target=None):
+    """Loads an export. Returns (config, tree, info) where tree = {"params", "batch_stats", "prnorm"}.
+
+    With `target` (the same dict structure built from the config, e.g. by model init), the restore is
+    strict (CheckpointMismatchError lists the differences); without it the raw nested dicts come back.
+    """
+    path = Path(path).absolute()
+    if not is_export(path):
+        raise FileNotFoundError(
+            f"{path} is not an exported checkpoint (expected variables/, config.json and export.json inside)")
+    config = config_lib.from_json((path / "config.json").read_text())
+    info = json.loads((path / "export.json").read_text())
+    ckptr = ocp.StandardCheckpointer()
+    raw = ckptr.restore(path / "variables")
+    ckptr.close()
+    tree = raw if target is None else from_plain(raw, target, str(path / "variables"))
+    return config, tree, info
