@@ -182,6 +182,7 @@ class ScoringConfig:
 class LossConfig:
     space: Literal["normalized", "metric"] = "normalized"
     assignment: Literal["all", "winner"] = "all"
+    mode_reduction: Literal["mean", "sum"] = "mean"  # over the K modes (paper writes a sum; mean keeps weights K-independent)
     trajectory_weight: float = 12.0
     heading_weight: float = 1.0
     agent_class_weight: float = 10.0

@@ -153,11 +153,12 @@ def ranker_loss(
     metric_targets: Mapping[str, jax.Array],
     metric_weights: Mapping[str, float] | None = None,
     valid: jax.Array | None = None,
+    imitation_key: str = "imi",
 ) -> dict[str, jax.Array]:
     """The paper's ranker loss.
 
     Args:
-      logits: dict with "imitation" [B, K] and one logit [B, K] per metric name in `metric_targets`.
+      logits: dict with `imitation_key` ("imi") [B, K] and one logit [B, K] per metric name in `metric_targets`.
       imitation_target: [B, K] soft targets (:func:`imitation_targets`), rows sum to 1.
       metric_targets: dict metric name -> [B, K] scores in [0, 1] from the PDM scorer (EP is
         continuous; BCE with soft targets).
@@ -171,7 +172,7 @@ def ranker_loss(
     b = imitation_target.shape[0]
     w = jnp.ones((b,), jnp.float32) if valid is None else valid.astype(jnp.float32)
     denom = jnp.maximum(jnp.sum(w), 1.0)
-    logp = jax.nn.log_softmax(logits["imitation"].astype(jnp.float32), axis=-1)
+    logp = jax.nn.log_softmax(logits[imitation_key].astype(jnp.float32), axis=-1)
     imi = -jnp.sum(jax.lax.stop_gradient(imitation_target) * logp, -1)
     total_bce = jnp.zeros((b,), jnp.float32)
     for name, target in metric_targets.items():

@@ -116,11 +116,11 @@ def test_ranker_loss_matches_numpy():
     yr = np.exp(-d2 - (-d2).max(-1, keepdims=True))
     yr /= yr.sum(-1, keepdims=True)
     np.testing.assert_allclose(y, yr, rtol=1e-4, atol=1e-6)
-    logits = {"imitation": rng.normal(size=(b, k)).astype(np.float32),
+    logits = {"imi": rng.normal(size=(b, k)).astype(np.float32),
               "nc": rng.normal(size=(b, k)).astype(np.float32), "ep": rng.normal(size=(b, k)).astype(np.float32)}
     targets = {"nc": (rng.random((b, k)) < 0.5).astype(np.float32), "ep": rng.random((b, k)).astype(np.float32)}
     out = losses.ranker_loss(logits, yr.astype(np.float32), targets, {"nc": 2.0, "ep": 1.0})
-    li = logits["imitation"].astype(np.float64)
+    li = logits["imi"].astype(np.float64)
     logp = li - np.log(np.exp(li).sum(-1, keepdims=True))
     ref_imi = -(yr * logp).sum(-1).mean()
     ref_bce = (2.0 * _bce(logits["nc"].astype(np.float64), targets["nc"]).mean(-1)

@@ -1,0 +1,686 @@
+"""Training: TrainState, the jitted train step (losses, optimizer, stages), mesh + sharding, the loop.
+
+Entry point: :func:`train_and_evaluate(config, workdir)` (what `train.py` calls).
+
+Stages (paper sec. 3.3; RESAD_DECISIONS.md):
+  * "diffusion" (steps 0 .. S1-1, S1 = training.max_steps or num_epochs * steps_per_epoch):
+    L = w_traj L_diff + w_head L_heading + w_cls L_agent_cls + w_box L_agent_box + w_bev L_bev
+    (+ the ranker loss when ranker.stage == "joint").
+  * "ranker" (steps S1 .. S1+S2-1, S2 = training.ranker_steps, only when ranker.enabled): the rest of
+    the model frozen (encoder in inference mode, no updates); L = w_imi L_imitation + w_m L_metric
+    with per-metric targets computed on the fly by the jnp PDM scorer on the model's own K samples.
+
+One optimizer state for both stages: `optax.multi_transform` over two parameter groups ("main", and
+"ranker" = every parameter under a path component containing "ranker"), each an AdamW with its own
+warm-up + cosine schedule wrapped in a gate that passes zero updates (and leaves its state untouched)
+outside the group's active steps. So the checkpoint layout never changes between stages.
+
+Randomness: the step key is `fold_in(state.rng, state.step)`; resuming at step N reproduces a
+straight run exactly (given the same data order, which the data iterator state restores).
+
+Sharding: a `Mesh` over all devices with axes ("data", "model"); batches are sharded over "data",
+parameters replicated (or, with training.mesh_model_axis > 1, each parameter's largest divisible
+dimension split over "model"). The global batch (data.batch_size) is independent of the device
+count; each process builds its share (batch_size / process_count) from its own data shard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from resad_jax import config as config_lib
+from resad_jax import diffusion as diffusion_lib
+from resad_jax import losses as losses_lib
+from resad_jax import residual as residual_lib
+from resad_jax.losses import agent_loss, bev_semantic_loss, diffusion_loss, imitation_targets, ranker_loss  # noqa: F401
+
+FEATURE_KEYS = ("camera", "lidar_bev", "ego_status")
+TARGET_KEYS = ("trajectory", "agent_states", "agent_labels", "bev_semantic")
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss term or the gradient became NaN/inf. `.step` and `.terms` name what and when."""
+
+    def __init__(self, step: int, terms: Mapping[str, float]):
+        self.step, self.terms = step, dict(terms)
+        bad = [k for k, v in terms.items() if not math.isfinite(v)]
+        super().__init__(f"non-finite value at step {step}: {', '.join(bad)} "
+                         f"(all terms: {', '.join(f'{k}={v:.4g}' for k, v in terms.items())})")
+
+
+# --------------------------------------------------------------------------
+# Model access (the model helper's resad.py API, wrapped in one place)
+# --------------------------------------------------------------------------
+
+
+# The train step talks to the model through a small adapter object (`model=`), so the loop is tested
+# with a tiny stand-in model and runs the real ResAD through `default_model()`. The adapter API:
+#   init(config, key) -> {"params", "batch_stats"}
+#   encode(variables, features, *, train, key) -> (context dict, new batch_stats)
+#   denoise(variables, z_t [B,K,T,2], t [B,K], references [B,K,T,2], context, *, prnorm, train, key)
+#       -> dict(residual [B,K,(L,)T,2] normalized, heading [B,K,(L,)T])
+#   sample(variables, context, ego_status, key, num_modes, num_steps, prnorm)
+#       -> dict(candidates [B,K,T,3], references [B,K,T,2], residuals [B,K,T,2] metres)
+#   rank(variables, candidates, context, *, train, key) -> dict of logits [B, K] ("imi" + metrics)
+#   trajectory_mlp(variables, context) -> dict(residual [B,1,T,2] normalized, heading [B,1,T],
+#       reference [B,1,T,2])  (only for model.trajectory_head == "mlp")
+#   plan(variables, features, key, *, num_modes, num_steps, prnorm) -> dict(trajectory [B,T,3],
+#       candidates [B,K,T,3], references [B,K,T,2], scores [B,K], index [B])
+
+
+def default_model():
+    """The adapter over resad_jax.model.resad (see resad_jax/model_adapter.py)."""
+    from resad_jax.model_adapter import ResADModel
+
+    return ResADModel()
+
+
+def ranker_metric_names(config) -> tuple[str, ...]:
+    """PDM sub-metrics the ranker predicts (and the scorer must provide) for this config."""
+    from resad_jax.model.ranker import ranker_metrics
+
+    return tuple(ranker_metrics(config))
+
+
+# --------------------------------------------------------------------------
+# References, PRNorm fit
+# --------------------------------------------------------------------------
+
+
+def make_references(key, ego_status: jax.Array, config, num_modes: int) -> jax.Array:
+    """K (perturbed) inertial references [B, K, T, 2] (ego frame, metres) from ego_status [B, 8].
+
+    v0 = ego_status[..., 4:6] (vx, vy). IRP (`residual.use_perturbation`) draws K perturbed
+    velocities; without it every mode gets the unperturbed reference. Without residual modelling
+    (`model.residual_modelling=False`) the references are zeros (the model predicts the trajectory).
+    """
+    r = config.residual
+    v0 = jnp.asarray(ego_status)[..., 4:6]
+    times = residual_lib.default_times(r.horizon_s, r.interval_s)
+    if r.use_perturbation:
+        v = residual_lib.perturb_velocity(key, v0, num_modes, r.sigma_v, r.keep_unperturbed_mode0)
+    else:
+        v = jnp.broadcast_to(v0[..., None, :], v0.shape[:-1] + (num_modes, 2))
+    refs = residual_lib.inertial_reference(v, times, r.lateral_velocity)
+    if not config.model.residual_modelling:
+        refs = jnp.zeros_like(refs)
+    return refs
+
+
+def prnorm_granularity(config) -> str:
+    """`residual.prnorm_granularity` with PRNorm on; "per_axis" (vanilla min-max) with it off."""
+    return config.residual.prnorm_granularity if config.residual.use_prnorm else "per_axis"
+
+
+def fit_prnorm_stats(batches, config) -> tuple[residual_lib.PRNormStats, dict]:
+    """Fits PRNorm on an iterable of numpy batches with `ego_status` [B, 8] and `trajectory` [B, T, 3].
+
+    Residuals are taken against the perturbed references (`residual.fit_with_perturbation`,
+    `residual.fit_draws_per_scene` draws per sample, keyed by the training seed) as the model sees
+    them. Returns (stats, info) with info = {num_samples, outside_fraction}: the share of normalized
+    values outside [-gamma, gamma] (0 by construction on the fit data; reported for other splits).
+    """
+    r = config.residual
+    fitter = residual_lib.PRNormFitter(gamma=r.gamma, granularity=prnorm_granularity(config), eps=r.eps)
+    key = jax.random.PRNGKey(config.training.seed + 7919)
+    draws = r.fit_draws_per_scene if (r.fit_with_perturbation and r.use_perturbation) else 1
+    fit_cfg = config if (r.fit_with_perturbation or not r.use_perturbation) else dataclasses.replace(
+        config, residual=dataclasses.replace(r, use_perturbation=False))
+    refs_fn = jax.jit(lambda k, e: make_references(k, e, fit_cfg, draws))
+    n = 0
+    for i, batch in enumerate(batches):
+        gt = np.asarray(batch["trajectory"], np.float32)[..., :2]
+        refs = np.asarray(refs_fn(jax.random.fold_in(key, i), jnp.asarray(batch["ego_status"], jnp.float32)))
+        fitter.update(gt[:, None] - refs)
+        n += gt.shape[0]
+    if n == 0:
+        raise ValueError("fit_prnorm_stats: the train split yielded no samples")
+    return fitter.result(), {"num_samples": n, "granularity": fitter.granularity, "draws_per_sample": draws}
+
+
+def load_or_fit_prnorm(workdir: Path, config, batches_fn: Callable[[], Any]) -> residual_lib.PRNormStats:
+    """PRNorm stats cached in `workdir/prnorm.json` (keyed by the data root and the fields that change
+    them); fits on `batches_fn()` when missing or stale."""
+    r = config.residual
+    key = {"data_root": str(Path(config.data.data_root).absolute()), "split": config.data.train_split,
+           "filter": config.data.train_scene_filter, "granularity": prnorm_granularity(config), "gamma": r.gamma,
+           "eps": r.eps, "sigma_v": list(r.sigma_v), "perturb": r.use_perturbation and r.fit_with_perturbation,
+           "draws": r.fit_draws_per_scene, "lateral": r.lateral_velocity, "residual": config.model.residual_modelling,
+           "seed": config.training.seed}
+    path = Path(workdir) / "prnorm.json"
+    if path.exists():
+        cached = json.loads(path.read_text())
+        if cached.get("key") == key:
+            return residual_lib.PRNormStats.from_dict(cached["stats"])
+        print(f"[train] {path} was fit with other settings; refitting", file=sys.stderr)
+    t0 = time.perf_counter()
+    stats, info = fit_prnorm_stats(batches_fn(), config)
+    info["seconds"] = round(time.perf_counter() - t0, 2)
+    if jax.process_index() == 0:
+        path.write_text(json.dumps({"key": key, "stats": stats.to_dict(), "info": info}, indent=2))
+    print(f"[train] PRNorm fit on {info['num_samples']} samples ({info['granularity']}, {info['seconds']} s)",
+          file=sys.stderr)
+    return stats
+
+
+# --------------------------------------------------------------------------
+# Optimizer and state
+# --------------------------------------------------------------------------
+
+
+def _gated(inner: optax.GradientTransformation, active_fn: Callable[[jax.Array], jax.Array]):
+    """Applies `inner` only on steps where `active_fn(count)`; elsewhere zero updates, state unchanged."""
+
+    def init(params):
+        return (jnp.zeros([], jnp.int32), inner.init(params))
+
+    def update(updates, state, params=None):
+        count, inner_state = state
+        active = active_fn(count)
+        new_updates, new_inner = inner.update(updates, inner_state, params)
+        new_updates = jax.tree.map(lambda u: jnp.where(active, u, jnp.zeros_like(u)), new_updates)
+        new_inner = jax.tree.map(lambda n, o: jnp.where(active, n, o), new_inner, inner_state)
+        return new_updates, (count + 1, new_inner)
+
+    return optax.GradientTransformation(init, update)
+
+
+def _schedule(peak: float, end: float, warmup_steps: int, total_steps: int):
+    total_steps = max(int(total_steps), 1)
+    warmup_steps = int(min(max(warmup_steps, 0), total_steps - 1))
+    # DiffusionDrive's WarmupCosLR: linear warm-up from lr/3, cosine to min_lr.
+    return optax.warmup_cosine_decay_schedule(peak / 3.0 if warmup_steps else peak, peak, warmup_steps,
+                                              total_steps, end_value=end)
+
+
+def param_labels(params) -> Any:
+    """'ranker' for parameters under a path component containing 'ranker', else 'main'."""
+    def label(path, _):
+        names = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
+        return "ranker" if any("ranker" in n.lower() for n in names) else "main"
+
+    return jax.tree_util.tree_map_with_path(label, params)
+
+
+@dataclasses.dataclass(frozen=True)
+class StepPlan:
+    """How many steps each stage runs and the warm-up length (all in optimizer steps)."""
+
+    diffusion_steps: int
+    ranker_steps: int
+    warmup_steps: int
+
+    @property
+    def total_steps(self) -> int:
+        return self.diffusion_steps + self.ranker_steps
+
+    def stage(self, step: int) -> str:
+        return "diffusion" if step < self.diffusion_steps else "ranker"
+
+
+def make_step_plan(config, steps_per_epoch: int) -> StepPlan:
+    t = config.training
+    s1 = t.max_steps if t.max_steps > 0 else int(t.num_epochs * max(steps_per_epoch, 1))
+    s2 = t.ranker_steps if config.ranker.enabled else 0
+    if s1 < 1:
+        raise ValueError(f"training.max_steps / num_epochs give {s1} diffusion steps; need >= 1")
+    return StepPlan(s1, s2, int(round(t.warmup_epochs * max(steps_per_epoch, 1))))
+
+
+def make_optimizer(config, params, plan: StepPlan) -> optax.GradientTransformation:
+    """AdamW + warm-up/cosine per stage group, global-norm clipping (training.grad_clip_norm > 0)."""
+    t = config.training
+    s1, s2 = plan.diffusion_steps, plan.ranker_steps
+    main = optax.adamw(_schedule(t.learning_rate, t.min_learning_rate, plan.warmup_steps, s1),
+                       weight_decay=t.weight_decay)
+    joint = config.ranker.stage == "joint"
+    ranker_total = s1 + s2 if joint else s2
+    ranker_warm = plan.warmup_steps if joint else min(plan.warmup_steps, max(s2 // 10, 0))
+    ranker = optax.adamw(_schedule(t.learning_rate, t.min_learning_rate, ranker_warm, ranker_total),
+                         weight_decay=t.weight_decay)
+    groups = {
+        "main": _gated(main, lambda c: c < s1),
+        "ranker": _gated(ranker, (lambda c: c < s1 + s2) if joint else (lambda c: (c >= s1) & (c < s1 + s2))),
+    }
+    chain = [optax.clip_by_global_norm(t.grad_clip_norm)] if t.grad_clip_norm > 0 else []
+    return optax.chain(*chain, optax.multi_transform(groups, param_labels(params)))
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that changes during training (a pytree; checkpointed as a whole).
+
+    step: int32 []; params / batch_stats: flax variable trees; opt_state: optax state;
+    rng: uint32 [2] base key (the step key is fold_in(rng, step)); prnorm: PRNormStats (constant).
+    """
+
+    step: jax.Array
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array
+    prnorm: Any
+
+
+def create_train_state(config, prnorm, plan: StepPlan, model, key=None) -> tuple[TrainState, optax.GradientTransformation]:
+    """Fresh state: model.init(config, key) params/batch_stats, optimizer state, rng, PRNorm stats."""
+    key = jax.random.PRNGKey(config.training.seed) if key is None else key
+    k_init, k_rng = jax.random.split(key)
+    variables = model.init(config, k_init)
+    params = variables["params"]
+    batch_stats = variables.get("batch_stats", {})
+    tx = make_optimizer(config, params, plan)
+    state = TrainState(step=jnp.zeros([], jnp.int32), params=params, batch_stats=batch_stats,
+                       opt_state=tx.init(params), rng=k_rng, prnorm=prnorm)
+    return state, tx
+
+
+# --------------------------------------------------------------------------
+# Losses of one batch
+# --------------------------------------------------------------------------
+
+
+def loss_weights(config) -> dict[str, float]:
+    lw = config.loss
+    return {"trajectory": lw.trajectory_weight, "heading": lw.heading_weight, "agent_class": lw.agent_class_weight,
+            "agent_box": lw.agent_box_weight, "bev_semantic": lw.bev_semantic_weight,
+            "ranker_imitation": lw.ranker_imitation_weight, "ranker_metric": lw.ranker_metric_weight}
+
+
+def _features(batch):
+    return {k: batch[k] for k in FEATURE_KEYS}
+
+
+def score_candidates(scoring, candidates, version: str):
+    """jnp PDM scores of candidates [B, K, 8, 3] against a batched ScoringScene -> dict of [B, K]."""
+    from resad_jax.pdm.score import score_trajectories
+
+    return jax.vmap(lambda s, c: score_trajectories(s, c, version=version))(scoring, candidates)
+
+
+def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule, stage: str, model):
+    """Weighted total loss and its terms for one batch.
+
+    Args:
+      batch: dict with the features, targets and (for the ranker) `scoring` (a batched ScoringScene),
+        leading dim B.
+      stage: "diffusion" or "ranker" (see the module docstring).
+    Returns:
+      (total, (terms dict of unweighted scalars, new batch_stats)).
+    """
+    m = model
+    k_enc, k_ref, k_t, k_noise, k_dec, k_sample, k_rank = jax.random.split(key, 7)
+    variables = {"params": params, "batch_stats": batch_stats}
+    train_body = stage == "diffusion"
+    context, new_stats = m.encode(variables, _features(batch), train=train_body, key=k_enc)
+    if not train_body:
+        context = jax.lax.stop_gradient(context)
+        new_stats = batch_stats
+    terms: dict[str, jax.Array] = {}
+    gt = batch["trajectory"]
+    k_modes = config.training.num_modes
+    if train_body:
+        if config.model.trajectory_head == "mlp":
+            out = m.trajectory_mlp(variables, context)  # dict(residual [B, 1, T, 2] normalized, heading, reference)
+            refs = out["reference"]
+            r = gt[:, None, :, :2] - refs
+            r_t = residual_lib.normalize(r, prnorm)
+            pred_n = out["residual"]
+            head = out["heading"]
+        else:
+            refs = make_references(k_ref, batch["ego_status"], config, k_modes)
+            r = gt[:, None, :, :2] - refs
+            r_t = residual_lib.normalize(r, prnorm)
+            t = jax.random.randint(k_t, r_t.shape[:2], 0, schedule.num_timesteps)
+            z_t = diffusion_lib.q_sample(schedule, r_t, t, jax.random.normal(k_noise, r_t.shape, r_t.dtype))
+            out = m.denoise(variables, z_t, t, refs, context, prnorm=prnorm, train=True, key=k_dec)
+            pred_n, head = out["residual"], out["heading"]
+        # Per-layer outputs [B, K, L, T, ...] (the cascaded decoder): DiffusionDrive sums the layers.
+        layered = pred_n.ndim == 5
+        preds = [pred_n[:, :, i] for i in range(pred_n.shape[2])] if layered else [pred_n]
+        heads = [head[:, :, i] for i in range(head.shape[2])] if layered else [head]
+        traj, heading = 0.0, 0.0
+        for p_n, h in zip(preds, heads):
+            if config.loss.space == "normalized":
+                pred, tgt = p_n, r_t
+            else:
+                pred, tgt = residual_lib.denormalize(p_n, prnorm), r
+            d = diffusion_loss(pred, tgt, h, gt[..., 2],
+                               pred_xy=residual_lib.denormalize(p_n, prnorm) + refs, target_xy=gt[..., :2],
+                               assignment=config.loss.assignment, mode_reduction=config.loss.mode_reduction)
+            traj, heading = traj + d["trajectory"], heading + d["heading"]
+        terms["trajectory"], terms["heading"] = traj, heading
+        terms.update(agent_loss(context["agent_states"], context["agent_logits"], batch["agent_states"],
+                                batch["agent_labels"], config.loss.agent_class_weight, config.loss.agent_box_weight))
+        terms["bev_semantic"] = bev_semantic_loss(context["bev_semantic_logits"], batch["bev_semantic"])
+    use_ranker = config.ranker.enabled and (stage == "ranker" or config.ranker.stage == "joint")
+    if use_ranker:
+        sample = m.sample(variables, jax.lax.stop_gradient(context), batch["ego_status"], k_sample, k_modes,
+                          config.evaluation.num_steps, prnorm)
+        cands = jax.lax.stop_gradient(sample["candidates"])
+        scores = score_candidates(batch["scoring"], cands, config.scoring.version)
+        names = ranker_metric_names(config)
+        logits = m.rank(variables, cands, context, train=stage == "ranker" or train_body, key=k_rank)
+        terms.update(ranker_loss(logits, imitation_targets(cands[..., :2], gt[..., :2]),
+                                 {n: jax.lax.stop_gradient(scores[n]) for n in names}))
+    w = loss_weights(config)
+    total = sum(w[k] * v for k, v in terms.items())
+    return total, (terms, new_stats)
+
+
+# --------------------------------------------------------------------------
+# Mesh, sharding, the jitted step
+# --------------------------------------------------------------------------
+
+
+def make_mesh(model_axis: int = 1, devices=None) -> Mesh:
+    """Mesh ("data", "model") over all (global) devices."""
+    devices = np.asarray(jax.devices() if devices is None else devices)
+    n = devices.size
+    if model_axis < 1 or n % model_axis:
+        raise ValueError(f"training.mesh_model_axis={model_axis} must divide the device count {n}")
+    return Mesh(devices.reshape(n // model_axis, model_axis), ("data", "model"))
+
+
+def param_sharding(tree, mesh: Mesh):
+    """Replicated, or with a 'model' axis > 1: each leaf's last dim divisible by it split over 'model'."""
+    size = mesh.shape["model"]
+
+    def spec(x):
+        shape = np.shape(x)
+        if size > 1:
+            for d in range(len(shape) - 1, -1, -1):
+                if shape[d] % size == 0 and shape[d] >= size:
+                    parts = [None] * len(shape)
+                    parts[d] = "model"
+                    return NamedSharding(mesh, P(*parts))
+        return NamedSharding(mesh, P())
+
+    return jax.tree.map(spec, tree)
+
+
+def state_sharding(state: TrainState, mesh: Mesh):
+    rep = NamedSharding(mesh, P())
+    return TrainState(step=rep, params=param_sharding(state.params, mesh),
+                      batch_stats=jax.tree.map(lambda _: rep, state.batch_stats),
+                      opt_state=param_sharding(state.opt_state, mesh), rng=rep,
+                      prnorm=jax.tree.map(lambda _: rep, state.prnorm))
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P("data"))
+
+
+def local_batch_size(config, mesh: Mesh | None = None) -> int:
+    """This process's share of the global batch (data.batch_size); checks divisibility."""
+    b = config.data.batch_size
+    pc = jax.process_count()
+    ndata = (mesh.shape["data"] if mesh is not None else jax.device_count())
+    if b % pc or b % ndata:
+        raise ValueError(f"data.batch_size={b} must be divisible by the process count ({pc}) and the "
+                         f"number of data-parallel devices ({ndata})")
+    return b // pc
+
+
+def shard_batch(batch, mesh: Mesh):
+    """Host-local numpy batch (this process's rows) -> global jax arrays sharded over 'data'."""
+    sharding = batch_sharding(mesh)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch)
+
+
+def make_train_step(config, tx, mesh: Mesh, state_shard, stage: str, model, donate: bool = True):
+    """The jitted step `(state, batch) -> (state, metrics)` for one stage.
+
+    metrics: the unweighted loss terms, `loss` (weighted total), `grad_norm`, `lr_step` (the step).
+    Non-finite values are not raised here (jit); the loop checks them (see `check_finite`).
+    """
+    schedule = diffusion_lib.make_schedule(config.diffusion.num_timesteps, config.diffusion.schedule,
+                                           config.diffusion.beta_start, config.diffusion.beta_end)
+
+    def step_fn(state: TrainState, batch):
+        key = jax.random.fold_in(state.rng, state.step)
+        grad_fn = jax.value_and_grad(compute_losses, has_aux=True)
+        (total, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, state.prnorm,
+                                                     config=config, schedule=schedule, stage=stage, model=model)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = dict(terms, loss=total, grad_norm=optax.global_norm(grads))
+        new = state.replace(step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state)
+        return new, metrics
+
+    rep = NamedSharding(mesh, P())
+    return jax.jit(step_fn, in_shardings=(state_shard, batch_sharding(mesh)), out_shardings=(state_shard, rep),
+                   donate_argnums=(0,) if donate else ())
+
+
+def check_finite(step: int, metrics: Mapping[str, Any]) -> dict[str, float]:
+    """Host-side check of one step's metrics; raises NonFiniteError naming the step and the term."""
+    vals = {k: float(v) for k, v in jax.device_get(dict(metrics)).items()}
+    if not all(math.isfinite(v) for v in vals.values()):
+        raise NonFiniteError(step, vals)
+    return vals
+
+
+# --------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------
+
+
+class _Progress:
+    """One-line progress bar on stderr: step, stage, loss, steps/s, ETA."""
+
+    def __init__(self, total: int, start: int, enabled: bool):
+        self.total, self.start, self.enabled = total, start, enabled and jax.process_index() == 0
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def update(self, step: int, stage: str, loss: float):
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self.last < 0.5 and step != self.total:
+            return
+        self.last = now
+        done = step - self.start
+        dt = max(time.perf_counter() - self.t0, 1e-9)
+        rate = done / dt
+        eta = (self.total - step) / rate if rate > 0 else float("inf")
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) else "?"
+        width = 24
+        fill = int(width * step / max(self.total, 1))
+        sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {step}/{self.total} {stage:9s} "
+                         f"loss {loss:8.4f} | {rate:6.2f} steps/s | ETA {eta_s}  ")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def _mean_metrics(window: list[dict]) -> dict[str, float]:
+    keys = window[0].keys()
+    return {k: float(np.mean([w[k] for w in window])) for k in keys}
+
+
+def _write_jsonl(path: Path, record: dict):
+    if jax.process_index() == 0:
+        with open(path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+
+def _check_workdir_config(workdir: Path, config) -> None:
+    """Writes W/config.json, or checks that a resumed workdir was trained with the same config."""
+    path = workdir / "config.json"
+    text = config_lib.to_json(config)
+    if path.exists():
+        old = config_lib.from_json(path.read_text())
+        if config_lib.config_hash(old) != config_lib.config_hash(config):
+            diffs = []
+            for k, v in _flat_config(config).items():
+                if _flat_config(old).get(k) != v:
+                    diffs.append(f"{k}: {_flat_config(old).get(k)!r} -> {v!r}")
+            allowed = {"training.max_steps", "training.ranker_steps", "training.eval_every_steps",
+                       "training.log_every_steps", "training.checkpoint_every_steps", "data.data_root",
+                       "data.num_workers", "evaluation.batch_size"}
+            blocking = [d for d in diffs if d.split(":")[0] not in allowed]
+            if blocking:
+                raise ValueError(f"workdir {workdir} holds a run with a different config; use a new --workdir "
+                                 f"or the same settings. Differences:\n  " + "\n  ".join(blocking))
+    if jax.process_index() == 0:
+        path.write_text(text)
+
+
+def _flat_config(config) -> dict:
+    out = {}
+
+    def walk(d, prefix):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, prefix + k + ".")
+            else:
+                out[prefix + k] = v
+
+    walk(config_lib.to_dict(config), "")
+    return out
+
+
+def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool = True,
+                       validate_fn: Callable | None = None, stop_at_step: int | None = None) -> dict:
+    """Trains `config` in `workdir` (resuming when it holds checkpoints) and validates periodically.
+
+    Args:
+      config: resolved Config (train.py applies --data-root / --max-steps / --set before).
+      workdir: folder for config.json, prnorm.json, metrics.jsonl, checkpoints/, best/.
+      model: the model adapter (default: the real ResAD, `default_model()`).
+      data: a data source (default: `resad_jax.data_source.NavsimSource(config)`) with
+        `num_train_samples`, `fit_batches()`, `train_iterator(local_batch_size, seed, process_index,
+        process_count)` (an iterator of numpy batches with get_state/set_state) and what the
+        validation needs.
+      validate_fn: `(config, variables, prnorm, data) -> dict(score=..., ...)`; default:
+        `resad_jax.evaluation.validate` (mean PDMS on data.val_split); skipped when
+        training.eval_every_steps == 0.
+      stop_at_step: stop (after saving a checkpoint) once this step is reached, as if interrupted;
+        a later call in the same workdir resumes. Ctrl-C does the same at the current step.
+    Returns:
+      dict(step, stage, final training metrics, last validation summary, workdir).
+    """
+    from resad_jax.checkpoint import CheckpointManager
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    _check_workdir_config(workdir, config)
+    model = default_model() if model is None else model
+    if data is None:
+        from resad_jax.data_source import NavsimSource
+
+        data = NavsimSource(config)
+    if validate_fn is None and config.training.eval_every_steps > 0:
+        from resad_jax.evaluation import validate as validate_fn
+    t = config.training
+    mesh = make_mesh(t.mesh_model_axis)
+    local_bs = local_batch_size(config, mesh)
+    steps_per_epoch = max(data.num_train_samples // config.data.batch_size, 1)
+    plan = make_step_plan(config, steps_per_epoch)
+    prnorm = load_or_fit_prnorm(workdir, config, data.fit_batches)
+    state, tx = create_train_state(config, prnorm, plan, model)
+    shard = state_sharding(state, mesh)
+    ckpt = CheckpointManager(workdir, t.keep_checkpoints)
+    it = data.train_iterator(local_bs, t.seed, jax.process_index(), jax.process_count())
+    metrics_path = workdir / "metrics.jsonl"
+    if ckpt.latest_step() is not None:
+        state, data_state, meta = ckpt.restore(state)
+        if data_state:
+            it.set_state(data_state)
+        print(f"[train] resumed from {workdir}/checkpoints/{int(state.step)} ({meta.get('stage')})", file=sys.stderr)
+    state = jax.device_put(state, shard)
+    steps = {}
+    step = int(state.step)
+    bar = _Progress(plan.total_steps, step, progress)
+    window: list[dict] = []
+    last_vals: dict = {}
+    last_val: dict = {}
+    t_window = time.perf_counter()
+    pending = None  # (step, metrics) of the previous step: checked one step late to keep the device busy
+
+    def meta_for(s):
+        return {"stage": plan.stage(s - 1 if s > 0 else 0), "config_hash": config_lib.config_hash(config),
+                "total_steps": plan.total_steps}
+
+    def flush_pending():
+        nonlocal pending, t_window
+        if pending is None:
+            return
+        s, mtr = pending
+        pending = None
+        vals = check_finite(s, mtr)
+        last_vals.clear()
+        last_vals.update(vals)
+        window.append(vals)
+        bar.update(s + 1, plan.stage(s), vals["loss"])
+        if (s + 1) % max(t.log_every_steps, 1) == 0 or s + 1 == plan.total_steps:
+            rec = {"step": s + 1, "stage": plan.stage(s), **_mean_metrics(window)}
+            dt = time.perf_counter() - t_window
+            rec["steps_per_s"] = len(window) / max(dt, 1e-9)
+            rec["samples_per_s"] = rec["steps_per_s"] * config.data.batch_size
+            _write_jsonl(metrics_path, rec)
+            window.clear()
+            t_window = time.perf_counter()
+
+    def variables_of(st):
+        return {"params": st.params, "batch_stats": st.batch_stats}
+
+    try:
+        while step < plan.total_steps:
+            stage = plan.stage(step)
+            if stage not in steps:
+                steps[stage] = make_train_step(config, tx, mesh, shard, stage, model)
+            batch = shard_batch(next(it), mesh)
+            state, metrics = steps[stage](state, batch)
+            flush_pending()
+            pending = (step, metrics)
+            step += 1
+            save_now = (step % max(t.checkpoint_every_steps, 1) == 0) or step == plan.total_steps
+            eval_now = validate_fn is not None and t.eval_every_steps > 0 and (
+                step % t.eval_every_steps == 0 or step == plan.total_steps)
+            if save_now or eval_now:
+                flush_pending()
+            score = None
+            if eval_now:
+                last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
+                score = last_val.get("score")
+                _write_jsonl(metrics_path, {"step": step, "stage": stage,
+                                            **{f"val_{k}": v for k, v in last_val.items()
+                                               if isinstance(v, (int, float))}})
+            stop = stop_at_step is not None and step >= stop_at_step
+            if save_now or eval_now or stop:
+                flush_pending()
+                ckpt.save(step, state, it.get_state(), meta_for(step), score=score)
+            if stop:
+                break
+        flush_pending()
+    except KeyboardInterrupt:
+        pending = None
+        if step > 0:
+            ckpt.save(step, state, it.get_state(), meta_for(step))
+            print(f"\n[train] interrupted; saved step {step} in {workdir}/checkpoints (rerun to resume)",
+                  file=sys.stderr)
+        raise
+    finally:
+        bar.close()
+        ckpt.close()
+    return {"step": step, "workdir": str(workdir), "train": dict(last_vals), "validation": last_val,
+            "plan": dataclasses.asdict(plan)}
