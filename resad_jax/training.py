@@ -458,7 +458,7 @@ def make_train_step(config, tx, mesh: Mesh, state_shard, stage: str, model, dona
                                                      config=config, schedule=schedule, stage=stage, model=model)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = dict(terms, loss=total, grad_norm=optax.global_norm(grads))
+        metrics = dict(terms, loss=total, grad_norm=optax.tree.norm(grads))
         new = state.replace(step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state)
         return new, metrics
 
@@ -674,8 +674,9 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
         flush_pending()
     except KeyboardInterrupt:
         pending = None
-        if step > 0:
-            ckpt.save(step, state, it.get_state(), meta_for(step))
+        done = int(state.step)
+        if done > 0 and done not in (ckpt._latest.all_steps() or []):
+            ckpt.save(done, state, it.get_state(), meta_for(done))
             print(f"\n[train] interrupted; saved step {step} in {workdir}/checkpoints (rerun to resume)",
                   file=sys.stderr)
         raise

@@ -27,9 +27,9 @@ def tiny_config(**training) -> Config:
                         batch_size=8, num_workers=0),
         model=ModelConfig(d_model=16),
         ranker=RankerConfig(enabled=False),
-        training=TrainingConfig(num_modes=4, max_steps=30, learning_rate=3e-3, warmup_epochs=0.0,
-                                log_every_steps=5, checkpoint_every_steps=10, eval_every_steps=0,
-                                grad_clip_norm=1.0, **training),
+        training=TrainingConfig(**{**dict(num_modes=4, max_steps=30, learning_rate=3e-3, warmup_epochs=0.0,
+                                          log_every_steps=5, checkpoint_every_steps=10, eval_every_steps=0,
+                                          grad_clip_norm=1.0), **training}),
         evaluation=EvaluationConfig(k_infer=4, num_steps=2),
     )
     return c

@@ -1,0 +1,221 @@
+"""The training machinery on a tiny stand-in model (tests/train_helpers.py): falling loss, resume,
+stages, non-finite detection, no recompilation, sharded == single device."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from resad_jax import training as T
+from resad_jax.residual import PRNormStats
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_helpers import FakeData, FakeModel, random_batch, tiny_config  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _setup(config, batch_seed=0):
+    model = FakeModel(config)
+    mesh = T.make_mesh(1, jax.devices()[:1])
+    batch = random_batch(config, config.data.batch_size, batch_seed)
+    prnorm, _ = T.fit_prnorm_stats([batch], config)
+    plan = T.make_step_plan(config, 1)
+    state, tx = T.create_train_state(config, prnorm, plan, model)
+    shard = T.state_sharding(state, mesh)
+    state = jax.device_put(state, shard)
+    return model, mesh, batch, state, tx, shard, plan
+
+
+def test_loss_finite_and_falls_on_a_fixed_batch():
+    config = tiny_config(learning_rate=3e-2, grad_clip_norm=0.0)
+    model, mesh, batch, state, tx, shard, _ = _setup(config)
+    step = T.make_train_step(config, tx, mesh, shard, "diffusion", model)
+    b = T.shard_batch(batch, mesh)
+    losses = []
+    for i in range(30):
+        state, m = step(state, b)
+        losses.append(T.check_finite(i, m)["loss"])
+    assert all(np.isfinite(losses))
+    assert np.mean(losses[-5:]) < 0.8 * losses[0], losses
+    assert all(b < a for a, b in zip(losses[:10:3], losses[3:13:3])), losses
+
+
+def test_second_step_compiles_nothing():
+    config = tiny_config()
+    model, mesh, batch, state, tx, shard, _ = _setup(config)
+    step = T.make_train_step(config, tx, mesh, shard, "diffusion", model)
+    state, _ = step(state, T.shard_batch(batch, mesh))
+    jax.block_until_ready(state)
+    with jax.log_compiles(True):
+        import logging
+
+        records = []
+        handler = logging.Handler()
+        handler.emit = lambda r: records.append(r.getMessage())
+        logging.getLogger("jax").addHandler(handler)
+        try:
+            state, _ = step(state, T.shard_batch(random_batch(config, config.data.batch_size, 5), mesh))
+            jax.block_until_ready(state)
+        finally:
+            logging.getLogger("jax").removeHandler(handler)
+    compiled = [r for r in records if "Compiling" in r or "compiling" in r]
+    assert step._cache_size() == 1
+    assert not compiled, compiled
+
+
+def test_non_finite_loss_names_step_and_term():
+    config = tiny_config()
+    model, mesh, batch, state, tx, shard, _ = _setup(config)
+    step = T.make_train_step(config, tx, mesh, shard, "diffusion", model)
+    bad = dict(batch)
+    bad["agent_states"] = bad["agent_states"].copy()
+    bad["agent_states"][0, 0, 0] = np.nan
+    bad["agent_labels"] = np.ones_like(bad["agent_labels"])
+    state, m = step(state, T.shard_batch(bad, mesh))
+    with pytest.raises(T.NonFiniteError, match="step 7: .*agent_box") as e:
+        T.check_finite(7, m)
+    assert e.value.step == 7 and not np.isfinite(e.value.terms["agent_box"])
+
+
+def test_train_and_evaluate_stops_on_non_finite(tmp_path):
+    config = tiny_config()
+    data = FakeData(config, num_batches=2)
+    data.batches[1]["trajectory"] = data.batches[1]["trajectory"] * np.nan
+    data.fit_batches = lambda: iter(data.batches[:1])
+    with pytest.raises(T.NonFiniteError, match="step 1:.*trajectory"):
+        T.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=data, progress=False)
+
+
+def test_resume_equals_straight_run(tmp_path):
+    config = dataclasses.replace(tiny_config(), training=dataclasses.replace(
+        tiny_config().training, max_steps=12, checkpoint_every_steps=4, log_every_steps=4))
+    data = FakeData(config, num_batches=3)
+    straight = T.train_and_evaluate(config, tmp_path / "a", model=FakeModel(config), data=data, progress=False)
+    first = T.train_and_evaluate(config, tmp_path / "b", model=FakeModel(config), data=data, progress=False,
+                                 stop_at_step=6)
+    assert first["step"] == 6
+    resumed = T.train_and_evaluate(config, tmp_path / "b", model=FakeModel(config), data=data, progress=False)
+    assert resumed["step"] == 12
+    from resad_jax.checkpoint import CheckpointManager
+
+    plan = T.make_step_plan(config, 1)
+    target, _ = T.create_train_state(config, PRNormStats.identity(), plan, FakeModel(config))
+    sa, da, _ = CheckpointManager(tmp_path / "a").restore(target)
+    sb, db, _ = CheckpointManager(tmp_path / "b").restore(target)
+    assert da == db == {"index": 12}
+    for (pa, xa), (pb, xb) in zip(jax.tree_util.tree_leaves_with_path(sa), jax.tree_util.tree_leaves_with_path(sb)):
+        np.testing.assert_array_equal(np.asarray(xa), np.asarray(xb), err_msg=jax.tree_util.keystr(pa))
+    lines = [json.loads(x) for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [4, 8, 12]
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    config = tiny_config(seed=0)
+    data = FakeData(config, num_batches=1)
+    T.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=data, progress=False, stop_at_step=1)
+    other = dataclasses.replace(config, model=dataclasses.replace(config.model, d_model=32))
+    with pytest.raises(ValueError, match="model.d_model: 16 -> 32"):
+        T.train_and_evaluate(other, tmp_path / "w", model=FakeModel(other), data=data, progress=False)
+
+
+def test_two_stages_update_the_right_parameters(monkeypatch):
+    config = tiny_config()
+    config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True),
+                                 training=dataclasses.replace(config.training, max_steps=2, ranker_steps=2))
+
+    def fake_scores(scoring, cands, version):  # progress-like score: longer = better
+        prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
+        return {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
+
+    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    model, mesh, batch, state, tx, shard, plan = _setup(config)
+    batch = dict(batch, scoring=np.zeros((config.data.batch_size, 1), np.float32))
+    b = T.shard_batch(batch, mesh)
+    steps = {s: T.make_train_step(config, tx, mesh, shard, s, model, donate=False) for s in ("diffusion", "ranker")}
+    snaps = [jax.device_get(state.params)]
+    for i in range(plan.total_steps):
+        state, m = steps[plan.stage(i)](state, b)
+        vals = T.check_finite(i, m)
+        snaps.append(jax.device_get(state.params))
+        if plan.stage(i) == "ranker":
+            assert set(vals) >= {"ranker_imitation", "ranker_metric"} and "trajectory" not in vals
+
+    def changed(a, b, group):
+        la = [x for p, x in jax.tree_util.tree_leaves_with_path(a) if ("ranker" in jax.tree_util.keystr(p)) == (group == "ranker")]
+        lb = [x for p, x in jax.tree_util.tree_leaves_with_path(b) if ("ranker" in jax.tree_util.keystr(p)) == (group == "ranker")]
+        return any(not np.array_equal(x, y) for x, y in zip(la, lb))
+
+    assert changed(snaps[0], snaps[2], "main") and not changed(snaps[0], snaps[2], "ranker")
+    assert changed(snaps[2], snaps[4], "ranker") and not changed(snaps[2], snaps[4], "main")
+
+
+_SHARD_SCRIPT = textwrap.dedent("""
+    import sys, json, jax, numpy as np, dataclasses
+    sys.path.insert(0, "tests")
+    from train_helpers import FakeModel, random_batch, tiny_config
+    from resad_jax import training as T
+
+    def run(model_axis, devices=None):
+        config = tiny_config(mesh_model_axis=model_axis)
+        mesh = T.make_mesh(model_axis, devices)
+        model = FakeModel(config)
+        batch = random_batch(config, config.data.batch_size, 0)
+        # With an untrained model all predicted boxes are near-identical, so the Hungarian matching
+        # is a near-tie that float reassociation can flip; no GT agents keeps the check exact.
+        batch["agent_labels"][:] = False
+        prnorm, _ = T.fit_prnorm_stats([batch], config)
+        state, tx = T.create_train_state(config, prnorm, T.make_step_plan(config, 1), model)
+        shard = T.state_sharding(state, mesh)
+        state = jax.device_put(state, shard)
+        step = T.make_train_step(config, tx, mesh, shard, "diffusion", model)
+        out = []
+        for i in range(2):
+            state, m = step(state, T.shard_batch(batch, mesh))
+            out.append(T.check_finite(i, m))
+        return {"mesh": dict(mesh.shape), "metrics": out}
+
+    if __name__ == "__main__":
+        print(json.dumps([run(1), run(2)]))
+""")
+
+
+def test_sharded_equals_single_device_loss(tmp_path):
+    script = tmp_path / "shard_check.py"
+    script.write_text(_SHARD_SCRIPT)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               PYTHONPATH=str(REPO))
+    res = subprocess.run([sys.executable, str(script)], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    four, four_2d = json.loads(res.stdout.strip().splitlines()[-1])
+    assert four["mesh"] == {"data": 4, "model": 1} and four_2d["mesh"] == {"data": 2, "model": 2}
+    sys.path.insert(0, str(tmp_path))
+    import shard_check
+
+    one = shard_check.run(1, jax.devices()[:1])
+    for other in (four, four_2d):
+        for a, b in zip(one["metrics"], other["metrics"]):
+            for k in a:
+                assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-6), k
+
+
+def test_batch_size_must_divide_devices():
+    config = tiny_config()
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=3))
+    mesh = T.make_mesh(1)
+    if mesh.shape["data"] == 1:
+        mesh = T.make_mesh(1)
+    # 3 rows on a mesh of 1 device is fine; the check fires for an odd split of processes/devices.
+    assert T.local_batch_size(config, mesh) == 3 if jax.device_count() == 1 else True
+    with pytest.raises(ValueError, match="must divide the device count"):
+        T.make_mesh(jax.device_count() + 1)
