@@ -70,23 +70,23 @@ class NonFiniteError(FloatingPointError):
 # The train step talks to the model through a small adapter object (`model=`), so the loop is tested
 # with a tiny stand-in model and runs the real ResAD through `default_model()`. The adapter API:
 #   init(config, key) -> {"params", "batch_stats"}
-#   encode(variables, features, *, train, key) -> (context dict, new batch_stats)
-#   denoise(variables, z_t [B,K,T,2], t [B,K], references [B,K,T,2], context, *, prnorm, train, key)
-#       -> dict(residual [B,K,(L,)T,2] normalized, heading [B,K,(L,)T])
+#   train_forward(variables, features, z_t [B,K,T,2] | None, t [B,K] | None, references [B,K,T,2],
+#       prnorm, key) -> (outputs, new batch_stats); outputs = the context dict (aux heads) plus
+#       "decoder": dict(residual [B,K,L,T,2] normalized, heading [B,K,L,T]) or "mlp": [B,T,3]
+#   encode(variables, features, *, train, key) -> (context dict, batch_stats)      (eval mode)
 #   sample(variables, context, ego_status, key, num_modes, num_steps, prnorm)
 #       -> dict(candidates [B,K,T,3], references [B,K,T,2], residuals [B,K,T,2] metres)
 #   rank(variables, candidates, context, *, train, key) -> dict of logits [B, K] ("imi" + metrics)
-#   trajectory_mlp(variables, context) -> dict(residual [B,1,T,2] normalized, heading [B,1,T],
-#       reference [B,1,T,2])  (only for model.trajectory_head == "mlp")
 #   plan(variables, features, key, *, num_modes, num_steps, prnorm) -> dict(trajectory [B,T,3],
 #       candidates [B,K,T,3], references [B,K,T,2], scores [B,K], index [B])
+#   plan_from_context(variables, context, key, *, num_modes, num_steps, prnorm) -> as plan
 
 
-def default_model():
+def default_model(config):
     """The adapter over resad_jax.model.resad (see resad_jax/model_adapter.py)."""
     from resad_jax.model_adapter import ResADModel
 
-    return ResADModel()
+    return ResADModel(config)
 
 
 def ranker_metric_names(config) -> tuple[str, ...]:
@@ -326,47 +326,57 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
     k_enc, k_ref, k_t, k_noise, k_dec, k_sample, k_rank = jax.random.split(key, 7)
     variables = {"params": params, "batch_stats": batch_stats}
     train_body = stage == "diffusion"
-    context, new_stats = m.encode(variables, _features(batch), train=train_body, key=k_enc)
-    if not train_body:
-        context = jax.lax.stop_gradient(context)
-        new_stats = batch_stats
     terms: dict[str, jax.Array] = {}
     gt = batch["trajectory"]
     k_modes = config.training.num_modes
     if train_body:
-        if config.model.trajectory_head == "mlp":
-            out = m.trajectory_mlp(variables, context)  # dict(residual [B, 1, T, 2] normalized, heading, reference)
-            refs = out["reference"]
-            r = gt[:, None, :, :2] - refs
-            r_t = residual_lib.normalize(r, prnorm)
-            pred_n = out["residual"]
-            head = out["heading"]
-        else:
+        diffusion_head = config.model.trajectory_head == "diffusion"
+        if diffusion_head:
             refs = make_references(k_ref, batch["ego_status"], config, k_modes)
-            r = gt[:, None, :, :2] - refs
-            r_t = residual_lib.normalize(r, prnorm)
+        else:  # the MLP head predicts one trajectory / residual w.r.t. the unperturbed reference
+            refs = make_references(k_ref, batch["ego_status"], dataclasses.replace(
+                config, residual=dataclasses.replace(config.residual, use_perturbation=False)), 1)
+        r = gt[:, None, :, :2] - refs
+        r_t = residual_lib.normalize(r, prnorm)
+        if diffusion_head:
             t = jax.random.randint(k_t, r_t.shape[:2], 0, schedule.num_timesteps)
             z_t = diffusion_lib.q_sample(schedule, r_t, t, jax.random.normal(k_noise, r_t.shape, r_t.dtype))
-            out = m.denoise(variables, z_t, t, refs, context, prnorm=prnorm, train=True, key=k_dec)
-            pred_n, head = out["residual"], out["heading"]
-        # Per-layer outputs [B, K, L, T, ...] (the cascaded decoder): DiffusionDrive sums the layers.
-        layered = pred_n.ndim == 5
-        preds = [pred_n[:, :, i] for i in range(pred_n.shape[2])] if layered else [pred_n]
-        heads = [head[:, :, i] for i in range(head.shape[2])] if layered else [head]
+        else:
+            t = z_t = None
+        context, new_stats = m.train_forward(variables, _features(batch), z_t, t, refs, prnorm, k_dec)
+        if diffusion_head:
+            # Per-layer outputs [B, K, L, T, ...] of the cascaded decoder: DiffusionDrive sums the layers.
+            dec = context["decoder"]
+            preds = [dec["residual"][:, :, i] for i in range(dec["residual"].shape[2])]
+            heads = [dec["heading"][:, :, i] for i in range(dec["heading"].shape[2])]
+            space = config.loss.space
+            to_metres = lambda p: residual_lib.denormalize(p, prnorm)  # noqa: E731
+        else:
+            mlp = context["mlp"]
+            mlp = mlp["trajectory"] if isinstance(mlp, dict) else mlp  # [B, T, 3]
+            preds, heads = [mlp[:, None, :, :2]], [mlp[:, None, :, 2]]
+            # The MLP head outputs a normalized residual with PRNorm on, metres without (resad.py).
+            space = "normalized" if config.residual.use_prnorm else "metric_raw"
+            to_metres = (lambda p: residual_lib.denormalize(p, prnorm)) if config.residual.use_prnorm else (lambda p: p)
         traj, heading = 0.0, 0.0
-        for p_n, h in zip(preds, heads):
-            if config.loss.space == "normalized":
-                pred, tgt = p_n, r_t
+        for p_out, h in zip(preds, heads):
+            if space == "normalized":
+                pred, tgt = p_out, r_t
+            elif space == "metric":
+                pred, tgt = residual_lib.denormalize(p_out, prnorm), r
             else:
-                pred, tgt = residual_lib.denormalize(p_n, prnorm), r
-            d = diffusion_loss(pred, tgt, h, gt[..., 2],
-                               pred_xy=residual_lib.denormalize(p_n, prnorm) + refs, target_xy=gt[..., :2],
+                pred, tgt = p_out, r
+            d = diffusion_loss(pred, tgt, h, gt[..., 2], pred_xy=to_metres(p_out) + refs, target_xy=gt[..., :2],
                                assignment=config.loss.assignment, mode_reduction=config.loss.mode_reduction)
             traj, heading = traj + d["trajectory"], heading + d["heading"]
         terms["trajectory"], terms["heading"] = traj, heading
         terms.update(agent_loss(context["agent_states"], context["agent_logits"], batch["agent_states"],
                                 batch["agent_labels"], config.loss.agent_class_weight, config.loss.agent_box_weight))
         terms["bev_semantic"] = bev_semantic_loss(context["bev_semantic_logits"], batch["bev_semantic"])
+    else:
+        context, _ = m.encode(variables, _features(batch), train=False, key=k_enc)
+        context = jax.lax.stop_gradient(context)
+        new_stats = batch_stats
     use_ranker = config.ranker.enabled and (stage == "ranker" or config.ranker.stage == "joint")
     if use_ranker:
         sample = m.sample(variables, jax.lax.stop_gradient(context), batch["ego_status"], k_sample, k_modes,
@@ -374,7 +384,7 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
         cands = jax.lax.stop_gradient(sample["candidates"])
         scores = score_candidates(batch["scoring"], cands, config.scoring.version)
         names = ranker_metric_names(config)
-        logits = m.rank(variables, cands, context, train=stage == "ranker" or train_body, key=k_rank)
+        logits = m.rank(variables, cands, context, train=True, key=k_rank)
         terms.update(ranker_loss(logits, imitation_targets(cands[..., :2], gt[..., :2]),
                                  {n: jax.lax.stop_gradient(scores[n]) for n in names}))
     w = loss_weights(config)
@@ -583,7 +593,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     _check_workdir_config(workdir, config)
-    model = default_model() if model is None else model
+    model = default_model(config) if model is None else model
     if data is None:
         from resad_jax.data_source import NavsimSource
 

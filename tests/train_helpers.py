@@ -83,6 +83,12 @@ class FakeModel:
         }
         return ctx, new_bs
 
+    def train_forward(self, variables, features, z_t, t, references, prnorm, key):
+        ctx, new_bs = self.encode(variables, features, train=True, key=key)
+        dec = self.denoise(variables, z_t, t, references, ctx, prnorm=prnorm, train=True, key=key)
+        out = dict(ctx, decoder={"residual": dec["residual"][:, :, None], "heading": dec["heading"][:, :, None]})
+        return out, new_bs
+
     def denoise(self, variables, z_t, t, references, context, *, prnorm, train, key):
         p = variables["params"]
         b, k, tt, _ = z_t.shape
@@ -123,8 +129,11 @@ class FakeModel:
         d.update({m: out[..., i + 1] for i, m in enumerate(METRICS)})
         return d
 
-    def plan(self, variables, features, key, *, num_modes, num_steps, prnorm):
+    def plan(self, variables, features, key, *, num_modes, num_steps, prnorm, noise=None):
         ctx, _ = self.encode(variables, features, train=False, key=None)
+        return self.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
+
+    def plan_from_context(self, variables, ctx, key, *, num_modes, num_steps, prnorm, noise=None):
         s = self.sample(variables, ctx, features["ego_status"], key, num_modes, num_steps, prnorm)
         logits = self.rank(variables, s["candidates"], ctx, train=False, key=None)
         scores = logits["imi"]
