@@ -274,3 +274,55 @@ def load_export(path: str | Path, target=None):
     ckptr.close()
     tree = raw if target is None else from_plain(raw, target, str(path / "variables"))
     return config, tree, info
+
+
+def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bool = False, model_factory=None) -> Path:
+    """Exports the best (default when a validation ran, else the latest) train state of `workdir`."""
+    from resad_jax import evaluation
+
+    workdir = Path(workdir)
+    if Path(out).exists() and not overwrite:
+        raise FileExistsError(f"export folder {out} already exists; pass --overwrite (overwrite=True) to replace it")
+    config, variables, prnorm, info = evaluation.load_for_inference(workdir, model_factory)
+    if best is False:
+        mgr = CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
+        try:
+            target = evaluation._abstract_train_state(config, (model_factory or _default_model)(config))
+            state, _, info = mgr.restore(target)
+        finally:
+            mgr.close()
+        variables, prnorm = {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm
+    return export(out, config, variables["params"], variables["batch_stats"], prnorm, step=int(info.get("step", 0)),
+                  score=info.get("score"), extra={"source": str(workdir)}, overwrite=overwrite)
+
+
+def _default_model(config):
+    from resad_jax import training
+
+    return training.default_model(config)
+
+
+def main(argv=None) -> int:
+    """`python -m resad_jax.checkpoint export --workdir W --out E [--latest] [--overwrite]`."""
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(description="Export an inference checkpoint from a training workdir.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export")
+    e.add_argument("--workdir", required=True)
+    e.add_argument("--out", required=True)
+    e.add_argument("--latest", action="store_true", help="the latest checkpoint instead of the best")
+    e.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        path = export_from_workdir(args.workdir, args.out, best=False if args.latest else None, overwrite=args.overwrite)
+    except (FileExistsError, FileNotFoundError, CheckpointMismatchError) as err:
+        print(f"export: {err}", file=sys.stderr)
+        return 2
+    print(f"exported {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

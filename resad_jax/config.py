@@ -210,6 +210,7 @@ class TrainingConfig:
     keep_checkpoints: int = 3
     eval_every_steps: int = 5000
     ranker_steps: int = 0  # second-stage ranker steps (0 = none)
+    eval_max_scenes: int = 0  # validation uses the first N scenes of data.val_split (0 = all)
     mesh_model_axis: int = 1  # >1 shards params over a 'model' axis
 
 
