@@ -10,7 +10,10 @@ def get_config() -> Config:
         data=DataConfig(data_root="data/navsim", train_split="trainval", val_split="test",
                         test_split="test", batch_size=512, num_workers=8),
         training=TrainingConfig(num_modes=20, num_epochs=100, learning_rate=6e-4,
-                                weight_decay=1e-4, warmup_epochs=3.0),
+                                weight_decay=1e-4, warmup_epochs=3.0,
+                                # Second stage: the ranker on the frozen model's own samples. The paper
+                                # gives no length; ~20 epochs (GTRS's ranker recipe) at 167 steps/epoch.
+                                ranker_steps=3340),
         evaluation=EvaluationConfig(k_infer=200, num_steps=2, version="v1"),
     )
 

@@ -1,0 +1,7 @@
+"""Plug-and-play table: transfuser_trm (see configs/ablations.py) on the NAVSIM paper config."""
+
+from configs import ablations, resad_navsim
+
+
+def get_config():
+    return ablations.transfuser(resad_navsim.get_config(), "transfuser_trm")

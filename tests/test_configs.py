@@ -1,0 +1,56 @@
+"""Every config file loads, and the ablations switch exactly the documented fields."""
+
+from pathlib import Path
+
+import pytest
+
+from resad_jax import config as C
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def _flat(c):
+    out = {}
+
+    def walk(d, p):
+        for k, v in d.items():
+            walk(v, p + k + ".") if isinstance(v, dict) else out.__setitem__(p + k, v)
+
+    walk(C.to_dict(c), "")
+    return out
+
+
+@pytest.mark.parametrize("path", sorted(p.name for p in CONFIGS.glob("*.py") if p.name not in ("__init__.py", "ablations.py")))
+def test_config_loads_and_round_trips(path):
+    c = C.load_config(CONFIGS / path)
+    assert C.from_json(C.to_json(c)) == c
+
+
+SWITCHES = ("model.residual_modelling", "residual.use_prnorm", "residual.use_perturbation", "ranker.enabled")
+
+
+def test_ablation_ladder():
+    paper = _flat(C.load_config(CONFIGS / "resad_navsim.py"))
+    expected = {
+        "ablation_m0_base.py": (False, False, False, False),
+        "ablation_m1_ranker.py": (False, False, False, True),
+        "ablation_m2_trm.py": (True, False, False, True),
+        "ablation_m3_prnorm.py": (True, True, False, True),
+        "ablation_m4_irp.py": (True, True, True, True),
+    }
+    for name, values in expected.items():
+        f = _flat(C.load_config(CONFIGS / name))
+        assert tuple(f[k] for k in SWITCHES) == values, name
+        changed = {k for k in f if f[k] != paper[k]} - {"name"}
+        assert changed <= set(SWITCHES), (name, changed)
+    m4 = _flat(C.load_config(CONFIGS / "ablation_m4_irp.py"))
+    assert {k for k in m4 if m4[k] != paper[k]} == {"name"}  # M4 is the full model
+
+
+def test_plug_and_play_transfuser():
+    for name, (trm, prn) in {"transfuser.py": (False, False), "transfuser_trm.py": (True, False),
+                             "transfuser_trm_prnorm.py": (True, True)}.items():
+        f = _flat(C.load_config(CONFIGS / name))
+        assert f["model.trajectory_head"] == "mlp" and not f["ranker.enabled"] and not f["residual.use_perturbation"]
+        assert (f["model.residual_modelling"], f["residual.use_prnorm"]) == (trm, prn)
+        assert f["training.num_modes"] == 1 and f["evaluation.k_infer"] == 1
