@@ -522,8 +522,8 @@ class _Progress:
 
 
 def _mean_metrics(window: list[dict]) -> dict[str, float]:
-    keys = window[0].keys()
-    return {k: float(np.mean([w[k] for w in window])) for k in keys}
+    keys = list(dict.fromkeys(k for w in window for k in w))
+    return {k: float(np.mean([w[k] for w in window if k in w])) for k in keys}
 
 
 def _write_jsonl(path: Path, record: dict):
@@ -641,7 +641,8 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
         last_vals.update(vals)
         window.append(vals)
         bar.update(s + 1, plan.stage(s), vals["loss"])
-        if (s + 1) % max(t.log_every_steps, 1) == 0 or s + 1 == plan.total_steps:
+        stage_ends = plan.stage(s) != plan.stage(s + 1)
+        if (s + 1) % max(t.log_every_steps, 1) == 0 or s + 1 == plan.total_steps or stage_ends:
             rec = {"step": s + 1, "stage": plan.stage(s), **_mean_metrics(window)}
             dt = time.perf_counter() - t_window
             rec["steps_per_s"] = len(window) / max(dt, 1e-9)
