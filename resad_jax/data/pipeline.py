@@ -17,16 +17,19 @@ Order and sharding
   partition every global batch; batches drop the remainder.
 - Eval: scenes in token order; host h takes scenes h, h + P, ...; every host gets the same number of
   batches (ceil(N / P) rounded up to the batch size), missing slots are zero samples with mask False.
-- Workers: grain `mp_prefetch` with `num_workers` processes (0 = in-process); each worker builds
+- Workers: grain `mp_prefetch` with `num_workers` processes (0 = in-process; either way each
+  process reads with `read_threads` threads, which overlap JPEG decoding); each worker builds
   whole batches, so batches do not depend on the worker count (except with skip_bad_scenes, where
   skipping happens per element before batching). The iterator state (`get_state` / `set_state`)
   records the next position, so a restored iterator yields the batch after the last one consumed
   (restore with the same worker count).
 
 Feature cache (`cache_dir`): one `.npz` per scene under `<cache_dir>/<feature key>/`, where the key
-hashes the feature-relevant config fields and FEATURES_VERSION; each entry stores a hash of its
-source files (log pickle, camera JPEGs, point cloud, map: path, size, mtime) and is rebuilt when they
-change. Entries are written atomically when first built; `build_cache` fills a cache incrementally
+hashes the feature-relevant config fields and FEATURES_VERSION; each entry stores its source files
+(log pickle, camera JPEGs, point cloud, map) and a hash of their (path, size, mtime), and is rebuilt
+when they change. A valid entry is read without opening the log pickle, so shuffled training from
+the cache does not re-read logs (uncached shuffled reading loads a log pickle for most samples:
+build the cache first for NAVSIM-scale data, as NAVSIM's own training does). Entries are written atomically when first built; `build_cache` fills a cache incrementally
 and reports built / reused / rebuilt / failed counts.
 
 Bad input: an error while loading or featurising raises `SceneDataError` naming the scene token,
@@ -136,29 +139,36 @@ class FeatureCache:
     def path(self, token: str) -> Path:
         return self.dir / f"{token}.npz"
 
-    def load(self, token: str, src_hash: str) -> dict | None:
-        """The cached record, or None when absent, unreadable or built from other source files."""
+    def load(self, token: str, log_path=None) -> dict | None:
+        """The cached record, or None when absent, unreadable, or any of its source files changed.
+
+        Validation stats the source files recorded in the entry (no log pickle is read); an entry
+        built from another log file than `log_path` is stale too.
+        """
         p = self.path(token)
         if not p.exists():
             return None
         try:
             with np.load(p, allow_pickle=False) as z:
-                if str(z["__source_hash__"]) != src_hash:
+                files = [str(f) for f in z["__source_files__"].tolist()]
+                if log_path is not None and str(log_path) not in files:
+                    return None
+                if str(z["__source_hash__"]) != source_hash(files):
                     return None
                 return {k: z[k] for k in z.files if not k.startswith("__")}
         except Exception:  # noqa: BLE001 - a corrupt entry is rebuilt
             return None
 
-    def status(self, token: str, src_hash: str) -> str:
-        """'missing', 'stale' (other source files / unreadable) or 'valid'."""
-        p = self.path(token)
-        if not p.exists():
+    def status(self, token: str, log_path=None) -> str:
+        """'missing', 'stale' (source files changed / unreadable) or 'valid'."""
+        if not self.path(token).exists():
             return "missing"
-        return "valid" if self.load(token, src_hash) is not None else "stale"
+        return "valid" if self.load(token, log_path) is not None else "stale"
 
-    def save(self, token: str, src_hash: str, record: dict) -> None:
+    def save(self, token: str, files: Sequence, record: dict) -> None:
         arrays = {k: np.asarray(v) for k, v in record.items()}
-        arrays["__source_hash__"] = np.asarray(src_hash)
+        arrays["__source_files__"] = np.asarray([str(f) for f in files])
+        arrays["__source_hash__"] = np.asarray(source_hash(files))
         fd, tmp = tempfile.mkstemp(dir=self.dir, prefix=f".{token}.", suffix=".npz")
         try:
             with os.fdopen(fd, "wb") as f:
@@ -196,18 +206,17 @@ def load_record(loader, token: str, data_config, cache: FeatureCache | None = No
     """
     log = _scene_log_path(loader, token)
     try:
-        scene = loader.load(token)
-        src = source_hash(scene_source_files(loader, scene)) if cache is not None else ""
+        what = "built"
         if cache is not None:
-            rec = cache.load(token, src)
+            rec = cache.load(token, log)
             if rec is not None:
                 return rec, "reused"
-            what = "rebuilt" if cache.path(token).exists() else "built"
-        else:
-            what = "built"
+            if cache.path(token).exists():
+                what = "rebuilt"
+        scene = loader.load(token)
         rec = F.compact_sample(scene, data_config)
         if cache is not None:
-            cache.save(token, src, rec)
+            cache.save(token, scene_source_files(loader, scene), rec)
         return rec, what
     except SceneDataError:
         raise
@@ -381,6 +390,7 @@ def make_pipeline(
     skip_bad_scenes: bool | None = None,
     process_index: int | None = None,
     process_count: int | None = None,
+    read_threads: int | None = None,
 ) -> Pipeline:
     """The grain pipeline for `split` ("train" or one of the config's split names; see module docstring).
 
@@ -388,7 +398,8 @@ def make_pipeline(
     split == data.train_split). batch_size: global batch (default data.batch_size), divided by
     process_count. loader / tokens: override the SceneLoader / the scene list. Others default to
     config.data fields. process_index / process_count default to jax.process_index() / process_count().
-    Raises EmptyDatasetError when no scene is selected.
+    read_threads: grain read threads per process (default 2; each worker process has its own),
+    prefetching `prefetch_buffer_size` batches. Raises EmptyDatasetError when no scene is selected.
     """
     import grain
 
@@ -423,7 +434,7 @@ def make_pipeline(
             length = 2**62 // process_count
             num_batches = None
         else:
-            length = (n * num_epochs - process_index + process_count - 1) // process_count
+            length = (n * num_epochs) // process_count  # same on every host (tail < P samples dropped)
             num_batches = length // bs
             if num_batches == 0:
                 raise EmptyDatasetError(
@@ -437,12 +448,15 @@ def make_pipeline(
         num_batches = length // bs
         ds = grain.MapDataset.range(length).map(_EvalPositions(n, process_index, process_count))
     ds = ds.map(_LoadSample(loader, tokens, d, str(cache_dir) if cache_dir else None, bool(skip)))
+    threads = 2 if read_threads is None else max(1, int(read_threads))
     if skip:
         # Filtering happens on the element stream, so batch composition then depends on num_workers.
-        it = ds.to_iter_dataset().filter(_not_none).batch(bs, drop_remainder=train)
+        read = grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(1, int(prefetch)) * bs)
+        it = ds.to_iter_dataset(read).filter(_not_none).batch(bs, drop_remainder=train)
     else:
         # Batches are formed on the index domain: identical batches for any num_workers.
-        it = ds.batch(bs, drop_remainder=train).to_iter_dataset()
+        read = grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(1, int(prefetch)))
+        it = ds.batch(bs, drop_remainder=train).to_iter_dataset(read)
     if num_workers and num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=int(num_workers),
                                                          per_worker_buffer_size=max(1, int(prefetch))))
@@ -507,3 +521,37 @@ def build_cache(config, split: str | None = None, *, loader=None, tokens=None, c
     if verbose:
         print(rep, flush=True)
     return rep
+
+
+# =============================================================================================
+# CLI: python -m resad_jax.data.pipeline --config configs/resad_navsim.py --split trainval
+# =============================================================================================
+
+
+def main(argv=None) -> int:
+    """Build / refresh the feature cache of a split and print the report (exit 1 on failures)."""
+    import argparse
+
+    from resad_jax.config import load_config
+
+    ap = argparse.ArgumentParser(prog="python -m resad_jax.data.pipeline",
+                                 description="Fill the on-disk feature cache of a split incrementally.")
+    ap.add_argument("--config", required=True, help="config file (configs/*.py or a .json)")
+    ap.add_argument("--split", default=None, help="split name (default: data.train_split)")
+    ap.add_argument("--eval", action="store_true", help="use the test scene filter (data.test_scene_filter)")
+    ap.add_argument("--cache-dir", default=None, help="default: data.cache_dir")
+    ap.add_argument("--skip-bad-scenes", action="store_true")
+    ap.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. data.data_root=/data/navsim")
+    args = ap.parse_args(argv)
+    config = load_config(args.config, args.overrides)
+    try:
+        rep = build_cache(config, args.split, cache_dir=args.cache_dir, train=not args.eval,
+                          skip_bad_scenes=args.skip_bad_scenes or None)
+    except (EmptyDatasetError, SceneDataError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 1 if rep.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
