@@ -107,18 +107,11 @@ def make_references(key, ego_status: jax.Array, config, num_modes: int) -> jax.A
     v0 = ego_status[..., 4:6] (vx, vy). IRP (`residual.use_perturbation`) draws K perturbed
     velocities; without it every mode gets the unperturbed reference. Without residual modelling
     (`model.residual_modelling=False`) the references are zeros (the model predicts the trajectory).
+    One definition: the model's `resad.make_references` (sampling uses the same function).
     """
-    r = config.residual
-    v0 = jnp.asarray(ego_status)[..., 4:6]
-    times = residual_lib.default_times(r.horizon_s, r.interval_s)
-    if r.use_perturbation:
-        v = residual_lib.perturb_velocity(key, v0, num_modes, r.sigma_v, r.keep_unperturbed_mode0)
-    else:
-        v = jnp.broadcast_to(v0[..., None, :], v0.shape[:-1] + (num_modes, 2))
-    refs = residual_lib.inertial_reference(v, times, r.lateral_velocity)
-    if not config.model.residual_modelling:
-        refs = jnp.zeros_like(refs)
-    return refs
+    from resad_jax.model.resad import make_references as model_references
+
+    return model_references(config, jnp.asarray(ego_status), key, num_modes)
 
 
 def prnorm_granularity(config) -> str:

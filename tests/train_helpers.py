@@ -134,7 +134,7 @@ class FakeModel:
         return self.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
 
     def plan_from_context(self, variables, ctx, key, *, num_modes, num_steps, prnorm, noise=None):
-        s = self.sample(variables, ctx, features["ego_status"], key, num_modes, num_steps, prnorm)
+        s = self.sample(variables, ctx, ctx["ego_status"], key, num_modes, num_steps, prnorm)
         logits = self.rank(variables, s["candidates"], ctx, train=False, key=None)
         scores = logits["imi"]
         idx = jnp.argmax(scores, -1)
