@@ -278,11 +278,14 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     if sweep:
         _guard(out / "k_sweep.csv", overwrite)
         _guard(out / "k_sweep.png", overwrite)
+    n_split = data.num_scenes(split)
+    if max_scenes and max_scenes < n_split and not allow_incomplete:
+        raise IncompleteSplitError(f"--max-scenes {max_scenes} covers {max_scenes} of the {n_split} scenes of "
+                                   f"split {split!r}; pass --allow-incomplete to report a partial score")
     k_draw = max([k_infer] + sweep)
     res = run_split(config, variables, prnorm, data, split, model=model, num_modes=k_draw, num_steps=num_steps,
                     version=version, batch_size=batch_size, max_scenes=max_scenes, seed=seed,
                     keep_candidates=int(render), progress=progress)
-    n_split = data.num_scenes(split)
     n_done = len(res["tokens"]) - len(res["failed"])
     complete = n_done == n_split
     if not complete and not allow_incomplete:

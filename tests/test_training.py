@@ -219,3 +219,33 @@ def test_batch_size_must_divide_devices():
     assert T.local_batch_size(config, mesh) == 3 if jax.device_count() == 1 else True
     with pytest.raises(ValueError, match="must divide the device count"):
         T.make_mesh(jax.device_count() + 1)
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_equal_single():
+    """jax.distributed on localhost: 2 CPU processes, each feeding its half of the global batch."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    env.pop("XLA_FLAGS", None)
+    port = _free_port()
+    script = str(REPO / "tests" / "multiprocess_check.py")
+    procs = [subprocess.Popen([sys.executable, script, str(i), "2", str(port)], cwd=REPO, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, e[-3000:]
+    two = json.loads(outs[0][0].strip().splitlines()[-1])
+    single = subprocess.run([sys.executable, script, "0", "1", "0"], cwd=REPO, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert single.returncode == 0, single.stderr[-3000:]
+    one = json.loads(single.stdout.strip().splitlines()[-1])
+    assert two["processes"] == 2 and two["devices"] == 2 and two["local_bs"] == 4 and one["local_bs"] == 8
+    for a, b in zip(one["metrics"], two["metrics"]):
+        for k in a:
+            assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-6), k
