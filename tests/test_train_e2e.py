@@ -26,6 +26,8 @@ def synthetic_root(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow  # ~3 min on 2 free cores (XLA compile of the real train step and of the PDM scorer);
+# the same path runs fast with the stand-in model in test_evaluate.py.
 def test_train_export_evaluate(synthetic_root, tmp_path):
     from resad_jax import checkpoint, evaluation, training
 

@@ -1,0 +1,81 @@
+"""train_and_evaluate -> export -> evaluate on a written toy dataset (the real data pipeline and
+scoring-scene builder), with the stand-in model and a stand-in scorer so it compiles in seconds.
+The real model + real PDM scorer path is tests/test_train_e2e.py (slow)."""
+
+import json
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from resad_jax import config as C
+from resad_jax import training as T
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_helpers import FakeModel, tiny_config  # noqa: E402
+
+METRICS = ("nc", "dac", "ddc", "ep", "ttc", "c")
+
+
+def fake_scores(scoring, cands, version):
+    """A checkable stand-in: 'progress' of the candidate's last point, the other metrics 1."""
+    ep = jnp.clip(cands[..., -1, 0] / 30.0, 0.0, 1.0)
+    out = {m: jnp.ones_like(ep) for m in METRICS}
+    out["ep"] = ep
+    out["pdms"] = ep
+    return out
+
+
+@pytest.fixture(scope="module")
+def toy_root(tmp_path_factory):
+    from resad_jax.data import toy
+
+    root = tmp_path_factory.mktemp("toy")
+    toy.write_toy_dataset(root, split="train", full_size_log=None)
+    toy.write_toy_dataset(root, split="test", full_size_log=None, overwrite=True)
+    return root
+
+
+def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
+    import dataclasses
+
+    from resad_jax import checkpoint, evaluation
+    from resad_jax.data_source import NavsimSource
+
+    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    config = tiny_config(max_steps=2, checkpoint_every_steps=2, eval_every_steps=2)
+    config = dataclasses.replace(config, data=dataclasses.replace(
+        config.data, data_root=str(toy_root), batch_size=2, train_split="train", val_split="test", test_split="test"),
+        evaluation=dataclasses.replace(config.evaluation, batch_size=3, k_infer=4))
+    data = NavsimSource(config)
+    n_test = data.num_scenes("test")
+    assert data.num_train_samples > 0 and n_test > 0
+    res = T.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False,
+                               validate_fn=lambda c, v, p, d: evaluation.validate(c, v, p, d, model=FakeModel(c)))
+    assert res["validation"]["scenes"] == n_test and 0.0 <= res["validation"]["score"] <= 1.0
+    meta = checkpoint.CheckpointManager(tmp_path / "run").read_meta(best=True)
+    assert meta["score"] == pytest.approx(res["validation"]["score"])
+    export = checkpoint.export_from_workdir(tmp_path / "run", tmp_path / "export", model_factory=FakeModel)
+    out = tmp_path / "eval"
+    summary = evaluation.evaluate(export, out, k_sweep=[1, 2, 4], render=1, model_factory=FakeModel, data=data,
+                                  progress=False)
+    assert summary["scenes"] == n_test and summary["complete"] and summary["checkpoint_step"] == 2
+    rows = [l.split(",") for l in (out / "scenes.csv").read_text().splitlines() if not l.startswith("#")]
+    assert rows[0] == ["token", "nc", "dac", "ddc", "ep", "ttc", "c", "score"] and len(rows) == n_test + 2
+    scores = np.array([float(r[-1]) for r in rows[1:-1]])
+    assert float(rows[-1][-1]) == pytest.approx(scores.mean(), abs=1e-4)
+    assert summary["score"] == pytest.approx(scores.mean(), abs=1e-4)
+    sweep = {r["k"]: r for r in summary["k_sweep"]}
+    assert sweep[4]["score"] == pytest.approx(summary["score"], abs=1e-6)  # the pick at K_infer = 4
+    assert all(sweep[k]["oracle"] >= sweep[k]["score"] - 1e-9 for k in sweep)
+    assert sweep[1]["score"] == pytest.approx(sweep[1]["p_m"])  # one candidate: pick == mean
+    assert (out / "k_sweep.png").stat().st_size > 1000 and (out / "k_sweep.csv").exists()
+    assert len(summary["renders"]) >= 1 and all(Path(p).stat().st_size > 1000 for p in summary["renders"])
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["config_hash"] == C.config_hash(config) and saved["version"] == "v1"
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        evaluation.evaluate(export, out, model_factory=FakeModel, data=data, progress=False)
+    with pytest.raises(evaluation.IncompleteSplitError, match="allow-incomplete"):
+        evaluation.evaluate(export, tmp_path / "e2", max_scenes=1, model_factory=FakeModel, data=data, progress=False)
