@@ -104,7 +104,8 @@ class DecoderConfig:
     num_layers: int = 2
     d_ffn: int = 1024
     dropout: float = 0.1
-    pos_embed_dim: int = 64  # sine embedding per coordinate
+    pos_embed_dim: int = 64  # sine embedding size per waypoint (half for y, half for x; DiffusionDrive hidden_dim)
+    ego_attention: Literal["fused", "raw"] = "fused"  # cross-ego attention keys: ego' (author train path) or raw ego token
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,6 +179,9 @@ class ScoringConfig:
     max_lanes: int = 64
     max_agents: int = 64
     max_centerline_points: int = 256
+    # Polygon edges in blocks of 8 (scene.EDGE_BLOCK) for the fast point-in-polygon tests.
+    max_lane_edge_blocks: int = 192
+    max_area_edge_blocks: int = 96
 
 
 @dataclasses.dataclass(frozen=True)
