@@ -209,14 +209,14 @@ def test_sharded_equals_single_device_loss(tmp_path):
                 assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-6), k
 
 
-def test_batch_size_must_divide_devices():
+def test_batch_size_must_divide_processes_and_devices(monkeypatch):
     config = tiny_config()
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=3))
-    mesh = T.make_mesh(1)
-    if mesh.shape["data"] == 1:
-        mesh = T.make_mesh(1)
-    # 3 rows on a mesh of 1 device is fine; the check fires for an odd split of processes/devices.
-    assert T.local_batch_size(config, mesh) == 3 if jax.device_count() == 1 else True
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=6))
+    mesh = T.make_mesh(1, jax.devices()[:1])
+    assert T.local_batch_size(config, mesh) == 6
+    monkeypatch.setattr(jax, "process_count", lambda: 4)
+    with pytest.raises(ValueError, match="data.batch_size=6 must be divisible by the process count \\(4\\)"):
+        T.local_batch_size(config, mesh)
     with pytest.raises(ValueError, match="must divide the device count"):
         T.make_mesh(jax.device_count() + 1)
 
