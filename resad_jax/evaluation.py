@@ -348,7 +348,8 @@ def _render(folder: Path, kept, data, split, version, overwrite) -> list[str]:
             cam = frame.cameras["CAM_F0"]
             image = frame.load_camera("CAM_F0")
             front = _guard(folder / f"{tok}_front.png", overwrite)
-            viz.render_front_camera(front, image, cam, k["candidates"][k["index"]])
+            l2e = (frame.info or {}).get("lidar2ego") if isinstance(getattr(frame, "info", None), dict) else None
+            viz.render_front_camera(front, image, cam, k["candidates"][k["index"]], lidar2ego=l2e)
             written.append(str(front))
         except (KeyError, FileNotFoundError, OSError) as err:
             print(f"[evaluate] no front-camera render for {tok}: {err}", file=sys.stderr)

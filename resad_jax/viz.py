@@ -95,13 +95,19 @@ def render_bev(path, scoring, candidates, scores, index, references=None, ground
     return path
 
 
-def project_to_image(points_ego, camera):
-    """Projects ego-frame points [N, 3] into a NAVSIM camera (sensor2lidar rotation/translation,
-    intrinsics). The lidar frame is taken as the ego frame (NAVSIM stores points in the lidar frame;
-    lidar2ego is close to a pure translation). Returns (uv [N, 2] pixels, in_front [N] bool)."""
+def project_to_image(points_ego, camera, lidar2ego=None):
+    """Projects ego-frame points [N, 3] (rear axle, z = 0 on the ground) into a NAVSIM camera.
+
+    camera: sensor2lidar rotation / translation and intrinsics (no distortion applied).
+    lidar2ego: the frame's 4x4 lidar -> ego transform (frame.info["lidar2ego"]); None takes the lidar
+    frame as the ego frame. Returns (uv [N, 2] pixels, in_front [N] bool)."""
+    pts = np.asarray(points_ego, np.float64)
+    if lidar2ego is not None:
+        l2e = np.asarray(lidar2ego, np.float64)
+        pts = (pts - l2e[:3, 3]) @ l2e[:3, :3]  # ego -> lidar
     rot = np.asarray(camera.sensor2lidar_rotation, np.float64)
     trans = np.asarray(camera.sensor2lidar_translation, np.float64)
-    cam = (np.asarray(points_ego, np.float64) - trans) @ rot  # lidar -> camera: R^T (p - t)
+    cam = (pts - trans) @ rot  # lidar -> camera: R^T (p - t)
     in_front = cam[:, 2] > 0.5
     k = np.asarray(camera.intrinsics, np.float64)
     uvw = cam @ k.T
@@ -109,7 +115,7 @@ def project_to_image(points_ego, camera):
     return uv, in_front
 
 
-def render_front_camera(path, image, camera, trajectory, ground_height_m: float = 0.0):
+def render_front_camera(path, image, camera, trajectory, ground_height_m: float = 0.0, lidar2ego=None):
     """The front camera image with `trajectory` [T, 3] (ego frame) drawn on the ground plane (PIL)."""
     from PIL import Image, ImageDraw
 
@@ -117,7 +123,7 @@ def render_front_camera(path, image, camera, trajectory, ground_height_m: float 
     traj = np.asarray(trajectory, np.float64)
     pts = np.concatenate([np.zeros((1, 2)), traj[:, :2]], 0)
     pts3 = np.concatenate([pts, np.full((len(pts), 1), ground_height_m)], 1)
-    uv, ok = project_to_image(pts3, camera)
+    uv, ok = project_to_image(pts3, camera, lidar2ego)
     draw = ImageDraw.Draw(img)
     prev = None
     for p, o in zip(uv, ok):
