@@ -519,10 +519,31 @@ def _mean_metrics(window: list[dict]) -> dict[str, float]:
     return {k: float(np.mean([w[k] for w in window if k in w])) for k in keys}
 
 
+_TB: dict = {}
+
+
+def _tensorboard(workdir: Path):
+    """A tensorboardX SummaryWriter on W/tensorboard when that optional package is installed."""
+    if "w" not in _TB or _TB.get("dir") != str(workdir):
+        try:
+            from tensorboardX import SummaryWriter  # optional
+
+            _TB.update(w=SummaryWriter(str(workdir / "tensorboard")), dir=str(workdir))
+        except ImportError:
+            _TB.update(w=None, dir=str(workdir))
+    return _TB["w"]
+
+
 def _write_jsonl(path: Path, record: dict):
     if jax.process_index() == 0:
         with open(path, "a") as f:
             f.write(json.dumps(record) + "\n")
+        tb = _tensorboard(path.parent)
+        if tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k != "step":
+                    tb.add_scalar(k, v, record["step"])
+            tb.flush()
 
 
 def _check_workdir_config(workdir: Path, config) -> None:
