@@ -92,6 +92,8 @@ def main(argv=None):
     p.add_argument("--paper-batch", type=int, default=2, help="per-step batch for the paper config (CPU: small)")
     p.add_argument("--data-root", default="data/synthetic")
     p.add_argument("--pipeline-batches", type=int, default=10)
+    p.add_argument("--train-split", default="train", help="split of --data-root the pipeline reads")
+    p.add_argument("--num-workers", type=int, default=None, help="pipeline workers (default data.num_workers)")
     args = p.parse_args(argv)
     root = Path(__file__).resolve().parents[2] / "configs"
     files = {"tiny": root / "resad_tiny.py", "paper": root / "resad_navsim.py"}
@@ -101,7 +103,10 @@ def main(argv=None):
     print(f"{'config':8s} {'batch':>5s} {'params':>8s} {'step ms':>9s} {'samples/s':>10s} {'compile s':>10s} "
           f"{'pipeline samples/s':>19s}")
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
-        config = C.load_config(files[name], [f"data.data_root={args.data_root}"])
+        sets = [f"data.data_root={args.data_root}", f"data.train_split={args.train_split}"]
+        if args.num_workers is not None:
+            sets.append(f"data.num_workers={args.num_workers}")
+        config = C.load_config(files[name], sets)
         bs = args.tiny_batch if name == "tiny" else args.paper_batch
         r = time_train_step(config, bs, args.steps)
         try:
