@@ -188,6 +188,7 @@ class ScoringConfig:
 class LossConfig:
     space: Literal["normalized", "metric"] = "normalized"
     assignment: Literal["all", "winner"] = "all"
+    mode_reduction: Literal["mean", "sum"] = "mean"  # over the K modes (paper writes a sum; mean keeps weights K-independent)
     trajectory_weight: float = 12.0
     heading_weight: float = 1.0
     agent_class_weight: float = 10.0
@@ -213,6 +214,7 @@ class TrainingConfig:
     keep_checkpoints: int = 3
     eval_every_steps: int = 5000
     ranker_steps: int = 0  # second-stage ranker steps (0 = none)
+    eval_max_scenes: int = 0  # validation uses the first N scenes of data.val_split (0 = all)
     mesh_model_axis: int = 1  # >1 shards params over a 'model' axis
 
 
