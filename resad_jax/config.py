@@ -175,13 +175,13 @@ class ScoringConfig:
 
     version: Literal["v1", "v2"] = "v1"
     max_polygons: int = 64
-    max_polygon_vertices: int = 64
+    max_polygon_vertices: int = 128
     max_lanes: int = 64
     max_agents: int = 64
     max_centerline_points: int = 256
     # Polygon edges in blocks of 8 (scene.EDGE_BLOCK) for the fast point-in-polygon tests.
-    max_lane_edge_blocks: int = 192
-    max_area_edge_blocks: int = 96
+    max_lane_edge_blocks: int = 256  # the synthetic default needs up to 216
+    max_area_edge_blocks: int = 128
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,7 +11,7 @@ from resad_jax import config as C
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.py") if p.name != "__init__.py"))
+@pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.py") if "def get_config" in p.read_text()))
 def test_every_config_loads_and_round_trips(name):
     cfg = C.load_config(CONFIGS / name)
     assert isinstance(cfg, C.Config)

@@ -318,7 +318,10 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
     if progress:
         _progress(0, len(jobs), t0, stream)
     if workers > 1 and len(jobs) > 1:
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        # fork shares the built world with the workers, but forking a process that has already
+        # started JAX's threads can deadlock (e.g. under pytest), so spawn in that case.
+        use_fork = "fork" in mp.get_all_start_methods() and "jax" not in sys.modules
+        ctx = mp.get_context("fork" if use_fork else "spawn")
         with ctx.Pool(workers) as pool:
             for m in pool.imap_unordered(generate_log, jobs):
                 metas.append(m)
