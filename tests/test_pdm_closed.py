@@ -165,7 +165,7 @@ def scenes(fixtures_dir):
 
     d = fixtures_dir / "pdm_reference"
     out = {}
-    for ver in ("v1", "v2"):
+    for ver in ("v2", "v1"):
         ref = json.loads((d / f"reference_{ver}.json").read_text())["scenarios"]
         names = sorted(ref)
         sc = stack_scenes([scene_from_json(d / "scenarios" / f"{n}.json", version=ver) for n in names])
@@ -173,8 +173,10 @@ def scenes(fixtures_dir):
     return out
 
 
-@pytest.mark.parametrize("version", ["v1", "v2"])
+@pytest.mark.parametrize("version", ["v2", "v1"])
 def test_pdm_closed_matches_fixture_references(scenes, version):
+    """All 12 public scenes: the chosen trajectory (41 poses, and its 2 Hz subsample) equals the
+    fixture's. v1 and v2 differ only in the ranking (they pick different proposals in 2 scenes)."""
     names, sc, ref = scenes[version]
     res = jax.jit(jax.vmap(lambda s: pc.pdm_closed(s, version)))(sc)
     poses = np.asarray(res["poses"])
