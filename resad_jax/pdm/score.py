@@ -8,7 +8,6 @@ jit-able, vmappable over scenes (stack `ScoringScene`s built with the same confi
 
 from __future__ import annotations
 
-import importlib.util
 from typing import Optional
 
 import jax
@@ -20,22 +19,10 @@ from resad_jax.pdm.simulate import simulate_poses, simulate_trajectories
 V1_KEYS = ("nc", "dac", "ep", "ttc", "c", "pdms")
 
 
-def _have_module(name: str) -> bool:
-    try:
-        return importlib.util.find_spec(name) is not None
-    except ModuleNotFoundError:
-        return False
-
-
 def reference_poses(scene, version: str = "v1"):
     """PDM-Closed's 41 ego-frame poses `[41, 3]` (10 Hz, pose 0 = its own first state) for `scene`,
     from `resad_jax.pdm.pdm_closed.pdm_closed_poses(scene, version)` (ranked with the metrics of
     `version`)."""
-    if not _have_module("resad_jax.pdm.pdm_closed"):
-        raise NotImplementedError(
-            "score_trajectories: PDM-Closed is not available (resad_jax/pdm/pdm_closed.py missing); "
-            "pass pdm_closed_states= (e.g. the fixture's pdm_closed.poses_10hz)"
-        )
     from resad_jax.pdm import pdm_closed
 
     return pdm_closed.pdm_closed_poses(scene, version)
@@ -110,8 +97,6 @@ def score_trajectories(scene, trajectories, version: str = "v1", previous_trajec
     if trajectories.ndim != 3 or trajectories.shape[-2:] != (8, 3):
         raise ValueError(f"trajectories: expected [K, 8, 3], got shape {trajectories.shape}")
     if version == "v2":
-        if not _have_module("resad_jax.pdm.metrics_v2"):
-            raise NotImplementedError("score_trajectories(version='v2'): resad_jax/pdm/metrics_v2.py is missing")
         from resad_jax.pdm import metrics_v2
 
         ref = None
