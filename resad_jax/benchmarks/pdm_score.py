@@ -116,6 +116,24 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=0, help="scenes per vmapped chunk (0: auto by K)")
     ap.add_argument("--scenarios", type=Path, default=None)
     a = ap.parse_args(argv)
+    if len(a.version) > 1:
+        # One process per metric version: in long runs we saw a process that had already run the v1
+        # computations stall (all threads in futex waits, 0 % CPU) inside the v2 call; a fresh
+        # process per version avoids it.
+        import subprocess
+        import sys
+
+        args = list(argv if argv is not None else sys.argv[1:])
+        if "--version" in args:
+            i = args.index("--version")
+            j = i + 1
+            while j < len(args) and not args[j].startswith("--"):
+                j += 1
+            args = args[:i] + args[j:]
+        rc = 0
+        for v in a.version:
+            rc |= subprocess.call([sys.executable, "-m", "resad_jax.benchmarks.pdm_score", *args, "--version", v])
+        raise SystemExit(rc)
     sdir = a.scenarios or _fixture_dir()
     dev = jax.devices()[0]
     print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s); scenes: {a.scenes}; "
