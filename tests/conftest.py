@@ -4,10 +4,28 @@
 `$RESAD_SHARED` if set, else `../shared` next to the repository, else `/work/shared`.
 """
 
+import faulthandler
 import os
+import sys
 from pathlib import Path
 
+import jax
 import pytest
+
+# XLA:CPU asynchronous dispatch intermittently deadlocks on the PDM scorer's programs (see
+# resad_jax/pdm/__init__.py); the whole suite runs with synchronous CPU dispatch.
+jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+TEST_TIMEOUT_S = 900
+
+
+@pytest.fixture(autouse=True)
+def _hang_watchdog():
+    """A test that runs longer than TEST_TIMEOUT_S dumps every thread's stack and ends the run
+    (a hang becomes a fast, diagnosable failure instead of a CI timeout)."""
+    faulthandler.dump_traceback_later(TEST_TIMEOUT_S, exit=True, file=sys.stderr)
+    yield
+    faulthandler.cancel_dump_traceback_later()
 
 REPO = Path(__file__).resolve().parent.parent
 
