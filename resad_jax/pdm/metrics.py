@@ -114,6 +114,75 @@ def points_in_edge_blocks(points, blocks, owner, num_polygons, valid=None):
     return inside.reshape(lead + (num_polygons,))
 
 
+PRUNE_MARGIN = 0.05  # m; polygon boxes are widened by this (>> float32 rounding of the crossing abscissa)
+PRUNE_CHUNK = 4  # candidate edge blocks gathered per group and loop iteration
+
+
+def _polygon_boxes_per_block(blocks, owner, num_polygons):
+    """Axis-aligned box of each block's owner polygon: lo, hi `[B, 2]` (padding blocks: empty box)."""
+    real = blocks[..., 1] < 1e8  # padding edges sit at y = 1e9
+    big = jnp.float32(3e38)
+    xs = jnp.concatenate([blocks[..., 0], blocks[..., 2]], axis=-1)  # [B, 16]
+    ys = jnp.concatenate([blocks[..., 1], blocks[..., 3]], axis=-1)
+    r2 = jnp.concatenate([real, real], axis=-1)
+    blo = jnp.stack([jnp.min(jnp.where(r2, xs, big), -1), jnp.min(jnp.where(r2, ys, big), -1)], -1)  # [B, 2]
+    bhi = jnp.stack([jnp.max(jnp.where(r2, xs, -big), -1), jnp.max(jnp.where(r2, ys, -big), -1)], -1)
+    seg = jnp.where(owner >= 0, owner, num_polygons)
+    plo = jax.ops.segment_min(blo, seg, num_segments=num_polygons + 1)
+    phi = jax.ops.segment_max(bhi, seg, num_segments=num_polygons + 1)
+    return plo[seg], phi[seg]
+
+
+def points_in_edge_blocks_grouped(points, blocks, owner, num_polygons, valid=None, chunk=PRUNE_CHUNK):
+    """Same result as :func:`points_in_edge_blocks` for `points [..., n, 2]` (groups of n nearby
+    points, e.g. the 5 footprint points of one state) -> `[..., n, P]` bool, but each group is
+    tested only against the edge blocks of polygons whose bounding box (widened by PRUNE_MARGIN)
+    meets the group's bounding box. Exact: a point outside a polygon's box has an even crossing
+    count (0 crossings below / above / left of it, every crossing edge to the right - a closed
+    ring crosses a horizontal line an even number of times - counted when it is left of the box),
+    so pruned polygons are False, as in the dense test. The candidate blocks are gathered
+    `chunk` at a time in a loop that runs until the group with the most candidates is done."""
+    lead = points.shape[:-2]
+    n = points.shape[-2]
+    pts = points.reshape(-1, n, 2)
+    B = blocks.shape[0]
+    plo, phi = _polygon_boxes_per_block(blocks, owner, num_polygons)
+    glo, ghi = jnp.min(pts, axis=1), jnp.max(pts, axis=1)  # [G, 2]
+    cand = ((owner >= 0)[None, :]
+            & jnp.all(glo[:, None, :] <= phi[None] + PRUNE_MARGIN, axis=-1)
+            & jnp.all(ghi[:, None, :] >= plo[None] - PRUNE_MARGIN, axis=-1))  # [G, B]
+    cum = jnp.cumsum(cand.astype(jnp.int32), axis=-1)  # [G, B] inclusive candidate count
+    total = cum[:, -1]
+    n_iter = (jnp.max(total) + chunk - 1) // chunk
+    px, py = pts[:, :, None, None, 0], pts[:, :, None, None, 1]  # [G, n, 1, 1]
+    polys = jnp.arange(num_polygons)
+    G = pts.shape[0]
+    # order[g, r] = index of group g's r-th candidate block (compacted once by a scatter)
+    slot = jnp.where(cand, cum - 1, B)
+    order = jnp.zeros((G, B + chunk), jnp.int32).at[jnp.arange(G)[:, None], slot].set(
+        jnp.broadcast_to(jnp.arange(B, dtype=jnp.int32), (G, B)), mode="drop")
+
+    def body(c, counts):
+        target = c * chunk + jnp.arange(chunk, dtype=jnp.int32)  # [chunk]
+        idx = jax.lax.dynamic_slice_in_dim(order, c * chunk, chunk, axis=1)  # [G, chunk]
+        has = target[None, :] < total[:, None]
+        blk = blocks[idx]  # [G, chunk, 8, 4]
+        own = jnp.where(has, owner[idx], -1)
+        x1, y1, x2, y2 = (blk[:, None, ..., i] for i in range(4))  # [G, 1, chunk, 8]
+        crosses = (y1 > py) != (y2 > py)
+        dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
+        x_at = x1 + (py - y1) * (x2 - x1) / dy
+        hits = jnp.sum((crosses & (px < x_at)).astype(jnp.float32), axis=-1)  # [G, n, chunk]
+        onehot = (own[..., None] == polys).astype(jnp.float32)  # [G, chunk, P]
+        return counts + jnp.einsum("gnc,gcp->gnp", hits, onehot)
+
+    counts = jax.lax.fori_loop(0, n_iter, body, jnp.zeros((pts.shape[0], n, num_polygons), jnp.float32))
+    inside = jnp.mod(counts, 2.0) == 1.0
+    if valid is not None:
+        inside = inside & valid
+    return inside.reshape(lead + (n, num_polygons))
+
+
 def ego_areas(scene, coords):
     """Per-step ego areas (NAVSIM `_calculate_ego_area` + the TTC intersection test).
 
@@ -126,8 +195,8 @@ def ego_areas(scene, coords):
       intersection test of TTC is :func:`rear_axle_in_intersection`.
     """
     L, P = scene.lane_polygons.shape[0], scene.area_polygons.shape[0]
-    in_lane = points_in_edge_blocks(coords, scene.lane_edge_blocks, scene.lane_block_owner, L, scene.lane_valid)  # [..., T, 5, L]
-    in_area = points_in_edge_blocks(coords, scene.area_edge_blocks, scene.area_block_owner, P, scene.area_valid)  # [..., T, 5, P]
+    in_lane = points_in_edge_blocks_grouped(coords, scene.lane_edge_blocks, scene.lane_block_owner, L, scene.lane_valid)  # [..., T, 5, L]
+    in_area = points_in_edge_blocks_grouped(coords, scene.area_edge_blocks, scene.area_block_owner, P, scene.area_valid)  # [..., T, 5, P]
     corners_lane = in_lane[..., CORNERS, :]
     n_lanes_touched = jnp.sum(jnp.any(corners_lane, axis=-2), axis=-1)
     any_lane_all4 = jnp.any(jnp.all(corners_lane, axis=-2), axis=-1)
@@ -139,9 +208,9 @@ def ego_areas(scene, coords):
 
 def rear_axle_in_intersection(scene, states):
     """`[..., T]` bool: rear axle inside an INTERSECTION polygon (TTC's `is_in_layer`)."""
-    inside = points_in_edge_blocks(states[..., :2], scene.area_edge_blocks, scene.area_block_owner,
-                                   scene.area_polygons.shape[0], scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
-    return jnp.any(inside, axis=-1)
+    inside = points_in_edge_blocks_grouped(states[..., None, :2], scene.area_edge_blocks, scene.area_block_owner,
+                                           scene.area_polygons.shape[0], scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
+    return jnp.any(inside[..., 0, :], axis=-1)
 
 
 # --------------------------------------------------------------------------
