@@ -61,6 +61,11 @@ TRAJECTORY_POSES = 50  # trajectory_sampling (corridor length uses it)
 LEADING_AGENT_UPDATE_RATE = 2
 MAP_RADIUS = 100.0
 MAX_RED_AREAS = 8  # red-light lane connectors considered by the IDM (red at t = 0, on route)
+# loop chunk sizes (padding-independent cost: loops run over the valid entries only)
+PROJECT_CHUNK = 32  # path segments per iteration in path_project
+CORRIDOR_CHUNK = 16  # corridor segments per iteration in corridor_hits
+RED_EDGE_CHUNK = 32  # red-light polygon edges per iteration
+IDM_UNROLL = 1  # lax.scan unroll of the 20 refresh steps
 
 # --- nuPlan Pacifica --------------------------------------------------------------------------------
 EGO_WIDTH = 2.297
@@ -233,7 +238,9 @@ def path_interpolate(path: Path, distances):
     d = jnp.clip(distances, 1e-5, path.length)
     n = jnp.sum(path.mask)
     # interp1d: index of the first progress >= d (searchsorted left), interval (lo, hi].
-    hi = jnp.clip(jnp.searchsorted(path.progress, d, side="left"), 1, jnp.maximum(n - 1, 1))
+    # (counting progress < d == searchsorted left on the sorted progress, without a while loop)
+    first_ge = jnp.sum(path.progress < d[..., None], axis=-1)
+    hi = jnp.clip(first_ge, 1, jnp.maximum(n - 1, 1))
     lo = hi - 1
     p_lo, p_hi = path.progress[lo], path.progress[hi]
     w = (d - p_lo) / jnp.where(p_hi > p_lo, p_hi - p_lo, 1.0)
@@ -241,21 +248,51 @@ def path_interpolate(path: Path, distances):
     return v.at[..., 2].set(_wrap(v[..., 2]))
 
 
-def path_project(path: Path, points):
-    """Shapely `LineString.project`: arc length of the nearest point of the path to `points [..., 2]`."""
-    a, b = path.xyh[:-1, :2], path.xyh[1:, :2]
-    seg_valid = path.mask[1:]
-    ab = b - a
-    denom = jnp.sum(ab * ab, -1)
+def _pad_rows(x, n, value=0):
+    """Pads axis 0 of `x` to `n` rows with `value`."""
+    if x.shape[0] >= n:
+        return x
+    pad = jnp.full((n - x.shape[0],) + x.shape[1:], value, x.dtype)
+    return jnp.concatenate([x, pad], 0)
+
+
+def _num_chunks(count, chunk):
+    return (count + chunk - 1) // chunk
+
+
+def path_project(path: Path, points, chunk=None):
+    """Shapely `LineString.project`: arc length of the nearest point of the path to `points [..., 2]`.
+
+    The valid segments (valid points first) are visited `chunk` at a time in a loop whose trip count
+    is the number of valid segments / chunk, so the padding of the path costs nothing; ties go to
+    the first segment, as `argmin` over all of them."""
+    a_all, b_all = path.xyh[:-1, :2], path.xyh[1:, :2]
+    S = a_all.shape[0]
+    chunk = min(PROJECT_CHUNK if chunk is None else chunk, max(S, 1))
+    Sp = _num_chunks(S, chunk) * chunk
+    a_all, b_all = _pad_rows(a_all, Sp), _pad_rows(b_all, Sp)
+    prog_all = _pad_rows(path.progress[:-1], Sp)
+    valid_all = _pad_rows(path.mask[1:], Sp, False)
+    n_seg = jnp.sum(path.mask[1:])
     p = points[..., None, :]
-    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(denom > 0, denom, 1.0), 0.0, 1.0)
-    q = a + t[..., None] * ab
-    d2 = jnp.sum((p - q) ** 2, -1)
-    d2 = jnp.where(seg_valid, d2, jnp.inf)
-    k = jnp.argmin(d2, axis=-1)
-    seg_len = jnp.sqrt(denom)
-    along = jnp.take_along_axis(t * seg_len, k[..., None], -1)[..., 0]
-    return path.progress[k] + along
+
+    def body(c, carry):
+        best_d2, best_prog = carry
+        sl = lambda x: jax.lax.dynamic_slice_in_dim(x, c * chunk, chunk, 0)
+        a, b, prog, valid = sl(a_all), sl(b_all), sl(prog_all), sl(valid_all)
+        ab = b - a
+        denom = jnp.sum(ab * ab, -1)
+        t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(denom > 0, denom, 1.0), 0.0, 1.0)
+        q = a + t[..., None] * ab
+        d2 = jnp.where(valid, jnp.sum((p - q) ** 2, -1), jnp.inf)
+        k = jnp.argmin(d2, axis=-1)
+        dk = jnp.take_along_axis(d2, k[..., None], -1)[..., 0]
+        along = jnp.take_along_axis(t * jnp.sqrt(denom), k[..., None], -1)[..., 0]
+        better = dk < best_d2
+        return jnp.where(better, dk, best_d2), jnp.where(better, prog[k] + along, best_prog)
+
+    init = (jnp.full(points.shape[:-1], jnp.inf, points.dtype), jnp.broadcast_to(path.progress[0], points.shape[:-1]))
+    return jax.lax.fori_loop(0, _num_chunks(n_seg, chunk), body, init)[1]
 
 
 def corridor_polyline(path: Path, start, end):
@@ -416,9 +453,222 @@ def _idm_step(state, lead, target_v):
     return jnp.stack([x + DT * v, v + DT * a], -1)
 
 
+def corridor_hits(boxes, dxy, corridor, deltas, chunk=None):
+    """Whether translating boxes `[N, 5]` (velocity `dxy [N, 2]`, heading fixed) intersect the
+    buffered corridor at each time offset `deltas [D]` (s): `[D, N]` bool.
+
+    The same SAT test (rectangles) and point-to-box test (joint discs) as
+    :func:`box_intersects_corridor`, evaluated for all offsets at once; the corridor's valid
+    segments (valid first) are visited `chunk` at a time, so its padding costs nothing."""
+    _, rvalid, joints, jvalid, rect_box = corridor
+    S = rect_box.shape[0]
+    chunk = min(CORRIDOR_CHUNK if chunk is None else chunk, S)
+    Sp = _num_chunks(S, chunk) * chunk
+    rect_box_all = _pad_rows(rect_box, Sp)
+    rvalid_all = _pad_rows(rvalid, Sp, False)
+    joints_all = _pad_rows(joints[:S], Sp)  # joint i (0 < i < n - 1) is visited with segment i
+    jvalid_all = _pad_rows(jvalid[:S], Sp, False)
+    n_items = jnp.sum(rvalid)
+    ha = boxes[:, None, 2]
+    ca = box_corners(boxes)  # [N, 4, 2]
+    c, s_ = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
+    dl = deltas[:, None, None]
+
+    def body(k, hit):
+        sl = lambda x: jax.lax.dynamic_slice_in_dim(x, k * chunk, chunk, 0)
+        rb, rv, jt, jv = sl(rect_box_all), sl(rvalid_all), sl(joints_all), sl(jvalid_all)
+        hb = rb[None, :, 2]
+        ang = jnp.stack(jnp.broadcast_arrays(ha, ha + np.pi / 2, hb, hb + np.pi / 2), -1)  # [N, C, 4]
+        axes = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [N, C, 4, 2]
+        cb = box_corners(rb)  # [C, 4, 2]
+        pa = jnp.einsum("ncd,nsjd->nsjc", ca, axes)
+        pb = jnp.einsum("scd,nsjd->nsjc", cb, axes)
+        amin, amax = pa.min(-1), pa.max(-1)
+        bmin, bmax = pb.min(-1), pb.max(-1)
+        vel = jnp.einsum("nd,nsjd->nsj", dxy, axes)  # projected velocity [N, C, 4]
+        sh = vel[None] * deltas[:, None, None, None]  # [D, N, C, 4]
+        sep = jnp.any((amax + sh < bmin) | (bmax < amin + sh), -1)  # [D, N, C]
+        hit_r = jnp.any(~sep & rv, -1)
+        d = jt[None, None] - (boxes[None, :, None, :2] + dxy[None, :, None, :] * dl[..., None])  # [D, N, C, 2]
+        lx = c[:, None] * d[..., 0] + s_[:, None] * d[..., 1]
+        ly = -s_[:, None] * d[..., 0] + c[:, None] * d[..., 1]
+        ex = jnp.maximum(jnp.abs(lx) - boxes[:, None, 3] / 2, 0.0)
+        ey = jnp.maximum(jnp.abs(ly) - boxes[:, None, 4] / 2, 0.0)
+        hit_j = jnp.any((ex * ex + ey * ey <= (EGO_WIDTH / 2.0) ** 2) & jv, -1)
+        return hit | hit_r | hit_j
+
+    init = jnp.zeros((deltas.shape[0], boxes.shape[0]), bool)
+    return jax.lax.fori_loop(0, _num_chunks(n_items, chunk), body, init)
+
+
+class Edges(NamedTuple):
+    """Compacted polygon edges (valid first): start `a [E, 2]`, end `b [E, 2]`, owner polygon
+    `owner [E]` int32, `valid [E]`, and `count` (number of valid edges)."""
+
+    a: jnp.ndarray
+    b: jnp.ndarray
+    owner: jnp.ndarray
+    valid: jnp.ndarray
+    count: jnp.ndarray
+
+
+def compact_edges(poly, pmask, keep, chunk=RED_EDGE_CHUNK):
+    """The closed-ring edges of the kept padded polygons `[R, V, 2]` (vertex mask `[R, V]`, `keep
+    [R]`) as `Edges`, valid first, padded to a multiple of `chunk`."""
+    a, b, m = _edges(poly, pmask)
+    R, V = pmask.shape
+    m = (m & keep[:, None]).reshape(-1)
+    order = jnp.argsort(~m, stable=True)
+    E = _num_chunks(R * V, chunk) * chunk
+    owner = jnp.broadcast_to(jnp.arange(R, dtype=jnp.int32)[:, None], (R, V)).reshape(-1)
+    return Edges(_pad_rows(a.reshape(-1, 2)[order], E), _pad_rows(b.reshape(-1, 2)[order], E),
+                 _pad_rows(owner[order], E), _pad_rows(m[order], E, False), jnp.sum(m))
+
+
+def _edges_min_per_owner(edges: Edges, num_owners, chunk, fn, lead_shape):
+    """Runs `fn(a [C, 2], b [C, 2], valid [C]) -> (dist [..., C], crossings [..., C] bool)` over the
+    valid edges `chunk` at a time; returns (min dist per owner `[..., R]`, crossing count parity
+    per owner `[..., R]` bool)."""
+    owners = jnp.arange(num_owners)
+
+    def body(k, carry):
+        dmin, par = carry
+        sl = lambda x: jax.lax.dynamic_slice_in_dim(x, k * chunk, chunk, 0)
+        a, b, own, valid = sl(edges.a), sl(edges.b), sl(edges.owner), sl(edges.valid)
+        d, cross = fn(a, b, valid)
+        onehot = (own[:, None] == owners[None]) & valid[:, None]  # [C, R]
+        dmin = jnp.minimum(dmin, jnp.min(jnp.where(onehot, d[..., None], jnp.inf), -2))
+        par = par ^ (jnp.sum(onehot & cross[..., None], -2) % 2 == 1)
+        return dmin, par
+
+    init = (jnp.full(lead_shape + (num_owners,), jnp.inf, edges.a.dtype), jnp.zeros(lead_shape + (num_owners,), bool))
+    return jax.lax.fori_loop(0, _num_chunks(edges.count, chunk), body, init)
+
+
+def red_near_corridor(edges: Edges, num_owners, points, mask, half_width, chunk=RED_EDGE_CHUNK):
+    """:func:`polygons_near_polyline` for compacted polygon edges: `[R]` bool, whether each owner
+    polygon comes within `half_width` of the polyline (end segments extended by `half_width`)."""
+    n = jnp.sum(mask)
+    a, b = points[:-1], points[1:]
+    seg_valid = jnp.arange(a.shape[0]) < n - 1
+    d = b - a
+    ln = jnp.hypot(d[:, 0], d[:, 1])
+    u = d / jnp.where(ln > 0, ln, 1.0)[:, None]
+    first = jnp.arange(a.shape[0]) == 0
+    last = jnp.arange(a.shape[0]) == n - 2
+    a = a - jnp.where(first[:, None], half_width * u, 0.0)
+    b = b + jnp.where(last[:, None], half_width * u, 0.0)
+
+    def fn(e1, e2, valid):
+        dist = segment_distance(e1[:, None], e2[:, None], a[None], b[None])  # [C, S]
+        dist = jnp.min(jnp.where(seg_valid[None], dist, jnp.inf), -1)
+        return dist, jnp.zeros(dist.shape, bool)
+
+    dmin, _ = _edges_min_per_owner(edges, num_owners, chunk, fn, ())
+    return dmin <= half_width
+
+
+def _to_local(pts, centre, c, s):
+    d = pts - centre
+    return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+
+
+def _point_rect_d2(lx, ly, hl, hw):
+    ex = jnp.maximum(jnp.abs(lx) - hl, 0.0)
+    ey = jnp.maximum(jnp.abs(ly) - hw, 0.0)
+    return ex * ex + ey * ey
+
+
+def rect_distance(a, b):
+    """Shapely distance between oriented rectangles `[..., 5]` (x, y, heading, length, width),
+    broadcast: 0 if they overlap or touch (SAT), else the smallest corner-to-rectangle distance
+    (for disjoint convex polygons the nearest points include a vertex of one of them), i.e.
+    :func:`polygon_distance` of their corners at a fraction of the cost."""
+    ca_, sa_ = jnp.cos(a[..., 2]), jnp.sin(a[..., 2])
+    cb_, sb_ = jnp.cos(b[..., 2]), jnp.sin(b[..., 2])
+    hla, hwa, hlb, hwb = a[..., 3] / 2, a[..., 4] / 2, b[..., 3] / 2, b[..., 4] / 2
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    # SAT on the 4 box axes (projection radii); touching counts as overlapping
+    cc = jnp.abs(ca_ * cb_ + sa_ * sb_)  # |ua . ub| = |va . vb|
+    cs = jnp.abs(ca_ * sb_ - sa_ * cb_)  # |ua . vb| = |va . ub|
+    sep = (jnp.abs(ca_ * dx + sa_ * dy) > hla + hlb * cc + hwb * cs)
+    sep |= (jnp.abs(-sa_ * dx + ca_ * dy) > hwa + hlb * cs + hwb * cc)
+    sep |= (jnp.abs(cb_ * dx + sb_ * dy) > hlb + hla * cc + hwa * cs)
+    sep |= (jnp.abs(-sb_ * dx + cb_ * dy) > hwb + hla * cs + hwa * cc)
+    cor_a, cor_b = box_corners(a), box_corners(b)  # [..., 4, 2]
+    lx, ly = _to_local(cor_a, b[..., None, :2], cb_[..., None], sb_[..., None])
+    d2 = jnp.min(_point_rect_d2(lx, ly, hlb[..., None], hwb[..., None]), -1)
+    lx, ly = _to_local(cor_b, a[..., None, :2], ca_[..., None], sa_[..., None])
+    d2 = jnp.minimum(d2, jnp.min(_point_rect_d2(lx, ly, hla[..., None], hwa[..., None]), -1))
+    return jnp.where(sep, jnp.sqrt(d2), 0.0)
+
+
+def rect_polygon_distance(rects, first_corner, edges: Edges, num_owners, chunk=RED_EDGE_CHUNK):
+    """Shapely distance between oriented rectangles `rects [K, 5]` and the owner polygons of
+    `edges` (`[K, R]`): 0 if a polygon edge meets the rectangle (SAT of segment vs box) or the
+    rectangle's `first_corner [K, 2]` lies inside the polygon (even-odd), else the smallest of the
+    polygon-vertex-to-rectangle and rectangle-corner-to-edge distances (:func:`polygon_distance`
+    of the rectangle's corners and the polygon)."""
+    c, s = jnp.cos(rects[:, 2])[:, None], jnp.sin(rects[:, 2])[:, None]
+    hl, hw = (rects[:, 3] / 2)[:, None], (rects[:, 4] / 2)[:, None]
+    centre = rects[:, None, :2]
+    px, py = first_corner[:, None, 0], first_corner[:, None, 1]
+
+    def fn(a, b, valid):
+        ax, ay = _to_local(a[None], centre, c, s)  # [K, C]
+        bx, by = _to_local(b[None], centre, c, s)
+        d2 = _point_rect_d2(ax, ay, hl, hw)  # every vertex starts an edge
+        p_a, p_b = jnp.stack([ax, ay], -1), jnp.stack([bx, by], -1)
+        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
+            corner = jnp.stack([sx * hl, sy * hw], -1)
+            d2 = jnp.minimum(d2, _point_segment_dist2(corner, p_a, p_b))
+        sep = (jnp.maximum(ax, bx) < -hl) | (jnp.minimum(ax, bx) > hl)
+        sep |= (jnp.maximum(ay, by) < -hw) | (jnp.minimum(ay, by) > hw)
+        nx, ny = ay - by, bx - ax  # segment normal
+        sep |= jnp.abs(nx * ax + ny * ay) > hl * jnp.abs(nx) + hw * jnp.abs(ny)
+        dist = jnp.where(sep, jnp.sqrt(d2), 0.0)
+        # even-odd crossing of the first corner's +x ray (as points_in_polygon)
+        x1, y1, x2, y2 = a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1]
+        crosses = (y1 > py) != (y2 > py)
+        dyy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
+        x_at = x1 + (py - y1) * (x2 - x1) / dyy
+        return dist, crosses & (px < x_at)
+
+    dmin, inside = _edges_min_per_owner(edges, num_owners, chunk, fn, (rects.shape[0],))
+    return jnp.where(inside, 0.0, dmin)
+
+
+def ego_rects(rear_pose):
+    """Ego footprint boxes `[..., 5]` (centre x, y, heading, length, width) from rear-axle poses."""
+    c, s = jnp.cos(rear_pose[..., 2]), jnp.sin(rear_pose[..., 2])
+    return jnp.stack([rear_pose[..., 0] + REAR_TO_CENTER * c, rear_pose[..., 1] + REAR_TO_CENTER * s,
+                      rear_pose[..., 2], jnp.full_like(c, EGO_LENGTH), jnp.full_like(c, EGO_WIDTH)], -1)
+
+
+def _shared_leading_buffer(any_ahead, is_red, progress, v_proj, length):
+    """NAVSIM's leading-agent buffer shared by the proposals of one path within one refresh, in
+    closed form: for proposal l, progress = its own (or the path length with nothing ahead); speed =
+    that of the last proposal j <= l with a non-red leading object (0 if none); rear length =
+    ego length / 2 once some proposal j <= l had nothing ahead (else 0). Inputs `[L]` -> `[L, 3]`."""
+    L = any_ahead.shape[0]
+    idx = jnp.arange(L)
+    last_v = jax.lax.cummax(jnp.where(any_ahead & ~is_red, idx, -1), axis=0)
+    v = jnp.where(last_v >= 0, v_proj[jnp.maximum(last_v, 0)], 0.0)
+    free_seen = jax.lax.cummax((~any_ahead).astype(jnp.int32), axis=0) > 0
+    rear = jnp.where(free_seen, EGO_LENGTH / 2.0, 0.0).astype(progress.dtype)
+    prog = jnp.where(any_ahead, progress, length)
+    return jnp.stack([prog, v.astype(progress.dtype), rear], -1)
+
+
 def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_velocity, obstacles: Obstacles,
-                collided):
+                collided, red_edges: Edges = None):
     """Unrolls the 5 IDM policies along one path.
+
+    Everything that does not depend on the IDM state is computed before the (sequential) IDM loop,
+    for all 20 leading-agent refreshes at once: the corridor hits of the forecast objects, their
+    progress along the path, and the red-light areas near the corridor. The loop body then only
+    measures ego-footprint-to-object distances (rectangle vs rectangle in closed form, rectangle vs
+    the compacted red-light edges).
 
     Args:
       path: the `Path` (ego frame).
@@ -426,10 +676,15 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
       ego_speed: scalar, longitudinal rear-axle speed.
       target_velocities: `[L]`; max_target_velocity: scalar.
       obstacles: `Obstacles`; collided: `[N]` bool (objects overlapping the ego at t = 0).
+      red_edges: `compact_edges` of the valid red-light areas (computed here if None).
     Returns:
       poses `[L, 41, 3]`, idm states `[L, 41, 2]`.
     """
     L = target_velocities.shape[0]
+    N = obstacles.boxes.shape[0]
+    R = obstacles.red_polygons.shape[0]
+    if red_edges is None:
+        red_edges = compact_edges(obstacles.red_polygons, obstacles.red_vertex_mask, obstacles.red_valid)
     progress0 = path_project(path, ego_pose[:2])
     pose0 = path_interpolate(path, progress0)
     corridor_pts, corridor_mask = corridor_polyline(
@@ -437,52 +692,55 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
     )
     corridor = corridor_rectangles(corridor_pts, corridor_mask, EGO_WIDTH / 2.0)
 
-    N = obstacles.boxes.shape[0]
-    R = obstacles.red_polygons.shape[0]
-    red_inter = polygons_near_polyline(
-        obstacles.red_polygons, obstacles.red_vertex_mask, corridor_pts, corridor_mask, EGO_WIDTH / 2.0
-    ) & obstacles.red_valid
-    red_centroid = polygon_centroid(obstacles.red_polygons, obstacles.red_vertex_mask)
-    red_progress = path_project(path, red_centroid) if R > 0 else jnp.zeros((0,))
-    box_mask = jnp.ones((N, 4), bool)
-    moving_box_hits = _moving_boxes_vs_corridor(obstacles.boxes, obstacles.dxy, corridor)
+    # --- per refresh (t = 2, 4, ..., 40), independent of the IDM state ---
+    n_refresh = NUM_POSES // LEADING_AGENT_UPDATE_RATE
+    t_refresh = jnp.arange(1, n_refresh + 1, dtype=jnp.int32) * LEADING_AGENT_UPDATE_RATE
+    deltas = (t_refresh // LEADING_AGENT_UPDATE_RATE) * LEADING_AGENT_UPDATE_RATE * DT  # [D] s
+    if N > 0:
+        inter_all = corridor_hits(obstacles.boxes, obstacles.dxy, corridor, deltas)  # [D, N]
+        inter_all = inter_all & (obstacles.valid & ~collided)[None]
+        centroid = obstacles.boxes[None, :, :2] + obstacles.dxy[None] * deltas[:, None, None]  # [D, N, 2]
+        obj_progress_all = path_project(path, centroid)  # [D, N]
+    else:
+        inter_all = jnp.zeros((n_refresh, 0), bool)
+        obj_progress_all = jnp.zeros((n_refresh, 0), path.progress.dtype)
+    if R > 0:
+        near = red_near_corridor(red_edges, R, corridor_pts, corridor_mask, EGO_WIDTH / 2.0)
+        inside = points_in_polygon(corridor_pts[:1], obstacles.red_polygons, obstacles.red_vertex_mask)[..., 0]
+        red_inter = (near | inside) & obstacles.red_valid
+        red_progress = path_project(path, polygon_centroid(obstacles.red_polygons, obstacles.red_vertex_mask))
+    else:
+        red_inter = jnp.zeros((0,), bool)
+        red_progress = jnp.zeros((0,), path.progress.dtype)
 
-    def leading(t, states_prev, idm_prev):
-        # forecast observation at time t (even): polygons translated by dxy * t * dt
-        delta = (t // LEADING_AGENT_UPDATE_RATE) * LEADING_AGENT_UPDATE_RATE * DT
-        corners = box_corners(obstacles.boxes) + obstacles.dxy[:, None, :] * delta  # [N, 4, 2]
-        centroid = obstacles.boxes[:, :2] + obstacles.dxy * delta
-        inter = moving_box_hits(delta) & obstacles.valid & ~collided
-        obj_progress = path_project(path, centroid) if N > 0 else jnp.zeros((0,))
-        # per-proposal candidates (vectorised), then NAVSIM's buffer shared across proposals (scan)
+    def leading(i, states_prev, idm_prev):
+        # forecast observation at refresh i (t = 2i + 2): boxes translated by dxy * delta
+        delta = deltas[i]
+        inter = inter_all[i]
+        obj_progress = obj_progress_all[i]
         ego_prog = idm_prev[:, 0]  # [L]
-        ego_c = ego_corners(states_prev)  # [L, 4, 2]
-        ones4 = jnp.ones((L, 1, 4), bool)
+        ego_r = ego_rects(states_prev)  # [L, 5]
+        moved = jnp.concatenate([obstacles.boxes[:, :2] + obstacles.dxy * delta, obstacles.boxes[:, 2:]], -1)
         ahead_b = inter[None] & (obj_progress[None] > ego_prog[:, None])  # [L, N]
         ahead_r = red_inter[None] & (red_progress[None] > ego_prog[:, None])  # [L, R]
-        d_b = polygon_distance(ego_c[:, None], ones4, corners[None], box_mask[None])  # [L, N]
-        d_r = polygon_distance(ego_c[:, None], ones4, obstacles.red_polygons[None], obstacles.red_vertex_mask[None])
+        d_b = rect_distance(ego_r[:, None], moved[None])  # [L, N]
+        if R > 0:
+            d_r = rect_polygon_distance(ego_r, box_corners(ego_r)[:, 0], red_edges, R)  # [L, R]
+        else:
+            d_r = jnp.zeros((L, 0), d_b.dtype)
         # candidates in NAVSIM order: static + dynamic objects, then red lights
         dist = jnp.concatenate([jnp.where(ahead_b, d_b, jnp.inf), jnp.where(ahead_r, d_r, jnp.inf)], -1)
-        any_ahead = jnp.any(jnp.concatenate([ahead_b, ahead_r], -1), -1)  # [L]
+        any_ahead = jnp.any(ahead_b, -1) | jnp.any(ahead_r, -1)  # [L]
         k = jnp.argmin(dist, -1)
         is_red = k >= N
-        kb = jnp.minimum(k, N - 1)
-        rel = obstacles.boxes[kb, 2] - states_prev[:, 2]
-        v_proj = jnp.where(obstacles.is_agent[kb], obstacles.speed[kb] * jnp.cos(_wrap(rel)), 0.0)
+        kb = jnp.clip(k, 0, max(N - 1, 0))
+        if N > 0:
+            rel = obstacles.boxes[kb, 2] - states_prev[:, 2]
+            v_proj = jnp.where(obstacles.is_agent[kb], obstacles.speed[kb] * jnp.cos(_wrap(rel)), 0.0)
+        else:
+            v_proj = jnp.zeros((L,), d_b.dtype)
         nearest_d = jnp.take_along_axis(dist, k[:, None], -1)[:, 0]
-
-        def per_proposal(buf, x):
-            any_a, red_a, prog_a, v_a = x
-            with_agent = buf.at[0].set(prog_a)
-            with_agent = jnp.where(red_a, with_agent, with_agent.at[1].set(v_a))
-            free = buf.at[0].set(path.length).at[2].set(EGO_LENGTH / 2.0)
-            buf = jnp.where(any_a, with_agent, free)
-            return buf, buf
-
-        _, out = jax.lax.scan(per_proposal, jnp.zeros((3,), states_prev.dtype),
-                              (any_ahead, is_red, ego_prog + nearest_d, v_proj))
-        return out
+        return _shared_leading_buffer(any_ahead, is_red, ego_prog + nearest_d, v_proj, path.length)
 
     idm0 = jnp.broadcast_to(jnp.stack([progress0, ego_speed]), (L, 2))
     states0 = jnp.broadcast_to(pose0, (L, 3))
@@ -494,12 +752,12 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
         idm_prev, states_prev, lead_prev = carry
         idm1 = _idm_step(idm_prev, lead_prev, target_velocities)
         states1 = path_interpolate(path, idm1[:, 0])
-        lead = leading(2 * i + 2, states1, idm1)
+        lead = leading(i, states1, idm1)
         idm2 = _idm_step(idm1, lead, target_velocities)
         states2 = path_interpolate(path, idm2[:, 0])
         return (idm2, states2, lead), (jnp.stack([idm1, idm2]), jnp.stack([states1, states2]))
 
-    _, (idms, states) = jax.lax.scan(step, (idm0, states0, lead0), jnp.arange(NUM_POSES // 2))
+    _, (idms, states) = jax.lax.scan(step, (idm0, states0, lead0), jnp.arange(n_refresh), unroll=IDM_UNROLL)
     idms = idms.reshape((NUM_POSES,) + idms.shape[2:])
     states = states.reshape((NUM_POSES,) + states.shape[2:])
     poses = jnp.concatenate([states0[None], states], 0).transpose(1, 0, 2)
@@ -539,9 +797,11 @@ def generate_proposals(centerline_xyh, centerline_mask, ego_speed, speed_limit, 
     obs = obstacles._replace(red_valid=obstacles.red_valid & ~collided_red)
     ego_pose = jnp.zeros((3,), dtype)
 
+    red_edges = compact_edges(obs.red_polygons, obs.red_vertex_mask, obs.red_valid)
+
     def one_path(off):
         path = make_path(centerline_xyh, centerline_mask, off)
-        return unroll_path(path, ego_pose, ego_speed, target, jnp.max(target), obs, collided)
+        return unroll_path(path, ego_pose, ego_speed, target, jnp.max(target), obs, collided, red_edges)
 
     all_poses, all_idm = jax.vmap(one_path)(jnp.asarray(LATERAL_OFFSETS, dtype))
     return dict(
