@@ -902,8 +902,98 @@ def proposals_from_scene(scene):
 # =====================================================================================================
 
 
+AGENT_CHUNK = 8  # agents per iteration when scoring the proposals (NC, TTC)
+_AGENT_TIME_FIELDS = ("agent_boxes", "agent_velocity", "agent_valid")  # [T, A, ...]
+_AGENT_FIELDS = ("agent_type", "agent_is_agent", "agent_first_velocity", "agent_first_heading", "agent_exists",
+                 "agent_overlaps_ego_at_start")  # [A, ...]
+
+
+def _agent_subscene(scene, idx, keep):
+    """`scene` restricted to the agents `idx [C]` (those with `keep [C]` False become invalid)."""
+    upd = {}
+    for f in dataclasses.fields(scene):
+        if not f.name.startswith("agent_"):
+            continue
+        x = getattr(scene, f.name)
+        if f.name in _AGENT_TIME_FIELDS:
+            upd[f.name] = x[:, idx]
+        elif f.name in _AGENT_FIELDS:
+            upd[f.name] = x[idx]
+        else:
+            raise ValueError(f"ScoringScene.{f.name}: unknown agent field (add it to pdm_closed._AGENT_FIELDS)")
+    upd["agent_valid"] = upd["agent_valid"] & keep[None]
+    upd["agent_exists"] = upd["agent_exists"] & keep
+    return dataclasses.replace(scene, **upd)
+
+
+def agent_chunked_min(scene, present, fn, init_shape, chunk=AGENT_CHUNK):
+    """min over agent chunks of `fn(subscene) -> [K]`, for agent-separable metrics whose value is
+    a min over agents (NC) or 1 - any over agents (TTC). The agents with `present [A]` are
+    compacted to the front and visited `chunk` at a time, so a scene's agent padding (and every
+    agent absent from PDM-Closed's observation) costs nothing; an empty chunk scores 1."""
+    A = present.shape[0]
+    if A == 0:
+        return fn(scene)
+    chunk = min(chunk, A)
+    Ap = _num_chunks(A, chunk) * chunk
+    order = jnp.argsort(~present, stable=True).astype(jnp.int32)
+    idx_all = _pad_rows(order, Ap, 0)
+    keep_all = _pad_rows(present[order], Ap, False)
+
+    def body(c, acc):
+        idx = jax.lax.dynamic_slice_in_dim(idx_all, c * chunk, chunk, 0)
+        keep = jax.lax.dynamic_slice_in_dim(keep_all, c * chunk, chunk, 0)
+        return jnp.minimum(acc, fn(_agent_subscene(scene, idx, keep)))
+
+    return jax.lax.fori_loop(0, _num_chunks(jnp.sum(present), chunk), body, jnp.ones(init_shape, jnp.float32))
+
+
+def traffic_light_compliance_fast(scene, states):
+    """TLC `[K]` of `metrics_v2.traffic_light_compliance` for PDM-Closed's forecast scene, whose
+    red lights are constant over the horizon: the ego box touches (distance 0 to) one of the
+    `MAX_RED_LANES` red lane polygons at some step. The red polygons' edges are compacted, so
+    the cost scales with the red edges present, not the padding."""
+    from resad_jax.pdm import metrics_v2 as M2
+
+    K, T = states.shape[0], states.shape[1]
+    red = scene.lane_red[:, :T] & scene.lane_valid[:, None]
+    R = min(M2.MAX_RED_LANES, red.shape[0])
+    if R == 0:
+        return jnp.ones((K,), jnp.float32)
+    _, idx = jax.lax.top_k(jnp.sum(red, axis=1).astype(jnp.float32), R)
+    red_any = jnp.any(red[idx], axis=1)  # [R]; forecast: red at every step or never
+    edges = compact_edges(scene.lane_polygons[idx], scene.lane_vertex_mask[idx], red_any)
+    rects = ego_rects(states[..., :3]).reshape(K * T, 5)
+    d = rect_polygon_distance(rects, box_corners(rects)[:, 0], edges, R)  # [K T, R]
+    hit = jnp.any((d <= 0.0) & red_any[None], axis=-1).reshape(K, T)
+    return jnp.where(jnp.any(hit, axis=-1), 0.0, 1.0)
+
+
+def lane_keeping_fast(scene, coords, in_intersection):
+    """`metrics_v2.lane_keeping` in closed form (no scan): the run of far-from-centerline steps since
+    the last near, non-intersection step (intersection steps neither count nor reset) reaches 20."""
+    from resad_jax.pdm import metrics_v2 as M2
+    from resad_jax.pdm import metrics as M
+
+    far = M2.centerline_distance(scene, coords[..., M.CENTER, :]) > M2.LK_DEVIATION_LIMIT  # [K, T]
+    inc = far & ~in_intersection
+    reset = ~far & ~in_intersection
+    T = far.shape[-1]
+    cf = jnp.cumsum(inc.astype(jnp.int32), axis=-1)
+    last = jax.lax.cummax(jnp.where(reset, jnp.arange(T), -1), axis=far.ndim - 1)
+    base = jnp.where(last >= 0, jnp.take_along_axis(cf, jnp.maximum(last, 0), axis=-1), 0)
+    fail = jnp.any(cf - base >= M2.LK_STEPS, axis=-1)
+    return jnp.where(fail, 0.0, 1.0)
+
+
 def score_proposals(scene, poses, version="v1"):
     """Scores PDM-Closed proposals as its own PDMScorer does (against `scene`'s observation).
+
+    Same values as :func:`score_proposals_reference` (the plain `metrics` / `metrics_v2` calls), with
+    PDM-Closed-specific shortcuts: NC and TTC are evaluated over the observed agents only (agent
+    chunks, see :func:`agent_chunked_min`), TLC over the compacted red-light edges (the forecast's
+    lights are constant), LK in closed form, and the centre-in-intersection test with the
+    edge-block point-in-polygon of `metrics.rear_axle_in_intersection`.
 
     Args:
       scene: the scene to score against (PDM-Closed uses `forecast_scene(scene, collided)`).
@@ -913,6 +1003,57 @@ def score_proposals(scene, poses, version="v1"):
     Returns:
       dict of `[K]` arrays (sub-metrics and `score`) and `states` `[K, 41, 11]`.
     """
+    from resad_jax.pdm import metrics as M
+    from resad_jax.pdm.simulate import simulate_poses
+
+    if version not in ("v1", "v2"):
+        raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
+    states = simulate_poses(poses, scene.ego_state)
+    K = states.shape[0]
+    coords = M.ego_coords(states)
+    areas = M.ego_areas(scene, coords)
+    present = jnp.any(scene.agent_valid, axis=0)
+    nc = agent_chunked_min(scene, present, lambda s: M.no_at_fault_collision(s, states, coords, areas), (K,))
+    dac = M.drivable_area_compliance(areas)
+    progress = M.raw_progress(scene, coords)
+    rear_in_isec = M.rear_axle_in_intersection(scene, states)
+    out = dict(nc=nc, dac=dac, states=states, progress=progress)
+    if version == "v1":
+        multiplier = nc * dac
+        ttc = agent_chunked_min(scene, present, lambda s: M.time_to_collision(s, states, areas, rear_in_isec), (K,))
+        c = M.comfort_v1(states)
+        out.update(ttc=ttc, c=c)
+    else:
+        from resad_jax.pdm import metrics_v2 as M2
+
+        centre_in_isec = M.rear_axle_in_intersection(scene, coords[..., M.CENTER, :])
+        ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
+        tlc = traffic_light_compliance_fast(scene, states)
+        multiplier = nc * dac * ddc * tlc
+        ttc = agent_chunked_min(
+            scene, present,
+            lambda s: M.time_to_collision(s, states, areas, rear_in_isec, num_start_steps=M2.TTC_START_STEPS), (K,))
+        lk = lane_keeping_fast(scene, coords, centre_in_isec)
+        out.update(ddc=ddc, tlc=tlc, ttc=ttc, lk=lk, hc=jnp.ones_like(nc))
+    return _aggregate(out, multiplier, version)
+
+
+def _aggregate(out, multiplier, version):
+    """EP normalised among the proposals (PDMScorer._aggregate_scores) and the proposal score."""
+    masked = out["progress"] * multiplier
+    top = jnp.max(masked)
+    ep = jnp.where(top > 5.0, masked / jnp.where(top > 0, top, 1.0), jnp.where(multiplier == 0.0, 0.0, 1.0))
+    out["ep"] = ep
+    if version == "v1":
+        score = multiplier * (5.0 * ep + 5.0 * out["ttc"] + 2.0 * out["c"]) / 12.0
+    else:
+        score = multiplier * (5.0 * ep + 5.0 * out["ttc"] + 2.0 * out["lk"] + 2.0 * out["hc"]) / 14.0
+    out["score"] = score
+    return out
+
+
+def score_proposals_reference(scene, poses, version="v1"):
+    """:func:`score_proposals` with the plain `metrics` / `metrics_v2` functions (tests)."""
     from resad_jax.pdm import metrics as M
     from resad_jax.pdm.simulate import simulate_poses
 
@@ -941,17 +1082,7 @@ def score_proposals(scene, poses, version="v1"):
         out.update(ddc=ddc, tlc=tlc, ttc=ttc, lk=lk, hc=jnp.ones_like(nc))
     else:
         raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
-    # EP normalised among the proposals (PDMScorer._aggregate_scores)
-    masked = progress * multiplier
-    top = jnp.max(masked)
-    ep = jnp.where(top > 5.0, masked / jnp.where(top > 0, top, 1.0), jnp.where(multiplier == 0.0, 0.0, 1.0))
-    out["ep"] = ep
-    if version == "v1":
-        score = multiplier * (5.0 * ep + 5.0 * out["ttc"] + 2.0 * out["c"]) / 12.0
-    else:
-        score = multiplier * (5.0 * ep + 5.0 * out["ttc"] + 2.0 * out["lk"] + 2.0 * out["hc"]) / 14.0
-    out["score"] = score
-    return out
+    return _aggregate(out, multiplier, version)
 
 
 def pdm_closed(scene, version="v1"):
