@@ -65,6 +65,7 @@ MAX_RED_AREAS = 8  # red-light lane connectors considered by the IDM (red at t =
 PROJECT_CHUNK = 32  # path segments per iteration in path_project
 CORRIDOR_CHUNK = 16  # corridor segments per iteration in corridor_hits
 RED_EDGE_CHUNK = 32  # red-light polygon edges per iteration
+AGENT_CHUNK = 8  # objects per iteration (IDM refresh tables; NC / TTC of the proposals)
 IDM_UNROLL = 1  # lax.scan unroll of the 20 refresh steps
 
 # --- nuPlan Pacifica --------------------------------------------------------------------------------
@@ -260,6 +261,29 @@ def _num_chunks(count, chunk):
     return (count + chunk - 1) // chunk
 
 
+@jax.custom_batching.custom_vmap
+def _batch_max(n):
+    """Identity on one scene; under `vmap`, the maximum over the batch, unbatched.
+
+    Trip counts of the chunked loops go through this: a loop whose trip count is batched becomes a
+    `while` with a batched predicate, whose counter (and every `dynamic_slice` on it) is batched
+    too, i.e. gathers and selects on every carry. With the batch maximum the loop stays a plain
+    loop over the padded chunks, and the extra chunks of the scenes that need fewer only hold
+    invalid (masked) entries."""
+    return n
+
+
+@_batch_max.def_vmap
+def _batch_max_rule(axis_size, in_batched, n):
+    (batched,) = in_batched
+    return (jnp.max(n) if batched else n), False
+
+
+def _trips(count, chunk):
+    """Loop trip count for `count` valid entries in chunks of `chunk` (batch maximum under vmap)."""
+    return _batch_max(_num_chunks(count, chunk))
+
+
 def path_project(path: Path, points, chunk=None):
     """Shapely `LineString.project`: arc length of the nearest point of the path to `points [..., 2]`.
 
@@ -292,7 +316,7 @@ def path_project(path: Path, points, chunk=None):
         return jnp.where(better, dk, best_d2), jnp.where(better, prog[k] + along, best_prog)
 
     init = (jnp.full(points.shape[:-1], jnp.inf, points.dtype), jnp.broadcast_to(path.progress[0], points.shape[:-1]))
-    return jax.lax.fori_loop(0, _num_chunks(n_seg, chunk), body, init)[1]
+    return jax.lax.fori_loop(0, _trips(n_seg, chunk), body, init)[1]
 
 
 def corridor_polyline(path: Path, start, end):
@@ -498,7 +522,7 @@ def corridor_hits(boxes, dxy, corridor, deltas, chunk=None):
         return hit | hit_r | hit_j
 
     init = jnp.zeros((deltas.shape[0], boxes.shape[0]), bool)
-    return jax.lax.fori_loop(0, _num_chunks(n_items, chunk), body, init)
+    return jax.lax.fori_loop(0, _trips(n_items, chunk), body, init)
 
 
 class Edges(NamedTuple):
@@ -542,7 +566,7 @@ def _edges_min_per_owner(edges: Edges, num_owners, chunk, fn, lead_shape):
         return dmin, par
 
     init = (jnp.full(lead_shape + (num_owners,), jnp.inf, edges.a.dtype), jnp.zeros(lead_shape + (num_owners,), bool))
-    return jax.lax.fori_loop(0, _num_chunks(edges.count, chunk), body, init)
+    return jax.lax.fori_loop(0, _trips(edges.count, chunk), body, init)
 
 
 def red_near_corridor(edges: Edges, num_owners, points, mask, half_width, chunk=RED_EDGE_CHUNK):
@@ -660,6 +684,36 @@ def _shared_leading_buffer(any_ahead, is_red, progress, v_proj, length):
     return jnp.stack([prog, v.astype(progress.dtype), rear], -1)
 
 
+def _refresh_tables(path, corridor, obstacles: Obstacles, collided, deltas, chunk=None):
+    """Corridor hits (`& valid & ~collided`) and path progress of the objects' centroids at every
+    refresh offset `deltas [D]`: `[D, N]` bool and `[D, N]`. Only the objects that can be
+    candidates (valid, not collided) are evaluated, `chunk` at a time (they are expected first,
+    see :func:`generate_proposals`; the others keep False / 0)."""
+    N = obstacles.boxes.shape[0]
+    chunk = min(AGENT_CHUNK if chunk is None else chunk, N)
+    present = obstacles.valid & ~collided
+    Np = _num_chunks(N, chunk) * chunk
+    boxes_all = _pad_rows(obstacles.boxes, Np)
+    dxy_all = _pad_rows(obstacles.dxy, Np)
+    present_all = _pad_rows(present, Np, False)
+    D = deltas.shape[0]
+
+    def body(c, carry):
+        inter, prog = carry
+        sl = lambda x: jax.lax.dynamic_slice_in_dim(x, c * chunk, chunk, 0)
+        boxes, dxy, pres = sl(boxes_all), sl(dxy_all), sl(present_all)
+        hits = corridor_hits(boxes, dxy, corridor, deltas) & pres[None]  # [D, C]
+        centroid = boxes[None, :, :2] + dxy[None] * deltas[:, None, None]  # [D, C, 2]
+        pr = path_project(path, centroid)
+        return (jax.lax.dynamic_update_slice_in_dim(inter, hits, c * chunk, 1),
+                jax.lax.dynamic_update_slice_in_dim(prog, pr, c * chunk, 1))
+
+    init = (jnp.zeros((D, Np), bool), jnp.zeros((D, Np), path.progress.dtype))
+    inter, prog = jax.lax.fori_loop(0, _trips(jnp.sum(present), chunk), body, init)
+    # an object outside the compacted prefix (not present) is never a candidate
+    return inter[:, :N] & present[None], prog[:, :N]
+
+
 def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_velocity, obstacles: Obstacles,
                 collided, red_edges: Edges = None):
     """Unrolls the 5 IDM policies along one path.
@@ -697,10 +751,7 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
     t_refresh = jnp.arange(1, n_refresh + 1, dtype=jnp.int32) * LEADING_AGENT_UPDATE_RATE
     deltas = (t_refresh // LEADING_AGENT_UPDATE_RATE) * LEADING_AGENT_UPDATE_RATE * DT  # [D] s
     if N > 0:
-        inter_all = corridor_hits(obstacles.boxes, obstacles.dxy, corridor, deltas)  # [D, N]
-        inter_all = inter_all & (obstacles.valid & ~collided)[None]
-        centroid = obstacles.boxes[None, :, :2] + obstacles.dxy[None] * deltas[:, None, None]  # [D, N, 2]
-        obj_progress_all = path_project(path, centroid)  # [D, N]
+        inter_all, obj_progress_all = _refresh_tables(path, corridor, obstacles, collided, deltas)  # [D, N]
     else:
         inter_all = jnp.zeros((n_refresh, 0), bool)
         obj_progress_all = jnp.zeros((n_refresh, 0), path.progress.dtype)
@@ -798,10 +849,15 @@ def generate_proposals(centerline_xyh, centerline_mask, ego_speed, speed_limit, 
     ego_pose = jnp.zeros((3,), dtype)
 
     red_edges = compact_edges(obs.red_polygons, obs.red_vertex_mask, obs.red_valid)
+    # objects that can lead (observed, not overlapping the ego at t = 0) first, in their original
+    # order (a stable partition keeps argmin's tie-breaking among them)
+    order = jnp.argsort(~(obs.valid & ~collided), stable=True)
+    obs_sorted = obs._replace(boxes=obs.boxes[order], dxy=obs.dxy[order], speed=obs.speed[order],
+                              is_agent=obs.is_agent[order], valid=obs.valid[order])
 
     def one_path(off):
         path = make_path(centerline_xyh, centerline_mask, off)
-        return unroll_path(path, ego_pose, ego_speed, target, jnp.max(target), obs, collided, red_edges)
+        return unroll_path(path, ego_pose, ego_speed, target, jnp.max(target), obs_sorted, collided[order], red_edges)
 
     all_poses, all_idm = jax.vmap(one_path)(jnp.asarray(LATERAL_OFFSETS, dtype))
     return dict(
@@ -902,7 +958,6 @@ def proposals_from_scene(scene):
 # =====================================================================================================
 
 
-AGENT_CHUNK = 8  # agents per iteration when scoring the proposals (NC, TTC)
 _AGENT_TIME_FIELDS = ("agent_boxes", "agent_velocity", "agent_valid")  # [T, A, ...]
 _AGENT_FIELDS = ("agent_type", "agent_is_agent", "agent_first_velocity", "agent_first_heading", "agent_exists",
                  "agent_overlaps_ego_at_start")  # [A, ...]
@@ -945,7 +1000,7 @@ def agent_chunked_min(scene, present, fn, init_shape, chunk=AGENT_CHUNK):
         keep = jax.lax.dynamic_slice_in_dim(keep_all, c * chunk, chunk, 0)
         return jnp.minimum(acc, fn(_agent_subscene(scene, idx, keep)))
 
-    return jax.lax.fori_loop(0, _num_chunks(jnp.sum(present), chunk), body, jnp.ones(init_shape, jnp.float32))
+    return jax.lax.fori_loop(0, _trips(jnp.sum(present), chunk), body, jnp.ones(init_shape, jnp.float32))
 
 
 def traffic_light_compliance_fast(scene, states):
@@ -969,13 +1024,38 @@ def traffic_light_compliance_fast(scene, states):
     return jnp.where(jnp.any(hit, axis=-1), 0.0, 1.0)
 
 
+def centerline_distance_chunked(scene, points, chunk=None):
+    """`metrics_v2.centerline_distance` (distance of `points [..., 2]` to the centerline polyline),
+    visiting the valid centerline segments `chunk` at a time (padding-independent cost)."""
+    cl = scene.centerline[:, :2]
+    a_all, b_all = cl[:-1], cl[1:]
+    S = a_all.shape[0]
+    chunk = min(PROJECT_CHUNK if chunk is None else chunk, max(S, 1))
+    Sp = _num_chunks(S, chunk) * chunk
+    a_all, b_all = _pad_rows(a_all, Sp), _pad_rows(b_all, Sp)
+    valid_all = _pad_rows(scene.centerline_mask[1:], Sp, False)
+    p = points[..., None, :]
+
+    def body(c, best):
+        sl = lambda x: jax.lax.dynamic_slice_in_dim(x, c * chunk, chunk, 0)
+        a, b, valid = sl(a_all), sl(b_all), sl(valid_all)
+        ab = b - a
+        L2 = jnp.sum(ab * ab, -1)
+        t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+        d2 = jnp.sum((p - (a + t[..., None] * ab)) ** 2, -1)
+        return jnp.minimum(best, jnp.min(jnp.where(valid, d2, jnp.inf), -1))
+
+    init = jnp.full(points.shape[:-1], jnp.inf, points.dtype)
+    return jnp.sqrt(jax.lax.fori_loop(0, _trips(jnp.sum(scene.centerline_mask[1:]), chunk), body, init))
+
+
 def lane_keeping_fast(scene, coords, in_intersection):
     """`metrics_v2.lane_keeping` in closed form (no scan): the run of far-from-centerline steps since
     the last near, non-intersection step (intersection steps neither count nor reset) reaches 20."""
     from resad_jax.pdm import metrics_v2 as M2
     from resad_jax.pdm import metrics as M
 
-    far = M2.centerline_distance(scene, coords[..., M.CENTER, :]) > M2.LK_DEVIATION_LIMIT  # [K, T]
+    far = centerline_distance_chunked(scene, coords[..., M.CENTER, :]) > M2.LK_DEVIATION_LIMIT  # [K, T]
     inc = far & ~in_intersection
     reset = ~far & ~in_intersection
     T = far.shape[-1]
