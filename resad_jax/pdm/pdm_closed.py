@@ -39,6 +39,7 @@ from the map origin); the output `poses` are ego-frame rear-axle poses `[41, 3]`
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -1165,8 +1166,51 @@ def score_proposals_reference(scene, poses, version="v1"):
     return _aggregate(out, multiplier, version)
 
 
+def _pdm_closed_one(scene, version):
+    gen = proposals_from_scene(scene)
+    fscene = forecast_scene(scene, gen["collided"])
+    scored = score_proposals(fscene, gen["poses"], version)
+    idx = jnp.argmax(scored["score"])
+    return dict(poses=gen["poses"][idx], index=idx, scores=scored["score"], proposals=gen["poses"])
+
+
+BATCH_MODE = "auto"  # pdm_closed under jax.vmap: "map" (lax.map over the scenes), "vmap", or "auto" (map on CPU)
+
+
+def _batch_mode():
+    if BATCH_MODE not in ("auto", "map", "vmap"):
+        raise ValueError(f"pdm_closed.BATCH_MODE: expected 'auto', 'map' or 'vmap', got {BATCH_MODE!r}")
+    if BATCH_MODE != "auto":
+        return BATCH_MODE
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+@functools.lru_cache(maxsize=None)
+def _pdm_closed_fn(version):
+    @jax.custom_batching.custom_vmap
+    def run(scene):
+        return _pdm_closed_one(scene, version)
+
+    @run.def_vmap
+    def run_batched(axis_size, in_batched, scene):
+        (batched,) = in_batched
+        scene = jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), scene, batched)
+        if _batch_mode() == "map":
+            out = jax.lax.map(lambda s: _pdm_closed_one(s, version), scene)
+        else:
+            out = jax.vmap(lambda s: _pdm_closed_one(s, version))(scene)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run
+
+
 def pdm_closed(scene, version="v1"):
     """Runs PDM-Closed on a `ScoringScene` (jit-able, vmappable over scenes).
+
+    Under `jax.vmap` over scenes, the scenes are run one after the other (`lax.map`) on CPU and
+    vmapped on other backends (`BATCH_MODE`): PDM-Closed's loops have data-dependent trip counts (the
+    valid agents, path segments, red-light edges of each scene), which a CPU runs fastest per scene;
+    a vmapped loop runs every scene for the largest count, for no parallel gain on a CPU.
 
     Returns:
       dict(poses `[41, 3]` ego-frame rear-axle poses at t = 0 ... 4 s of the best proposal (its IDM
@@ -1174,11 +1218,9 @@ def pdm_closed(scene, version="v1"):
       -1 m, 10-14 +1 m; speed fraction 0.2 ... 1.0 within each), scores `[15]`,
       proposals `[15, 41, 3]`).
     """
-    gen = proposals_from_scene(scene)
-    fscene = forecast_scene(scene, gen["collided"])
-    scored = score_proposals(fscene, gen["poses"], version)
-    idx = jnp.argmax(scored["score"])
-    return dict(poses=gen["poses"][idx], index=idx, scores=scored["score"], proposals=gen["poses"])
+    if version not in ("v1", "v2"):
+        raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
+    return _pdm_closed_fn(version)(scene)
 
 
 def pdm_closed_poses(scene, version="v1"):
