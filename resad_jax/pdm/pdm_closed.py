@@ -1097,7 +1097,11 @@ def score_proposals(scene, poses, version="v1"):
     nc = agent_chunked_min(scene, present, lambda s: M.no_at_fault_collision(s, states, coords, areas), (K,))
     dac = M.drivable_area_compliance(areas)
     progress = M.raw_progress(scene, coords)
-    rear_in_isec = M.rear_axle_in_intersection(scene, states)
+    if version == "v1":
+        rear_in_isec = M.rear_axle_in_intersection(scene, states)
+    else:  # rear axle and box centre in one point-in-polygon pass
+        both = M.rear_axle_in_intersection(scene, jnp.stack([states[..., :2], coords[..., M.CENTER, :]], -2))
+        rear_in_isec, centre_in_isec = both[..., 0], both[..., 1]
     out = dict(nc=nc, dac=dac, states=states, progress=progress)
     if version == "v1":
         multiplier = nc * dac
@@ -1107,7 +1111,6 @@ def score_proposals(scene, poses, version="v1"):
     else:
         from resad_jax.pdm import metrics_v2 as M2
 
-        centre_in_isec = M.rear_axle_in_intersection(scene, coords[..., M.CENTER, :])
         ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
         tlc = traffic_light_compliance_fast(scene, states)
         multiplier = nc * dac * ddc * tlc
@@ -1207,6 +1210,7 @@ def _pdm_closed_fn(version):
 def pdm_closed(scene, version="v1"):
     """Runs PDM-Closed on a `ScoringScene` (jit-able, vmappable over scenes).
 
+    Gradients do not flow through it (the inputs pass through `stop_gradient`).
     Under `jax.vmap` over scenes, the scenes are run one after the other (`lax.map`) on CPU and
     vmapped on other backends (`BATCH_MODE`): PDM-Closed's loops have data-dependent trip counts (the
     valid agents, path segments, red-light edges of each scene), which a CPU runs fastest per scene;
@@ -1220,7 +1224,9 @@ def pdm_closed(scene, version="v1"):
     """
     if version not in ("v1", "v2"):
         raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
-    return _pdm_closed_fn(version)(scene)
+    # a reference, not differentiated (argmax; loops with data-dependent trip counts): constants
+    # under jax.grad / jvp
+    return _pdm_closed_fn(version)(jax.lax.stop_gradient(scene))
 
 
 def pdm_closed_poses(scene, version="v1"):
