@@ -34,6 +34,13 @@ This module re-implements that planner as pure jnp code:
 
 Everything is computed in the ego frame at t = 0 (so float32 suffices even for scenes kilometres
 from the map origin); the output `poses` are ego-frame rear-axle poses `[41, 3]`.
+
+Performance (see README_pdm_closed.md, "Speed"): whatever does not depend on the IDM state is
+computed before the IDM loop for all 20 refreshes at once; distances use closed forms (rectangle vs
+rectangle, rectangle vs compacted polygon edges); loops visit only the valid entries (path segments,
+corridor segments, red-light edges, objects, agents) `chunk` at a time, with trip counts that stay
+unbatched under `vmap` (`_batch_max`); under `vmap` over scenes the scenes run with `lax.map` on
+CPU (`BATCH_MODE`).
 """
 
 from __future__ import annotations
