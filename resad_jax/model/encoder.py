@@ -452,6 +452,19 @@ def count_params(tree) -> int:
     return int(sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree)))
 
 
+def _check_same_leaves(want, got, structure_error, shape_error) -> None:
+    """Raises ValueError unless pytrees `want` and `got` have the same leaf paths and shapes.
+
+    `structure_error(diff)` / `shape_error(path, want_shape, got_shape)` build the messages."""
+    want_shapes = {jax.tree_util.keystr(k): tuple(np.shape(v)) for k, v in jax.tree_util.tree_leaves_with_path(want)}
+    got_shapes = {jax.tree_util.keystr(k): tuple(np.shape(v)) for k, v in jax.tree_util.tree_leaves_with_path(got)}
+    if want_shapes.keys() != got_shapes.keys():
+        raise ValueError(structure_error(sorted(set(want_shapes) ^ set(got_shapes))[:6]))
+    for k, shp in want_shapes.items():
+        if shp != got_shapes[k]:
+            raise ValueError(shape_error(k, shp, got_shapes[k]))
+
+
 def replace_backbone(variables: Mapping[str, Any], resnet_variables: Mapping[str, Any],
                      branch: str = "image_encoder", path: Sequence[str] = ()) -> dict:
     """Returns `variables` with one ResNet branch replaced (e.g. ImageNet weights from
@@ -473,16 +486,12 @@ def replace_backbone(variables: Mapping[str, Any], resnet_variables: Mapping[str
             node[p] = dict(node[p])
             node = node[p]
         old, new = node[branch], resnet_variables[col]
-        old_paths = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(old)}
-        new_paths = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(new)}
-        if old_paths.keys() != new_paths.keys():
-            diff = sorted(set(old_paths) ^ set(new_paths))[:5]
-            raise ValueError(f"replace_backbone: {col} of {branch} and the given ResNet differ in structure "
-                             f"(e.g. {diff}); depth must match")
-        for k, shp in old_paths.items():
-            if tuple(shp) != tuple(new_paths[k]):
-                raise ValueError(f"replace_backbone: {col}{k} of {branch} has shape {tuple(shp)}, the given "
-                                 f"ResNet has {tuple(new_paths[k])} (width multiplier / input channels differ?)")
+        _check_same_leaves(
+            old, new,
+            structure_error=lambda diff: f"replace_backbone: {col} of {branch} and the given ResNet differ in "
+                                         f"structure (e.g. {diff}); depth must match",
+            shape_error=lambda k, want, got: f"replace_backbone: {col}{k} of {branch} has shape {want}, the given "
+                                             f"ResNet has {got} (width multiplier / input channels differ?)")
         node[branch] = jax.tree_util.tree_map(jnp.asarray, new)
         out[col] = tree
     return out
@@ -584,14 +593,10 @@ def import_torch_transfuser(state_dict: Mapping[str, Any], config: Config, prefi
                                                jnp.float32),
              "ego_status": jax.ShapeDtypeStruct((1, 8), jnp.float32)}
     want = jax.eval_shape(TransfuserEncoder(config).init, jax.random.PRNGKey(0), feats)
-    want_leaves = {jax.tree_util.keystr(p): v.shape for p, v in jax.tree_util.tree_leaves_with_path(dict(want))}
-    got_leaves = {jax.tree_util.keystr(p): np.shape(v) for p, v in jax.tree_util.tree_leaves_with_path(variables)}
-    if want_leaves.keys() != got_leaves.keys():
-        diff = sorted(set(want_leaves) ^ set(got_leaves))[:6]
-        raise ValueError(f"import_torch_transfuser: the checkpoint's structure does not fit the config "
-                         f"(differences: {diff}; check backbones, gpt_layers, tf_num_layers)")
-    for k, shp in want_leaves.items():
-        if tuple(shp) != tuple(got_leaves[k]):
-            raise ValueError(f"import_torch_transfuser: {k} has shape {tuple(got_leaves[k])} in the checkpoint, "
-                             f"the config expects {tuple(shp)}")
+    _check_same_leaves(
+        dict(want), variables,
+        structure_error=lambda diff: f"import_torch_transfuser: the checkpoint's structure does not fit the "
+                                     f"config (differences: {diff}; check backbones, gpt_layers, tf_num_layers)",
+        shape_error=lambda k, want_shape, got: f"import_torch_transfuser: {k} has shape {got} in the checkpoint, "
+                                               f"the config expects {want_shape}")
     return variables

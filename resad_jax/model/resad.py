@@ -80,6 +80,12 @@ def bind(config: Config, params, batch_stats=None) -> dict:
             "config": StaticConfig(config)}
 
 
+def _sampling_args(variables, num_modes, num_steps):
+    """(config, K, DDIM steps): the given K / steps or the config's evaluation defaults."""
+    c = _config(variables)
+    return c, int(num_modes or c.evaluation.k_infer), int(num_steps or c.evaluation.num_steps)
+
+
 def _bound(variables, config=None) -> dict:
     if not isinstance(variables, dict) or "params" not in variables:
         raise TypeError("variables must be the dict returned by resad.init (keys params, batch_stats, config)")
@@ -484,10 +490,8 @@ def sample(variables, features, key, num_modes: int | None = None, num_steps: in
     mode_logits [B, K] (decoder score of the last step). `noise` [B, K, T, 2] fixes the initial x_T.
     """
     variables = _bound(variables, config)
-    c = _config(variables)
+    c, k, s = _sampling_args(variables, num_modes, num_steps)
     _check_features(c, features)
-    k = int(num_modes or c.evaluation.k_infer)
-    s = int(num_steps or c.evaluation.num_steps)
     return _jitted("sample")(variables, features, key, noise, _prnorm(c, prnorm), num_modes=k, num_steps=s)
 
 
@@ -508,10 +512,8 @@ def plan(variables, features, key, num_modes: int | None = None, num_steps: int 
     candidates [B, K, T, 3], references [B, K, T, 2], residuals [B, K, T, 2], mode_logits [B, K].
     """
     variables = _bound(variables, config)
-    c = _config(variables)
+    c, k, s = _sampling_args(variables, num_modes, num_steps)
     _check_features(c, features)
-    k = int(num_modes or c.evaluation.k_infer)
-    s = int(num_steps or c.evaluation.num_steps)
     return _jitted("plan")(variables, features, key, noise, _prnorm(c, prnorm), num_modes=k, num_steps=s)
 
 
@@ -519,9 +521,7 @@ def sample_from_context(variables, context, key, num_modes: int | None = None, n
                         noise=None, prnorm=None, *, config=None) -> dict:
     """`sample` on an already encoded context (encode once, sample many K)."""
     variables = _bound(variables, config)
-    c = _config(variables)
-    k = int(num_modes or c.evaluation.k_infer)
-    s = int(num_steps or c.evaluation.num_steps)
+    c, k, s = _sampling_args(variables, num_modes, num_steps)
     return _jitted("sample_from_context")(variables, context, key, noise, _prnorm(c, prnorm), num_modes=k,
                                           num_steps=s)
 
@@ -530,9 +530,7 @@ def plan_from_context(variables, context, key, num_modes: int | None = None, num
                       noise=None, prnorm=None, *, config=None) -> dict:
     """`plan` on an already encoded context (e.g. the K_infer sweep: encode once, plan for every K)."""
     variables = _bound(variables, config)
-    c = _config(variables)
-    k = int(num_modes or c.evaluation.k_infer)
-    s = int(num_steps or c.evaluation.num_steps)
+    c, k, s = _sampling_args(variables, num_modes, num_steps)
     return _jitted("plan_from_context")(variables, context, key, noise, _prnorm(c, prnorm), num_modes=k,
                                         num_steps=s)
 
