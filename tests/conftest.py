@@ -9,12 +9,7 @@ import os
 import sys
 from pathlib import Path
 
-import jax
 import pytest
-
-# XLA:CPU asynchronous dispatch intermittently deadlocks on the PDM scorer's programs (see
-# resad_jax/pdm/__init__.py); the whole suite runs with synchronous CPU dispatch.
-jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 TEST_TIMEOUT_S = 900
 

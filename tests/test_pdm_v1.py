@@ -124,6 +124,37 @@ def test_velocity_curvature_fit_matches_numpy():
         np.testing.assert_allclose(np.asarray(k)[0], k_ref, atol=2e-4)
 
 
+def test_spd_solve_matches_float64_batched_and_jit():
+    """The pure-jnp SPD solver (replaces LAPACK getrf, which deadlocks batched on XLA:CPU):
+    float64 numpy reference on Jacobi-scaled normal matrices like the curvature fit's, batched ==
+    looped, jit == eager, and the batched program runs no LAPACK custom call."""
+    rng = np.random.default_rng(3)
+    M, dt = 40, 0.1
+    tri, col = np.tril(np.ones((M, M))), np.r_[dt, np.full(M - 1, dt**2)]
+    q = np.full(M, S.CURVATURE_RATE_PENALTY)
+    q[0] = S.INITIAL_CURVATURE_PENALTY
+    mats, rhss = [], []
+    for v in (0.01, 0.5, 3.0, 8.0, 15.0, 25.0):
+        vel = np.clip(v + 0.05 * rng.normal(0, 0.3 * v + 0.01, M).cumsum(), 0, None)
+        a = vel[:, None] * tri * col
+        n = a.T @ a + np.diag(q)
+        d = np.sqrt(np.diag(n))
+        mats.append(n / (d[:, None] * d[None])), rhss.append(rng.normal(0, 1, M))
+    mats, rhss = np.stack(mats), np.stack(rhss)
+    want = np.linalg.solve(mats, rhss[..., None])[..., 0]
+    got = np.asarray(jax.jit(S.spd_solve)(jnp.asarray(mats, jnp.float32), jnp.asarray(rhss, jnp.float32)))
+    scale = np.abs(want).max(-1, keepdims=True)
+    assert np.max(np.abs(got - want) / scale) < 2e-3
+    looped = np.stack([np.asarray(S.spd_solve(jnp.asarray(m, jnp.float32), jnp.asarray(r, jnp.float32)))
+                       for m, r in zip(mats, rhss)])
+    np.testing.assert_allclose(got, looped, rtol=1e-5, atol=1e-6 * scale.max())
+    # hand-derived 2x2: [[2, 1], [1, 2]] x = [3, 3] -> x = [1, 1]
+    np.testing.assert_allclose(np.asarray(S.spd_solve(jnp.array([[2.0, 1.0], [1.0, 2.0]]), jnp.array([3.0, 3.0]))),
+                               [1.0, 1.0], rtol=1e-6)
+    hlo = jax.jit(jax.vmap(S.fit_velocity_curvature)).lower(jnp.zeros((3, 4, 41, 3))).as_text()
+    assert "lapack" not in hlo and "custom_call" not in hlo
+
+
 def test_lqr_step_matches_numpy():
     rng = np.random.default_rng(2)
     for _ in range(20):

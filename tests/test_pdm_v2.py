@@ -3,9 +3,6 @@
 import dataclasses
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -272,24 +269,9 @@ def test_human_filter(hand):
 # ------------------------------------------------------------------ fixture agreement (v2)
 
 
-@pytest.mark.slow  # stalls on XLA:CPU about half the time (see the docstring); run with -m slow
 def test_v2_fixture_agreement(fixtures_dir):
-    """The v2 agreement bar (:func:`check_v2_fixture_agreement`), run in a fresh process with a
-    timeout and retried once on a timeout: in a long-lived process XLA:CPU (jax 0.10.2)
-    intermittently deadlocks on this batched v2 program (see resad_jax/pdm/__init__.py). A wrong
-    number fails at once; only a stall is retried."""
-    repo = Path(__file__).resolve().parent.parent
-    code = (f"import sys; sys.path.insert(0, {str(repo)!r}); from pathlib import Path; "
-            f"from tests.test_pdm_v2 import check_v2_fixture_agreement as f; f(Path({str(fixtures_dir)!r}))")
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_CPU_ENABLE_ASYNC_DISPATCH": "false"}
-    for _ in range(2):
-        try:
-            r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=360, env=env)
-        except subprocess.TimeoutExpired:
-            continue
-        assert r.returncode == 0, (r.stdout[-4000:] + r.stderr[-4000:])
-        return
-    pytest.fail("v2 fixture agreement: the scorer stalled twice (XLA:CPU deadlock, see resad_jax/pdm/__init__.py)")
+    """The v2 agreement bar, all 24 public scenarios in one batched (vmapped over scenes) program."""
+    check_v2_fixture_agreement(fixtures_dir)
 
 
 def check_v2_fixture_agreement(fixtures_dir):

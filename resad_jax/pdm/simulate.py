@@ -124,6 +124,31 @@ def _velocity_fit_matrix(num_displacements: int, dt: float) -> np.ndarray:
     return np.linalg.pinv(ata + JERK_PENALTY * R.T @ R) @ coef.T
 
 
+def spd_solve(a, b):
+    """x with `a @ x = b` for symmetric positive definite `a` `[..., M, M]`, `b` `[..., M]`.
+
+    Gauss-Jordan elimination without pivoting (stable for SPD matrices), one `fori_loop` of M
+    vectorised row updates, pure jnp. Used instead of `jnp.linalg.solve` on purpose: the batched
+    LAPACK LU that XLA:CPU calls for it (`lapack_sgetrf_ffi`, jaxlib 0.10.2) splits the batch with
+    `ParallelBatchMap` over the intra-op pool and intermittently never gets its tasks run: the
+    batched scorer deadlocked (host thread in BlockUntilReady, the getrf thread on a
+    BlockingCounter, every pool worker idle), see resad_jax/pdm/README.md, "Deadlock".
+    """
+    a = jnp.asarray(a)
+    M = a.shape[-1]
+    aug = jnp.concatenate([a, jnp.asarray(b, a.dtype)[..., None]], axis=-1)  # [..., M, M + 1]
+    rows = jnp.arange(M)
+
+    def body(k, aug):
+        row = jax.lax.dynamic_index_in_dim(aug, k, axis=-2, keepdims=False)  # [..., M + 1]
+        row = row / jax.lax.dynamic_index_in_dim(row, k, axis=-1, keepdims=True)
+        factor = jax.lax.dynamic_index_in_dim(aug, k, axis=-1, keepdims=False)  # [..., M]
+        eliminated = aug - factor[..., :, None] * row[..., None, :]
+        return jnp.where((rows == k)[:, None], row[..., None, :], eliminated)
+
+    return jax.lax.fori_loop(0, M, body, aug)[..., M]
+
+
 def fit_velocity_curvature(poses, dt: float = DT):
     """Least-squares velocity and curvature profiles from a pose sequence (NAVSIM batch_lqr_utils).
 
@@ -154,7 +179,7 @@ def fit_velocity_curvature(poses, dt: float = DT):
     rhs = jnp.einsum("...ki,...k->...i", A, dh)
     d = jnp.sqrt(jnp.diagonal(normal, axis1=-2, axis2=-1))
     scaled = normal / (d[..., :, None] * d[..., None, :])
-    y = jnp.linalg.solve(scaled, (rhs / d)[..., None])[..., 0]
+    y = spd_solve(scaled, rhs / d)
     xc = y / d
     k0, krate = xc[..., 0], xc[..., 1:]
     curvature = jnp.concatenate([k0[..., None], k0[..., None] + jnp.cumsum(krate * dt, axis=-1)], axis=-1)
