@@ -447,26 +447,38 @@ def dataset_stats(out, splits=("train", "test")) -> dict:
     return res
 
 
-def expert_pdm_scores(out, split: str, max_scenes: int = 40) -> dict:
+PDMS_OK = 0.9
+EP_FAIL = 0.76  # with NC = DAC = TTC = C = 1, PDMS >= 0.9 <=> EP >= 0.76 ((7 + 5 EP) / 12)
+
+
+def expert_pdm_scores(out, split: str, max_scenes: int = 40, rows_out: bool = False) -> dict:
     """PDM v1 scores of the logged expert trajectories on up to `max_scenes` evenly spaced scenes.
 
-    Uses the project's scorer (`resad_jax.pdm.score.score_trajectories`, scenes built by
-    `resad_jax.data.features.build_scoring_scene`). EP needs the PDM-Closed reference; when that is
-    not available (`resad_jax.pdm.pdm_closed.reference_poses` missing) the expert's own trajectory is
-    the reference, so EP = 1 by construction and only NC, DAC, TTC and C are really tested
-    (``ep_reference`` says which was used)."""
+    Scenes are read like any NAVSIM split (`SceneLoader` -> `features.build_scoring_scene`) and the
+    logged (human) future is scored with the project's scorer (`resad_jax.pdm.score`, PDM-Closed in
+    jnp as the EP reference). Returns dict(scenes, pdms_mean, share_pdms_ge_0_9, failures {nc, dac,
+    ttc, c: scenes with that sub-score < 1, low_ep: scenes failing 0.9 only through EP < 0.76},
+    by_behaviour {behaviour: dict(scenes, ok, nc, dac, ttc, c, low_ep)} (behaviour from
+    `synthetic_meta`, `scene_behaviour`), errors (scenes the scorer's padded sizes cannot hold) and,
+    with `rows_out`, the per-scene rows (token, log, frame, behaviour, sub-scores, progress)."""
     from resad_jax.config import Config
     from resad_jax.data.features import build_scoring_scene
     from resad_jax.data.navsim import SceneFilter, SceneLoader
     from resad_jax.pdm.score import score_trajectories_jit
 
+    out = Path(out)
     cfg = Config()
     ld = SceneLoader(out, split, SceneFilter(frame_interval=1))
     toks = ld.tokens
     if not toks:
         return {}
+    where = {}
+    for mp_ in sorted((out / "synthetic_meta" / split).glob("*.json")):
+        m = json.loads(mp_.read_text())
+        for i, f in enumerate(m["frames"]):
+            where[f["token"]] = (m, i)
     pick = sorted(set(np.linspace(0, len(toks) - 1, min(max_scenes, len(toks))).round().astype(int).tolist()))
-    rows, ref_kind, errors = [], "pdm_closed", []
+    rows, errors = [], []
     for i in pick:
         sc = ld.load(toks[i])
         try:
@@ -475,26 +487,32 @@ def expert_pdm_scores(out, split: str, max_scenes: int = 40) -> dict:
             errors.append(f"{toks[i]}: {e}")
             continue
         traj = np.asarray(sc.get_future_trajectory(8), np.float32)
-        d = None
-        if ref_kind == "pdm_closed":
-            try:
-                d = score_trajectories_jit(ss, traj[None], version="v1")
-            except (AttributeError, NotImplementedError, ImportError):
-                ref_kind = "human"
-        if d is None:
-            full = np.concatenate([np.zeros((1, 3)), traj])
-            tt = np.arange(41) * 0.1
-            ref = np.stack([np.interp(tt, np.arange(9) * 0.5, np.unwrap(full[:, 2]) if k == 2 else full[:, k])
-                            for k in range(3)], 1).astype(np.float32)
-            d = score_trajectories_jit(ss, traj[None], version="v1", pdm_closed_states=ref)
-        rows.append({k: float(np.asarray(d[k])[0]) for k in ("nc", "dac", "ttc", "c", "ep", "pdms")})
+        d = score_trajectories_jit(ss, traj[None], version="v1")
+        r = {k: float(np.asarray(d[k])[0]) for k in ("nc", "dac", "ttc", "c", "ep", "pdms", "progress")}
+        m, fi = where.get(toks[i], (None, None))
+        r.update(token=toks[i], log=m["log_name"] if m else None, frame=fi, scenario=m["scenario"] if m else None,
+                 behaviour=scene_behaviour(m["frames"], fi) if m else "unknown")
+        rows.append(r)
     if not rows:
         return dict(scenes=0, errors=errors[:5])
     p = np.array([r["pdms"] for r in rows])
-    return dict(scenes=len(rows), ep_reference=ref_kind, pdms_mean=float(p.mean()),
-                share_pdms_ge_0_9=float((p >= 0.9).mean()),
-                failures={k: int(sum(r[k] < 1.0 for r in rows)) for k in ("nc", "dac", "ttc", "c")},
-                errors=errors[:5])
+
+    def breakdown(rs):
+        return dict(scenes=len(rs), ok=sum(r["pdms"] >= PDMS_OK for r in rs),
+                    **{k: sum(r[k] < 1.0 for r in rs) for k in ("nc", "dac", "ttc", "c")},
+                    low_ep=sum(r["pdms"] < PDMS_OK and min(r["nc"], r["dac"], r["ttc"], r["c"]) == 1.0 for r in rs))
+
+    by_b = collections.defaultdict(list)
+    for r in rows:
+        by_b[r["behaviour"]].append(r)
+    res = dict(scenes=len(rows), ep_reference="pdm_closed", pdms_mean=float(p.mean()),
+               share_pdms_ge_0_9=float((p >= PDMS_OK).mean()),
+               failures={k: v for k, v in breakdown(rows).items() if k not in ("scenes", "ok")},
+               by_behaviour={b: breakdown(by_b[b]) for b in sorted(by_b, key=lambda b: -len(by_b[b]))},
+               skipped=len(errors), errors=errors[:5])
+    if rows_out:
+        res["rows"] = rows
+    return res
 
 
 def format_stats(st: dict) -> str:
@@ -513,7 +531,13 @@ def format_stats(st: dict) -> str:
             if q.get("scenes"):
                 lines.append(f"  expert PDMS on {q['scenes']} scenes (EP reference: {q['ep_reference']}): mean "
                              f"{q['pdms_mean']:.3f}, >= 0.9: {100 * q['share_pdms_ge_0_9']:.1f} %, sub-score "
-                             f"failures {q['failures']}" + (f", errors {q['errors']}" if q["errors"] else ""))
+                             f"failures {q['failures']}" + (f", skipped {q['skipped']}: {q['errors']}"
+                                                            if q["errors"] else ""))
+                lines.append(f"    {'behaviour':18s} {'scenes':>6s} {'>=0.9':>6s} {'NC':>4s} {'DAC':>4s} {'TTC':>4s} "
+                             f"{'C':>4s} {'lowEP':>5s}")
+                for b, f in q["by_behaviour"].items():
+                    lines.append(f"    {b:18s} {f['scenes']:6d} {f['ok']:6d} {f['nc']:4d} {f['dac']:4d} {f['ttc']:4d} "
+                                 f"{f['c']:4d} {f['low_ep']:5d}")
             else:
                 lines.append(f"  expert PDMS: no scene could be scored {q.get('errors')}")
     return "\n".join(lines)

@@ -60,9 +60,14 @@ class IDMParams:
     speed_factor: float = 1.0
     a_lat: float = 2.5
     a_min: float = -8.0
+    delta: float = 4.0  # IDM acceleration exponent
 
 
-EGO_IDM = IDMParams(a_max=1.4, b=2.0, s0=3.0, T=1.5, speed_factor=1.0, a_lat=2.0, a_min=-8.0)
+# The expert is close to PDM-Closed's IDM (a_max 1.5, b 3.0 there, headway 1.5 s, exponent 10,
+# target = the speed limit) so that NAVSIM's EP (progress / PDM-Closed's) is high; it still slows
+# for curves (3 m/s^2 lateral) and limits jerk (see `_vehicle_step`).
+EGO_IDM = IDMParams(a_max=1.5, b=2.0, s0=2.0, T=1.5, speed_factor=1.0, a_lat=3.0, a_min=-8.0, delta=10.0)
+STOP_GAP = 1.0  # front bumper -> stop line at rest
 
 
 @dataclasses.dataclass
@@ -402,6 +407,10 @@ class Episode:
         jitter = side * float(rng.uniform(-1.2, 1.2))
         # after crossing walk along the walkway for 25 m
         road_dir = side if rng.uniform() < 0.5 else -side
+        if cw.intersection is not None:  # walk away from the intersection (not into it)
+            cen = self.w.intersections[cw.intersection].center
+            if np.dot(road_dir, b - cen) < 0:
+                road_dir = -road_dir
         wps = np.array([a + jitter, b + jitter, b + jitter + road_dir * 25.0])
         ag = self._new_agent(PEDESTRIAN, (0.7, 0.7, float(rng.uniform(1.55, 1.9))))
         ag.waypoints, ag.wp_index = wps, 1
@@ -576,10 +585,18 @@ class Episode:
                 break
             con = w.connectors[eid]
             st = self.light(eid)
-            stop_s = s0 - (CROSSWALK_D + STOP_D)
-            gap = stop_s - (ag.s + front)
-            if gap > -0.5:
-                if st == 2 or (st == 1 and gap > ag.v ** 2 / (2 * 3.0) + 0.5):
+            # the stop line is the connector start; at rest the IDM keeps its jam distance s0, so the
+            # front bumper stops STOP_GAP before the line (PDM-Closed: 1 m before a red connector)
+            line_gap = s0 - (ag.s + front)
+            gap = line_gap - STOP_GAP + ag.idm.s0
+            if line_gap > -0.5:
+                stop = st == 2
+                if st == 1:
+                    # yellow: go if the front crosses the line before red at the current speed (or
+                    # cannot stop comfortably), else stop
+                    ttr = self._time_to_red(eid)
+                    stop = line_gap > ag.v * ttr - 1.0 and line_gap > ag.v ** 2 / (2 * 3.0) + 0.5
+                if stop:
                     if gap < best:
                         best, why = gap, "red_light"
                     break
@@ -589,6 +606,13 @@ class Episode:
                     best, why = g2, "yield_left"
             break
         return best, why
+
+    def _time_to_red(self, connector: int, horizon: float = 4.0) -> float:
+        """Seconds until the connector's light turns red (`horizon` if not within it)."""
+        for k in range(int(horizon / DT) + 1):
+            if self.w.light_state(connector, self.t + self.t0 + k * DT) == 2:
+                return k * DT
+        return horizon
 
     def _oncoming_near(self, con) -> bool:
         """True while a vehicle approaches or occupies the opposing straight movement."""
@@ -627,7 +651,7 @@ class Episode:
         ds = np.maximum(ag.path.s[seg] - ag.s, 0.0)
         v0 = float(np.min(np.sqrt(ag.vmax[seg] ** 2 + 2 * 1.5 * ds))) if i0 < len(ag.vmax) else 5.0
         v0 = max(v0, 1.0)
-        free = p.a_max * (1 - (ag.v / v0) ** 4)
+        free = p.a_max * (1 - (ag.v / v0) ** p.delta)
         free = max(free, -3.0)
         if math.isinf(gap):
             return free

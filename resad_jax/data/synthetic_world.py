@@ -10,8 +10,11 @@ Geometry (all in metres, a local frame; ``WorldMap.origin`` is added when writin
 - lane width ``LANE_W`` = 3.7 plus a 1.5 m paved shoulder (inside the roadblock polygon) right of
   the rightmost lane; an intersection is an octagon of half size ``INT_H`` = 18 whose chamfered
   corners leave the arms exactly as wide as the road at the boundary;
-- per arm: a crosswalk over arm distance [18, 22], a traffic-light stop polygon over the incoming
-  lanes at arm distance [22, 23.5] (vehicles stop with their front bumper at 23.5);
+- per arm (nuPlan layout): a traffic-light stop polygon over the incoming lanes at arm distance
+  [18, 19.5] (the lanes end at the stop line, 18 m, where the lane connectors start; vehicles stop
+  with their front bumper about 1 m before it, as PDM-Closed does before a red connector), and a
+  crosswalk just inside the intersection, over arm distance [13.5, 17.5], whose ends lie on the
+  corner walkways;
 - lane connectors per incoming arm: straight (lane k -> lane k), left (lane 0 -> lane 0), right
   (lane 1 -> lane 1), quintic Bezier curves tangent to both lanes with zero end curvature;
 - walkways (3 m wide, 0.5 m from the kerb) along every road and around the intersection corners,
@@ -46,7 +49,11 @@ STUB_LEN = 70.0
 LANE_HALF = LANES_PER_DIR * LANE_W  # lanes of one direction
 SHOULDER = 1.5  # paved shoulder right of the rightmost lane (part of the roadblock)
 ROAD_HALF = LANE_HALF + SHOULDER  # kerb offset from the median
-STOP_LINE_DIST = INT_H + CROSSWALK_D + STOP_D  # arm distance where a stopped front bumper is
+# nuPlan layout at a signalised arm: the lane ends at the stop line (the stop polygon is the last
+# STOP_D of the lane), the lane connectors start there and the crosswalk lies just inside the
+# intersection, over the connectors (PDM-Closed stops 1 m before a red connector, so does the expert)
+CROSSWALK_IN = 0.5  # gap between the crosswalk and the connector start
+STOP_LINE_DIST = INT_H + STOP_D  # arm distance of the stop polygon's far edge
 
 # Light phases (axis of the incoming arms); lefts are permissive (yield to oncoming traffic).
 PHASES = ("NS", "EW")
@@ -540,16 +547,18 @@ class WorldMap:
             gin = inter.incoming[arm]
             # incoming lanes lie on the right of the inbound heading -u, i.e. on the +nrm side... check:
             # heading -u has left normal -nrm, so its right side is +nrm.
-            a0 = c + u * (INT_H + CROSSWALK_D)
-            a1 = c + u * (INT_H + CROSSWALK_D + STOP_D)
+            a0 = c + u * INT_H
+            a1 = c + u * (INT_H + STOP_D)
             sp = np.array([a0, a1, a1 + nrm * LANE_HALF, a0 + nrm * LANE_HALF])
             sid = self._new_id("stop")
             self.stop_lines[sid] = StopLine(sid, sp, list(self.groups[gin].lanes), inter.id)
             inter.stop_lines[arm] = sid
-            m = c + u * (INT_H + CROSSWALK_D / 2)
-            cw = rect_polygon(m[0], m[1], math.atan2(u[1], u[0]), CROSSWALK_D,
-                              2 * (ROAD_HALF + WALK_GAP + 1.0))
-            w = ROAD_HALF + WALK_GAP + 1.5
+            # inside the octagon; its ends lie on the corner walkways (lateral offset at this arm
+            # distance: the chamfer's walkway band)
+            da = INT_H - CROSSWALK_IN - CROSSWALK_D / 2
+            m = c + u * da
+            w = INT_H + ROAD_HALF + WALK_GAP + WALK_W / 2 - da  # mid-line of the corner walkway band
+            cw = rect_polygon(m[0], m[1], math.atan2(u[1], u[0]), CROSSWALK_D, 2 * (w + 0.6))
             self.crosswalks.append(Crosswalk(self._new_id("crosswalk"), cw, m + nrm * w, m - nrm * w,
                                              inter.id))
             # corner walkway between this arm (its +nrm side) and the arm on that side
