@@ -667,7 +667,9 @@ class Episode:
             why = {PEDESTRIAN: "pedestrian", BICYCLE: "cyclist", CONE: "static", BARRIER: "static",
                    GENERIC: "static"}.get(other.kind, "vehicle")
             if other.static:
-                gap -= 3.0  # keep room to steer around a blockage
+                # keep room to steer around a blockage (the ego: a 16 m lane change; once changing
+                # lanes the blockage only limits it while still in the blended path's corridor)
+                gap -= (6.0 if ag.s >= ag.lane_change_until else 0.5) if is_ego else 3.0
             if other.kind == VEHICLE and other.static:
                 why = "static"
             elif other.kind == VEHICLE and other.done:
@@ -773,7 +775,9 @@ class Episode:
         if len(grp.lanes) < 2:
             return
         rem = lane.path.length - float(lane.path.project(ego.xy[None])[0][0])
-        lc_len = float(np.clip(2.6 * ego.v, 10.0, 40.0))
+        # >= 16 m: a shorter 3.7 m change points the ego > 25 deg off its lane (NAVSIM's LQR tracker
+        # then swings its box into the neighbouring / oncoming lane, TTC and NC fail)
+        lc_len = float(np.clip(2.6 * ego.v, 16.0, 40.0))
         need = self.required_lane_index(lane.group, lane.index)
         tgt_idx = None
         why = None

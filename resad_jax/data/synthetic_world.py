@@ -2,7 +2,7 @@
 
 The world is a grid of ``nx x ny`` signalised 4-way intersections (centres ``spacing`` metres apart),
 joined by two-way roads with ``LANES_PER_DIR`` lanes per direction. Roads between intersections are
-straight or curved (a lateral bump ``A sin^4`` over the middle 70 % of the road, flat near the
+straight or curved (a lateral bump ``A sin^4``, A in {3, 5} m, over the middle 80 % of the road, flat near the
 intersections); intersections on the grid border get straight dead-end stub roads so every
 intersection has four arms. Right-hand traffic (US), lane index 0 = leftmost (next to the median).
 
@@ -455,10 +455,12 @@ class WorldMap:
             amp = 0.0
         else:
             p1 = self.intersections[self.int_at[b]].center - u * INT_H
-            amp = float(rng.choice([0.0, 0.0, 4.0, -4.0, 7.0, -7.0]))
+            # peak curvature 4 A (pi / 107 m)^2: 1 / 58 m for A = 5 (tighter curves make NAVSIM's
+            # TTC, a straight-ahead projection, fire on oncoming traffic in the curve)
+            amp = float(rng.choice([0.0, 0.0, 3.0, -3.0, 5.0, -5.0]))
         L = float(np.linalg.norm(p1 - p0))
         t = np.linspace(0.0, 1.0, int(L) + 1)
-        tp = np.clip((t - 0.15) / 0.7, 0.0, 1.0)
+        tp = np.clip((t - 0.1) / 0.8, 0.0, 1.0)
         center = p0[None] + t[:, None] * (p1 - p0)[None] + (amp * np.sin(np.pi * tp) ** 4)[:, None] * nrm[None]
         edge = Edge(id=eid, center=Path(center), a=a, b=b, a_arm=arm,
                     b_arm=OPPOSITE[arm] if b is not None else None, amplitude=amp,
