@@ -222,15 +222,34 @@ def test_lidar_returns_lie_on_box_surface():
     assert r.max() <= 80.0 + 0.1
 
 
-@pytest.mark.slow
-def test_expert_pdm_scores(dataset):
-    """The logged expert passes the project's PDM scorer (NC and DAC on every sampled scene)."""
+PDM_LOGS, PDM_SEED = 4, 0
+
+
+@pytest.fixture(scope="module")
+def pdm_sample(tmp_path_factory):
+    """A fixed sample for the expert-PDMS test: 4 logs x 16 frames (12 scenes), tiny sensors (the
+    trajectories and agents do not depend on them)."""
+    out = tmp_path_factory.mktemp("synpdm") / "d"
+    syn.generate(out, train_logs=PDM_LOGS, test_logs=0, seed=PDM_SEED, image_size=(16, 16), num_frames=FRAMES,
+                 workers=1, lidar_cfg=dict(beams=2, azimuth_steps=16), progress=False)
+    return out
+
+
+def test_expert_pdm_share(pdm_sample):
+    """Issue target: the logged expert scores PDMS >= 0.9 (project scorer, v1, PDM-Closed as the EP
+    reference) on >= 95 % of scenes. On this 12-scene sample every scene must pass NC and DAC and at
+    least 11 of 12 reach 0.9 (the expert before the PDM-Closed-like retune reached 0.9 on ~70 % of
+    train scenes, so it fails this); the dataset-size numbers are in SYNTHETIC.md."""
     pytest.importorskip("jax")
-    out, _ = dataset
-    st = syn.expert_pdm_scores(out, "test", max_scenes=3)
-    assert st["scenes"] >= 1, st  # scenes over the scorer's padded sizes are reported in st["errors"]
+    st = syn.expert_pdm_scores(pdm_sample, "train", max_scenes=100, rows_out=True)
+    assert st["scenes"] == PDM_LOGS * (FRAMES - 13), st  # none skipped for the scorer's padded sizes
     assert st["failures"]["nc"] == 0 and st["failures"]["dac"] == 0, st
-    assert 0.0 <= st["pdms_mean"] <= 1.0
+    ok = sum(r["pdms"] >= 0.9 for r in st["rows"])
+    assert ok >= st["scenes"] - 1, [(r["behaviour"], round(r["pdms"], 3), r["ep"], r["ttc"], r["c"]) for r in st["rows"]]
+    assert abs(st["share_pdms_ge_0_9"] - ok / st["scenes"]) < 1e-9
+    # the breakdown adds up
+    assert sum(b["scenes"] for b in st["by_behaviour"].values()) == st["scenes"]
+    assert sum(b["ok"] for b in st["by_behaviour"].values()) == ok
 
 
 def test_map_polygons_contain_their_centrelines():

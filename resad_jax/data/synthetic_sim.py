@@ -323,14 +323,17 @@ class Episode:
         v_lim = lane.speed_limit
         ego.v = float(rng.uniform(0.7, 1.0)) * min(v_lim, float(ego.vmax[np.searchsorted(ego.path.s, s_start)]))
         if sc == "red_light":
-            # choose the log's light offset so that the ego's movement turns red before it arrives
+            # choose the log's light offset so that the ego's movement is red from before the first
+            # logged frame until after it arrives: the ego approaches a light that is red in every
+            # scene of the approach (NAVSIM's PDM-Closed only sees red, not yellow, at t = 0, so a
+            # light turning red during the 4 s future makes any expert that stops "slow")
             con = next((e for e, _ in ego.elements if e in w.connectors), None)
             if con is not None:
                 arrive = (L - s_start) / max(ego.v, 3.0)
                 for t0 in np.arange(0, 200, 1.0):
                     self.t0 = float(t0)
-                    if (w.light_state(con, self.warmup_s + arrive - 2.0 + t0) == 2
-                            and w.light_state(con, self.warmup_s + t0) == 0):
+                    if (w.light_state(con, self.warmup_s - 1.0 + t0) == 2
+                            and w.light_state(con, self.warmup_s + arrive + 2.0 + t0) == 2):
                         break
         self._spawn_background(ego)
         self._spawn_scenario(ego)
@@ -455,12 +458,15 @@ class Episode:
             if other:
                 ol = other[0]
                 clear_lane_ahead(ol, ego.s - 15, ego.s + 60)
-                s = ego.s + float(rng.uniform(10, 20))
+                s = ego.s + float(rng.uniform(14, 24))
                 if s < w.lanes[ol].path.length - 40:
-                    ag = self._spawn_vehicle_on(ol, s, ego.v * float(rng.uniform(0.8, 0.95)),
+                    ag = self._spawn_vehicle_on(ol, s, ego.v * float(rng.uniform(1.0, 1.1)),
                                                 lwh=(4.6, 1.9, 1.55), force=True)
                     if ag is not None:
                         ag.cut_in_at = self.warmup_s + float(rng.uniform(0.3, 2.0))
+                        # as fast as the ego (which drives at the speed limit) so that it stays ahead
+                        # until it cuts in
+                        ag.idm = dataclasses.replace(ag.idm, speed_factor=float(rng.uniform(1.0, 1.08)), a_max=2.0)
         elif sc == "cyclist":
             ln = grp.lanes[-1]
             s = ego.s + float(rng.uniform(20, 45))
@@ -470,7 +476,7 @@ class Episode:
                     ag.idm = IDMParams(speed_factor=float(rng.uniform(0.3, 0.45)), a_max=0.8)
                     ag.rear_to_center = 0.0
         elif sc == "blocked_lane":
-            # block the ego's planned lane 40-110 m ahead, at least 15 m after the lane's start and
+            # block the ego's planned lane max(40, 4.5 v + 25) to +70 m ahead, at least 15 m after the lane's start and
             # 45 m before its end (room to pass and, if the route needs it, to change back)
             cands = []
             for eid, s0 in ego.elements:
@@ -479,8 +485,11 @@ class Episode:
                 ln = w.lanes[eid]
                 if len(w.groups[ln.group].lanes) < 2:
                     continue
-                lo = max(ego.s + 40.0, s0 + 15.0)
-                hi = min(ego.s + 110.0, s0 + ln.path.length - 45.0)
+                # far enough that the ego can pass at its speed (lane change lc_len + v + 3 m,
+                # decided within 90 m) instead of braking to a stop in front of it
+                near = max(40.0, 4.5 * ego.v + 25.0)
+                lo = max(ego.s + near, s0 + 15.0)
+                hi = min(ego.s + near + 70.0, s0 + ln.path.length - 45.0)
                 if hi > lo:
                     cands.append((lo, hi))
             if cands:
@@ -783,8 +792,9 @@ class Episode:
         why = None
         if need != lane.index and rem > lc_len + 5:
             tgt_idx, why = need, "route"
-        gap, vl, other = self._leader(ego, obstacles, horizon=50.0)
-        blocked = other is not None and gap < 60 and (
+        # look far enough ahead to start a pass at speed (it needs lc_len + v + 3 m, up to ~60 m)
+        gap, vl, other = self._leader(ego, obstacles, horizon=90.0)
+        blocked = other is not None and gap < 90 and (
             other.static or other.kind == BICYCLE or (other.kind == VEHICLE and other.v < 0.5
                                                       and other.brake_phase == 0 and other.limit == "static"))
         if blocked and tgt_idx is None:
