@@ -61,12 +61,14 @@ class IDMParams:
     a_lat: float = 2.5
     a_min: float = -8.0
     delta: float = 4.0  # IDM acceleration exponent
+    b_preview: float = 1.5  # deceleration (m/s^2) planned for speed limits / curves ahead
 
 
-# The expert is close to PDM-Closed's IDM (a_max 1.5, b 3.0 there, headway 1.5 s, exponent 10,
+# The expert is close to PDM-Closed's IDM (a_max 1.5, b 3.0, headway 1.5 s, exponent 10,
 # target = the speed limit) so that NAVSIM's EP (progress / PDM-Closed's) is high; it still slows
 # for curves (3 m/s^2 lateral) and limits jerk (see `_vehicle_step`).
-EGO_IDM = IDMParams(a_max=1.5, b=2.0, s0=2.0, T=1.5, speed_factor=1.0, a_lat=3.0, a_min=-8.0, delta=10.0)
+EGO_IDM = IDMParams(a_max=1.5, b=3.0, s0=2.0, T=1.5, speed_factor=1.0, a_lat=3.0, a_min=-8.0, delta=10.0,
+                    b_preview=2.5)
 STOP_GAP = 1.0  # front bumper -> stop line at rest
 
 
@@ -488,7 +490,9 @@ class Episode:
                 # far enough that the ego can pass at its speed (lane change lc_len + v + 3 m,
                 # decided within 90 m) instead of braking to a stop in front of it
                 near = max(40.0, 4.5 * ego.v + 25.0)
-                lo = max(ego.s + near, s0 + 15.0)
+                # beyond an intersection: 45 m after the lane's start (the ego only starts lane
+                # changes on lanes, so it needs that room after the connector)
+                lo = max(ego.s + near, s0 + (15.0 if eid == self.ego_lane0 else 45.0))
                 hi = min(ego.s + near + 70.0, s0 + ln.path.length - 45.0)
                 if hi > lo:
                     cands.append((lo, hi))
@@ -658,7 +662,7 @@ class Episode:
         i1 = int(np.searchsorted(ag.path.s, ag.s + 60.0))
         seg = slice(i0, max(i1, i0 + 1))
         ds = np.maximum(ag.path.s[seg] - ag.s, 0.0)
-        v0 = float(np.min(np.sqrt(ag.vmax[seg] ** 2 + 2 * 1.5 * ds))) if i0 < len(ag.vmax) else 5.0
+        v0 = float(np.min(np.sqrt(ag.vmax[seg] ** 2 + 2 * p.b_preview * ds))) if i0 < len(ag.vmax) else 5.0
         v0 = max(v0, 1.0)
         free = p.a_max * (1 - (ag.v / v0) ** p.delta)
         free = max(free, -3.0)
@@ -671,6 +675,12 @@ class Episode:
 
     def _vehicle_step(self, ag: Agent, obstacles, is_ego: bool):
         gap, vl, other = self._leader(ag, obstacles)
+        if is_ego:
+            # pass static objects with >= 0.9 m lateral clearance (NAVSIM's TTC projects the ego box
+            # along its heading while it straddles two lanes; a 0.35 m clearance trips it)
+            g_w, v_w, o_w = self._leader(ag, obstacles, half_width=ag.width / 2 + 0.9)
+            if o_w is not None and o_w.static and g_w < gap:
+                gap, vl, other = g_w, v_w, o_w
         why = "free"
         if other is not None:
             why = {PEDESTRIAN: "pedestrian", BICYCLE: "cyclist", CONE: "static", BARRIER: "static",
