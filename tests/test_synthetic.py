@@ -238,8 +238,8 @@ def pdm_sample(tmp_path_factory):
 def test_expert_pdm_share(pdm_sample):
     """Issue target: the logged expert scores PDMS >= 0.9 (project scorer, v1, PDM-Closed as the EP
     reference) on >= 95 % of scenes. On this 12-scene sample every scene must pass NC and DAC and at
-    least 11 of 12 reach 0.9 (the expert before the PDM-Closed-like retune reached 0.9 on ~70 % of
-    train scenes, so it fails this); the dataset-size numbers are in SYNTHETIC.md."""
+    least 11 of 12 reach 0.9 (now 12/12; the expert before the PDM-Closed-like retune reached 7/12
+    here, ~70 % of the default train split); the dataset-size numbers are in SYNTHETIC.md."""
     pytest.importorskip("jax")
     st = syn.expert_pdm_scores(pdm_sample, "train", max_scenes=100, rows_out=True)
     assert st["scenes"] == PDM_LOGS * (FRAMES - 13), st  # none skipped for the scorer's padded sizes

@@ -331,13 +331,14 @@ class Episode:
             # light turning red during the 4 s future makes any expert that stops "slow")
             con = next((e for e, _ in ego.elements if e in w.connectors), None)
             if con is not None:
-                arrive = (L - s_start) / max(ego.v, 3.0)
-                # ... and, where the cycle allows, green again <= 6 s after arriving (a start from
+                # arrival: cruise, then ~v / (2 b) lost braking to the line
+                arrive = (L - s_start) / max(ego.v, 3.0) + max(ego.v, 3.0) / 3.0
+                # ... and, where the cycle allows, green again ~4 s after stopping (a start from
                 # the stop line inside the log rather than a long wait)
                 red = lambda t: w.light_state(con, t) == 2  # noqa: E731
                 cands = [float(t0) for t0 in np.arange(0, 200, 0.5)
-                         if red(self.warmup_s - 1.0 + t0) and red(self.warmup_s + arrive + 2.0 + t0)]
-                short = [t0 for t0 in cands if not red(self.warmup_s + arrive + 8.0 + t0)]
+                         if red(self.warmup_s - 1.0 + t0) and red(self.warmup_s + arrive + 1.0 + t0)]
+                short = [t0 for t0 in cands if not red(self.warmup_s + arrive + 4.0 + t0)]
                 if short or cands:
                     self.t0 = (short or cands)[0]
         self._spawn_background(ego)
