@@ -319,6 +319,8 @@ class Episode:
         L = lane.path.length
         if sc == "red_light":
             s_start = max(L - float(rng.uniform(50, 110)), 5.0)
+        elif sc == "cut_in":  # early on the lane: the cut-in needs > 40 m of lane left when it starts
+            s_start = float(rng.uniform(2.0, 12.0))
         else:
             s_start = float(rng.uniform(5.0, max(L * 0.45, 6.0)))
         self._set_path(ego, self._route_elements_from(lane.id), s_start)
@@ -463,13 +465,13 @@ class Episode:
             other = [l for l in grp.lanes if l != self.ego_lane0]
             if other:
                 ol = other[0]
-                clear_lane_ahead(ol, ego.s - 15, ego.s + 60)
-                s = ego.s + float(rng.uniform(14, 24))
+                clear_lane_ahead(ol, ego.s - 15, ego.s + 100)
+                s = ego.s + float(rng.uniform(22, 32))
                 if s < w.lanes[ol].path.length - 40:
                     ag = self._spawn_vehicle_on(ol, s, ego.v * float(rng.uniform(1.0, 1.1)),
                                                 lwh=(4.6, 1.9, 1.55), force=True)
                     if ag is not None:
-                        ag.cut_in_at = self.warmup_s + float(rng.uniform(0.3, 2.0))
+                        ag.cut_in_at = self.warmup_s + float(rng.uniform(0.3, 1.5))
                         # as fast as the ego (which drives at the speed limit) so that it stays ahead
                         # until it cuts in
                         ag.idm = dataclasses.replace(ag.idm, speed_factor=float(rng.uniform(1.0, 1.08)), a_max=2.0)
@@ -842,11 +844,15 @@ class Episode:
         rem = lane.path.length - float(lane.path.project(ag.xy[None])[0][0])
         if ag.cut_in_at >= 0 and self.t >= ag.cut_in_at:
             ego_e = self.ego.element_at()
-            if ego_e in grp.lanes and ego_e != e and rem > 40:
+            lc_len = float(np.clip(2.2 * ag.v, 18.0, 30.0))
+            if ego_e in grp.lanes and ego_e != e and rem > lc_len + 8.0:
                 ego_front_s = float(w.lanes[ego_e].path.project(self.ego.box()[None, :2])[0][0]) + EGO_LENGTH / 2
                 my_rear = float(w.lanes[ego_e].path.project(ag.box()[None, :2])[0][0]) - ag.length / 2
-                if my_rear - ego_front_s > max(6.0, 0.7 * self.ego.v):
-                    lc_len = float(np.clip(2.2 * ag.v, 18.0, 30.0))
+                # only where the expert can brake comfortably: 0.7 x its IDM desired gap, so that the
+                # IDM's interaction term stays near 2 a_max (about -3 m/s^2)
+                ev, p = self.ego.v, self.ego.idm
+                s_star = p.s0 + ev * p.T + ev * max(ev - ag.v, 0.0) / (2 * math.sqrt(p.a_max * p.b))
+                if my_rear - ego_front_s > max(7.0, 0.7 * s_star):
                     after = self._route_elements_from(ego_e)
                     self._start_lane_change(ag, ego_e, lc_len, after[1:])
                     self.step_tags.add("cut_in")
@@ -971,7 +977,8 @@ class Episode:
         self._ego_lane_logic(obs)
         self._n_step = getattr(self, "_n_step", 0) + 1
         for i, ag in enumerate(self.agents):
-            if ag.path is not None and not ag.static and not ag.despawn and (i + self._n_step) % 5 == 0:
+            if ag.path is not None and not ag.static and not ag.despawn and (
+                    (i + self._n_step) % 5 == 0 or ag.cut_in_at >= 0):  # a pending cut-in: every step
                 self._agent_lane_logic(ag, obs)
         # compute all accelerations from the same snapshot, then integrate
         for ag in self.agents:
