@@ -12,8 +12,10 @@ predicted footprint overlaps the path's lateral band), or to the stop line of a 
 yellow) light, or to the entry of a permissive left turn while oncoming traffic is near.
 Pedestrians cross crosswalks when every approaching vehicle can stop comfortably (gap acceptance).
 
-The ego (the "human" expert) uses the same controller with a longer headway, a jerk limit (3.5 m/s^3
-unless braking harder than 3 m/s^2 is needed), lane changes with a quintic lateral blend - to reach the
+The ego (the "human" expert) uses the same controller tuned towards NAVSIM's PDM-Closed (``EGO_IDM``:
+the speed limit as target, exponent 10, 1.5 s headway; stops 1 m before a red stop line, so that
+PDMS's EP, progress relative to PDM-Closed, stays high), a jerk limit (3.5 m/s^3
+unless braking harder than 3 m/s^2 is needed), lane changes (>= 16 m) with a quintic lateral blend - to reach the
 lane its route needs for the next turn, or to pass a blocked lane (cones/barriers, a broken-down
 car, a slow cyclist) when the target lane is free - and follows a route of lane groups (roadblocks)
 through the grid. Scenario knobs per log (``SCENARIOS``) place a braking lead car, a cut-in, a lane
