@@ -12,8 +12,10 @@ predicted footprint overlaps the path's lateral band), or to the stop line of a 
 yellow) light, or to the entry of a permissive left turn while oncoming traffic is near.
 Pedestrians cross crosswalks when every approaching vehicle can stop comfortably (gap acceptance).
 
-The ego (the "human" expert) uses the same controller with a longer headway, a jerk limit (3.5 m/s^3
-unless braking harder than 3 m/s^2 is needed), lane changes with a quintic lateral blend - to reach the
+The ego (the "human" expert) uses the same controller tuned towards NAVSIM's PDM-Closed (``EGO_IDM``:
+the speed limit as target, exponent 10, 1.5 s headway; stops 1 m before a red stop line, so that
+PDMS's EP, progress relative to PDM-Closed, stays high), a jerk limit (3.5 m/s^3
+unless braking harder than 3 m/s^2 is needed), lane changes (>= 16 m) with a quintic lateral blend - to reach the
 lane its route needs for the next turn, or to pass a blocked lane (cones/barriers, a broken-down
 car, a slow cyclist) when the target lane is free - and follows a route of lane groups (roadblocks)
 through the grid. Scenario knobs per log (``SCENARIOS``) place a braking lead car, a cut-in, a lane
@@ -60,9 +62,16 @@ class IDMParams:
     speed_factor: float = 1.0
     a_lat: float = 2.5
     a_min: float = -8.0
+    delta: float = 4.0  # IDM acceleration exponent
+    b_preview: float = 1.5  # deceleration (m/s^2) planned for speed limits / curves ahead
 
 
-EGO_IDM = IDMParams(a_max=1.4, b=2.0, s0=3.0, T=1.5, speed_factor=1.0, a_lat=2.0, a_min=-8.0)
+# The expert is close to PDM-Closed's IDM (a_max 1.5, b 3.0, headway 1.5 s, exponent 10,
+# target = the speed limit) so that NAVSIM's EP (progress / PDM-Closed's) is high; it still slows
+# for curves (3 m/s^2 lateral) and limits jerk (see `_vehicle_step`).
+EGO_IDM = IDMParams(a_max=1.5, b=3.0, s0=2.0, T=1.5, speed_factor=1.0, a_lat=3.0, a_min=-8.0, delta=10.0,
+                    b_preview=2.5)
+STOP_GAP = 1.0  # front bumper -> stop line at rest
 
 
 @dataclasses.dataclass
@@ -312,21 +321,30 @@ class Episode:
         L = lane.path.length
         if sc == "red_light":
             s_start = max(L - float(rng.uniform(50, 110)), 5.0)
+        elif sc == "cut_in":  # early on the lane: the cut-in needs > 40 m of lane left when it starts
+            s_start = float(rng.uniform(2.0, 12.0))
         else:
             s_start = float(rng.uniform(5.0, max(L * 0.45, 6.0)))
         self._set_path(ego, self._route_elements_from(lane.id), s_start)
         v_lim = lane.speed_limit
         ego.v = float(rng.uniform(0.7, 1.0)) * min(v_lim, float(ego.vmax[np.searchsorted(ego.path.s, s_start)]))
         if sc == "red_light":
-            # choose the log's light offset so that the ego's movement turns red before it arrives
+            # choose the log's light offset so that the ego's movement is red from before the first
+            # logged frame until after it arrives: the ego approaches a light that is red in every
+            # scene of the approach (NAVSIM's PDM-Closed only sees red, not yellow, at t = 0, so a
+            # light turning red during the 4 s future makes any expert that stops "slow")
             con = next((e for e, _ in ego.elements if e in w.connectors), None)
             if con is not None:
-                arrive = (L - s_start) / max(ego.v, 3.0)
-                for t0 in np.arange(0, 200, 1.0):
-                    self.t0 = float(t0)
-                    if (w.light_state(con, self.warmup_s + arrive - 2.0 + t0) == 2
-                            and w.light_state(con, self.warmup_s + t0) == 0):
-                        break
+                # arrival: cruise, then ~v / (2 b) lost braking to the line
+                arrive = (L - s_start) / max(ego.v, 3.0) + max(ego.v, 3.0) / 3.0
+                # ... and, where the cycle allows, green again ~4 s after stopping (a start from
+                # the stop line inside the log rather than a long wait)
+                red = lambda t: w.light_state(con, t) == 2  # noqa: E731
+                cands = [float(t0) for t0 in np.arange(0, 200, 0.5)
+                         if red(self.warmup_s - 1.0 + t0) and red(self.warmup_s + arrive + 1.0 + t0)]
+                short = [t0 for t0 in cands if not red(self.warmup_s + arrive + 4.0 + t0)]
+                if short or cands:
+                    self.t0 = (short or cands)[0]
         self._spawn_background(ego)
         self._spawn_scenario(ego)
         self.ped_spawn_next = 0.0
@@ -402,6 +420,10 @@ class Episode:
         jitter = side * float(rng.uniform(-1.2, 1.2))
         # after crossing walk along the walkway for 25 m
         road_dir = side if rng.uniform() < 0.5 else -side
+        if cw.intersection is not None:  # walk away from the intersection (not into it)
+            cen = self.w.intersections[cw.intersection].center
+            if np.dot(road_dir, b - cen) < 0:
+                road_dir = -road_dir
         wps = np.array([a + jitter, b + jitter, b + jitter + road_dir * 25.0])
         ag = self._new_agent(PEDESTRIAN, (0.7, 0.7, float(rng.uniform(1.55, 1.9))))
         ag.waypoints, ag.wp_index = wps, 1
@@ -445,13 +467,16 @@ class Episode:
             other = [l for l in grp.lanes if l != self.ego_lane0]
             if other:
                 ol = other[0]
-                clear_lane_ahead(ol, ego.s - 15, ego.s + 60)
-                s = ego.s + float(rng.uniform(10, 20))
+                clear_lane_ahead(ol, ego.s - 15, ego.s + 100)
+                s = ego.s + float(rng.uniform(22, 32))
                 if s < w.lanes[ol].path.length - 40:
-                    ag = self._spawn_vehicle_on(ol, s, ego.v * float(rng.uniform(0.8, 0.95)),
+                    ag = self._spawn_vehicle_on(ol, s, ego.v * float(rng.uniform(1.0, 1.1)),
                                                 lwh=(4.6, 1.9, 1.55), force=True)
                     if ag is not None:
-                        ag.cut_in_at = self.warmup_s + float(rng.uniform(0.3, 2.0))
+                        ag.cut_in_at = self.warmup_s + float(rng.uniform(0.3, 1.5))
+                        # as fast as the ego (which drives at the speed limit) so that it stays ahead
+                        # until it cuts in
+                        ag.idm = dataclasses.replace(ag.idm, speed_factor=float(rng.uniform(1.0, 1.08)), a_max=2.0)
         elif sc == "cyclist":
             ln = grp.lanes[-1]
             s = ego.s + float(rng.uniform(20, 45))
@@ -461,7 +486,7 @@ class Episode:
                     ag.idm = IDMParams(speed_factor=float(rng.uniform(0.3, 0.45)), a_max=0.8)
                     ag.rear_to_center = 0.0
         elif sc == "blocked_lane":
-            # block the ego's planned lane 40-110 m ahead, at least 15 m after the lane's start and
+            # block the ego's planned lane max(40, 4.5 v + 25) to +70 m ahead, at least 15 m after the lane's start and
             # 45 m before its end (room to pass and, if the route needs it, to change back)
             cands = []
             for eid, s0 in ego.elements:
@@ -470,8 +495,13 @@ class Episode:
                 ln = w.lanes[eid]
                 if len(w.groups[ln.group].lanes) < 2:
                     continue
-                lo = max(ego.s + 40.0, s0 + 15.0)
-                hi = min(ego.s + 110.0, s0 + ln.path.length - 45.0)
+                # far enough that the ego can pass at its speed (lane change lc_len + v + 3 m,
+                # decided within 90 m) instead of braking to a stop in front of it
+                near = max(40.0, 4.5 * ego.v + 25.0)
+                # beyond an intersection: 45 m after the lane's start (the ego only starts lane
+                # changes on lanes, so it needs that room after the connector)
+                lo = max(ego.s + near, s0 + (15.0 if eid == self.ego_lane0 else 45.0))
+                hi = min(ego.s + near + 70.0, s0 + ln.path.length - 45.0)
                 if hi > lo:
                     cands.append((lo, hi))
             if cands:
@@ -576,10 +606,18 @@ class Episode:
                 break
             con = w.connectors[eid]
             st = self.light(eid)
-            stop_s = s0 - (CROSSWALK_D + STOP_D)
-            gap = stop_s - (ag.s + front)
-            if gap > -0.5:
-                if st == 2 or (st == 1 and gap > ag.v ** 2 / (2 * 3.0) + 0.5):
+            # the stop line is the connector start; at rest the IDM keeps its jam distance s0, so the
+            # front bumper stops STOP_GAP before the line (PDM-Closed: 1 m before a red connector)
+            line_gap = s0 - (ag.s + front)
+            gap = line_gap - STOP_GAP + ag.idm.s0
+            if line_gap > -0.5:
+                stop = st == 2
+                if st == 1:
+                    # yellow: go if the front crosses the line before red at the current speed (or
+                    # cannot stop comfortably), else stop
+                    ttr = self._time_to_red(eid)
+                    stop = line_gap > ag.v * ttr - 1.0 and line_gap > ag.v ** 2 / (2 * 3.0) + 0.5
+                if stop:
                     if gap < best:
                         best, why = gap, "red_light"
                     break
@@ -589,6 +627,13 @@ class Episode:
                     best, why = g2, "yield_left"
             break
         return best, why
+
+    def _time_to_red(self, connector: int, horizon: float = 4.0) -> float:
+        """Seconds until the connector's light turns red (`horizon` if not within it)."""
+        for k in range(int(horizon / DT) + 1):
+            if self.w.light_state(connector, self.t + self.t0 + k * DT) == 2:
+                return k * DT
+        return horizon
 
     def _oncoming_near(self, con) -> bool:
         """True while a vehicle approaches or occupies the opposing straight movement."""
@@ -625,9 +670,9 @@ class Episode:
         i1 = int(np.searchsorted(ag.path.s, ag.s + 60.0))
         seg = slice(i0, max(i1, i0 + 1))
         ds = np.maximum(ag.path.s[seg] - ag.s, 0.0)
-        v0 = float(np.min(np.sqrt(ag.vmax[seg] ** 2 + 2 * 1.5 * ds))) if i0 < len(ag.vmax) else 5.0
+        v0 = float(np.min(np.sqrt(ag.vmax[seg] ** 2 + 2 * p.b_preview * ds))) if i0 < len(ag.vmax) else 5.0
         v0 = max(v0, 1.0)
-        free = p.a_max * (1 - (ag.v / v0) ** 4)
+        free = p.a_max * (1 - (ag.v / v0) ** p.delta)
         free = max(free, -3.0)
         if math.isinf(gap):
             return free
@@ -638,12 +683,20 @@ class Episode:
 
     def _vehicle_step(self, ag: Agent, obstacles, is_ego: bool):
         gap, vl, other = self._leader(ag, obstacles)
+        if is_ego:
+            # pass static objects with >= 0.9 m lateral clearance (NAVSIM's TTC projects the ego box
+            # along its heading while it straddles two lanes; a 0.35 m clearance trips it)
+            g_w, v_w, o_w = self._leader(ag, obstacles, half_width=ag.width / 2 + 0.9)
+            if o_w is not None and o_w.static and g_w < gap:
+                gap, vl, other = g_w, v_w, o_w
         why = "free"
         if other is not None:
             why = {PEDESTRIAN: "pedestrian", BICYCLE: "cyclist", CONE: "static", BARRIER: "static",
                    GENERIC: "static"}.get(other.kind, "vehicle")
             if other.static:
-                gap -= 3.0  # keep room to steer around a blockage
+                # keep room to steer around a blockage (the ego: a 16 m lane change; once changing
+                # lanes the blockage only limits it while still in the blended path's corridor)
+                gap -= (6.0 if ag.s >= ag.lane_change_until else 0.5) if is_ego else 3.0
             if other.kind == VEHICLE and other.static:
                 why = "static"
             elif other.kind == VEHICLE and other.done:
@@ -749,14 +802,17 @@ class Episode:
         if len(grp.lanes) < 2:
             return
         rem = lane.path.length - float(lane.path.project(ego.xy[None])[0][0])
-        lc_len = float(np.clip(2.6 * ego.v, 10.0, 40.0))
+        # >= 16 m: a shorter 3.7 m change points the ego > 25 deg off its lane (NAVSIM's LQR tracker
+        # then swings its box into the neighbouring / oncoming lane, TTC and NC fail)
+        lc_len = float(np.clip(2.6 * ego.v, 16.0, 40.0))
         need = self.required_lane_index(lane.group, lane.index)
         tgt_idx = None
         why = None
         if need != lane.index and rem > lc_len + 5:
             tgt_idx, why = need, "route"
-        gap, vl, other = self._leader(ego, obstacles, horizon=50.0)
-        blocked = other is not None and gap < 60 and (
+        # look far enough ahead to start a pass at speed (it needs lc_len + v + 3 m, up to ~60 m)
+        gap, vl, other = self._leader(ego, obstacles, horizon=90.0)
+        blocked = other is not None and gap < 90 and (
             other.static or other.kind == BICYCLE or (other.kind == VEHICLE and other.v < 0.5
                                                       and other.brake_phase == 0 and other.limit == "static"))
         if blocked and tgt_idx is None:
@@ -790,11 +846,15 @@ class Episode:
         rem = lane.path.length - float(lane.path.project(ag.xy[None])[0][0])
         if ag.cut_in_at >= 0 and self.t >= ag.cut_in_at:
             ego_e = self.ego.element_at()
-            if ego_e in grp.lanes and ego_e != e and rem > 40:
+            lc_len = float(np.clip(2.2 * ag.v, 18.0, 30.0))
+            if ego_e in grp.lanes and ego_e != e and rem > lc_len + 8.0:
                 ego_front_s = float(w.lanes[ego_e].path.project(self.ego.box()[None, :2])[0][0]) + EGO_LENGTH / 2
                 my_rear = float(w.lanes[ego_e].path.project(ag.box()[None, :2])[0][0]) - ag.length / 2
-                if my_rear - ego_front_s > max(6.0, 0.7 * self.ego.v):
-                    lc_len = float(np.clip(2.2 * ag.v, 18.0, 30.0))
+                # only where the expert can brake comfortably: 0.7 x its IDM desired gap, so that the
+                # IDM's interaction term stays near 2 a_max (about -3 m/s^2)
+                ev, p = self.ego.v, self.ego.idm
+                s_star = p.s0 + ev * p.T + ev * max(ev - ag.v, 0.0) / (2 * math.sqrt(p.a_max * p.b))
+                if my_rear - ego_front_s > max(7.0, 0.7 * s_star):
                     after = self._route_elements_from(ego_e)
                     self._start_lane_change(ag, ego_e, lc_len, after[1:])
                     self.step_tags.add("cut_in")
@@ -919,7 +979,8 @@ class Episode:
         self._ego_lane_logic(obs)
         self._n_step = getattr(self, "_n_step", 0) + 1
         for i, ag in enumerate(self.agents):
-            if ag.path is not None and not ag.static and not ag.despawn and (i + self._n_step) % 5 == 0:
+            if ag.path is not None and not ag.static and not ag.despawn and (
+                    (i + self._n_step) % 5 == 0 or ag.cut_in_at >= 0):  # a pending cut-in: every step
                 self._agent_lane_logic(ag, obs)
         # compute all accelerations from the same snapshot, then integrate
         for ag in self.agents:
