@@ -182,6 +182,9 @@ class ScoringConfig:
     # Polygon edges in blocks of 8 (scene.EDGE_BLOCK) for the fast point-in-polygon tests.
     max_lane_edge_blocks: int = 256  # the synthetic default needs up to 216
     max_area_edge_blocks: int = 128
+    # Uniform grid over the polygon edges (exact point-in-polygon acceleration, scene.edge_grid).
+    grid_cells: int = 1024
+    grid_cell_capacity: int = 128
 
 
 @dataclasses.dataclass(frozen=True)

@@ -183,6 +183,92 @@ def points_in_edge_blocks_grouped(points, blocks, owner, num_polygons, valid=Non
     return inside.reshape(lead + (n, num_polygons))
 
 
+GRID_CHUNK = 16  # grid-cell edges tested per loop iteration in :func:`polygon_bits`
+
+
+def _edge_table(scene):
+    """All polygon edges of the scene as :func:`resad_jax.pdm.scene.edge_grid` indexes them:
+    edges `[E + 1, 4]` (area edges, lane edges, a never-crossing sentinel for unused slots),
+    word `[E + 1]` int32 and bit `[E + 1]` uint32 of the owner polygon in the bit set (area
+    polygon p -> bit p, lane polygon l -> bit P + l; padding -> bit 0 of word 0 with value 0)."""
+    blk = scene.area_edge_blocks.shape[-2]
+    P = scene.area_polygons.shape[0]
+    edges = jnp.concatenate([scene.area_edge_blocks.reshape(-1, 4), scene.lane_edge_blocks.reshape(-1, 4),
+                             jnp.asarray([[0.0, 1e9, 0.0, 1e9]], scene.area_edge_blocks.dtype)])
+    oa = jnp.repeat(scene.area_block_owner, blk)
+    ol = jnp.repeat(scene.lane_block_owner, blk)
+    g = jnp.concatenate([oa, jnp.where(ol >= 0, ol + P, -1), jnp.full((1,), -1, oa.dtype)]).astype(jnp.int32)
+    word = jnp.where(g >= 0, g // 32, 0)
+    bit = jnp.where(g >= 0, jnp.left_shift(jnp.uint32(1), (g % 32).astype(jnp.uint32)), jnp.uint32(0))
+    return edges, word, bit
+
+
+def num_words(scene) -> int:
+    """Words W of the uint32 polygon bit sets (area polygons, then lane polygons)."""
+    return -(-(scene.area_polygons.shape[0] + scene.lane_polygons.shape[0]) // 32)
+
+
+def polygon_mask(scene, area_sel=None, lane_sel=None):
+    """`[W]` uint32 bit set of the selected area polygons `[P]` bool and lane polygons `[L]` bool."""
+    P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
+    sel = jnp.concatenate([jnp.zeros((P,), bool) if area_sel is None else area_sel,
+                           jnp.zeros((L,), bool) if lane_sel is None else lane_sel])
+    W = num_words(scene)
+    sel = jnp.concatenate([sel, jnp.zeros((W * 32 - P - L,), bool)]).reshape(W, 32)
+    vals = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    return jnp.sum(jnp.where(sel, vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)  # distinct bits: sum == or
+
+
+def _xor_reduce(x, axis):
+    return jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_xor, (axis,))
+
+
+def polygon_bits(scene, points):
+    """Even-odd point-in-polygon of `points [..., 2]` against every area and lane polygon at once:
+    `[..., W]` uint32 bit sets (bit p: inside area polygon p; bit P + l: inside lane polygon l).
+
+    Exactly the crossing count of :func:`points_in_edge_blocks` (same +x ray, same abscissa
+    formula) restricted to the edges listed in the point's grid cell (`scene.grid_*`), which are all
+    the edges that can cross that ray; the parity per polygon is the XOR of its crossing edges'
+    bits. Points outside the grid (>= 1 m from every edge's bounding box) are inside nothing."""
+    lead = points.shape[:-1]
+    p = points.reshape(-1, 2)
+    edges, word, bit = _edge_table(scene)
+    W = num_words(scene)
+    shape = scene.grid_shape
+    rel = (p - scene.grid_lo) / scene.grid_cell_size
+    inside = jnp.all((rel >= 0.0) & (rel <= shape.astype(rel.dtype)), axis=-1)
+    ij = jnp.clip(jnp.floor(rel).astype(jnp.int32), 0, shape - 1)
+    rows = scene.grid_cells[ij[:, 1] * shape[0] + ij[:, 0]]  # [N, CAP] int16
+    px, py = p[:, 0:1], p[:, 1:2]
+    cap = scene.grid_cells.shape[-1]
+    chunk = min(GRID_CHUNK, cap)
+    n_iter = jnp.minimum((scene.grid_max_count + chunk - 1) // chunk, cap // chunk + (cap % chunk > 0))
+
+    def body(c, acc):
+        start = jnp.minimum(c * chunk, cap - chunk)
+        fresh = start + jnp.arange(chunk) >= c * chunk  # last, clamped chunk: skip slots already done
+        idx = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1).astype(jnp.int32)  # [N, chunk]
+        e = edges[idx]
+        x1, y1, x2, y2 = e[..., 0], e[..., 1], e[..., 2], e[..., 3]
+        crosses = (y1 > py) != (y2 > py)
+        dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
+        x_at = x1 + (py - y1) * (x2 - x1) / dy
+        hit = crosses & (px < x_at) & fresh[None, :]
+        v = jnp.where(hit, bit[idx], jnp.uint32(0))
+        w = word[idx]
+        return acc ^ jnp.stack([_xor_reduce(jnp.where(w == j, v, jnp.uint32(0)), 1) for j in range(W)], axis=-1)
+
+    bits = jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0], W), jnp.uint32))
+    bits = jnp.where(inside[:, None], bits, jnp.uint32(0))
+    return bits.reshape(lead + (W,))
+
+
+def _any_bits(bits, mask):
+    """`[..., W]` bit sets & `[W]` mask -> `[...]` bool (any selected polygon)."""
+    return jnp.any((bits & mask) != 0, axis=-1)
+
+
 def ego_areas(scene, coords):
     """Per-step ego areas (NAVSIM `_calculate_ego_area` + the TTC intersection test).
 
@@ -192,8 +278,25 @@ def ego_areas(scene, coords):
       dict of `[..., T]` bool: `multiple_lanes` (corners in > 1 lane / lane-connector polygon and
       no single one holds all 4), `non_drivable` (some corner in no roadblock / intersection /
       car-park polygon), `oncoming` (centre in no on-route lane or lane connector). The rear-axle
-      intersection test of TTC is :func:`rear_axle_in_intersection`.
+      intersection test of TTC is :func:`rear_axle_in_intersection`. Computed from
+      :func:`polygon_bits` (same result as :func:`ego_areas_dense`).
     """
+    bits = polygon_bits(scene, coords)  # [..., T, 5, W]
+    lane_m = polygon_mask(scene, lane_sel=scene.lane_valid)
+    area_m = polygon_mask(scene, area_sel=scene.area_valid)
+    route_m = polygon_mask(scene, lane_sel=scene.lane_valid & scene.lane_on_route)
+    corners = bits[..., CORNERS, :] & lane_m  # [..., T, 4, W]
+    union = functools.reduce(jnp.bitwise_or, [corners[..., i, :] for i in range(4)])
+    inter = functools.reduce(jnp.bitwise_and, [corners[..., i, :] for i in range(4)])
+    n_lanes_touched = jnp.sum(jax.lax.population_count(union).astype(jnp.int32), axis=-1)
+    multiple = (n_lanes_touched > 1) & ~jnp.any(inter != 0, axis=-1)
+    non_drivable = ~jnp.all(_any_bits(bits[..., CORNERS, :], area_m), axis=-1)
+    oncoming = ~_any_bits(bits[..., CENTER, :], route_m)
+    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming)
+
+
+def ego_areas_dense(scene, coords):
+    """Reference of :func:`ego_areas` with the bbox-pruned per-polygon counts (tests)."""
     L, P = scene.lane_polygons.shape[0], scene.area_polygons.shape[0]
     in_lane = points_in_edge_blocks_grouped(coords, scene.lane_edge_blocks, scene.lane_block_owner, L, scene.lane_valid)  # [..., T, 5, L]
     in_area = points_in_edge_blocks_grouped(coords, scene.area_edge_blocks, scene.area_block_owner, P, scene.area_valid)  # [..., T, 5, P]
@@ -206,11 +309,14 @@ def ego_areas(scene, coords):
     return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming)
 
 
+def intersection_mask(scene):
+    """`[W]` bit set of the valid INTERSECTION area polygons."""
+    return polygon_mask(scene, area_sel=scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
+
+
 def rear_axle_in_intersection(scene, states):
     """`[..., T]` bool: rear axle inside an INTERSECTION polygon (TTC's `is_in_layer`)."""
-    inside = points_in_edge_blocks_grouped(states[..., None, :2], scene.area_edge_blocks, scene.area_block_owner,
-                                           scene.area_polygons.shape[0], scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
-    return jnp.any(inside[..., 0, :], axis=-1)
+    return _any_bits(polygon_bits(scene, states[..., :2]), intersection_mask(scene))
 
 
 # --------------------------------------------------------------------------
@@ -269,6 +375,24 @@ def _segment_hits_box(p1, p2, box):
     return jnp.any(edges, axis=-1) | inside
 
 
+def _collision_terms(state, front_left, front_right, lateral_fault, agent_box, agent_valid, first_velocity,
+                     is_agent):
+    """Overlap and at-fault flags of ego states vs agents, all arguments broadcast elementwise:
+    `state [..., 11]`, ego front corners `[..., 2]`, lateral_fault `[...]` (multiple lanes or off
+    the drivable area), agent_box `[..., 5]`, agent_valid / is_agent `[...]`, first_velocity `[..., 2]`."""
+    ce, ae = _box_frame(ego_boxes(state))
+    ca, aa = _box_frame(agent_box)
+    overlap = sat_overlap(ce, ae, ca, aa) & agent_valid
+    speed = jnp.hypot(state[..., VX], state[..., VY])
+    ego_stopped = speed <= STOPPED_SPEED_COLLISION
+    track_speed = jnp.hypot(first_velocity[..., 0], first_velocity[..., 1])
+    track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
+    behind = _relative_cos(state[..., :2], state[..., HEADING], agent_box[..., :2]) < COS_BEHIND
+    front = _segment_hits_box(front_left, front_right, agent_box)
+    at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral_fault)))
+    return overlap, at_fault
+
+
 def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
     """Classify ego-agent overlaps at one step (nuPlan/NAVSIM `get_collision_type`).
 
@@ -277,20 +401,41 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
     Returns:
       overlap `[K, A]` (ego box touches a valid agent box), at_fault `[K, A]`.
     """
-    ego_box = ego_boxes(states_t)  # [K, 5]
-    agents = scene.agent_boxes[t]  # [A, 5]
-    ce, ae = _box_frame(ego_box)
-    ca, aa = _box_frame(agents)
-    overlap = sat_overlap(ce[:, None], ae[:, None], ca[None], aa[None]) & scene.agent_valid[t][None, :]
-    speed = jnp.hypot(states_t[:, VX], states_t[:, VY])
-    ego_stopped = (speed <= STOPPED_SPEED_COLLISION)[:, None]
-    track_speed = jnp.hypot(scene.agent_first_velocity[:, 0], scene.agent_first_velocity[:, 1])
-    track_stopped = (~scene.agent_is_agent | (track_speed <= STOPPED_SPEED_COLLISION))[None, :]
-    behind = _relative_cos(states_t[:, None, :2], states_t[:, None, HEADING], agents[None, :, :2]) < COS_BEHIND
-    front = _segment_hits_box(coords_t[:, None, 0], coords_t[:, None, 3], agents[None])
-    lateral_fault = (multi_t | nondrive_t)[:, None]
-    at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral_fault)))
-    return overlap, at_fault
+    return _collision_terms(states_t[:, None], coords_t[:, None, 0], coords_t[:, None, 3],
+                            (multi_t | nondrive_t)[:, None], scene.agent_boxes[t][None], scene.agent_valid[t][None],
+                            scene.agent_first_velocity[None], scene.agent_is_agent[None])
+
+
+# --------------------------------------------------------------------------
+# Candidate (proposal, agent) pairs: a bounding-circle prefilter and a compacted loop
+# --------------------------------------------------------------------------
+
+EGO_RADIUS = float(np.hypot(EGO_LENGTH / 2.0, EGO_WIDTH / 2.0))  # box centre -> corner
+NEAR_MARGIN = 0.1  # [m] added to the sum of the circumradii (>> float32 rounding of the SAT projections)
+PAIR_CHUNK = 32  # (proposal, agent) pairs evaluated per loop iteration
+
+
+def _near(centre, radius, agent_xy, agent_radius):
+    """Circumcircles (grown by NEAR_MARGIN) meet: boxes farther apart can neither overlap nor
+    touch, so every SAT / collision test on them is False (broadcast `[..., 2]`, `[...]`)."""
+    d = centre - agent_xy
+    r = radius + agent_radius + NEAR_MARGIN
+    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] <= r * r
+
+
+def _pair_loop(pair_mask, chunk, init, body):
+    """Runs `body(ids [chunk] int32 flat pair indices, has [chunk] bool, carry) -> carry` over the True
+    entries of `pair_mask [M]`, `chunk` at a time (as many iterations as needed, dynamic)."""
+    M_ = pair_mask.shape[0]
+    count = jnp.sum(pair_mask, dtype=jnp.int32)
+    order = jnp.nonzero(pair_mask, size=M_ + chunk, fill_value=0)[0].astype(jnp.int32)
+
+    def step(c, carry):
+        ids = jax.lax.dynamic_slice_in_dim(order, c * chunk, chunk)
+        has = c * chunk + jnp.arange(chunk) < count
+        return body(ids, has, carry)
+
+    return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, step, init)
 
 
 # --------------------------------------------------------------------------
@@ -299,11 +444,30 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
 
 
 def collision_events(scene, states, coords, areas):
-    """`collision_classes` at every step: overlap, at_fault `[T, K, A]` bool."""
+    """`collision_classes` at every step: overlap, at_fault `[T, K, A]` bool (dense reference)."""
     T = states.shape[1]
     return jax.vmap(
         lambda st, co, mu, nd, t: collision_classes(scene, st, co, mu, nd, t), in_axes=(1, 1, 1, 1, 0)
     )(states, coords, areas["multiple_lanes"], areas["non_drivable"], jnp.arange(T))
+
+
+def _nc_reduce(overlap, at_fault, is_agent, axis):
+    """NC per (proposal, agent) from per-step flags along `axis` (time)."""
+    T = overlap.shape[axis]
+    shape = [1] * overlap.ndim
+    shape[axis] = T
+    tt = jnp.arange(T).reshape(shape)
+    big = jnp.int32(T + 1)
+    first_fault = jnp.min(jnp.where(overlap & at_fault, tt, big), axis=axis)
+    first_clear = jnp.min(jnp.where(overlap & ~at_fault, tt, big), axis=axis)
+    counts = first_fault < first_clear
+    return jnp.where(counts, jnp.where(is_agent, 0.0, 0.5), 1.0)
+
+
+def no_at_fault_collision_dense(scene, states, coords, areas):
+    """Reference of :func:`no_at_fault_collision` (every step x proposal x agent; tests)."""
+    overlap, at_fault = collision_events(scene, states, coords, areas)  # [T, K, A]
+    return jnp.min(_nc_reduce(overlap, at_fault, scene.agent_is_agent[None, :], axis=0), axis=-1)
 
 
 def no_at_fault_collision(scene, states, coords, areas):
@@ -317,17 +481,29 @@ def no_at_fault_collision(scene, states, coords, areas):
     collision puts the agent on the ignore list for the rest of the horizon (at-fault ones do
     not), so an agent counts iff its first at-fault overlap comes before its first not-at-fault
     one: evaluated for all steps at once, then reduced in time order.
+
+    Only (proposal, agent) pairs whose circumcircles meet at some step are evaluated (the others
+    never overlap); same result as :func:`no_at_fault_collision_dense`.
     """
-    T = states.shape[1]
-    ts = jnp.arange(T)
-    overlap, at_fault = collision_events(scene, states, coords, areas)  # [T, K, A]
-    big = jnp.int32(T + 1)
-    tt = ts[:, None, None]
-    first_fault = jnp.min(jnp.where(overlap & at_fault, tt, big), axis=0)  # [K, A]
-    first_clear = jnp.min(jnp.where(overlap & ~at_fault, tt, big), axis=0)
-    counts = first_fault < first_clear
-    penalty = jnp.where(scene.agent_is_agent, 0.0, 0.5)[None, :]
-    return jnp.min(jnp.where(counts, penalty, 1.0), axis=-1)
+    K, T = states.shape[0], states.shape[1]
+    A = scene.agent_boxes.shape[1]
+    agents = scene.agent_boxes[:T]  # [T, A, 5]
+    valid = scene.agent_valid[:T]
+    centre = ego_boxes(states)[..., :2]  # [K, T, 2]
+    agent_r = 0.5 * jnp.hypot(agents[..., 3], agents[..., 4])  # [T, A]
+    near = _near(centre[:, :, None], EGO_RADIUS, agents[None, ..., :2], agent_r[None]) & valid[None]  # [K, T, A]
+    lateral = areas["multiple_lanes"] | areas["non_drivable"]  # [K, T]
+
+    def body(ids, has, nc):
+        k, a = ids // A, ids % A  # [C]
+        ag = jnp.swapaxes(agents[:, a], 0, 1)  # [C, T, 5]
+        overlap, at_fault = _collision_terms(
+            states[k], coords[k][..., 0, :], coords[k][..., 3, :], lateral[k], ag, valid[:, a].T,
+            scene.agent_first_velocity[a][:, None], scene.agent_is_agent[a][:, None])  # [C, T]
+        val = _nc_reduce(overlap, at_fault, scene.agent_is_agent[a], axis=1)
+        return nc.at[k].min(jnp.where(has, val, 1.0))
+
+    return _pair_loop(jnp.any(near, axis=1).reshape(-1), PAIR_CHUNK, jnp.ones((K,), jnp.float32), body)
 
 
 def drivable_area_compliance(areas):
@@ -400,36 +576,73 @@ def ego_progress_v1(progress, multiplier, ref_progress, ref_multiplier):
 # --------------------------------------------------------------------------
 
 
-def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
-    """TTC events in NAVSIM's loop order (start step t outer, projection s in (0, 3, 6, 9) inner):
-    `active` (projected ego box touches a valid agent while the ego moves >= 5e-3 m/s) and
-    `counts` (the overlap is an infraction), each `[E, K, A]` bool."""
-    K, T = states.shape[0], states.shape[1]
-    A = scene.agent_boxes.shape[1]
-    n_obs = scene.agent_boxes.shape[0]
-    n_start = T if num_start_steps is None else num_start_steps
+def _ttc_pairs(n_start, n_obs):
+    """Event list in NAVSIM's loop order (start step t outer, projection s in (0, 3, 6, 9) inner)."""
+    pairs = np.array([(t, s) for t in range(n_start) for s in TTC_FUTURE_STEPS if t + s < n_obs], np.int32)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _ttc_terms(ego_c, ego_ax, dxy, s, moving, pos, heading, flag, ag_c, ag_ax, agent_xy, agent_valid):
+    """TTC event flags, arguments broadcast elementwise: ego corners `[..., 4, 2]` / axes
+    `[..., 2, 2]` at the start step, dxy `[..., 2]` (speed * heading vector), s `[...]` projection
+    steps (int), moving / flag `[...]` bool, rear-axle pos `[..., 2]`, heading `[...]`, agent
+    corners / axes / centre / valid at step t + s. Returns active, counts `[...]` bool."""
+    shift = dxy * (s.astype(jnp.float32) * DT)[..., None]
+    ce = ego_c + shift[..., None, :]
+    overlap = sat_overlap(ce, ego_ax, ag_c, ag_ax) & agent_valid
+    active = overlap & moving
+    cos = _relative_cos(pos, heading, agent_xy)
+    counts = (cos > COS_AHEAD) | (flag & ~(cos < COS_BEHIND))
+    return active, counts
+
+
+def _ttc_setup(scene, states, areas, in_intersection):
     boxes = ego_boxes(states)  # [K, T, 5]
     speed = jnp.hypot(states[..., VX], states[..., VY])
     dxy = jnp.stack([jnp.cos(states[..., HEADING]), jnp.sin(states[..., HEADING])], axis=-1) * speed[..., None]
     flag = areas["multiple_lanes"] | areas["non_drivable"] | in_intersection  # [K, T]
-    pairs = np.array([(t, s) for t in range(n_start) for s in TTC_FUTURE_STEPS if t + s < n_obs], np.int32)
-    pt, ps = pairs[:, 0], pairs[:, 1]  # event order = NAVSIM's loop order (t outer, s inner)
+    return boxes, speed, dxy, flag
 
+
+def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
+    """TTC events in NAVSIM's loop order (start step t outer, projection s in (0, 3, 6, 9) inner):
+    `active` (projected ego box touches a valid agent while the ego moves >= 5e-3 m/s) and
+    `counts` (the overlap is an infraction), each `[E, K, A]` bool (dense reference)."""
+    T = states.shape[1]
+    n_obs = scene.agent_boxes.shape[0]
+    n_start = T if num_start_steps is None else num_start_steps
+    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    pt, ps = _ttc_pairs(n_start, n_obs)
     ego_c, ego_ax = _box_frame(boxes)  # [K, T, 4, 2], [K, T, 2, 2]
     ag_c, ag_ax = _box_frame(scene.agent_boxes)  # [n_obs, A, 4, 2], [n_obs, A, 2, 2]
 
     def event(t, s):
         obs = t + s
-        shift = dxy[:, t] * (s.astype(jnp.float32) * DT)  # [K, 2]
-        ce = ego_c[:, t] + shift[:, None, :]
-        overlap = sat_overlap(ce[:, None], ego_ax[:, t, None], ag_c[obs][None], ag_ax[obs][None])
-        overlap = overlap & scene.agent_valid[obs][None]
-        active = overlap & (speed[:, t] >= STOPPED_SPEED_TTC)[:, None]
-        cos = _relative_cos(states[:, t, None, :2], states[:, t, None, HEADING], scene.agent_boxes[obs][None, :, :2])
-        counts = (cos > COS_AHEAD) | (flag[:, t][:, None] & ~(cos < COS_BEHIND))
-        return active, counts
+        return _ttc_terms(ego_c[:, t, None], ego_ax[:, t, None], dxy[:, t, None], s[None, None],
+                          (speed[:, t] >= STOPPED_SPEED_TTC)[:, None], states[:, t, None, :2],
+                          states[:, t, None, HEADING], flag[:, t][:, None], ag_c[obs][None], ag_ax[obs][None],
+                          scene.agent_boxes[obs][None, :, :2], scene.agent_valid[obs][None])
 
     return jax.lax.map(lambda ts: event(ts[0], ts[1]), jnp.stack([jnp.asarray(pt), jnp.asarray(ps)], -1))  # [E, K, A]
+
+
+def _ttc_reduce(active, counts, axis):
+    """True where the first active event (along `axis`, in event order) counts."""
+    n = active.shape[axis]
+    shape = [1] * active.ndim
+    shape[axis] = n
+    order = jnp.arange(n).reshape(shape)
+    big = jnp.int32(n + 1)
+    first_count = jnp.min(jnp.where(active & counts, order, big), axis=axis)
+    first_skip = jnp.min(jnp.where(active & ~counts, order, big), axis=axis)
+    return first_count < first_skip
+
+
+def time_to_collision_dense(scene, states, areas, in_intersection, num_start_steps=None):
+    """Reference of :func:`time_to_collision` (every event x proposal x agent; tests)."""
+    active, counts = ttc_events(scene, states, areas, in_intersection, num_start_steps)
+    violated = jnp.any(_ttc_reduce(active, counts, axis=0), axis=-1)
+    return jnp.where(violated, 0.0, 1.0)
 
 
 def time_to_collision(scene, states, areas, in_intersection, num_start_steps=None):
@@ -441,17 +654,39 @@ def time_to_collision(scene, states, areas, in_intersection, num_start_steps=Non
     (TTC = 0) if the agent's centroid is within 30 deg of the ego heading seen from the rear axle,
     or if the ego is in multiple lanes / off the drivable area / with its rear axle in an
     intersection and the agent is not > 150 deg behind; otherwise the agent is ignored from then on.
+    An agent whose first active event does not count is ignored from then on; one whose first
+    active event counts sets TTC = 0 (NAVSIM's sequential ignore list, reduced in event order).
+
+    Only (proposal, agent) pairs whose circumcircles meet at some event are evaluated (the others
+    have no active event); same result as :func:`time_to_collision_dense`.
     """
-    active, counts = ttc_events(scene, states, areas, in_intersection, num_start_steps)
-    n_events = active.shape[0]
-    # An agent whose first active event does not count is ignored from then on; one whose first
-    # active event counts sets TTC = 0 (NAVSIM's sequential ignore list, reduced in event order).
-    order = jnp.arange(n_events)[:, None, None]
-    big = jnp.int32(n_events + 1)
-    first_count = jnp.min(jnp.where(active & counts, order, big), axis=0)
-    first_skip = jnp.min(jnp.where(active & ~counts, order, big), axis=0)
-    violated = jnp.any(first_count < first_skip, axis=-1)
-    return jnp.where(violated, 0.0, 1.0)
+    K, T = states.shape[0], states.shape[1]
+    n_obs, A = scene.agent_boxes.shape[0], scene.agent_boxes.shape[1]
+    n_start = T if num_start_steps is None else num_start_steps
+    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    pt, ps = _ttc_pairs(n_start, n_obs)
+    obs = pt + ps
+    ps_j = jnp.asarray(ps)
+    moving = speed >= STOPPED_SPEED_TTC  # [K, T]
+    ego_c, ego_ax = _box_frame(boxes)
+    ag_c, ag_ax = _box_frame(scene.agent_boxes)
+    agent_r = 0.5 * jnp.hypot(scene.agent_boxes[..., 3], scene.agent_boxes[..., 4])  # [n_obs, A]
+    shift = dxy[:, pt] * (ps_j.astype(jnp.float32) * DT)[None, :, None]  # [K, E, 2]
+    centre = boxes[:, pt, :2] + shift
+    near = (_near(centre[:, :, None], EGO_RADIUS, scene.agent_boxes[obs][None, ..., :2], agent_r[obs][None])
+            & scene.agent_valid[obs][None] & moving[:, pt][..., None])  # [K, E, A]
+
+    def body(ids, has, ttc):
+        k, a = ids // A, ids % A  # [C]
+        kk, aa = k[:, None], a[:, None]  # [C, 1] x events [E]
+        active, counts = _ttc_terms(
+            ego_c[kk, pt], ego_ax[kk, pt], dxy[kk, pt], ps_j[None], moving[kk, pt], states[kk, pt, :2],
+            states[kk, pt, HEADING], flag[kk, pt], ag_c[obs, aa], ag_ax[obs, aa], scene.agent_boxes[obs, aa, :2],
+            scene.agent_valid[obs, aa])  # [C, E]
+        viol = _ttc_reduce(active, counts, axis=1) & has
+        return ttc.at[k].min(jnp.where(viol, 0.0, 1.0))
+
+    return _pair_loop(jnp.any(near, axis=1).reshape(-1), PAIR_CHUNK, jnp.ones((K,), jnp.float32), body)
 
 
 # --------------------------------------------------------------------------

@@ -71,6 +71,11 @@ FILTERED = ("nc", "dac", "ddc", "tlc", "ttc", "lk")
 
 def centre_in_intersection(scene, coords):
     """`[K, T]` bool: the ego box centre lies in an INTERSECTION polygon."""
+    return M._any_bits(M.polygon_bits(scene, coords[..., M.CENTER, :]), M.intersection_mask(scene))
+
+
+def centre_in_intersection_dense(scene, coords):
+    """Reference of :func:`centre_in_intersection` (dense ray casting on the padded polygons; tests)."""
     pts = coords[..., M.CENTER : M.CENTER + 1, :]  # [K, T, 1, 2]
     inside = M.points_in_polygons(
         pts, scene.area_polygons, scene.area_vertex_mask, scene.area_valid & (scene.area_kind == AREA_INTERSECTION)
@@ -94,16 +99,24 @@ def _box_touches_polygon(corners, poly, vmask):
     return jnp.any(corners_in, -1) | jnp.any(vert_in, -1) | jnp.any(hit, axis=(-2, -1))
 
 
-def traffic_light_compliance(scene, coords):
-    """TLC `[K]`: 0 if the ego box touches a red-light area at any step (t = 0 ... T-1).
+TLC_MARGIN = 0.05  # [m] bounding boxes are grown by this before the pair prefilter
+TLC_CHUNK = 16  # (ego box, red lane) pairs per loop iteration
 
-    Red-light areas are the lane polygons with `scene.lane_red[:, t]`; only the `MAX_RED_LANES`
-    lanes that are red most often are tested (all of them in any realistic scene)."""
-    K, T = coords.shape[0], coords.shape[1]
+
+def _red_lanes(scene, T):
+    """Red-light areas tested per step: `red [L, T]` restricted to the `MAX_RED_LANES` lanes that are
+    red most often (`top [L]` bool)."""
     red = scene.lane_red[:, :T] & scene.lane_valid[:, None]  # [L, T]
     n_red = jnp.sum(red, axis=1)
     R = min(MAX_RED_LANES, red.shape[0])
     _, idx = jax.lax.top_k(n_red.astype(jnp.float32), R)
+    return red, idx
+
+
+def traffic_light_compliance_dense(scene, coords):
+    """Reference of :func:`traffic_light_compliance` (every box vs every tested red lane; tests)."""
+    T = coords.shape[1]
+    red, idx = _red_lanes(scene, T)
     corners = coords[..., M.CORNERS, :]  # [K, T, 4, 2]
 
     def one(i):
@@ -114,17 +127,81 @@ def traffic_light_compliance(scene, coords):
     return jnp.where(hit, 0.0, 1.0)
 
 
-def centerline_distance(scene, points):
-    """Distance of `points [..., 2]` to the centerline polyline (shapely `distance`)."""
+def traffic_light_compliance(scene, coords):
+    """TLC `[K]`: 0 if the ego box touches a red-light area at any step (t = 0 ... T-1).
+
+    Red-light areas are the lane polygons with `scene.lane_red[:, t]`; only the `MAX_RED_LANES`
+    lanes that are red most often are tested (all of them in any realistic scene). Only the
+    (box, red lane) pairs whose bounding boxes (grown by TLC_MARGIN) meet at a red step are tested
+    exactly (touching needs intersecting boxes); same result as :func:`traffic_light_compliance_dense`."""
+    K, T = coords.shape[0], coords.shape[1]
+    red, idx = _red_lanes(scene, T)
+    R = idx.shape[0]
+    corners = coords[..., M.CORNERS, :]  # [K, T, 4, 2]
+    blo, bhi = jnp.min(corners, axis=-2), jnp.max(corners, axis=-2)  # [K, T, 2]
+    big = jnp.float32(3e38)
+    vm = scene.lane_vertex_mask[idx][..., None]  # [R, V, 1]
+    polys = scene.lane_polygons[idx]  # [R, V, 2]
+    plo = jnp.min(jnp.where(vm, polys, big), axis=1)  # [R, 2]
+    phi = jnp.max(jnp.where(vm, polys, -big), axis=1)
+    meet = (jnp.all(blo[:, :, None] <= phi[None, None] + TLC_MARGIN, axis=-1)
+            & jnp.all(bhi[:, :, None] >= plo[None, None] - TLC_MARGIN, axis=-1))  # [K, T, R]
+    cand = meet & red[idx].T[None]  # [K, T, R]
+
+    def body(ids, has, hit):
+        g, r = ids // R, ids % R
+        k, t = g // T, g % T
+        lane = idx[r]
+        touch = jax.vmap(_box_touches_polygon)(corners[k, t], scene.lane_polygons[lane], scene.lane_vertex_mask[lane])
+        return hit.at[k].max(touch & has)
+
+    hit = M._pair_loop(cand.reshape(-1), TLC_CHUNK, jnp.zeros((K,), bool), body)
+    return jnp.where(hit, 0.0, 1.0)
+
+
+CL_CHUNK = 16  # centerline segments per loop iteration
+
+
+def _segment_d2(p, a, ab, L2):
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    return jnp.sum((p - (a + t[..., None] * ab)) ** 2, -1)
+
+
+def centerline_distance_dense(scene, points):
+    """Reference of :func:`centerline_distance` (every padded segment; tests)."""
     cl = scene.centerline[:, :2]
     a, b = cl[:-1], cl[1:]
     ab = b - a
     L2 = jnp.sum(ab * ab, axis=-1)
-    p = points[..., None, :]
-    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-    d2 = jnp.sum((p - (a + t[..., None] * ab)) ** 2, -1)
+    d2 = _segment_d2(points[..., None, :], a, ab, L2)
     d2 = jnp.where(scene.centerline_mask[1:], d2, jnp.inf)
     return jnp.sqrt(jnp.min(d2, axis=-1))
+
+
+def centerline_distance(scene, points):
+    """Distance of `points [..., 2]` to the centerline polyline (shapely `distance`). The segments
+    are visited CL_CHUNK at a time up to the last valid one (the padding is skipped); the minimum
+    is the same as over all of them (:func:`centerline_distance_dense`)."""
+    cl = scene.centerline[:, :2]
+    a, b = cl[:-1], cl[1:]
+    ab = b - a
+    L2 = jnp.sum(ab * ab, axis=-1)
+    valid = scene.centerline_mask[1:]
+    n_seg = a.shape[0]
+    chunk = min(CL_CHUNK, n_seg)
+    used = jnp.max(jnp.where(valid, jnp.arange(1, n_seg + 1), 0))
+    lead = points.shape[:-1]
+    p = points.reshape(-1, 1, 2)
+
+    def body(c, best):
+        start = jnp.minimum(c * chunk, n_seg - chunk)
+        keep = jax.lax.dynamic_slice_in_dim(valid, start, chunk) & (start + jnp.arange(chunk) >= c * chunk)
+        sl = lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk)
+        d2 = _segment_d2(p, sl(a), sl(ab), sl(L2))
+        return jnp.minimum(best, jnp.min(jnp.where(keep, d2, jnp.inf), axis=-1))
+
+    best = jax.lax.fori_loop(0, (used + chunk - 1) // chunk, body, jnp.full(p.shape[:1], jnp.inf, p.dtype))
+    return jnp.sqrt(best).reshape(lead)
 
 
 def lane_keeping(scene, coords, in_intersection):

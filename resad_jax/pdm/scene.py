@@ -85,6 +85,14 @@ class ScoringScene:
       area_edge_blocks [BA, 8, 4] / lane_edge_blocks [BL, 8, 4] (x1, y1, x2, y2; padding edges lie at
       y = 1e9 and never cross), area_block_owner [BA] / lane_block_owner [BL] int32 (polygon index,
       -1 for padding blocks). BA = config.max_area_edge_blocks, BL = config.max_lane_edge_blocks.
+    Edge grid (exact acceleration structure for the point-in-polygon tests, built by `edge_grid`):
+      all edges E = [area edges (BA * 8), lane edges (BL * 8)] in that order, indexed by
+      uniform cells over their bounding box (+ 1 m): grid_cells [NC, CAP] int16 (edge indices, E =
+      "none"; NC = config.grid_cells, CAP = config.grid_cell_capacity), grid_lo [2], grid_cell_size
+      [2] (m), grid_shape [2] int32 (nx, ny; cell = iy * nx + ix), grid_max_count [] int32. A cell
+      lists every non-horizontal edge whose y-range meets the cell's y-range and whose x-max is
+      right of the cell's left side (both widened by GRID_MARGIN): every edge that can cross the
+      +x ray of a point in the cell, so the even-odd count from the cell's list is the dense one.
     Centerline (route-corrected Dijkstra path of baseline paths, as NAVSIM's PDMPath):
       centerline [C, 3] (x, y, unwrapped heading), centerline_mask [C], centerline_progress [C] (m).
       speed_limit [] : the starting lane's speed limit (15 m/s when null), for PDM-Closed.
@@ -117,6 +125,11 @@ class ScoringScene:
     area_block_owner: Any
     lane_edge_blocks: Any
     lane_block_owner: Any
+    grid_cells: Any
+    grid_lo: Any
+    grid_cell_size: Any
+    grid_shape: Any
+    grid_max_count: Any
     centerline: Any
     centerline_mask: Any
     centerline_progress: Any
@@ -160,6 +173,11 @@ class ScoringScene:
             "area_block_owner": (np.shape(self.area_edge_blocks)[-3],),
             "lane_edge_blocks": (np.shape(self.lane_edge_blocks)[-3], EDGE_BLOCK, 4),
             "lane_block_owner": (np.shape(self.lane_edge_blocks)[-3],),
+            "grid_cells": tuple(np.shape(self.grid_cells)[-2:]),
+            "grid_lo": (2,),
+            "grid_cell_size": (2,),
+            "grid_shape": (2,),
+            "grid_max_count": (),
             "centerline": (C, 3),
             "centerline_mask": (C,),
             "centerline_progress": (C,),
@@ -194,7 +212,8 @@ class ScoringScene:
             dt = np.asarray(value).dtype if not isinstance(value, jax.Array) else value.dtype
             if name in bools and dt != np.bool_:
                 raise SceneError(f"ScoringScene.{name}: expected bool, got {dt}")
-            if name in ("area_kind", "agent_type", "area_block_owner", "lane_block_owner") and not np.issubdtype(dt, np.integer):
+            if name in ("area_kind", "agent_type", "area_block_owner", "lane_block_owner", "grid_cells",
+                        "grid_shape", "grid_max_count") and not np.issubdtype(dt, np.integer):
                 raise SceneError(f"ScoringScene.{name}: expected an integer dtype, got {dt}")
         if T != NUM_OBS_STEPS:
             raise SceneError(f"ScoringScene.agent_boxes: expected {NUM_OBS_STEPS} time steps, got {T}")
@@ -755,6 +774,69 @@ def _edge_blocks(polys, max_blocks, field):
     return out, own
 
 
+GRID_MARGIN = 0.05  # [m] cell extents are widened by this (>> float32 rounding of cell index / crossing abscissa)
+GRID_PAD = 1.0  # [m] the grid covers the edges' bounding box grown by this
+
+
+def edge_grid(area_edge_blocks, lane_edge_blocks, num_cells: int, capacity: int):
+    """Uniform-grid index of the polygon edges for :func:`resad_jax.pdm.metrics.polygon_bits`.
+
+    Args:
+      area_edge_blocks / lane_edge_blocks: `[BA, 8, 4]` / `[BL, 8, 4]` (x1, y1, x2, y2), as stored
+        in the scene (converted to float32 here, as the scene holds them).
+      num_cells: cells NC; the layout (nx, ny) with nx * ny = NC, nx in 1, 2, 4, ..., is chosen
+        per scene to minimise the largest cell list.
+      capacity: CAP, the most edges one cell may list.
+    Returns:
+      dict of numpy arrays: grid_cells [NC, CAP] int16 (E = BA*8 + BL*8 marks unused slots),
+      grid_lo [2] float32, grid_cell_size [2] float32, grid_shape [2] int32, grid_max_count int32.
+    Raises:
+      SceneError (`grid_cell_capacity`) when a cell would list more than CAP edges.
+    """
+    e32 = np.concatenate([np.asarray(area_edge_blocks, np.float32).reshape(-1, 4),
+                          np.asarray(lane_edge_blocks, np.float32).reshape(-1, 4)])
+    E = len(e32)
+    if E >= np.iinfo(np.int16).max:
+        raise SceneError(f"max_area_edge_blocks + max_lane_edge_blocks: {E} edges do not fit the int16 grid index")
+    e = e32.astype(np.float64)
+    # padding edges (y = 1e9) and horizontal edges never cross a horizontal ray
+    real = np.nonzero((e[:, 1] < 1e8) & (e[:, 3] < 1e8) & (e32[:, 1] != e32[:, 3]))[0]
+    table = np.full((num_cells, capacity), E, dtype=np.int16)
+    if len(real) == 0:
+        return dict(grid_cells=table, grid_lo=np.zeros(2, np.float32), grid_cell_size=np.ones(2, np.float32),
+                    grid_shape=np.array([1, num_cells], np.int32), grid_max_count=np.int32(0))
+    er = e[real]
+    xmax = np.maximum(er[:, 0], er[:, 2])
+    ymin, ymax = np.minimum(er[:, 1], er[:, 3]), np.maximum(er[:, 1], er[:, 3])
+    lo = np.array([np.minimum(er[:, 0], er[:, 2]).min(), ymin.min()]) - GRID_PAD
+    hi = np.array([xmax.max(), ymax.max()]) + GRID_PAD
+    lo32 = lo.astype(np.float32)
+    best = None
+    nx = 1
+    while nx <= num_cells and num_cells % nx == 0:
+        ny = num_cells // nx
+        size32 = ((hi - lo32) / np.array([nx, ny])).astype(np.float32) * np.float32(1.0 + 1e-6)
+        size = size32.astype(np.float64)
+        x0 = lo32[0] + np.arange(nx) * size[0]
+        y0 = lo32[1] + np.arange(ny) * size[1]
+        ry = (ymax[None] >= y0[:, None] - GRID_MARGIN) & (ymin[None] <= y0[:, None] + size[1] + GRID_MARGIN)  # [ny, E]
+        rx = xmax[None] >= x0[:, None] - GRID_MARGIN  # [nx, E]
+        cnt = ry.astype(np.int32) @ rx.T.astype(np.int32)  # [ny, nx]
+        if best is None or cnt.max() < best[0]:
+            best = (int(cnt.max()), nx, ny, size32, ry, rx)
+        nx *= 2
+    max_count, nx, ny, size32, ry, rx = best
+    if max_count > capacity:
+        raise SceneError(f"grid_cell_capacity: a grid cell needs {max_count} edges; raise scoring.grid_cell_capacity "
+                         f"to at least {max_count} (or scoring.grid_cells)")
+    for iy in range(ny):
+        for ix in range(nx):
+            ids = real[ry[iy] & rx[ix]]
+            table[iy * nx + ix, : len(ids)] = ids
+    return dict(grid_cells=table, grid_lo=lo32, grid_cell_size=size32, grid_shape=np.array([nx, ny], np.int32),
+                grid_max_count=np.int32(max_count))
+
+
 def _load(path_or_dict) -> dict:
     if isinstance(path_or_dict, dict):
         return path_or_dict
@@ -846,6 +928,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     lane_polygons, lane_vertex_mask, lane_valid = _pad_polys(lanes_l, L, V, "max_lanes", "max_polygon_vertices")
     area_edge_blocks, area_block_owner = _edge_blocks(areas_l, config.max_area_edge_blocks, "max_area_edge_blocks")
     lane_edge_blocks, lane_block_owner = _edge_blocks(lanes_l, config.max_lane_edge_blocks, "max_lane_edge_blocks")
+    grid = edge_grid(area_edge_blocks, lane_edge_blocks, config.grid_cells, config.grid_cell_capacity)
     area_kind = np.full(P, -1, dtype=np.int32)
     area_kind[: len(kinds)] = kinds
     lane_on_route = np.zeros(L, dtype=bool)
@@ -999,6 +1082,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         lane_speed_limit=f32(lane_speed_limit), lane_red=b(lane_red),
         area_edge_blocks=f32(area_edge_blocks), area_block_owner=jnp.asarray(area_block_owner),
         lane_edge_blocks=f32(lane_edge_blocks), lane_block_owner=jnp.asarray(lane_block_owner),
+        **{k: jnp.asarray(v) for k, v in grid.items()},
         centerline=f32(centerline), centerline_mask=b(centerline_mask),
         centerline_progress=f32(centerline_progress), speed_limit=f32(speed_limit),
         agent_boxes=f32(agent_boxes), agent_velocity=f32(agent_velocity), agent_valid=b(agent_valid),
