@@ -184,7 +184,8 @@ class ScoringConfig:
     max_area_edge_blocks: int = 128
     # Uniform grid over the polygon edges (exact point-in-polygon acceleration, scene.edge_grid).
     grid_cells: int = 1024
-    grid_cell_capacity: int = 128
+    grid_cell_capacity: int = 128  # edge slots per cell (all local words together)
+    grid_local_words: int = 1  # uint32 words of a cell's polygon bit set (32 polygons per cell each)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -124,9 +124,24 @@ def test_edge_grid_capacity_error(fixtures_dir):
     cfg = dataclasses.replace(ScoringConfig(), grid_cell_capacity=4)
     with pytest.raises(SceneError, match="grid_cell_capacity"):
         scene_from_json(_scenario(fixtures_dir, "pub_006_intersection"), config=cfg)
+    cfg = dataclasses.replace(ScoringConfig(), grid_cells=1)  # one cell meets every polygon (> 32)
+    with pytest.raises(SceneError, match="grid_local_words"):
+        scene_from_json(_scenario(fixtures_dir, "pub_006_intersection"), config=cfg)
     # an empty map gives an empty grid
-    g = edge_grid(np.tile([0.0, 1e9, 0.0, 1e9], (2, 8, 1)), np.tile([0.0, 1e9, 0.0, 1e9], (2, 8, 1)), 16, 8)
-    assert int(g["grid_max_count"]) == 0 and (g["grid_cells"] == 32).all()
+    pad = np.tile([0.0, 1e9, 0.0, 1e9], (2, 8, 1))
+    g = edge_grid(pad, pad, np.full(2, -1), np.full(2, -1), 4, 16, 8)
+    assert int(g["grid_max_count"]) == 0 and (g["grid_cells"] == 32).all() and (g["grid_map"] == -1).all()
+
+
+def test_two_local_words_same_bits(fixtures_dir, scenes):
+    """Several local words (one cell holding every polygon, slots split in four regions) give the same bit sets."""
+    cfg = dataclasses.replace(ScoringConfig(), grid_local_words=4, grid_cells=1, grid_cell_capacity=4096)
+    name = "pub_006_intersection"
+    sc2 = scene_from_json(_scenario(fixtures_dir, name), config=cfg, version="v2")
+    assert np.asarray(sc2.grid_map).max() >= 0 and (np.asarray(sc2.grid_map)[:, 32:] >= 0).any()  # word 1 used
+    pts = jnp.asarray(_test_points(scenes[name], np.random.default_rng(5), 1000))
+    np.testing.assert_array_equal(np.asarray(jax.jit(M.polygon_bits)(sc2, pts)),
+                                  np.asarray(jax.jit(M.polygon_bits)(scenes[name], pts)))
 
 
 def _states(fixtures_dir, scene, name, k=48, seed=0):
@@ -147,6 +162,7 @@ def _fast_and_dense(scene, states):
     return dict(
         areas=(ar, ar_d),
         centre=(M2.centre_in_intersection(scene, co), M2.centre_in_intersection_dense(scene, co)),
+        rear=(rear, M.rear_axle_in_intersection_dense(scene, states)),
         nc=(M.no_at_fault_collision(scene, states, co, ar), M.no_at_fault_collision_dense(scene, states, co, ar)),
         ttc=(M.time_to_collision(scene, states, ar, rear), M.time_to_collision_dense(scene, states, ar, rear)),
         ttc32=(M.time_to_collision(scene, states, ar, rear, 32), M.time_to_collision_dense(scene, states, ar, rear, 32)),

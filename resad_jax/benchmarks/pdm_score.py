@@ -94,6 +94,8 @@ def make_fn(version: str, chunk: int):
 
     @jax.jit
     def fn(scenes, trajs, prevs, masks):
+        if chunk <= 1:  # a plain scan over the scenes (no vmap)
+            return jax.lax.map(one, (scenes, trajs, prevs, masks))
         return jax.lax.map(one, (scenes, trajs, prevs, masks), batch_size=chunk)
 
     return fn

@@ -183,49 +183,98 @@ def points_in_edge_blocks_grouped(points, blocks, owner, num_polygons, valid=Non
     return inside.reshape(lead + (n, num_polygons))
 
 
-GRID_CHUNK = 16  # grid-cell edges tested per loop iteration in :func:`polygon_bits`
+GRID_CHUNK = 16  # grid-cell edge slots tested per loop iteration in :func:`polygon_local_bits`
+POINT_BLOCK = 2048  # points per block of :func:`polygon_local_bits` (keeps the temporaries in cache)
 
 
-def _edge_table(scene):
-    """All polygon edges of the scene as :func:`resad_jax.pdm.scene.edge_grid` indexes them:
-    edges `[E + 1, 4]` (area edges, lane edges, a never-crossing sentinel for unused slots),
-    word `[E + 1]` int32 and bit `[E + 1]` uint32 of the owner polygon in the bit set (area
-    polygon p -> bit p, lane polygon l -> bit P + l; padding -> bit 0 of word 0 with value 0)."""
-    blk = scene.area_edge_blocks.shape[-2]
-    P = scene.area_polygons.shape[0]
-    edges = jnp.concatenate([scene.area_edge_blocks.reshape(-1, 4), scene.lane_edge_blocks.reshape(-1, 4),
-                             jnp.asarray([[0.0, 1e9, 0.0, 1e9]], scene.area_edge_blocks.dtype)])
-    oa = jnp.repeat(scene.area_block_owner, blk)
-    ol = jnp.repeat(scene.lane_block_owner, blk)
-    g = jnp.concatenate([oa, jnp.where(ol >= 0, ol + P, -1), jnp.full((1,), -1, oa.dtype)]).astype(jnp.int32)
-    word = jnp.where(g >= 0, g // 32, 0)
-    bit = jnp.where(g >= 0, jnp.left_shift(jnp.uint32(1), (g % 32).astype(jnp.uint32)), jnp.uint32(0))
-    return edges, word, bit
+def _edges_flat(scene):
+    """All polygon edges `[E + 1, 4]` as :func:`resad_jax.pdm.scene.edge_grid` indexes them (area
+    edges, lane edges, a never-crossing sentinel for unused slots)."""
+    return jnp.concatenate([scene.area_edge_blocks.reshape(-1, 4), scene.lane_edge_blocks.reshape(-1, 4),
+                            jnp.asarray([[0.0, 1e9, 0.0, 1e9]], scene.area_edge_blocks.dtype)])
 
 
 def num_words(scene) -> int:
-    """Words W of the uint32 polygon bit sets (area polygons, then lane polygons)."""
+    """Words W of the global uint32 polygon bit sets (area polygons, then lane polygons)."""
     return -(-(scene.area_polygons.shape[0] + scene.lane_polygons.shape[0]) // 32)
-
-
-def polygon_mask(scene, area_sel=None, lane_sel=None):
-    """`[W]` uint32 bit set of the selected area polygons `[P]` bool and lane polygons `[L]` bool."""
-    P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
-    sel = jnp.concatenate([jnp.zeros((P,), bool) if area_sel is None else area_sel,
-                           jnp.zeros((L,), bool) if lane_sel is None else lane_sel])
-    W = num_words(scene)
-    sel = jnp.concatenate([sel, jnp.zeros((W * 32 - P - L,), bool)]).reshape(W, 32)
-    vals = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
-    return jnp.sum(jnp.where(sel, vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)  # distinct bits: sum == or
 
 
 def _xor_reduce(x, axis):
     return jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_xor, (axis,))
 
 
-def polygon_bits(scene, points):
-    """Even-odd point-in-polygon of `points [..., 2]` against every area and lane polygon at once:
-    `[..., W]` uint32 bit sets (bit p: inside area polygon p; bit P + l: inside lane polygon l).
+def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+    """The crossing loop of :func:`polygon_local_bits` for one flat set of points: edges `[E', 4]`,
+    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, max_count `[]`."""
+    cap = grid_cells.shape[-1]
+    region = cap // wl
+    chunk = min(GRID_CHUNK, region)
+    rows = grid_cells[cell].T  # [CAP, N] (slots major: the reductions run over contiguous rows)
+    sbit = grid_slot_bit[cell].T
+    px, py = p[None, :, 0], p[None, :, 1]
+    n_iter = jnp.minimum((max_count + chunk - 1) // chunk, -(-region // chunk))
+
+    def body(c, acc):
+        start = jnp.minimum(c * chunk, region - chunk)
+        fresh = (start + jnp.arange(chunk) >= c * chunk)[:, None]  # the last, clamped chunk: skip done slots
+        words = []
+        for j in range(wl):
+            idx = jax.lax.dynamic_slice_in_dim(rows, j * region + start, chunk, axis=0).astype(jnp.int32)  # [chunk, N]
+            b = jax.lax.dynamic_slice_in_dim(sbit, j * region + start, chunk, axis=0).astype(jnp.uint32)
+            e = edges[idx]
+            x1, y1, x2, y2 = e[..., 0], e[..., 1], e[..., 2], e[..., 3]
+            crosses = (y1 > py) != (y2 > py)
+            dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
+            x_at = x1 + (py - y1) * (x2 - x1) / dy
+            hit = crosses & (px < x_at) & fresh
+            words.append(_xor_reduce(jnp.where(hit, jnp.left_shift(jnp.uint32(1), b), jnp.uint32(0)), 0))
+        return acc ^ jnp.stack(words, axis=-1)
+
+    bits = jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0], wl), jnp.uint32))
+    return jnp.where(inside[:, None], bits, jnp.uint32(0))
+
+
+@functools.lru_cache(maxsize=None)
+def _local_bits_core(wl: int):
+    """:func:`_local_bits_unbatched` with a vmap rule that folds the batch into the point axis (one
+    flat edge table with per-scene index offsets): under vmap over scenes the gathers stay
+    unbatched, which XLA runs much faster than batched gathers. Same numbers either way."""
+
+    @jax.custom_batching.custom_vmap
+    def core(edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+        n = cell.shape[0]
+        blk = POINT_BLOCK
+        if n <= blk:
+            return _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count)
+        nb = -(-n // blk)
+        pad = nb * blk - n
+        padf = lambda x: jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((nb, blk) + x.shape[1:])
+        out = jax.lax.map(lambda a: _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, a[0], a[1], a[2], max_count),
+                          (padf(cell), padf(p), padf(inside)))
+        return out.reshape(nb * blk, -1)[:n]
+
+    @core.def_vmap
+    def _rule(axis_size, in_batched, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+        B = axis_size
+        bc = lambda x, b: x if b else jnp.broadcast_to(x, (B,) + x.shape)
+        edges, grid_cells, grid_slot_bit, cell, p, inside, max_count = (
+            bc(x, b) for x, b in zip((edges, grid_cells, grid_slot_bit, cell, p, inside, max_count), in_batched))
+        E1, NC, N = edges.shape[1], grid_cells.shape[1], cell.shape[1]
+        off_e = (jnp.arange(B, dtype=jnp.int32) * E1)[:, None, None]
+        cells_flat = (grid_cells.astype(jnp.int32) + off_e).reshape(B * NC, -1)
+        cell_flat = (cell + (jnp.arange(B, dtype=jnp.int32) * NC)[:, None]).reshape(-1)
+        out = core(edges.reshape(B * E1, 4), cells_flat, grid_slot_bit.reshape(B * NC, -1), cell_flat,
+                   p.reshape(B * N, 2), inside.reshape(-1), jnp.max(max_count))
+        return out.reshape(B, N, -1), True
+
+    return core
+
+
+def polygon_local_bits(scene, points):
+    """Even-odd point-in-polygon of `points [..., 2]` against every area and lane polygon at once,
+    in the numbering of each point's grid cell: returns (bits `[..., W_l]` uint32 - bit b of word j
+    set: inside the cell's local polygon 32 j + b, whose global id is `scene.grid_map[cell, 32 j + b]`
+    -, cell `[...]` int32).
 
     Exactly the crossing count of :func:`points_in_edge_blocks` (same +x ray, same abscissa
     formula) restricted to the edges listed in the point's grid cell (`scene.grid_*`), which are all
@@ -233,40 +282,64 @@ def polygon_bits(scene, points):
     bits. Points outside the grid (>= 1 m from every edge's bounding box) are inside nothing."""
     lead = points.shape[:-1]
     p = points.reshape(-1, 2)
-    edges, word, bit = _edge_table(scene)
-    W = num_words(scene)
     shape = scene.grid_shape
     rel = (p - scene.grid_lo) / scene.grid_cell_size
     inside = jnp.all((rel >= 0.0) & (rel <= shape.astype(rel.dtype)), axis=-1)
     ij = jnp.clip(jnp.floor(rel).astype(jnp.int32), 0, shape - 1)
-    rows = scene.grid_cells[ij[:, 1] * shape[0] + ij[:, 0]]  # [N, CAP] int16
-    px, py = p[:, 0:1], p[:, 1:2]
-    cap = scene.grid_cells.shape[-1]
-    chunk = min(GRID_CHUNK, cap)
-    n_iter = jnp.minimum((scene.grid_max_count + chunk - 1) // chunk, cap // chunk + (cap % chunk > 0))
-
-    def body(c, acc):
-        start = jnp.minimum(c * chunk, cap - chunk)
-        fresh = start + jnp.arange(chunk) >= c * chunk  # last, clamped chunk: skip slots already done
-        idx = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1).astype(jnp.int32)  # [N, chunk]
-        e = edges[idx]
-        x1, y1, x2, y2 = e[..., 0], e[..., 1], e[..., 2], e[..., 3]
-        crosses = (y1 > py) != (y2 > py)
-        dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
-        x_at = x1 + (py - y1) * (x2 - x1) / dy
-        hit = crosses & (px < x_at) & fresh[None, :]
-        v = jnp.where(hit, bit[idx], jnp.uint32(0))
-        w = word[idx]
-        return acc ^ jnp.stack([_xor_reduce(jnp.where(w == j, v, jnp.uint32(0)), 1) for j in range(W)], axis=-1)
-
-    bits = jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0], W), jnp.uint32))
-    bits = jnp.where(inside[:, None], bits, jnp.uint32(0))
-    return bits.reshape(lead + (W,))
+    cell = ij[:, 1] * shape[0] + ij[:, 0]
+    wl = scene.grid_map.shape[-1] // 32
+    bits = _local_bits_core(wl)(_edges_flat(scene), scene.grid_cells, scene.grid_slot_bit, cell, p, inside,
+                                scene.grid_max_count)
+    return bits.reshape(lead + (wl,)), cell.reshape(lead)
 
 
-def _any_bits(bits, mask):
-    """`[..., W]` bit sets & `[W]` mask -> `[...]` bool (any selected polygon)."""
-    return jnp.any((bits & mask) != 0, axis=-1)
+def _local_flags(bits):
+    """`[..., W_l]` uint32 -> `[..., 32 W_l]` bool (local polygon b inside)."""
+    sh = jnp.arange(32, dtype=jnp.uint32)
+    return (((bits[..., :, None] >> sh) & 1) != 0).reshape(bits.shape[:-1] + (-1,))
+
+
+def cell_masks(scene, selected):
+    """`[NC, W_l]` uint32: for each grid cell, the local bits of the polygons with `selected [P + L]`."""
+    gm = scene.grid_map.astype(jnp.int32)
+    sel = jnp.where(gm >= 0, selected[jnp.maximum(gm, 0)], False)  # [NC, 32 W_l]
+    wl = gm.shape[-1] // 32
+    vals = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    return jnp.sum(jnp.where(sel.reshape(-1, wl, 32), vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
+
+
+def _global_selection(scene, area_sel=None, lane_sel=None):
+    P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
+    return jnp.concatenate([jnp.zeros((P,), bool) if area_sel is None else area_sel,
+                            jnp.zeros((L,), bool) if lane_sel is None else lane_sel])
+
+
+def inside_selected(scene, bits, cell, selected):
+    """`[...]` bool: the point (local `bits [..., W_l]` in grid `cell [...]`) is inside some polygon
+    with `selected [P + L]` (see :func:`polygon_local_bits`)."""
+    return jnp.any((bits & cell_masks(scene, selected)[cell]) != 0, axis=-1)
+
+
+def to_global_bits(scene, bits, cell, lo: int, n: int):
+    """Local bit sets -> global ones restricted to the global ids [lo, lo + n): `[..., ceil(n / 32)]`
+    uint32 (bit i: inside polygon lo + i). Within one cell the local polygons are distinct, so the
+    sum of their distinct global bits equals their union."""
+    flags = _local_flags(bits)  # [..., 32 W_l]
+    g = scene.grid_map.astype(jnp.int32)[cell] - lo  # [..., 32 W_l]
+    ok = flags & (g >= 0) & (g < n)
+    g = jnp.clip(g, 0, n - 1)
+    out = []
+    for j in range(-(-n // 32)):
+        v = jnp.where(ok & (g // 32 == j), jnp.left_shift(jnp.uint32(1), (g % 32).astype(jnp.uint32)), jnp.uint32(0))
+        out.append(jnp.sum(v, axis=-1, dtype=jnp.uint32))
+    return jnp.stack(out, axis=-1)
+
+
+def polygon_bits(scene, points):
+    """`[..., W]` uint32 global bit sets (bit p: inside area polygon p; bit P + l: inside lane
+    polygon l) of `points [..., 2]` (:func:`polygon_local_bits` translated)."""
+    bits, cell = polygon_local_bits(scene, points)
+    return to_global_bits(scene, bits, cell, 0, scene.area_polygons.shape[0] + scene.lane_polygons.shape[0])
 
 
 def ego_areas(scene, coords):
@@ -279,20 +352,30 @@ def ego_areas(scene, coords):
       no single one holds all 4), `non_drivable` (some corner in no roadblock / intersection /
       car-park polygon), `oncoming` (centre in no on-route lane or lane connector). The rear-axle
       intersection test of TTC is :func:`rear_axle_in_intersection`. Computed from
-      :func:`polygon_bits` (same result as :func:`ego_areas_dense`).
+      :func:`polygon_local_bits` (same result as :func:`ego_areas_dense`).
     """
-    bits = polygon_bits(scene, coords)  # [..., T, 5, W]
-    lane_m = polygon_mask(scene, lane_sel=scene.lane_valid)
-    area_m = polygon_mask(scene, area_sel=scene.area_valid)
-    route_m = polygon_mask(scene, lane_sel=scene.lane_valid & scene.lane_on_route)
-    corners = bits[..., CORNERS, :] & lane_m  # [..., T, 4, W]
-    union = functools.reduce(jnp.bitwise_or, [corners[..., i, :] for i in range(4)])
-    inter = functools.reduce(jnp.bitwise_and, [corners[..., i, :] for i in range(4)])
+    P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
+    bits, cell = polygon_local_bits(scene, coords)  # [..., T, 5, W_l], [..., T, 5]
+    in_area = inside_selected(scene, bits[..., CORNERS, :], cell[..., CORNERS], _global_selection(scene, area_sel=scene.area_valid))
+    on_route = inside_selected(scene, bits[..., CENTER, :], cell[..., CENTER],
+                               _global_selection(scene, lane_sel=scene.lane_valid & scene.lane_on_route))
+    lanes = to_global_bits(scene, bits[..., CORNERS, :], cell[..., CORNERS], P, L)  # [..., T, 4, LW]
+    lanes = lanes & polygon_words(scene.lane_valid)
+    union = functools.reduce(jnp.bitwise_or, [lanes[..., i, :] for i in range(4)])
+    inter = functools.reduce(jnp.bitwise_and, [lanes[..., i, :] for i in range(4)])
     n_lanes_touched = jnp.sum(jax.lax.population_count(union).astype(jnp.int32), axis=-1)
     multiple = (n_lanes_touched > 1) & ~jnp.any(inter != 0, axis=-1)
-    non_drivable = ~jnp.all(_any_bits(bits[..., CORNERS, :], area_m), axis=-1)
-    oncoming = ~_any_bits(bits[..., CENTER, :], route_m)
-    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming)
+    non_drivable = ~jnp.all(in_area, axis=-1)
+    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=~on_route)
+
+
+def polygon_words(selected):
+    """`[n]` bool -> `[ceil(n / 32)]` uint32 bit set."""
+    n = selected.shape[0]
+    w = -(-n // 32)
+    sel = jnp.concatenate([selected, jnp.zeros((w * 32 - n,), bool)]).reshape(w, 32)
+    vals = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    return jnp.sum(jnp.where(sel, vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
 
 
 def ego_areas_dense(scene, coords):
@@ -309,14 +392,27 @@ def ego_areas_dense(scene, coords):
     return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming)
 
 
-def intersection_mask(scene):
-    """`[W]` bit set of the valid INTERSECTION area polygons."""
-    return polygon_mask(scene, area_sel=scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
+def intersection_selection(scene):
+    """`[P + L]` bool: the valid INTERSECTION area polygons (global numbering)."""
+    return _global_selection(scene, area_sel=scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
+
+
+def points_in_intersection(scene, points):
+    """`[...]` bool: `points [..., 2]` inside an INTERSECTION polygon."""
+    bits, cell = polygon_local_bits(scene, points)
+    return inside_selected(scene, bits, cell, intersection_selection(scene))
 
 
 def rear_axle_in_intersection(scene, states):
     """`[..., T]` bool: rear axle inside an INTERSECTION polygon (TTC's `is_in_layer`)."""
-    return _any_bits(polygon_bits(scene, states[..., :2]), intersection_mask(scene))
+    return points_in_intersection(scene, states[..., :2])
+
+
+def rear_axle_in_intersection_dense(scene, states):
+    """Reference of :func:`rear_axle_in_intersection` (bbox-pruned per-polygon counts; tests)."""
+    inside = points_in_edge_blocks_grouped(states[..., None, :2], scene.area_edge_blocks, scene.area_block_owner,
+                                           scene.area_polygons.shape[0], scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
+    return jnp.any(inside[..., 0, :], axis=-1)
 
 
 # --------------------------------------------------------------------------

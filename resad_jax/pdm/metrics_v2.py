@@ -71,7 +71,7 @@ FILTERED = ("nc", "dac", "ddc", "tlc", "ttc", "lk")
 
 def centre_in_intersection(scene, coords):
     """`[K, T]` bool: the ego box centre lies in an INTERSECTION polygon."""
-    return M._any_bits(M.polygon_bits(scene, coords[..., M.CENTER, :]), M.intersection_mask(scene))
+    return M.points_in_intersection(scene, coords[..., M.CENTER, :])
 
 
 def centre_in_intersection_dense(scene, coords):

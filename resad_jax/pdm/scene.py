@@ -85,14 +85,15 @@ class ScoringScene:
       area_edge_blocks [BA, 8, 4] / lane_edge_blocks [BL, 8, 4] (x1, y1, x2, y2; padding edges lie at
       y = 1e9 and never cross), area_block_owner [BA] / lane_block_owner [BL] int32 (polygon index,
       -1 for padding blocks). BA = config.max_area_edge_blocks, BL = config.max_lane_edge_blocks.
-    Edge grid (exact acceleration structure for the point-in-polygon tests, built by `edge_grid`):
-      all edges E = [area edges (BA * 8), lane edges (BL * 8)] in that order, indexed by
-      uniform cells over their bounding box (+ 1 m): grid_cells [NC, CAP] int16 (edge indices, E =
-      "none"; NC = config.grid_cells, CAP = config.grid_cell_capacity), grid_lo [2], grid_cell_size
-      [2] (m), grid_shape [2] int32 (nx, ny; cell = iy * nx + ix), grid_max_count [] int32. A cell
-      lists every non-horizontal edge whose y-range meets the cell's y-range and whose x-max is
-      right of the cell's left side (both widened by GRID_MARGIN): every edge that can cross the
-      +x ray of a point in the cell, so the even-odd count from the cell's list is the dense one.
+    Edge grid (exact acceleration structure for the point-in-polygon tests, built by `edge_grid`;
+      derived from the edge blocks, so rebuild it if polygons are replaced): all edges E = [area
+      edges (BA * 8), lane edges (BL * 8)] in that order, indexed by uniform cells over their
+      bounding box (+ 1 m): grid_cells [NC, CAP] int16 (edge indices, E = "none"; NC =
+      config.grid_cells, CAP = config.grid_cell_capacity), grid_slot_bit [NC, CAP] int8 and grid_map
+      [NC, 32 * config.grid_local_words] int16 (per-cell local polygon numbering), grid_lo [2],
+      grid_cell_size [2] (m), grid_shape [2] int32 (nx, ny; cell = iy * nx + ix), grid_max_count []
+      int32. A cell lists every edge that can cross the +x ray of a point in the cell, so the
+      even-odd count from the cell's list is the dense one.
     Centerline (route-corrected Dijkstra path of baseline paths, as NAVSIM's PDMPath):
       centerline [C, 3] (x, y, unwrapped heading), centerline_mask [C], centerline_progress [C] (m).
       speed_limit [] : the starting lane's speed limit (15 m/s when null), for PDM-Closed.
@@ -126,6 +127,8 @@ class ScoringScene:
     lane_edge_blocks: Any
     lane_block_owner: Any
     grid_cells: Any
+    grid_slot_bit: Any
+    grid_map: Any
     grid_lo: Any
     grid_cell_size: Any
     grid_shape: Any
@@ -174,6 +177,8 @@ class ScoringScene:
             "lane_edge_blocks": (np.shape(self.lane_edge_blocks)[-3], EDGE_BLOCK, 4),
             "lane_block_owner": (np.shape(self.lane_edge_blocks)[-3],),
             "grid_cells": tuple(np.shape(self.grid_cells)[-2:]),
+            "grid_slot_bit": tuple(np.shape(self.grid_cells)[-2:]),
+            "grid_map": (np.shape(self.grid_cells)[-2], np.shape(self.grid_map)[-1]),
             "grid_lo": (2,),
             "grid_cell_size": (2,),
             "grid_shape": (2,),
@@ -213,7 +218,7 @@ class ScoringScene:
             if name in bools and dt != np.bool_:
                 raise SceneError(f"ScoringScene.{name}: expected bool, got {dt}")
             if name in ("area_kind", "agent_type", "area_block_owner", "lane_block_owner", "grid_cells",
-                        "grid_shape", "grid_max_count") and not np.issubdtype(dt, np.integer):
+                        "grid_slot_bit", "grid_map", "grid_shape", "grid_max_count") and not np.issubdtype(dt, np.integer):
                 raise SceneError(f"ScoringScene.{name}: expected an integer dtype, got {dt}")
         if T != NUM_OBS_STEPS:
             raise SceneError(f"ScoringScene.agent_boxes: expected {NUM_OBS_STEPS} time steps, got {T}")
@@ -778,33 +783,62 @@ GRID_MARGIN = 0.05  # [m] cell extents are widened by this (>> float32 rounding 
 GRID_PAD = 1.0  # [m] the grid covers the edges' bounding box grown by this
 
 
-def edge_grid(area_edge_blocks, lane_edge_blocks, num_cells: int, capacity: int):
-    """Uniform-grid index of the polygon edges for :func:`resad_jax.pdm.metrics.polygon_bits`.
+def edge_grid(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_owner, num_area_polygons: int,
+              num_cells: int, capacity: int, local_words: int = 1):
+    """Uniform-grid index of the polygon edges for :func:`resad_jax.pdm.metrics.polygon_local_bits`.
+
+    Polygons are numbered globally: area polygon p -> p, lane polygon l -> P + l (P =
+    `num_area_polygons`, the area padding size). Each cell numbers the distinct polygons of its
+    listed edges locally (0 ... 32 * local_words - 1, in increasing global id) and stores its edges
+    grouped by local word: slots [j * CAP / local_words, (j + 1) * CAP / local_words) hold the edges
+    of the polygons of local word j. A cell lists every non-horizontal edge whose y-range meets the
+    cell's y-range and whose x-max is right of the cell's left side (both widened by GRID_MARGIN):
+    every edge that can cross the +x ray of a point in the cell.
 
     Args:
       area_edge_blocks / lane_edge_blocks: `[BA, 8, 4]` / `[BL, 8, 4]` (x1, y1, x2, y2), as stored
         in the scene (converted to float32 here, as the scene holds them).
+      area_block_owner / lane_block_owner: `[BA]` / `[BL]` polygon index per block (-1 padding).
       num_cells: cells NC; the layout (nx, ny) with nx * ny = NC, nx in 1, 2, 4, ..., is chosen
         per scene to minimise the largest cell list.
-      capacity: CAP, the most edges one cell may list.
+      capacity: CAP, slots per cell (all local words together).
+      local_words: W_l, uint32 words of the per-cell polygon bit sets (32 polygons per cell each).
     Returns:
-      dict of numpy arrays: grid_cells [NC, CAP] int16 (E = BA*8 + BL*8 marks unused slots),
-      grid_lo [2] float32, grid_cell_size [2] float32, grid_shape [2] int32, grid_max_count int32.
+      dict of numpy arrays: grid_cells [NC, CAP] int16 (edge index; E = BA*8 + BL*8 marks unused
+      slots), grid_slot_bit [NC, CAP] int8 (local bit of the slot's polygon within its word),
+      grid_map [NC, 32 * W_l] int16 (global polygon id of each local index, -1 unused),
+      grid_lo [2] float32, grid_cell_size [2] float32, grid_shape [2] int32, grid_max_count int32
+      (largest per-word slot count).
     Raises:
-      SceneError (`grid_cell_capacity`) when a cell would list more than CAP edges.
+      SceneError (`grid_cell_capacity` / `grid_local_words`) when a cell does not fit.
     """
+    blk = np.asarray(area_edge_blocks).shape[-2]
     e32 = np.concatenate([np.asarray(area_edge_blocks, np.float32).reshape(-1, 4),
                           np.asarray(lane_edge_blocks, np.float32).reshape(-1, 4)])
+    return _edge_grid(e32, np.repeat(np.asarray(area_block_owner), blk), np.repeat(np.asarray(lane_block_owner), blk),
+                      num_cells, capacity, local_words, num_area_polygons=num_area_polygons)
+
+
+def _edge_grid(e32, oa, ol, num_cells, capacity, local_words, num_area_polygons):
     E = len(e32)
     if E >= np.iinfo(np.int16).max:
         raise SceneError(f"max_area_edge_blocks + max_lane_edge_blocks: {E} edges do not fit the int16 grid index")
+    P = num_area_polygons
+    owner = np.concatenate([oa, np.where(ol >= 0, ol + P, -1)])
     e = e32.astype(np.float64)
     # padding edges (y = 1e9) and horizontal edges never cross a horizontal ray
-    real = np.nonzero((e[:, 1] < 1e8) & (e[:, 3] < 1e8) & (e32[:, 1] != e32[:, 3]))[0]
+    real = np.nonzero((e[:, 1] < 1e8) & (e[:, 3] < 1e8) & (e32[:, 1] != e32[:, 3]) & (owner >= 0))[0]
+    nl = 32 * local_words
+    region = capacity // local_words
+    if region * local_words != capacity:
+        raise SceneError(f"grid_cell_capacity: {capacity} must be a multiple of grid_local_words ({local_words})")
     table = np.full((num_cells, capacity), E, dtype=np.int16)
+    slot_bit = np.zeros((num_cells, capacity), dtype=np.int8)
+    gmap = np.full((num_cells, nl), -1, dtype=np.int16)
     if len(real) == 0:
-        return dict(grid_cells=table, grid_lo=np.zeros(2, np.float32), grid_cell_size=np.ones(2, np.float32),
-                    grid_shape=np.array([1, num_cells], np.int32), grid_max_count=np.int32(0))
+        return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=np.zeros(2, np.float32),
+                    grid_cell_size=np.ones(2, np.float32), grid_shape=np.array([1, num_cells], np.int32),
+                    grid_max_count=np.int32(0))
     er = e[real]
     xmax = np.maximum(er[:, 0], er[:, 2])
     ymin, ymax = np.minimum(er[:, 1], er[:, 3]), np.maximum(er[:, 1], er[:, 3])
@@ -825,16 +859,29 @@ def edge_grid(area_edge_blocks, lane_edge_blocks, num_cells: int, capacity: int)
         if best is None or cnt.max() < best[0]:
             best = (int(cnt.max()), nx, ny, size32, ry, rx)
         nx *= 2
-    max_count, nx, ny, size32, ry, rx = best
-    if max_count > capacity:
-        raise SceneError(f"grid_cell_capacity: a grid cell needs {max_count} edges; raise scoring.grid_cell_capacity "
-                         f"to at least {max_count} (or scoring.grid_cells)")
+    _, nx, ny, size32, ry, rx = best
+    max_count = 0
     for iy in range(ny):
         for ix in range(nx):
+            c = iy * nx + ix
             ids = real[ry[iy] & rx[ix]]
-            table[iy * nx + ix, : len(ids)] = ids
-    return dict(grid_cells=table, grid_lo=lo32, grid_cell_size=size32, grid_shape=np.array([nx, ny], np.int32),
-                grid_max_count=np.int32(max_count))
+            polys = np.unique(owner[ids])
+            if len(polys) > nl:
+                raise SceneError(f"grid_local_words: a grid cell meets {len(polys)} polygons; raise "
+                                 f"scoring.grid_local_words to at least {-(-len(polys) // 32)}")
+            gmap[c, : len(polys)] = polys
+            local = np.searchsorted(polys, owner[ids])
+            for j in range(local_words):
+                sel = ids[local // 32 == j]
+                if len(sel) > region:
+                    raise SceneError(f"grid_cell_capacity: a grid cell needs {len(sel) * local_words} edge slots; "
+                                     f"raise scoring.grid_cell_capacity to at least {len(sel) * local_words} "
+                                     f"(or scoring.grid_cells)")
+                table[c, j * region: j * region + len(sel)] = sel
+                slot_bit[c, j * region: j * region + len(sel)] = local[local // 32 == j] % 32
+                max_count = max(max_count, len(sel))
+    return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=lo32, grid_cell_size=size32,
+                grid_shape=np.array([nx, ny], np.int32), grid_max_count=np.int32(max_count))
 
 
 def _load(path_or_dict) -> dict:
@@ -928,7 +975,8 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     lane_polygons, lane_vertex_mask, lane_valid = _pad_polys(lanes_l, L, V, "max_lanes", "max_polygon_vertices")
     area_edge_blocks, area_block_owner = _edge_blocks(areas_l, config.max_area_edge_blocks, "max_area_edge_blocks")
     lane_edge_blocks, lane_block_owner = _edge_blocks(lanes_l, config.max_lane_edge_blocks, "max_lane_edge_blocks")
-    grid = edge_grid(area_edge_blocks, lane_edge_blocks, config.grid_cells, config.grid_cell_capacity)
+    grid = edge_grid(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_owner, P, config.grid_cells,
+                     config.grid_cell_capacity, config.grid_local_words)
     area_kind = np.full(P, -1, dtype=np.int32)
     area_kind[: len(kinds)] = kinds
     lane_on_route = np.zeros(L, dtype=bool)
