@@ -534,6 +534,56 @@ def _pair_loop(pair_mask, chunk, init, body):
     return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, step, init)
 
 
+def _pair_min_unbatched(fn, chunk, rows_per_group, pair_mask, ego, agent):
+    """min over pairs: out[r] = min(1, min over a with pair_mask[r, a] of fn(ego[r], agent[g(r) * A + a]))
+    with g(r) = r // rows_per_group; `pair_mask [R, A]`, ego leaves `[R, ...]`, agent leaves `[G * A, ...]`."""
+    R, A = pair_mask.shape
+
+    def body(ids, has, out):
+        r, a = ids // A, ids % A
+        ar = (r // rows_per_group) * A + a
+        val = fn(jax.tree_util.tree_map(lambda x: x[r], ego), jax.tree_util.tree_map(lambda x: x[ar], agent))
+        return out.at[r].min(jnp.where(has, val, 1.0))
+
+    return _pair_loop(pair_mask.reshape(-1), chunk, jnp.ones((R,), jnp.float32), body)
+
+
+@functools.lru_cache(maxsize=None)
+def _pair_min_core(fn, chunk: int):
+    """:func:`_pair_min_unbatched` with a vmap rule that folds the batch (scenes) into the row and
+    agent axes, so the loop's gathers and scatter stay unbatched (XLA:CPU runs batched gathers
+    much slower). Same numbers either way."""
+
+    @jax.custom_batching.custom_vmap
+    def core(rows_per_group, pair_mask, ego, agent):
+        del rows_per_group  # static in the unbatched call: every row is in group 0
+        return _pair_min_unbatched(fn, chunk, pair_mask.shape[0], pair_mask, ego, agent)
+
+    @core.def_vmap
+    def _rule(axis_size, in_batched, rows_per_group, pair_mask, ego, agent):
+        B = axis_size
+        _, mb, eb, ab = in_batched
+        bc = lambda x, b: x if b else jnp.broadcast_to(x, (B,) + x.shape)
+        pair_mask = bc(pair_mask, mb)
+        ego = jax.tree_util.tree_map(bc, ego, eb)
+        agent = jax.tree_util.tree_map(bc, agent, ab)
+        R, A = pair_mask.shape[1], pair_mask.shape[2]
+        flat = lambda x: x.reshape((B * x.shape[1],) + x.shape[2:])
+        out = _pair_min_unbatched(fn, chunk, R, flat(pair_mask), jax.tree_util.tree_map(flat, ego),
+                                  jax.tree_util.tree_map(flat, agent))
+        return out.reshape(B, R), True
+
+    return core
+
+
+def pair_min(fn, pair_mask, ego, agent, chunk=PAIR_CHUNK):
+    """`[R]` float32: for each row r (e.g. a proposal), the min of 1 and `fn(ego_rows, agent_rows) ->
+    [C]` over the agents a with `pair_mask[r, a]` (C = chunk pairs at a time; `ego` / `agent` are
+    pytrees with leading axes R / A, indexed per pair). `fn` must be a hashable module-level
+    function. Vmappable over scenes (a custom rule folds the batch into the pair axis)."""
+    return _pair_min_core(fn, chunk)(jnp.int32(pair_mask.shape[0]), pair_mask, ego, agent)
+
+
 # --------------------------------------------------------------------------
 # Multiplicative metrics
 # --------------------------------------------------------------------------
@@ -581,25 +631,24 @@ def no_at_fault_collision(scene, states, coords, areas):
     Only (proposal, agent) pairs whose circumcircles meet at some step are evaluated (the others
     never overlap); same result as :func:`no_at_fault_collision_dense`.
     """
-    K, T = states.shape[0], states.shape[1]
-    A = scene.agent_boxes.shape[1]
+    T = states.shape[1]
     agents = scene.agent_boxes[:T]  # [T, A, 5]
     valid = scene.agent_valid[:T]
     centre = ego_boxes(states)[..., :2]  # [K, T, 2]
     agent_r = 0.5 * jnp.hypot(agents[..., 3], agents[..., 4])  # [T, A]
     near = _near(centre[:, :, None], EGO_RADIUS, agents[None, ..., :2], agent_r[None]) & valid[None]  # [K, T, A]
-    lateral = areas["multiple_lanes"] | areas["non_drivable"]  # [K, T]
+    ego = dict(state=states, fl=coords[..., 0, :], fr=coords[..., 3, :],
+               lateral=areas["multiple_lanes"] | areas["non_drivable"])  # rows: proposals
+    agent = dict(box=jnp.swapaxes(agents, 0, 1), valid=valid.T, v0=scene.agent_first_velocity,
+                 is_agent=scene.agent_is_agent)  # rows: agents
+    return pair_min(_nc_pair, jnp.any(near, axis=1), ego, agent)
 
-    def body(ids, has, nc):
-        k, a = ids // A, ids % A  # [C]
-        ag = jnp.swapaxes(agents[:, a], 0, 1)  # [C, T, 5]
-        overlap, at_fault = _collision_terms(
-            states[k], coords[k][..., 0, :], coords[k][..., 3, :], lateral[k], ag, valid[:, a].T,
-            scene.agent_first_velocity[a][:, None], scene.agent_is_agent[a][:, None])  # [C, T]
-        val = _nc_reduce(overlap, at_fault, scene.agent_is_agent[a], axis=1)
-        return nc.at[k].min(jnp.where(has, val, 1.0))
 
-    return _pair_loop(jnp.any(near, axis=1).reshape(-1), PAIR_CHUNK, jnp.ones((K,), jnp.float32), body)
+def _nc_pair(e, g):
+    """NC of (proposal, agent) pairs: e leaves `[C, T, ...]`, g leaves `[C, T, ...]` / `[C, ...]`."""
+    overlap, at_fault = _collision_terms(e["state"], e["fl"], e["fr"], e["lateral"], g["box"], g["valid"],
+                                         g["v0"][:, None], g["is_agent"][:, None])  # [C, T]
+    return _nc_reduce(overlap, at_fault, g["is_agent"], axis=1)
 
 
 def drivable_area_compliance(areas):
@@ -772,17 +821,19 @@ def time_to_collision(scene, states, areas, in_intersection, num_start_steps=Non
     near = (_near(centre[:, :, None], EGO_RADIUS, scene.agent_boxes[obs][None, ..., :2], agent_r[obs][None])
             & scene.agent_valid[obs][None] & moving[:, pt][..., None])  # [K, E, A]
 
-    def body(ids, has, ttc):
-        k, a = ids // A, ids % A  # [C]
-        kk, aa = k[:, None], a[:, None]  # [C, 1] x events [E]
-        active, counts = _ttc_terms(
-            ego_c[kk, pt], ego_ax[kk, pt], dxy[kk, pt], ps_j[None], moving[kk, pt], states[kk, pt, :2],
-            states[kk, pt, HEADING], flag[kk, pt], ag_c[obs, aa], ag_ax[obs, aa], scene.agent_boxes[obs, aa, :2],
-            scene.agent_valid[obs, aa])  # [C, E]
-        viol = _ttc_reduce(active, counts, axis=1) & has
-        return ttc.at[k].min(jnp.where(viol, 0.0, 1.0))
+    ego = dict(c=ego_c[:, pt], ax=ego_ax[:, pt], dxy=dxy[:, pt], moving=moving[:, pt], pos=states[:, pt, :2],
+               heading=states[:, pt, HEADING], flag=flag[:, pt])  # rows: proposals, [K, E, ...]
+    agent = dict(c=jnp.swapaxes(ag_c[obs], 0, 1), ax=jnp.swapaxes(ag_ax[obs], 0, 1),
+                 xy=jnp.swapaxes(scene.agent_boxes[obs, :, :2], 0, 1), valid=scene.agent_valid[obs].T,
+                 s=jnp.broadcast_to(ps_j, (A,) + ps_j.shape))  # rows: agents, [A, E, ...]
+    return pair_min(_ttc_pair, jnp.any(near, axis=1), ego, agent)
 
-    return _pair_loop(jnp.any(near, axis=1).reshape(-1), PAIR_CHUNK, jnp.ones((K,), jnp.float32), body)
+
+def _ttc_pair(e, g):
+    """TTC of (proposal, agent) pairs over the events: leaves `[C, E, ...]`."""
+    active, counts = _ttc_terms(e["c"], e["ax"], e["dxy"], g["s"], e["moving"], e["pos"], e["heading"], e["flag"],
+                                g["c"], g["ax"], g["xy"], g["valid"])  # [C, E]
+    return jnp.where(_ttc_reduce(active, counts, axis=1), 0.0, 1.0)
 
 
 # --------------------------------------------------------------------------

@@ -148,15 +148,16 @@ def traffic_light_compliance(scene, coords):
             & jnp.all(bhi[:, :, None] >= plo[None, None] - TLC_MARGIN, axis=-1))  # [K, T, R]
     cand = meet & red[idx].T[None]  # [K, T, R]
 
-    def body(ids, has, hit):
-        g, r = ids // R, ids % R
-        k, t = g // T, g % T
-        lane = idx[r]
-        touch = jax.vmap(_box_touches_polygon)(corners[k, t], scene.lane_polygons[lane], scene.lane_vertex_mask[lane])
-        return hit.at[k].max(touch & has)
+    ego = dict(corners=corners.reshape(K * T, 4, 2))  # rows: boxes
+    lane = dict(poly=polys, vmask=scene.lane_vertex_mask[idx])  # rows: the tested red lanes
+    free = M.pair_min(_tlc_pair, cand.reshape(K * T, R), ego, lane, chunk=TLC_CHUNK)  # [K * T]
+    return jnp.min(free.reshape(K, T), axis=1)
 
-    hit = M._pair_loop(cand.reshape(-1), TLC_CHUNK, jnp.zeros((K,), bool), body)
-    return jnp.where(hit, 0.0, 1.0)
+
+def _tlc_pair(e, g):
+    """1 - touch of (ego box, red lane) pairs: e leaves `[C, 4, 2]`, g leaves `[C, V, ...]`."""
+    touch = jax.vmap(_box_touches_polygon)(e["corners"], g["poly"], g["vmask"])
+    return jnp.where(touch, 0.0, 1.0)
 
 
 CL_CHUNK = 16  # centerline segments per loop iteration
