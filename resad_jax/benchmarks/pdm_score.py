@@ -115,7 +115,8 @@ def main(argv=None):
     ap.add_argument("--version", nargs="+", default=["v1", "v2"], choices=["v1", "v2"])
     ap.add_argument("--scenes", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--chunk", type=int, default=0, help="scenes per vmapped chunk (0: auto by K)")
+    ap.add_argument("--chunk", type=int, default=0,
+                    help="scenes per vmapped chunk (0: auto by K; 1: a plain scan over the scenes, no vmap)")
     ap.add_argument("--scenarios", type=Path, default=None)
     a = ap.parse_args(argv)
     if len(a.version) > 1:
@@ -140,6 +141,8 @@ def main(argv=None):
     dev = jax.devices()[0]
     print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s); scenes: {a.scenes}; "
           f"scenarios: {sdir}")
+    print("PDM-Closed included (run per scene inside every call); compile time excluded from call s / traj/s; "
+          "v2 with EC (previous frame) and the human filter")
     hdr = (f"{'ver':>3} {'K':>4} {'chunk':>5} {'compile s':>9} {'call s':>8} {'traj/s':>9} {'ms/scene':>9} "
            f"{'official traj/s':>15} {'speed-up (mid [worst, best])':>30}")
     print(hdr)

@@ -184,7 +184,12 @@ def points_in_edge_blocks_grouped(points, blocks, owner, num_polygons, valid=Non
 
 
 GRID_CHUNK = 16  # grid-cell edge slots tested per loop iteration in :func:`polygon_local_bits`
-POINT_BLOCK = 2048  # points per block of :func:`polygon_local_bits` (keeps the temporaries in cache)
+POINT_BLOCK = 2048  # points per block of :func:`polygon_local_bits` on CPU (keeps the temporaries in cache)
+
+
+def _point_block() -> int:
+    """Block size of the point loop: POINT_BLOCK on CPU; on accelerators all points at once."""
+    return POINT_BLOCK if jax.default_backend() == "cpu" else 1 << 30
 
 
 def _edges_flat(scene):
@@ -243,7 +248,7 @@ def _local_bits_core(wl: int):
     @jax.custom_batching.custom_vmap
     def core(edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
         n = cell.shape[0]
-        blk = POINT_BLOCK
+        blk = _point_block()
         if n <= blk:
             return _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count)
         nb = -(-n // blk)
