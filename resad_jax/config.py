@@ -184,8 +184,8 @@ class ScoringConfig:
     max_area_edge_blocks: int = 128
     # Uniform grid over the polygon edges (exact point-in-polygon acceleration, scene.edge_grid).
     grid_cells: int = 1024
-    grid_cell_capacity: int = 128  # edge slots per cell (all local words together)
-    grid_local_words: int = 1  # uint32 words of a cell's polygon bit set (32 polygons per cell each)
+    grid_cell_capacity: int = 256  # edge slots per cell (all local words together; the synthetic maps need ~140)
+    grid_local_words: int = 2  # uint32 words of a cell's polygon bit set (32 polygons per cell each; synthetic: ~35)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -121,16 +121,16 @@ def test_edge_grid_lists_every_crossing_edge(scenes):
 
 
 def test_edge_grid_capacity_error(fixtures_dir):
-    cfg = dataclasses.replace(ScoringConfig(), grid_cell_capacity=4)
+    cfg = dataclasses.replace(ScoringConfig(), grid_cell_capacity=8)
     with pytest.raises(SceneError, match="grid_cell_capacity"):
         scene_from_json(_scenario(fixtures_dir, "pub_006_intersection"), config=cfg)
-    cfg = dataclasses.replace(ScoringConfig(), grid_cells=1)  # one cell meets every polygon (> 32)
+    cfg = dataclasses.replace(ScoringConfig(), grid_cells=1, grid_local_words=1, grid_cell_capacity=4096)  # > 32 polygons
     with pytest.raises(SceneError, match="grid_local_words"):
         scene_from_json(_scenario(fixtures_dir, "pub_006_intersection"), config=cfg)
     # an empty map gives an empty grid
     pad = np.tile([0.0, 1e9, 0.0, 1e9], (2, 8, 1))
     g = edge_grid(pad, pad, np.full(2, -1), np.full(2, -1), 4, 16, 8)
-    assert int(g["grid_max_count"]) == 0 and (g["grid_cells"] == 32).all() and (g["grid_map"] == -1).all()
+    assert (g["grid_max_count"] == 0).all() and (g["grid_cells"] == 32).all() and (g["grid_map"] == -1).all()
 
 
 def test_two_local_words_same_bits(fixtures_dir, scenes):

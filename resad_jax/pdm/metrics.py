@@ -210,20 +210,19 @@ def _xor_reduce(x, axis):
 
 def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
     """The crossing loop of :func:`polygon_local_bits` for one flat set of points: edges `[E', 4]`,
-    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, max_count `[]`."""
+    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, max_count `[W_l]`
+    (slots per word to visit: each local word runs its own loop)."""
     cap = grid_cells.shape[-1]
     region = cap // wl
     chunk = min(GRID_CHUNK, region)
     rows = grid_cells[cell].T  # [CAP, N] (slots major: the reductions run over contiguous rows)
     sbit = grid_slot_bit[cell].T
     px, py = p[None, :, 0], p[None, :, 1]
-    n_iter = jnp.minimum((max_count + chunk - 1) // chunk, -(-region // chunk))
 
-    def body(c, acc):
-        start = jnp.minimum(c * chunk, region - chunk)
-        fresh = (start + jnp.arange(chunk) >= c * chunk)[:, None]  # the last, clamped chunk: skip done slots
-        words = []
-        for j in range(wl):
+    def word_bits(j):
+        def body(c, acc):
+            start = jnp.minimum(c * chunk, region - chunk)
+            fresh = (start + jnp.arange(chunk) >= c * chunk)[:, None]  # the last, clamped chunk: skip done slots
             idx = jax.lax.dynamic_slice_in_dim(rows, j * region + start, chunk, axis=0).astype(jnp.int32)  # [chunk, N]
             b = jax.lax.dynamic_slice_in_dim(sbit, j * region + start, chunk, axis=0).astype(jnp.uint32)
             e = edges[idx]
@@ -232,10 +231,12 @@ def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside,
             dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
             x_at = x1 + (py - y1) * (x2 - x1) / dy
             hit = crosses & (px < x_at) & fresh
-            words.append(_xor_reduce(jnp.where(hit, jnp.left_shift(jnp.uint32(1), b), jnp.uint32(0)), 0))
-        return acc ^ jnp.stack(words, axis=-1)
+            return acc ^ _xor_reduce(jnp.where(hit, jnp.left_shift(jnp.uint32(1), b), jnp.uint32(0)), 0)
 
-    bits = jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0], wl), jnp.uint32))
+        n_iter = jnp.minimum((max_count[j] + chunk - 1) // chunk, -(-region // chunk))
+        return jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0],), jnp.uint32))
+
+    bits = jnp.stack([word_bits(j) for j in range(wl)], axis=-1)
     return jnp.where(inside[:, None], bits, jnp.uint32(0))
 
 
@@ -269,7 +270,7 @@ def _local_bits_core(wl: int):
         cells_flat = (grid_cells.astype(jnp.int32) + off_e).reshape(B * NC, -1)
         cell_flat = (cell + (jnp.arange(B, dtype=jnp.int32) * NC)[:, None]).reshape(-1)
         out = core(edges.reshape(B * E1, 4), cells_flat, grid_slot_bit.reshape(B * NC, -1), cell_flat,
-                   p.reshape(B * N, 2), inside.reshape(-1), jnp.max(max_count))
+                   p.reshape(B * N, 2), inside.reshape(-1), jnp.max(max_count, axis=0))
         return out.reshape(B, N, -1), True
 
     return core

@@ -91,8 +91,8 @@ class ScoringScene:
       bounding box (+ 1 m): grid_cells [NC, CAP] int16 (edge indices, E = "none"; NC =
       config.grid_cells, CAP = config.grid_cell_capacity), grid_slot_bit [NC, CAP] int8 and grid_map
       [NC, 32 * config.grid_local_words] int16 (per-cell local polygon numbering), grid_lo [2],
-      grid_cell_size [2] (m), grid_shape [2] int32 (nx, ny; cell = iy * nx + ix), grid_max_count []
-      int32. A cell lists every edge that can cross the +x ray of a point in the cell, so the
+      grid_cell_size [2] (m), grid_shape [2] int32 (nx, ny; cell = iy * nx + ix), grid_max_count
+      [W_l] int32. A cell lists every edge that can cross the +x ray of a point in the cell, so the
       even-odd count from the cell's list is the dense one.
     Centerline (route-corrected Dijkstra path of baseline paths, as NAVSIM's PDMPath):
       centerline [C, 3] (x, y, unwrapped heading), centerline_mask [C], centerline_progress [C] (m).
@@ -182,7 +182,7 @@ class ScoringScene:
             "grid_lo": (2,),
             "grid_cell_size": (2,),
             "grid_shape": (2,),
-            "grid_max_count": (),
+            "grid_max_count": (np.shape(self.grid_map)[-1] // 32,),
             "centerline": (C, 3),
             "centerline_mask": (C,),
             "centerline_progress": (C,),
@@ -807,8 +807,8 @@ def edge_grid(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_o
       dict of numpy arrays: grid_cells [NC, CAP] int16 (edge index; E = BA*8 + BL*8 marks unused
       slots), grid_slot_bit [NC, CAP] int8 (local bit of the slot's polygon within its word),
       grid_map [NC, 32 * W_l] int16 (global polygon id of each local index, -1 unused),
-      grid_lo [2] float32, grid_cell_size [2] float32, grid_shape [2] int32, grid_max_count int32
-      (largest per-word slot count).
+      grid_lo [2] float32, grid_cell_size [2] float32, grid_shape [2] int32, grid_max_count [W_l]
+      int32 (largest slot count of each local word over the cells).
     Raises:
       SceneError (`grid_cell_capacity` / `grid_local_words`) when a cell does not fit.
     """
@@ -838,7 +838,7 @@ def _edge_grid(e32, oa, ol, num_cells, capacity, local_words, num_area_polygons)
     if len(real) == 0:
         return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=np.zeros(2, np.float32),
                     grid_cell_size=np.ones(2, np.float32), grid_shape=np.array([1, num_cells], np.int32),
-                    grid_max_count=np.int32(0))
+                    grid_max_count=np.zeros(local_words, np.int32))
     er = e[real]
     xmax = np.maximum(er[:, 0], er[:, 2])
     ymin, ymax = np.minimum(er[:, 1], er[:, 3]), np.maximum(er[:, 1], er[:, 3])
@@ -860,7 +860,7 @@ def _edge_grid(e32, oa, ol, num_cells, capacity, local_words, num_area_polygons)
             best = (int(cnt.max()), nx, ny, size32, ry, rx)
         nx *= 2
     _, nx, ny, size32, ry, rx = best
-    max_count = 0
+    max_count = np.zeros(local_words, np.int32)
     for iy in range(ny):
         for ix in range(nx):
             c = iy * nx + ix
@@ -879,9 +879,9 @@ def _edge_grid(e32, oa, ol, num_cells, capacity, local_words, num_area_polygons)
                                      f"(or scoring.grid_cells)")
                 table[c, j * region: j * region + len(sel)] = sel
                 slot_bit[c, j * region: j * region + len(sel)] = local[local // 32 == j] % 32
-                max_count = max(max_count, len(sel))
+                max_count[j] = max(max_count[j], len(sel))
     return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=lo32, grid_cell_size=size32,
-                grid_shape=np.array([nx, ny], np.int32), grid_max_count=np.int32(max_count))
+                grid_shape=np.array([nx, ny], np.int32), grid_max_count=max_count)
 
 
 def _load(path_or_dict) -> dict:
