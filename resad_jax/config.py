@@ -182,6 +182,10 @@ class ScoringConfig:
     # Polygon edges in blocks of 8 (scene.EDGE_BLOCK) for the fast point-in-polygon tests.
     max_lane_edge_blocks: int = 256  # the synthetic default needs up to 216
     max_area_edge_blocks: int = 128
+    # Uniform grid over the polygon edges (exact point-in-polygon acceleration, scene.edge_grid).
+    grid_cells: int = 1024
+    grid_cell_capacity: int = 256  # edge slots per cell (all local words together; the synthetic maps need ~140)
+    grid_local_words: int = 2  # uint32 words of a cell's polygon bit set (32 polygons per cell each; synthetic: ~35)
 
 
 @dataclasses.dataclass(frozen=True)

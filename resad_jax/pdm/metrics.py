@@ -183,6 +183,171 @@ def points_in_edge_blocks_grouped(points, blocks, owner, num_polygons, valid=Non
     return inside.reshape(lead + (n, num_polygons))
 
 
+GRID_CHUNK = 16  # grid-cell edge slots tested per loop iteration in :func:`polygon_local_bits`
+POINT_BLOCK = 2048  # points per block of :func:`polygon_local_bits` on CPU (keeps the temporaries in cache)
+
+
+def _point_block() -> int:
+    """Block size of the point loop: POINT_BLOCK on CPU; on accelerators all points at once."""
+    return POINT_BLOCK if jax.default_backend() == "cpu" else 1 << 30
+
+
+def _edges_flat(scene):
+    """All polygon edges `[E + 1, 4]` as :func:`resad_jax.pdm.scene.edge_grid` indexes them (area
+    edges, lane edges, a never-crossing sentinel for unused slots)."""
+    return jnp.concatenate([scene.area_edge_blocks.reshape(-1, 4), scene.lane_edge_blocks.reshape(-1, 4),
+                            jnp.asarray([[0.0, 1e9, 0.0, 1e9]], scene.area_edge_blocks.dtype)])
+
+
+def num_words(scene) -> int:
+    """Words W of the global uint32 polygon bit sets (area polygons, then lane polygons)."""
+    return -(-(scene.area_polygons.shape[0] + scene.lane_polygons.shape[0]) // 32)
+
+
+def _xor_reduce(x, axis):
+    return jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_xor, (axis,))
+
+
+def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+    """The crossing loop of :func:`polygon_local_bits` for one flat set of points: edges `[E', 4]`,
+    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, max_count `[W_l]`
+    (slots per word to visit: each local word runs its own loop)."""
+    cap = grid_cells.shape[-1]
+    region = cap // wl
+    chunk = min(GRID_CHUNK, region)
+    rows = grid_cells[cell].T  # [CAP, N] (slots major: the reductions run over contiguous rows)
+    sbit = grid_slot_bit[cell].T
+    px, py = p[None, :, 0], p[None, :, 1]
+
+    def word_bits(j):
+        def body(c, acc):
+            start = jnp.minimum(c * chunk, region - chunk)
+            fresh = (start + jnp.arange(chunk) >= c * chunk)[:, None]  # the last, clamped chunk: skip done slots
+            idx = jax.lax.dynamic_slice_in_dim(rows, j * region + start, chunk, axis=0).astype(jnp.int32)  # [chunk, N]
+            b = jax.lax.dynamic_slice_in_dim(sbit, j * region + start, chunk, axis=0).astype(jnp.uint32)
+            e = edges[idx]
+            x1, y1, x2, y2 = e[..., 0], e[..., 1], e[..., 2], e[..., 3]
+            crosses = (y1 > py) != (y2 > py)
+            dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
+            x_at = x1 + (py - y1) * (x2 - x1) / dy
+            hit = crosses & (px < x_at) & fresh
+            return acc ^ _xor_reduce(jnp.where(hit, jnp.left_shift(jnp.uint32(1), b), jnp.uint32(0)), 0)
+
+        n_iter = jnp.minimum((max_count[j] + chunk - 1) // chunk, -(-region // chunk))
+        return jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0],), jnp.uint32))
+
+    bits = jnp.stack([word_bits(j) for j in range(wl)], axis=-1)
+    return jnp.where(inside[:, None], bits, jnp.uint32(0))
+
+
+@functools.lru_cache(maxsize=None)
+def _local_bits_core(wl: int):
+    """:func:`_local_bits_unbatched` with a vmap rule that folds the batch into the point axis (one
+    flat edge table with per-scene index offsets): under vmap over scenes the gathers stay
+    unbatched, which XLA runs much faster than batched gathers. Same numbers either way."""
+
+    @jax.custom_batching.custom_vmap
+    def core(edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+        n = cell.shape[0]
+        blk = _point_block()
+        if n <= blk:
+            return _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count)
+        nb = -(-n // blk)
+        pad = nb * blk - n
+        padf = lambda x: jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((nb, blk) + x.shape[1:])
+        out = jax.lax.map(lambda a: _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, a[0], a[1], a[2], max_count),
+                          (padf(cell), padf(p), padf(inside)))
+        return out.reshape(nb * blk, -1)[:n]
+
+    @core.def_vmap
+    def _rule(axis_size, in_batched, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+        B = axis_size
+        bc = lambda x, b: x if b else jnp.broadcast_to(x, (B,) + x.shape)
+        edges, grid_cells, grid_slot_bit, cell, p, inside, max_count = (
+            bc(x, b) for x, b in zip((edges, grid_cells, grid_slot_bit, cell, p, inside, max_count), in_batched))
+        E1, NC, N = edges.shape[1], grid_cells.shape[1], cell.shape[1]
+        off_e = (jnp.arange(B, dtype=jnp.int32) * E1)[:, None, None]
+        cells_flat = (grid_cells.astype(jnp.int32) + off_e).reshape(B * NC, -1)
+        cell_flat = (cell + (jnp.arange(B, dtype=jnp.int32) * NC)[:, None]).reshape(-1)
+        out = core(edges.reshape(B * E1, 4), cells_flat, grid_slot_bit.reshape(B * NC, -1), cell_flat,
+                   p.reshape(B * N, 2), inside.reshape(-1), jnp.max(max_count, axis=0))
+        return out.reshape(B, N, -1), True
+
+    return core
+
+
+def polygon_local_bits(scene, points):
+    """Even-odd point-in-polygon of `points [..., 2]` against every area and lane polygon at once,
+    in the numbering of each point's grid cell: returns (bits `[..., W_l]` uint32 - bit b of word j
+    set: inside the cell's local polygon 32 j + b, whose global id is `scene.grid_map[cell, 32 j + b]`
+    -, cell `[...]` int32).
+
+    Exactly the crossing count of :func:`points_in_edge_blocks` (same +x ray, same abscissa
+    formula) restricted to the edges listed in the point's grid cell (`scene.grid_*`), which are all
+    the edges that can cross that ray; the parity per polygon is the XOR of its crossing edges'
+    bits. Points outside the grid (>= 1 m from every edge's bounding box) are inside nothing."""
+    lead = points.shape[:-1]
+    p = points.reshape(-1, 2)
+    shape = scene.grid_shape
+    rel = (p - scene.grid_lo) / scene.grid_cell_size
+    inside = jnp.all((rel >= 0.0) & (rel <= shape.astype(rel.dtype)), axis=-1)
+    ij = jnp.clip(jnp.floor(rel).astype(jnp.int32), 0, shape - 1)
+    cell = ij[:, 1] * shape[0] + ij[:, 0]
+    wl = scene.grid_map.shape[-1] // 32
+    bits = _local_bits_core(wl)(_edges_flat(scene), scene.grid_cells, scene.grid_slot_bit, cell, p, inside,
+                                scene.grid_max_count)
+    return bits.reshape(lead + (wl,)), cell.reshape(lead)
+
+
+def _local_flags(bits):
+    """`[..., W_l]` uint32 -> `[..., 32 W_l]` bool (local polygon b inside)."""
+    sh = jnp.arange(32, dtype=jnp.uint32)
+    return (((bits[..., :, None] >> sh) & 1) != 0).reshape(bits.shape[:-1] + (-1,))
+
+
+def cell_masks(scene, selected):
+    """`[NC, W_l]` uint32: for each grid cell, the local bits of the polygons with `selected [P + L]`."""
+    gm = scene.grid_map.astype(jnp.int32)
+    sel = jnp.where(gm >= 0, selected[jnp.maximum(gm, 0)], False)  # [NC, 32 W_l]
+    wl = gm.shape[-1] // 32
+    vals = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    return jnp.sum(jnp.where(sel.reshape(-1, wl, 32), vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
+
+
+def _global_selection(scene, area_sel=None, lane_sel=None):
+    P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
+    return jnp.concatenate([jnp.zeros((P,), bool) if area_sel is None else area_sel,
+                            jnp.zeros((L,), bool) if lane_sel is None else lane_sel])
+
+
+def inside_selected(scene, bits, cell, selected):
+    """`[...]` bool: the point (local `bits [..., W_l]` in grid `cell [...]`) is inside some polygon
+    with `selected [P + L]` (see :func:`polygon_local_bits`)."""
+    return jnp.any((bits & cell_masks(scene, selected)[cell]) != 0, axis=-1)
+
+
+def to_global_bits(scene, bits, cell, lo: int, n: int):
+    """Local bit sets -> global ones restricted to the global ids [lo, lo + n): `[..., ceil(n / 32)]`
+    uint32 (bit i: inside polygon lo + i). Within one cell the local polygons are distinct, so the
+    sum of their distinct global bits equals their union."""
+    flags = _local_flags(bits)  # [..., 32 W_l]
+    g = scene.grid_map.astype(jnp.int32)[cell] - lo  # [..., 32 W_l]
+    ok = flags & (g >= 0) & (g < n)
+    g = jnp.clip(g, 0, n - 1)
+    out = []
+    for j in range(-(-n // 32)):
+        v = jnp.where(ok & (g // 32 == j), jnp.left_shift(jnp.uint32(1), (g % 32).astype(jnp.uint32)), jnp.uint32(0))
+        out.append(jnp.sum(v, axis=-1, dtype=jnp.uint32))
+    return jnp.stack(out, axis=-1)
+
+
+def polygon_bits(scene, points):
+    """`[..., W]` uint32 global bit sets (bit p: inside area polygon p; bit P + l: inside lane
+    polygon l) of `points [..., 2]` (:func:`polygon_local_bits` translated)."""
+    bits, cell = polygon_local_bits(scene, points)
+    return to_global_bits(scene, bits, cell, 0, scene.area_polygons.shape[0] + scene.lane_polygons.shape[0])
+
+
 def ego_areas(scene, coords):
     """Per-step ego areas (NAVSIM `_calculate_ego_area` + the TTC intersection test).
 
@@ -192,8 +357,35 @@ def ego_areas(scene, coords):
       dict of `[..., T]` bool: `multiple_lanes` (corners in > 1 lane / lane-connector polygon and
       no single one holds all 4), `non_drivable` (some corner in no roadblock / intersection /
       car-park polygon), `oncoming` (centre in no on-route lane or lane connector). The rear-axle
-      intersection test of TTC is :func:`rear_axle_in_intersection`.
+      intersection test of TTC is :func:`rear_axle_in_intersection`. Computed from
+      :func:`polygon_local_bits` (same result as :func:`ego_areas_dense`).
     """
+    P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
+    bits, cell = polygon_local_bits(scene, coords)  # [..., T, 5, W_l], [..., T, 5]
+    in_area = inside_selected(scene, bits[..., CORNERS, :], cell[..., CORNERS], _global_selection(scene, area_sel=scene.area_valid))
+    on_route = inside_selected(scene, bits[..., CENTER, :], cell[..., CENTER],
+                               _global_selection(scene, lane_sel=scene.lane_valid & scene.lane_on_route))
+    lanes = to_global_bits(scene, bits[..., CORNERS, :], cell[..., CORNERS], P, L)  # [..., T, 4, LW]
+    lanes = lanes & polygon_words(scene.lane_valid)
+    union = functools.reduce(jnp.bitwise_or, [lanes[..., i, :] for i in range(4)])
+    inter = functools.reduce(jnp.bitwise_and, [lanes[..., i, :] for i in range(4)])
+    n_lanes_touched = jnp.sum(jax.lax.population_count(union).astype(jnp.int32), axis=-1)
+    multiple = (n_lanes_touched > 1) & ~jnp.any(inter != 0, axis=-1)
+    non_drivable = ~jnp.all(in_area, axis=-1)
+    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=~on_route)
+
+
+def polygon_words(selected):
+    """`[n]` bool -> `[ceil(n / 32)]` uint32 bit set."""
+    n = selected.shape[0]
+    w = -(-n // 32)
+    sel = jnp.concatenate([selected, jnp.zeros((w * 32 - n,), bool)]).reshape(w, 32)
+    vals = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    return jnp.sum(jnp.where(sel, vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
+
+
+def ego_areas_dense(scene, coords):
+    """Reference of :func:`ego_areas` with the bbox-pruned per-polygon counts (tests)."""
     L, P = scene.lane_polygons.shape[0], scene.area_polygons.shape[0]
     in_lane = points_in_edge_blocks_grouped(coords, scene.lane_edge_blocks, scene.lane_block_owner, L, scene.lane_valid)  # [..., T, 5, L]
     in_area = points_in_edge_blocks_grouped(coords, scene.area_edge_blocks, scene.area_block_owner, P, scene.area_valid)  # [..., T, 5, P]
@@ -206,8 +398,24 @@ def ego_areas(scene, coords):
     return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming)
 
 
+def intersection_selection(scene):
+    """`[P + L]` bool: the valid INTERSECTION area polygons (global numbering)."""
+    return _global_selection(scene, area_sel=scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
+
+
+def points_in_intersection(scene, points):
+    """`[...]` bool: `points [..., 2]` inside an INTERSECTION polygon."""
+    bits, cell = polygon_local_bits(scene, points)
+    return inside_selected(scene, bits, cell, intersection_selection(scene))
+
+
 def rear_axle_in_intersection(scene, states):
     """`[..., T]` bool: rear axle inside an INTERSECTION polygon (TTC's `is_in_layer`)."""
+    return points_in_intersection(scene, states[..., :2])
+
+
+def rear_axle_in_intersection_dense(scene, states):
+    """Reference of :func:`rear_axle_in_intersection` (bbox-pruned per-polygon counts; tests)."""
     inside = points_in_edge_blocks_grouped(states[..., None, :2], scene.area_edge_blocks, scene.area_block_owner,
                                            scene.area_polygons.shape[0], scene.area_valid & (scene.area_kind == AREA_INTERSECTION))
     return jnp.any(inside[..., 0, :], axis=-1)
@@ -269,6 +477,24 @@ def _segment_hits_box(p1, p2, box):
     return jnp.any(edges, axis=-1) | inside
 
 
+def _collision_terms(state, front_left, front_right, lateral_fault, agent_box, agent_valid, first_velocity,
+                     is_agent):
+    """Overlap and at-fault flags of ego states vs agents, all arguments broadcast elementwise:
+    `state [..., 11]`, ego front corners `[..., 2]`, lateral_fault `[...]` (multiple lanes or off
+    the drivable area), agent_box `[..., 5]`, agent_valid / is_agent `[...]`, first_velocity `[..., 2]`."""
+    ce, ae = _box_frame(ego_boxes(state))
+    ca, aa = _box_frame(agent_box)
+    overlap = sat_overlap(ce, ae, ca, aa) & agent_valid
+    speed = jnp.hypot(state[..., VX], state[..., VY])
+    ego_stopped = speed <= STOPPED_SPEED_COLLISION
+    track_speed = jnp.hypot(first_velocity[..., 0], first_velocity[..., 1])
+    track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
+    behind = _relative_cos(state[..., :2], state[..., HEADING], agent_box[..., :2]) < COS_BEHIND
+    front = _segment_hits_box(front_left, front_right, agent_box)
+    at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral_fault)))
+    return overlap, at_fault
+
+
 def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
     """Classify ego-agent overlaps at one step (nuPlan/NAVSIM `get_collision_type`).
 
@@ -277,20 +503,91 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
     Returns:
       overlap `[K, A]` (ego box touches a valid agent box), at_fault `[K, A]`.
     """
-    ego_box = ego_boxes(states_t)  # [K, 5]
-    agents = scene.agent_boxes[t]  # [A, 5]
-    ce, ae = _box_frame(ego_box)
-    ca, aa = _box_frame(agents)
-    overlap = sat_overlap(ce[:, None], ae[:, None], ca[None], aa[None]) & scene.agent_valid[t][None, :]
-    speed = jnp.hypot(states_t[:, VX], states_t[:, VY])
-    ego_stopped = (speed <= STOPPED_SPEED_COLLISION)[:, None]
-    track_speed = jnp.hypot(scene.agent_first_velocity[:, 0], scene.agent_first_velocity[:, 1])
-    track_stopped = (~scene.agent_is_agent | (track_speed <= STOPPED_SPEED_COLLISION))[None, :]
-    behind = _relative_cos(states_t[:, None, :2], states_t[:, None, HEADING], agents[None, :, :2]) < COS_BEHIND
-    front = _segment_hits_box(coords_t[:, None, 0], coords_t[:, None, 3], agents[None])
-    lateral_fault = (multi_t | nondrive_t)[:, None]
-    at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral_fault)))
-    return overlap, at_fault
+    return _collision_terms(states_t[:, None], coords_t[:, None, 0], coords_t[:, None, 3],
+                            (multi_t | nondrive_t)[:, None], scene.agent_boxes[t][None], scene.agent_valid[t][None],
+                            scene.agent_first_velocity[None], scene.agent_is_agent[None])
+
+
+# --------------------------------------------------------------------------
+# Candidate (proposal, agent) pairs: a bounding-circle prefilter and a compacted loop
+# --------------------------------------------------------------------------
+
+EGO_RADIUS = float(np.hypot(EGO_LENGTH / 2.0, EGO_WIDTH / 2.0))  # box centre -> corner
+NEAR_MARGIN = 0.1  # [m] added to the sum of the circumradii (>> float32 rounding of the SAT projections)
+PAIR_CHUNK = 32  # (proposal, agent) pairs evaluated per loop iteration
+
+
+def _near(centre, radius, agent_xy, agent_radius):
+    """Circumcircles (grown by NEAR_MARGIN) meet: boxes farther apart can neither overlap nor
+    touch, so every SAT / collision test on them is False (broadcast `[..., 2]`, `[...]`)."""
+    d = centre - agent_xy
+    r = radius + agent_radius + NEAR_MARGIN
+    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] <= r * r
+
+
+def _pair_loop(pair_mask, chunk, init, body):
+    """Runs `body(ids [chunk] int32 flat pair indices, has [chunk] bool, carry) -> carry` over the True
+    entries of `pair_mask [M]`, `chunk` at a time (as many iterations as needed, dynamic)."""
+    M_ = pair_mask.shape[0]
+    count = jnp.sum(pair_mask, dtype=jnp.int32)
+    order = jnp.nonzero(pair_mask, size=M_ + chunk, fill_value=0)[0].astype(jnp.int32)
+
+    def step(c, carry):
+        ids = jax.lax.dynamic_slice_in_dim(order, c * chunk, chunk)
+        has = c * chunk + jnp.arange(chunk) < count
+        return body(ids, has, carry)
+
+    return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, step, init)
+
+
+def _pair_min_unbatched(fn, chunk, rows_per_group, pair_mask, ego, agent):
+    """min over pairs: out[r] = min(1, min over a with pair_mask[r, a] of fn(ego[r], agent[g(r) * A + a]))
+    with g(r) = r // rows_per_group; `pair_mask [R, A]`, ego leaves `[R, ...]`, agent leaves `[G * A, ...]`."""
+    R, A = pair_mask.shape
+
+    def body(ids, has, out):
+        r, a = ids // A, ids % A
+        ar = (r // rows_per_group) * A + a
+        val = fn(jax.tree_util.tree_map(lambda x: x[r], ego), jax.tree_util.tree_map(lambda x: x[ar], agent))
+        return out.at[r].min(jnp.where(has, val, 1.0))
+
+    return _pair_loop(pair_mask.reshape(-1), chunk, jnp.ones((R,), jnp.float32), body)
+
+
+@functools.lru_cache(maxsize=None)
+def _pair_min_core(fn, chunk: int):
+    """:func:`_pair_min_unbatched` with a vmap rule that folds the batch (scenes) into the row and
+    agent axes, so the loop's gathers and scatter stay unbatched (XLA:CPU runs batched gathers
+    much slower). Same numbers either way."""
+
+    @jax.custom_batching.custom_vmap
+    def core(rows_per_group, pair_mask, ego, agent):
+        del rows_per_group  # static in the unbatched call: every row is in group 0
+        return _pair_min_unbatched(fn, chunk, pair_mask.shape[0], pair_mask, ego, agent)
+
+    @core.def_vmap
+    def _rule(axis_size, in_batched, rows_per_group, pair_mask, ego, agent):
+        B = axis_size
+        _, mb, eb, ab = in_batched
+        bc = lambda x, b: x if b else jnp.broadcast_to(x, (B,) + x.shape)
+        pair_mask = bc(pair_mask, mb)
+        ego = jax.tree_util.tree_map(bc, ego, eb)
+        agent = jax.tree_util.tree_map(bc, agent, ab)
+        R, A = pair_mask.shape[1], pair_mask.shape[2]
+        flat = lambda x: x.reshape((B * x.shape[1],) + x.shape[2:])
+        out = _pair_min_unbatched(fn, chunk, R, flat(pair_mask), jax.tree_util.tree_map(flat, ego),
+                                  jax.tree_util.tree_map(flat, agent))
+        return out.reshape(B, R), True
+
+    return core
+
+
+def pair_min(fn, pair_mask, ego, agent, chunk=PAIR_CHUNK):
+    """`[R]` float32: for each row r (e.g. a proposal), the min of 1 and `fn(ego_rows, agent_rows) ->
+    [C]` over the agents a with `pair_mask[r, a]` (C = chunk pairs at a time; `ego` / `agent` are
+    pytrees with leading axes R / A, indexed per pair). `fn` must be a hashable module-level
+    function. Vmappable over scenes (a custom rule folds the batch into the pair axis)."""
+    return _pair_min_core(fn, chunk)(jnp.int32(pair_mask.shape[0]), pair_mask, ego, agent)
 
 
 # --------------------------------------------------------------------------
@@ -299,11 +596,30 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
 
 
 def collision_events(scene, states, coords, areas):
-    """`collision_classes` at every step: overlap, at_fault `[T, K, A]` bool."""
+    """`collision_classes` at every step: overlap, at_fault `[T, K, A]` bool (dense reference)."""
     T = states.shape[1]
     return jax.vmap(
         lambda st, co, mu, nd, t: collision_classes(scene, st, co, mu, nd, t), in_axes=(1, 1, 1, 1, 0)
     )(states, coords, areas["multiple_lanes"], areas["non_drivable"], jnp.arange(T))
+
+
+def _nc_reduce(overlap, at_fault, is_agent, axis):
+    """NC per (proposal, agent) from per-step flags along `axis` (time)."""
+    T = overlap.shape[axis]
+    shape = [1] * overlap.ndim
+    shape[axis] = T
+    tt = jnp.arange(T).reshape(shape)
+    big = jnp.int32(T + 1)
+    first_fault = jnp.min(jnp.where(overlap & at_fault, tt, big), axis=axis)
+    first_clear = jnp.min(jnp.where(overlap & ~at_fault, tt, big), axis=axis)
+    counts = first_fault < first_clear
+    return jnp.where(counts, jnp.where(is_agent, 0.0, 0.5), 1.0)
+
+
+def no_at_fault_collision_dense(scene, states, coords, areas):
+    """Reference of :func:`no_at_fault_collision` (every step x proposal x agent; tests)."""
+    overlap, at_fault = collision_events(scene, states, coords, areas)  # [T, K, A]
+    return jnp.min(_nc_reduce(overlap, at_fault, scene.agent_is_agent[None, :], axis=0), axis=-1)
 
 
 def no_at_fault_collision(scene, states, coords, areas):
@@ -317,17 +633,28 @@ def no_at_fault_collision(scene, states, coords, areas):
     collision puts the agent on the ignore list for the rest of the horizon (at-fault ones do
     not), so an agent counts iff its first at-fault overlap comes before its first not-at-fault
     one: evaluated for all steps at once, then reduced in time order.
+
+    Only (proposal, agent) pairs whose circumcircles meet at some step are evaluated (the others
+    never overlap); same result as :func:`no_at_fault_collision_dense`.
     """
     T = states.shape[1]
-    ts = jnp.arange(T)
-    overlap, at_fault = collision_events(scene, states, coords, areas)  # [T, K, A]
-    big = jnp.int32(T + 1)
-    tt = ts[:, None, None]
-    first_fault = jnp.min(jnp.where(overlap & at_fault, tt, big), axis=0)  # [K, A]
-    first_clear = jnp.min(jnp.where(overlap & ~at_fault, tt, big), axis=0)
-    counts = first_fault < first_clear
-    penalty = jnp.where(scene.agent_is_agent, 0.0, 0.5)[None, :]
-    return jnp.min(jnp.where(counts, penalty, 1.0), axis=-1)
+    agents = scene.agent_boxes[:T]  # [T, A, 5]
+    valid = scene.agent_valid[:T]
+    centre = ego_boxes(states)[..., :2]  # [K, T, 2]
+    agent_r = 0.5 * jnp.hypot(agents[..., 3], agents[..., 4])  # [T, A]
+    near = _near(centre[:, :, None], EGO_RADIUS, agents[None, ..., :2], agent_r[None]) & valid[None]  # [K, T, A]
+    ego = dict(state=states, fl=coords[..., 0, :], fr=coords[..., 3, :],
+               lateral=areas["multiple_lanes"] | areas["non_drivable"])  # rows: proposals
+    agent = dict(box=jnp.swapaxes(agents, 0, 1), valid=valid.T, v0=scene.agent_first_velocity,
+                 is_agent=scene.agent_is_agent)  # rows: agents
+    return pair_min(_nc_pair, jnp.any(near, axis=1), ego, agent)
+
+
+def _nc_pair(e, g):
+    """NC of (proposal, agent) pairs: e leaves `[C, T, ...]`, g leaves `[C, T, ...]` / `[C, ...]`."""
+    overlap, at_fault = _collision_terms(e["state"], e["fl"], e["fr"], e["lateral"], g["box"], g["valid"],
+                                         g["v0"][:, None], g["is_agent"][:, None])  # [C, T]
+    return _nc_reduce(overlap, at_fault, g["is_agent"], axis=1)
 
 
 def drivable_area_compliance(areas):
@@ -400,36 +727,73 @@ def ego_progress_v1(progress, multiplier, ref_progress, ref_multiplier):
 # --------------------------------------------------------------------------
 
 
-def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
-    """TTC events in NAVSIM's loop order (start step t outer, projection s in (0, 3, 6, 9) inner):
-    `active` (projected ego box touches a valid agent while the ego moves >= 5e-3 m/s) and
-    `counts` (the overlap is an infraction), each `[E, K, A]` bool."""
-    K, T = states.shape[0], states.shape[1]
-    A = scene.agent_boxes.shape[1]
-    n_obs = scene.agent_boxes.shape[0]
-    n_start = T if num_start_steps is None else num_start_steps
+def _ttc_pairs(n_start, n_obs):
+    """Event list in NAVSIM's loop order (start step t outer, projection s in (0, 3, 6, 9) inner)."""
+    pairs = np.array([(t, s) for t in range(n_start) for s in TTC_FUTURE_STEPS if t + s < n_obs], np.int32)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _ttc_terms(ego_c, ego_ax, dxy, s, moving, pos, heading, flag, ag_c, ag_ax, agent_xy, agent_valid):
+    """TTC event flags, arguments broadcast elementwise: ego corners `[..., 4, 2]` / axes
+    `[..., 2, 2]` at the start step, dxy `[..., 2]` (speed * heading vector), s `[...]` projection
+    steps (int), moving / flag `[...]` bool, rear-axle pos `[..., 2]`, heading `[...]`, agent
+    corners / axes / centre / valid at step t + s. Returns active, counts `[...]` bool."""
+    shift = dxy * (s.astype(jnp.float32) * DT)[..., None]
+    ce = ego_c + shift[..., None, :]
+    overlap = sat_overlap(ce, ego_ax, ag_c, ag_ax) & agent_valid
+    active = overlap & moving
+    cos = _relative_cos(pos, heading, agent_xy)
+    counts = (cos > COS_AHEAD) | (flag & ~(cos < COS_BEHIND))
+    return active, counts
+
+
+def _ttc_setup(scene, states, areas, in_intersection):
     boxes = ego_boxes(states)  # [K, T, 5]
     speed = jnp.hypot(states[..., VX], states[..., VY])
     dxy = jnp.stack([jnp.cos(states[..., HEADING]), jnp.sin(states[..., HEADING])], axis=-1) * speed[..., None]
     flag = areas["multiple_lanes"] | areas["non_drivable"] | in_intersection  # [K, T]
-    pairs = np.array([(t, s) for t in range(n_start) for s in TTC_FUTURE_STEPS if t + s < n_obs], np.int32)
-    pt, ps = pairs[:, 0], pairs[:, 1]  # event order = NAVSIM's loop order (t outer, s inner)
+    return boxes, speed, dxy, flag
 
+
+def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
+    """TTC events in NAVSIM's loop order (start step t outer, projection s in (0, 3, 6, 9) inner):
+    `active` (projected ego box touches a valid agent while the ego moves >= 5e-3 m/s) and
+    `counts` (the overlap is an infraction), each `[E, K, A]` bool (dense reference)."""
+    T = states.shape[1]
+    n_obs = scene.agent_boxes.shape[0]
+    n_start = T if num_start_steps is None else num_start_steps
+    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    pt, ps = _ttc_pairs(n_start, n_obs)
     ego_c, ego_ax = _box_frame(boxes)  # [K, T, 4, 2], [K, T, 2, 2]
     ag_c, ag_ax = _box_frame(scene.agent_boxes)  # [n_obs, A, 4, 2], [n_obs, A, 2, 2]
 
     def event(t, s):
         obs = t + s
-        shift = dxy[:, t] * (s.astype(jnp.float32) * DT)  # [K, 2]
-        ce = ego_c[:, t] + shift[:, None, :]
-        overlap = sat_overlap(ce[:, None], ego_ax[:, t, None], ag_c[obs][None], ag_ax[obs][None])
-        overlap = overlap & scene.agent_valid[obs][None]
-        active = overlap & (speed[:, t] >= STOPPED_SPEED_TTC)[:, None]
-        cos = _relative_cos(states[:, t, None, :2], states[:, t, None, HEADING], scene.agent_boxes[obs][None, :, :2])
-        counts = (cos > COS_AHEAD) | (flag[:, t][:, None] & ~(cos < COS_BEHIND))
-        return active, counts
+        return _ttc_terms(ego_c[:, t, None], ego_ax[:, t, None], dxy[:, t, None], s[None, None],
+                          (speed[:, t] >= STOPPED_SPEED_TTC)[:, None], states[:, t, None, :2],
+                          states[:, t, None, HEADING], flag[:, t][:, None], ag_c[obs][None], ag_ax[obs][None],
+                          scene.agent_boxes[obs][None, :, :2], scene.agent_valid[obs][None])
 
     return jax.lax.map(lambda ts: event(ts[0], ts[1]), jnp.stack([jnp.asarray(pt), jnp.asarray(ps)], -1))  # [E, K, A]
+
+
+def _ttc_reduce(active, counts, axis):
+    """True where the first active event (along `axis`, in event order) counts."""
+    n = active.shape[axis]
+    shape = [1] * active.ndim
+    shape[axis] = n
+    order = jnp.arange(n).reshape(shape)
+    big = jnp.int32(n + 1)
+    first_count = jnp.min(jnp.where(active & counts, order, big), axis=axis)
+    first_skip = jnp.min(jnp.where(active & ~counts, order, big), axis=axis)
+    return first_count < first_skip
+
+
+def time_to_collision_dense(scene, states, areas, in_intersection, num_start_steps=None):
+    """Reference of :func:`time_to_collision` (every event x proposal x agent; tests)."""
+    active, counts = ttc_events(scene, states, areas, in_intersection, num_start_steps)
+    violated = jnp.any(_ttc_reduce(active, counts, axis=0), axis=-1)
+    return jnp.where(violated, 0.0, 1.0)
 
 
 def time_to_collision(scene, states, areas, in_intersection, num_start_steps=None):
@@ -441,17 +805,41 @@ def time_to_collision(scene, states, areas, in_intersection, num_start_steps=Non
     (TTC = 0) if the agent's centroid is within 30 deg of the ego heading seen from the rear axle,
     or if the ego is in multiple lanes / off the drivable area / with its rear axle in an
     intersection and the agent is not > 150 deg behind; otherwise the agent is ignored from then on.
+    An agent whose first active event does not count is ignored from then on; one whose first
+    active event counts sets TTC = 0 (NAVSIM's sequential ignore list, reduced in event order).
+
+    Only (proposal, agent) pairs whose circumcircles meet at some event are evaluated (the others
+    have no active event); same result as :func:`time_to_collision_dense`.
     """
-    active, counts = ttc_events(scene, states, areas, in_intersection, num_start_steps)
-    n_events = active.shape[0]
-    # An agent whose first active event does not count is ignored from then on; one whose first
-    # active event counts sets TTC = 0 (NAVSIM's sequential ignore list, reduced in event order).
-    order = jnp.arange(n_events)[:, None, None]
-    big = jnp.int32(n_events + 1)
-    first_count = jnp.min(jnp.where(active & counts, order, big), axis=0)
-    first_skip = jnp.min(jnp.where(active & ~counts, order, big), axis=0)
-    violated = jnp.any(first_count < first_skip, axis=-1)
-    return jnp.where(violated, 0.0, 1.0)
+    K, T = states.shape[0], states.shape[1]
+    n_obs, A = scene.agent_boxes.shape[0], scene.agent_boxes.shape[1]
+    n_start = T if num_start_steps is None else num_start_steps
+    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    pt, ps = _ttc_pairs(n_start, n_obs)
+    obs = pt + ps
+    ps_j = jnp.asarray(ps)
+    moving = speed >= STOPPED_SPEED_TTC  # [K, T]
+    ego_c, ego_ax = _box_frame(boxes)
+    ag_c, ag_ax = _box_frame(scene.agent_boxes)
+    agent_r = 0.5 * jnp.hypot(scene.agent_boxes[..., 3], scene.agent_boxes[..., 4])  # [n_obs, A]
+    shift = dxy[:, pt] * (ps_j.astype(jnp.float32) * DT)[None, :, None]  # [K, E, 2]
+    centre = boxes[:, pt, :2] + shift
+    near = (_near(centre[:, :, None], EGO_RADIUS, scene.agent_boxes[obs][None, ..., :2], agent_r[obs][None])
+            & scene.agent_valid[obs][None] & moving[:, pt][..., None])  # [K, E, A]
+
+    ego = dict(c=ego_c[:, pt], ax=ego_ax[:, pt], dxy=dxy[:, pt], moving=moving[:, pt], pos=states[:, pt, :2],
+               heading=states[:, pt, HEADING], flag=flag[:, pt])  # rows: proposals, [K, E, ...]
+    agent = dict(c=jnp.swapaxes(ag_c[obs], 0, 1), ax=jnp.swapaxes(ag_ax[obs], 0, 1),
+                 xy=jnp.swapaxes(scene.agent_boxes[obs, :, :2], 0, 1), valid=scene.agent_valid[obs].T,
+                 s=jnp.broadcast_to(ps_j, (A,) + ps_j.shape))  # rows: agents, [A, E, ...]
+    return pair_min(_ttc_pair, jnp.any(near, axis=1), ego, agent)
+
+
+def _ttc_pair(e, g):
+    """TTC of (proposal, agent) pairs over the events: leaves `[C, E, ...]`."""
+    active, counts = _ttc_terms(e["c"], e["ax"], e["dxy"], g["s"], e["moving"], e["pos"], e["heading"], e["flag"],
+                                g["c"], g["ax"], g["xy"], g["valid"])  # [C, E]
+    return jnp.where(_ttc_reduce(active, counts, axis=1), 0.0, 1.0)
 
 
 # --------------------------------------------------------------------------
