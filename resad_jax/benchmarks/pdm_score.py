@@ -120,9 +120,8 @@ def main(argv=None):
     ap.add_argument("--scenarios", type=Path, default=None)
     a = ap.parse_args(argv)
     if len(a.version) > 1:
-        # One process per metric version: in long runs we saw a process that had already run the v1
-        # computations stall (all threads in futex waits, 0 % CPU) inside the v2 call; a fresh
-        # process per version avoids it.
+        # One process per metric version, so that each version's numbers (and memory) are its own.
+        # (The stalls once blamed on long runs were the LAPACK deadlock, fixed: pdm/README.md.)
         import subprocess
         import sys
 
