@@ -64,8 +64,11 @@ def evaluate_states_v1(scene, states):
 
 def score_states_v1(scene, states, ref_states):
     """v1 scores of simulated candidate states `[K, 41, 11]` against simulated PDM-Closed states `[41, 11]`."""
-    cand = evaluate_states_v1(scene, states)
-    ref = evaluate_states_v1(scene, ref_states[None])
+    # One evaluation of [reference, candidates...] (NAVSIM scores PDM-Closed as proposal 0): a
+    # separate K = 1 evaluation would pay every metric's fixed loop cost twice.
+    both = evaluate_states_v1(scene, jnp.concatenate([jnp.asarray(ref_states, states.dtype)[None], states], 0))
+    ref = {k: v[:1] for k, v in both.items()}
+    cand = {k: v[1:] for k, v in both.items()}
     multiplier = cand["nc"] * cand["dac"]
     ref_mult = ref["nc"] * ref["dac"]
     ep = M.ego_progress_v1(cand["progress"], multiplier, ref["progress"], ref_mult)
