@@ -605,14 +605,7 @@ def collision_events(scene, states, coords, areas):
 
 def _nc_reduce(overlap, at_fault, is_agent, axis):
     """NC per (proposal, agent) from per-step flags along `axis` (time)."""
-    T = overlap.shape[axis]
-    shape = [1] * overlap.ndim
-    shape[axis] = T
-    tt = jnp.arange(T).reshape(shape)
-    big = jnp.int32(T + 1)
-    first_fault = jnp.min(jnp.where(overlap & at_fault, tt, big), axis=axis)
-    first_clear = jnp.min(jnp.where(overlap & ~at_fault, tt, big), axis=axis)
-    counts = first_fault < first_clear
+    counts = _ttc_reduce(overlap, at_fault, axis)  # the first overlap is at fault
     return jnp.where(counts, jnp.where(is_agent, 0.0, 0.5), 1.0)
 
 
@@ -778,7 +771,8 @@ def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
 
 
 def _ttc_reduce(active, counts, axis):
-    """True where the first active event (along `axis`, in event order) counts."""
+    """True where the first active event (along `axis`, in event order) counts (TTC; NC's first
+    overlap at fault)."""
     n = active.shape[axis]
     shape = [1] * active.ndim
     shape[axis] = n

@@ -429,11 +429,9 @@ def _moving_boxes_vs_corridor(boxes, dxy, corridor):
     return hits
 
 
-def polygons_near_polyline(poly, pmask, points, mask, half_width):
-    """Whether padded polygons `[R, V, 2]` intersect the polyline `points [Q, 2]` (valid first)
-    buffered by `half_width` (end segments extended by `half_width`, so the square caps become
-    slightly larger rounded ones -- a cheaper stand-in for the exact corridor, used for the
-    red-light areas)."""
+def _capped_segments(points, mask, half_width):
+    """Segments `a, b [Q - 1, 2]` of the polyline `points [Q, 2]` (valid first, `mask`) with the
+    first and last segment extended by `half_width`, and `seg_valid [Q - 1]`."""
     n = jnp.sum(mask)
     a, b = points[:-1], points[1:]
     seg_valid = jnp.arange(a.shape[0]) < n - 1
@@ -444,6 +442,15 @@ def polygons_near_polyline(poly, pmask, points, mask, half_width):
     last = jnp.arange(a.shape[0]) == n - 2
     a = a - jnp.where(first[:, None], half_width * u, 0.0)
     b = b + jnp.where(last[:, None], half_width * u, 0.0)
+    return a, b, seg_valid
+
+
+def polygons_near_polyline(poly, pmask, points, mask, half_width):
+    """Whether padded polygons `[R, V, 2]` intersect the polyline `points [Q, 2]` (valid first)
+    buffered by `half_width` (end segments extended by `half_width`, so the square caps become
+    slightly larger rounded ones -- a cheaper stand-in for the exact corridor, used for the
+    red-light areas)."""
+    a, b, seg_valid = _capped_segments(points, mask, half_width)
     e1, e2, em = _edges(poly, pmask)  # [R, V, 2]
     dist = segment_distance(e1[:, :, None], e2[:, :, None], a[None, None], b[None, None])  # [R, V, S]
     dist = jnp.where(em[:, :, None] & seg_valid[None, None], dist, jnp.inf)
@@ -580,16 +587,7 @@ def _edges_min_per_owner(edges: Edges, num_owners, chunk, fn, lead_shape):
 def red_near_corridor(edges: Edges, num_owners, points, mask, half_width, chunk=RED_EDGE_CHUNK):
     """:func:`polygons_near_polyline` for compacted polygon edges: `[R]` bool, whether each owner
     polygon comes within `half_width` of the polyline (end segments extended by `half_width`)."""
-    n = jnp.sum(mask)
-    a, b = points[:-1], points[1:]
-    seg_valid = jnp.arange(a.shape[0]) < n - 1
-    d = b - a
-    ln = jnp.hypot(d[:, 0], d[:, 1])
-    u = d / jnp.where(ln > 0, ln, 1.0)[:, None]
-    first = jnp.arange(a.shape[0]) == 0
-    last = jnp.arange(a.shape[0]) == n - 2
-    a = a - jnp.where(first[:, None], half_width * u, 0.0)
-    b = b + jnp.where(last[:, None], half_width * u, 0.0)
+    a, b, seg_valid = _capped_segments(points, mask, half_width)
 
     def fn(e1, e2, valid):
         dist = segment_distance(e1[:, None], e2[:, None], a[None], b[None])  # [C, S]
