@@ -398,20 +398,29 @@ def box_intersects_corridor(boxes, corridor):
     return hit_r | hit_j
 
 
+
+def _sat_projections(ha, ca, rect_box, cb, dxy):
+    """Separating-axis projections of moving boxes against rectangles.
+
+    Args: `ha` `[N, 1]` box headings, `ca` `[N, 4, 2]` box corners, `rect_box` `[S, 5]` and its
+    corners `cb` `[S, 4, 2]`, `dxy` `[N, 2]` box displacement per unit time.
+    Returns `amin, amax, bmin, bmax, vel`, each `[N, S, 4]`: the boxes' and rectangles' extents on
+    the 4 candidate axes (both boxes' headings and normals) and the boxes' projected velocity.
+    """
+    hb = rect_box[None, :, 2]
+    ang = jnp.stack(jnp.broadcast_arrays(ha, ha + np.pi / 2, hb, hb + np.pi / 2), -1)  # [N, S, 4]
+    axes = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [N, S, 4, 2]
+    pa = jnp.einsum("ncd,nsjd->nsjc", ca, axes)
+    pb = jnp.einsum("scd,nsjd->nsjc", cb, axes)
+    vel = jnp.einsum("nd,nsjd->nsj", dxy, axes)
+    return pa.min(-1), pa.max(-1), pb.min(-1), pb.max(-1), vel
+
 def _moving_boxes_vs_corridor(boxes, dxy, corridor):
     """Precomputes the SAT test of translating boxes `[N, 5]` (velocity `dxy [N, 2]`, heading
     fixed) against the corridor; returns `hits(delta) -> [N]` for a time offset `delta` (s)."""
     _, rvalid, joints, jvalid, rect_box = corridor
-    ha, hb = boxes[:, None, 2], rect_box[None, :, 2]
-    ang = jnp.stack(jnp.broadcast_arrays(ha, ha + np.pi / 2, hb, hb + np.pi / 2), -1)  # [N, S, 4]
-    axes = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [N, S, 4, 2]
-    ca = box_corners(boxes)  # [N, 4, 2]
-    cb = box_corners(rect_box)  # [S, 4, 2]
-    pa = jnp.einsum("ncd,nsjd->nsjc", ca, axes)
-    pb = jnp.einsum("scd,nsjd->nsjc", cb, axes)
-    amin, amax = pa.min(-1), pa.max(-1)
-    bmin, bmax = pb.min(-1), pb.max(-1)
-    vel = jnp.einsum("nd,nsjd->nsj", dxy, axes)  # projected velocity [N, S, 4]
+    amin, amax, bmin, bmax, vel = _sat_projections(boxes[:, None, 2], box_corners(boxes), rect_box,
+                                                   box_corners(rect_box), dxy)  # [N, S, 4] each
     c, s_ = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
 
     def hits(delta):
@@ -516,15 +525,7 @@ def corridor_hits(boxes, dxy, corridor, deltas, chunk=None):
     def body(k, hit):
         sl = lambda x: jax.lax.dynamic_slice_in_dim(x, k * chunk, chunk, 0)
         rb, rv, jt, jv = sl(rect_box_all), sl(rvalid_all), sl(joints_all), sl(jvalid_all)
-        hb = rb[None, :, 2]
-        ang = jnp.stack(jnp.broadcast_arrays(ha, ha + np.pi / 2, hb, hb + np.pi / 2), -1)  # [N, C, 4]
-        axes = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [N, C, 4, 2]
-        cb = box_corners(rb)  # [C, 4, 2]
-        pa = jnp.einsum("ncd,nsjd->nsjc", ca, axes)
-        pb = jnp.einsum("scd,nsjd->nsjc", cb, axes)
-        amin, amax = pa.min(-1), pa.max(-1)
-        bmin, bmax = pb.min(-1), pb.max(-1)
-        vel = jnp.einsum("nd,nsjd->nsj", dxy, axes)  # projected velocity [N, C, 4]
+        amin, amax, bmin, bmax, vel = _sat_projections(ha, ca, rb, box_corners(rb), dxy)  # [N, C, 4] each
         sh = vel[None] * deltas[:, None, None, None]  # [D, N, C, 4]
         sep = jnp.any((amax + sh < bmin) | (bmax < amin + sh), -1)  # [D, N, C]
         hit_r = jnp.any(~sep & rv, -1)
