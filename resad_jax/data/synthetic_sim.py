@@ -36,7 +36,7 @@ import numpy as np
 
 from resad_jax import geometry as geo
 from resad_jax.data.synthetic_world import (
-    CROSSWALK_D, LANE_W, STOP_D, TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, OPPOSITE, Path, WorldMap,
+    ALL_RED_S, CROSSWALK_D, LANE_W, STOP_D, TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, OPPOSITE, Path, WorldMap,
     polyline_tangents)
 
 DT = 0.1
@@ -64,14 +64,23 @@ class IDMParams:
     a_min: float = -8.0
     delta: float = 4.0  # IDM acceleration exponent
     b_preview: float = 1.5  # deceleration (m/s^2) planned for speed limits / curves ahead
+    # lateral acceleration accepted at low speed (<= 5 m/s), falling linearly to a_lat at 12 m/s;
+    # None = a_lat at every speed
+    a_lat_slow: Optional[float] = None
 
 
 # The expert is close to PDM-Closed's IDM (a_max 1.5, b 3.0, headway 1.5 s, exponent 10,
 # target = the speed limit) so that NAVSIM's EP (progress / PDM-Closed's) is high; it still slows
 # for curves (3 m/s^2 lateral) and limits jerk (see `_vehicle_step`).
+# Drivers accept more lateral acceleration in tight slow turns than in fast bends (the comfortable
+# lateral acceleration falls with speed, e.g. Reymond et al. 2001; Xu et al. 2015): 3.5 m/s^2 at
+# <= 5 m/s (the intersection turns, R ~ 9-14 m) down to 3 m/s^2 from 12 m/s (the road bends are
+# unchanged). PDM-Closed does not slow for curvature at all, so a turn taken at 3 m/s^2 left the
+# expert's EP below 0.76 of PDM-Closed's progress.
 EGO_IDM = IDMParams(a_max=1.5, b=3.0, s0=2.0, T=1.5, speed_factor=1.0, a_lat=3.0, a_min=-8.0, delta=10.0,
-                    b_preview=2.5)
+                    b_preview=2.5, a_lat_slow=3.5)
 STOP_GAP = 1.0  # front bumper -> stop line at rest
+PASS_SPEED = 8.0  # m/s, the ego's speed while passing static objects in or next to its lane
 
 
 @dataclasses.dataclass
@@ -106,6 +115,8 @@ class Agent:
     brake_phase: int = 0  # 0 none, 1 braking, 2 holding, 3 done
     brake_hold_until: float = 0.0
     cut_in_at: float = -1.0
+    yellow_stop: dict = dataclasses.field(default_factory=dict)  # connector -> stop decided at yellow
+    red_commit: dict = dataclasses.field(default_factory=dict)  # connector -> end of the all-red
     done: bool = False
     # pedestrians
     waypoints: Optional[np.ndarray] = None
@@ -203,7 +214,15 @@ class Episode:
         k = np.abs(path.curvature)
         # smooth curvature a little (max over +-2 m)
         kk = np.maximum.reduce([np.roll(k, i) for i in range(-2, 3)])
-        vcurve = np.sqrt(idm.a_lat / np.maximum(kk, 1e-4))
+        kk = np.maximum(kk, 1e-4)
+        if idm.a_lat_slow is None:
+            vcurve = np.sqrt(idm.a_lat / kk)
+        else:
+            # the speed v whose lateral acceleration v^2 kappa equals the speed-dependent limit
+            # a(v) = interp(v, [5, 12], [a_lat_slow, a_lat]): kappa(v) = a(v) / v^2 falls with v
+            vg = np.linspace(0.5, 40.0, 800)
+            kg = np.interp(vg, [5.0, 12.0], [idm.a_lat_slow, idm.a_lat]) / vg ** 2
+            vcurve = np.interp(kk, kg[::-1], vg[::-1])
         return np.minimum(limits * idm.speed_factor, vcurve)
 
     def _set_path(self, ag: Agent, elements: list, s_on_first: float = 0.0, prefix=None):
@@ -503,9 +522,14 @@ class Episode:
                 lo = max(ego.s + near, s0 + (15.0 if eid == self.ego_lane0 else 45.0))
                 hi = min(ego.s + near + 70.0, s0 + ln.path.length - 45.0)
                 if hi > lo:
-                    cands.append((lo, hi))
+                    cands.append((lo, hi, ln))
             if cands:
-                lo, hi = cands[0]
+                lo, hi, ln = cands[0]
+                # the side the ego will pass on (`_ego_lane_logic`: the lane to the left if there
+                # is one): a taper of cones starts on the far side of the lane from the open lane
+                # and closes towards it (MUTCD-like), so the first cone is the farthest from the
+                # passing path
+                open_side = 1.0 if ln.index > 0 else -1.0
                 s_b = float(rng.uniform(lo, hi))
                 (p, h) = ego.path.interp(s_b)
                 fwd = np.array([math.cos(h), math.sin(h)])
@@ -515,14 +539,16 @@ class Episode:
                 if kind == "broken_car":
                     objs.append((VEHICLE, p + fwd * 2.0, h, (4.7, 1.9, 1.6)))
                     for k in range(3):
-                        objs.append((CONE, p - fwd * (3.0 + 2.0 * k) + left * (k - 1) * 0.6, h, (0.4, 0.4, 0.7)))
+                        objs.append((CONE, p - fwd * (3.0 + 2.0 * k) + left * open_side * (1 - k) * 0.4, h,
+                                     (0.4, 0.4, 0.7)))
                 elif kind == "barrier":
                     objs.append((BARRIER, p, h + math.pi / 2, (2.5, 0.5, 1.1)))
                     objs.append((BARRIER, p + fwd * 3.0, h + math.pi / 2, (2.5, 0.5, 1.1)))
                     objs.append((CONE, p - fwd * 4.0, h, (0.4, 0.4, 0.7)))
                 else:
                     for k in range(5):
-                        objs.append((CONE, p + fwd * 3.0 * k + left * (0.9 - 0.45 * k), h, (0.4, 0.4, 0.7)))
+                        objs.append((CONE, p + fwd * 3.0 * k + left * open_side * (0.35 * k - 0.7), h,
+                                     (0.4, 0.4, 0.7)))
                 for kd, xy, hh, lwh in objs:
                     col = {CONE: (255, 120, 0), BARRIER: (220, 40, 40)}.get(kd, (90, 90, 95))
                     ag = self._new_agent(kd, lwh, color=col, static=True)
@@ -613,10 +639,26 @@ class Episode:
             if line_gap > -0.5:
                 stop = st == 2
                 if st == 1:
-                    # yellow: go if the front crosses the line before red at the current speed (or
-                    # cannot stop comfortably), else stop
-                    ttr = self._time_to_red(eid)
-                    stop = line_gap > ag.v * ttr - 1.0 and line_gap > ag.v ** 2 / (2 * 3.0) + 0.5
+                    # yellow: decided once per light (a driver does not brake, then go): go if the
+                    # front crosses the line before red at the current speed or if stopping needs
+                    # the controller to brake harder than 3 m/s^2 now (the IDM brakes well above
+                    # the kinematic v^2 / 2d close to the line: a v^2 / 6 m test let the expert
+                    # commit to 5-8 m/s^2 stops), else stop
+                    if eid not in ag.yellow_stop:
+                        ttr = self._time_to_red(eid)
+                        ag.yellow_stop[eid] = bool(line_gap > ag.v * ttr - 1.0
+                                                   and self._idm_acc(ag, gap, 0.0) > -3.0)
+                    stop = ag.yellow_stop[eid]
+                elif st == 2 and ag.yellow_stop.get(eid) is False:
+                    # committed to go at yellow but held back (e.g. behind a slower car): enter on
+                    # the early red, inside the all-red clearance interval, rather than brake at
+                    # > 3 m/s^2 (the interval exists to clear such vehicles); else stop
+                    until = ag.red_commit.setdefault(eid, self.t + ALL_RED_S)
+                    v = max(ag.v, 0.1)
+                    stop = not (self.t + line_gap / v < until and v * v / (2 * max(line_gap, 0.1)) > 3.0)
+                elif st == 0:
+                    ag.yellow_stop.pop(eid, None)
+                    ag.red_commit.pop(eid, None)
                 if stop:
                     if gap < best:
                         best, why = gap, "red_light"
@@ -663,7 +705,7 @@ class Episode:
         return False
 
     # ------------------------------------------------------------------ control
-    def _idm_acc(self, ag: Agent, gap: float, v_lead: float) -> float:
+    def _idm_acc(self, ag: Agent, gap: float, v_lead: float, v_cap: float = math.inf) -> float:
         p = ag.idm
         # desired speed from preview
         i0 = int(np.searchsorted(ag.path.s, ag.s))
@@ -671,7 +713,7 @@ class Episode:
         seg = slice(i0, max(i1, i0 + 1))
         ds = np.maximum(ag.path.s[seg] - ag.s, 0.0)
         v0 = float(np.min(np.sqrt(ag.vmax[seg] ** 2 + 2 * p.b_preview * ds))) if i0 < len(ag.vmax) else 5.0
-        v0 = max(v0, 1.0)
+        v0 = max(min(v0, v_cap), 1.0)
         free = p.a_max * (1 - (ag.v / v0) ** p.delta)
         free = max(free, -3.0)
         if math.isinf(gap):
@@ -712,6 +754,14 @@ class Episode:
             gap, vl, why = g3, 0.0, "lane_end"
         a = self._idm_acc(ag, gap, vl)
         a_free = self._idm_acc(ag, math.inf, 0.0)
+        if is_ego:
+            # slow down to PASS_SPEED while passing a blockage in (or reaching into) the next lane
+            # (move-over / work-zone behaviour): at speed on a bend NAVSIM's straight-ahead TTC
+            # projection reaches the cones / the broken-down car in the neighbouring lane
+            g_n, _, o_n = self._leader(ag, obstacles, half_width=ag.width / 2 + 2.6, horizon=60.0)
+            if o_n is not None and o_n.static:
+                v_cap = math.sqrt(PASS_SPEED ** 2 + 2 * 2.0 * max(g_n - 8.0, 0.0))
+                a = min(a, self._idm_acc(ag, math.inf, 0.0, v_cap=v_cap))
         if a > a_free - 0.3:
             why = "curve" if a_free < -0.3 else "free"
         if ag.brake_phase in (1, 2):
@@ -827,6 +877,14 @@ class Episode:
         if why == "route" and other is not None and other.static and gap < 25:
             return
         tgt_lane = grp.lanes[tgt_idx]
+        if why == "route":
+            # a driver does not move into a lane that is blocked ahead (cones, a broken-down car):
+            # stay, pass the blockage, and change for the route after it (or re-route)
+            tp = w.lanes[tgt_lane].path
+            s_t = float(tp.project(ego.xy[None])[0][0])
+            g_t, _, o_t = self._leader(ego, obstacles, path=tp, s=s_t, horizon=90.0)
+            if o_t is not None and o_t.static and g_t < 90.0:
+                return
         relaxed = ego.v < 1.5 and (rem < 40 or why == "pass")
         if not self._lane_change_target_ok(ego, tgt_lane, obstacles, lc_len, relaxed=relaxed):
             return

@@ -58,6 +58,8 @@ STOP_LINE_DIST = INT_H + STOP_D  # arm distance of the stop polygon's far edge
 # Light phases (axis of the incoming arms); lefts are permissive (yield to oncoming traffic).
 PHASES = ("NS", "EW")
 YELLOW_S = 2.5
+# Painted median half width at the middle of a curved road (see `_add_edge`).
+MEDIAN_HALF = 0.6
 ALL_RED_S = 1.5
 
 DIRS = {"E": (1.0, 0.0), "N": (0.0, 1.0), "W": (-1.0, 0.0), "S": (0.0, -1.0)}
@@ -368,6 +370,7 @@ class Edge:
     amplitude: float
     groups: tuple = ()  # (forward group id, backward group id)
     stub_dir: Optional[str] = None
+    median: Optional[np.ndarray] = None  # per centre-line vertex: half width of the painted median
 
 
 class WorldMap:
@@ -462,39 +465,51 @@ class WorldMap:
         t = np.linspace(0.0, 1.0, int(L) + 1)
         tp = np.clip((t - 0.1) / 0.8, 0.0, 1.0)
         center = p0[None] + t[:, None] * (p1 - p0)[None] + (amp * np.sin(np.pi * tp) ** 4)[:, None] * nrm[None]
+        # curved roads get a painted median (each direction's lanes move MEDIAN_HALF away from the
+        # centre line, tapering to 0 where the bump is flat, so the connectors are unchanged):
+        # NAVSIM's TTC projects the ego box straight ahead for up to 0.9 s, which on a 58 m bend
+        # reaches ~1.7 m into the next lane; without a median that is the oncoming lane
+        med = (MEDIAN_HALF * np.sin(np.pi * tp) ** 2) if amp != 0.0 else np.zeros_like(t)
         edge = Edge(id=eid, center=Path(center), a=a, b=b, a_arm=arm,
                     b_arm=OPPOSITE[arm] if b is not None else None, amplitude=amp,
-                    stub_dir=arm if b is None else None)
+                    stub_dir=arm if b is None else None, median=med)
         speed = float(rng.choice([11.18, 13.41, 15.65])) if b is not None else 11.18
         # boundary polylines shared by neighbouring polygons, simplified once (forward order), so
-        # that adjacent lanes / roadblocks have identical edges (no slivers between them)
-        offs = [k * LANE_W for k in range(-LANES_PER_DIR, LANES_PER_DIR + 1)] + [ROAD_HALF, -ROAD_HALF]
+        # that adjacent lanes / roadblocks have identical edges (no slivers between them). Keys
+        # (side, |nominal offset|): side +1 = left of the forward centre line (backward lanes),
+        # -1 = right (forward lanes); the actual offset adds side * median.
+        mags = [round(k * LANE_W, 6) for k in range(LANES_PER_DIR + 1)] + [round(ROAD_HALF, 6)]
         tol = 0.02
         while True:
-            B = {round(d, 6): simplify(offset_polyline(center, d), tol) for d in offs}
-            pairs = [(0.0, ROAD_HALF), (0.0, -ROAD_HALF), (ROAD_HALF, -ROAD_HALF)]
-            pairs += [(k * LANE_W, (k + 1) * LANE_W) for k in range(-LANES_PER_DIR, LANES_PER_DIR)]
-            if max(len(B[round(x, 6)]) + len(B[round(y, 6)]) for x, y in pairs) <= MAX_POLY_VERTICES:
+            B = {(sd, d): simplify(offset_polyline(center, sd * (d + med)), tol) for sd in (1, -1) for d in mags}
+            B["c"] = simplify(center, tol)  # the centre line (= B[(+-1, 0)] without a median)
+            rh = round(ROAD_HALF, 6)
+            pairs = [("c", (1, rh)), ("c", (-1, rh)), ((1, rh), (-1, rh))]
+            pairs += [((sd, mags[k]), (sd, mags[k + 1])) for sd in (1, -1) for k in range(LANES_PER_DIR)]
+            if max(len(B[x]) + len(B[y]) for x, y in pairs) <= MAX_POLY_VERTICES:
                 break
             tol *= 1.5
 
         def bnd(d, forward):
-            """Boundary at offset d (left positive) of the forward / backward direction, in travel order."""
-            return B[round(d, 6)] if forward else B[round(-d, 6)][::-1]
+            """Boundary at offset d <= 0 (right of the travel direction) of the forward / backward
+            direction, in travel order."""
+            key = (-1 if forward else 1, round(-d, 6))
+            return B[key] if forward else B[key][::-1]
 
         groups = []
         for forward in (True, False):
             cxy = center if forward else center[::-1]
+            md = med if forward else med[::-1]
             gid = self._new_id("group")
-            gl = self._boundary(cxy, 3)
-            gr = self._boundary(offset_polyline(cxy, -LANE_HALF), 2)
+            gl = self._boundary(offset_polyline(cxy, -md), 3)
+            gr = self._boundary(offset_polyline(cxy, -LANE_HALF - md), 2)
             lanes = []
             prev_right = gl
             for k in range(LANES_PER_DIR):
                 lid = self._new_id("lane")
-                cl = resample(offset_polyline(cxy, -(k + 0.5) * LANE_W), 1.0)
-                left = offset_polyline(cxy, -k * LANE_W)
-                right = offset_polyline(cxy, -(k + 1) * LANE_W)
+                cl = resample(offset_polyline(cxy, -(k + 0.5) * LANE_W - md), 1.0)
+                left = offset_polyline(cxy, -k * LANE_W - md)
+                right = offset_polyline(cxy, -(k + 1) * LANE_W - md)
                 rb = gr if k == LANES_PER_DIR - 1 else self._boundary(right, 0)
                 lane = Lane(id=lid, group=gid, index=k, path=Path(cl), left=left, right=right,
                             polygon=np.concatenate([bnd(-(k + 1) * LANE_W, forward),
@@ -506,8 +521,12 @@ class WorldMap:
                 prev_right = rb
                 self.lanes[lid] = lane
                 lanes.append(lid)
+            # the roadblock reaches the centre line: the painted median is drivable road (nuPlan
+            # roadblocks cover the carriageway; NAVSIM's LQR tracker cuts these S-bends by ~0.6 m)
+            # but in no lane
+            ctr = B["c"] if forward else B["c"][::-1]
             grp = LaneGroup(id=gid, lanes=lanes,
-                            polygon=np.concatenate([bnd(-ROAD_HALF, forward), bnd(0.0, forward)[::-1]]),
+                            polygon=np.concatenate([bnd(-ROAD_HALF, forward), ctr[::-1]]),
                             edge=eid, forward=forward, left_boundary=gl, right_boundary=gr)
             ia = self.int_at[a]
             ib = self.int_at[b] if b is not None else None
@@ -526,10 +545,10 @@ class WorldMap:
                 self.intersections[grp.from_int].outgoing[grp.from_arm] = gid
         edge.groups = tuple(groups)
         self.edges[eid] = edge
-        self.road_segments.append(np.concatenate([B[round(-ROAD_HALF, 6)], B[round(ROAD_HALF, 6)][::-1]]))
+        self.road_segments.append(np.concatenate([B[(-1, rh)], B[(1, rh)][::-1]]))
         for side in (1.0, -1.0):
-            d0, d1 = side * (ROAD_HALF + WALK_GAP), side * (ROAD_HALF + WALK_GAP + WALK_W)
-            self.walkways.append(band_polygon(center, max(d0, d1), min(d0, d1)))
+            near, far = side * (ROAD_HALF + WALK_GAP + med), side * (ROAD_HALF + WALK_GAP + WALK_W + med)
+            self.walkways.append(band_polygon(center, far, near) if side > 0 else band_polygon(center, near, far))
         if b is not None and amp == 0.0 and rng.uniform() < 0.8:
             # mid-block crosswalk
             mid = 0.5 * (p0 + p1)
