@@ -746,13 +746,23 @@ class Episode:
             elif other.kind == VEHICLE and other.brake_phase in (1, 2):
                 why = "lead_brake"
         g2, why2 = self._stop_constraints(ag)
-        if g2 < gap:
-            gap, vl, why = g2, 0.0, why2
         # end of the path (dead end, or the ego in a lane that cannot make the route's turn)
         g3 = ag.path.length - (ag.s + ag.rear_to_center + ag.length / 2) - 1.0
-        if is_ego and g3 < gap and g3 < 80:
-            gap, vl, why = g3, 0.0, "lane_end"
-        a = self._idm_acc(ag, gap, vl)
+        if is_ego:
+            # the ego brakes for the most restrictive constraint, not the nearest one: a car ahead
+            # that still makes the yellow must not hide the stop line behind it (following it until
+            # the line became the nearest constraint forced a 7 m/s^2 stop)
+            a = self._idm_acc(ag, gap, vl)
+            for g_c, why_c in ((g2, why2), (g3 if g3 < 80 else math.inf, "lane_end")):
+                if math.isinf(g_c):
+                    continue
+                a_c = self._idm_acc(ag, g_c, 0.0)
+                if a_c < a:
+                    a, gap, vl, why = a_c, g_c, 0.0, why_c
+        else:
+            if g2 < gap:
+                gap, vl, why = g2, 0.0, why2
+            a = self._idm_acc(ag, gap, vl)
         a_free = self._idm_acc(ag, math.inf, 0.0)
         if is_ego:
             # slow down to PASS_SPEED while passing a blockage in (or reaching into) the next lane
