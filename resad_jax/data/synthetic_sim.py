@@ -18,7 +18,10 @@ PDMS's EP, progress relative to PDM-Closed, stays high), a jerk limit (3.5 m/s^3
 unless braking harder than 3 m/s^2 is needed), lane changes (>= 16 m) with a quintic lateral blend - to reach the
 lane its route needs for the next turn, or to pass a blocked lane (cones/barriers, a broken-down
 car, a slow cyclist) when the target lane is free - and follows a route of lane groups (roadblocks)
-through the grid. Scenario knobs per log (``SCENARIOS``) place a braking lead car, a cut-in, a lane
+through the grid. It brakes for the most restrictive of its constraints (leader, stop line, lane
+end), decides once per yellow light whether to stop, does not change into a lane blocked ahead,
+slows to ``PASS_SPEED`` past static objects in or next to its lane, and accepts more lateral
+acceleration in slow turns than in fast bends (``IDMParams.a_lat_slow``). Scenario knobs per log (``SCENARIOS``) place a braking lead car, a cut-in, a lane
 blockage, a crossing pedestrian, a cyclist, or time the first light to be red.
 
 A log is rejected (and regenerated with the next sub-seed) when at any 10 Hz step the ego box

@@ -3,7 +3,9 @@
 The world is a grid of ``nx x ny`` signalised 4-way intersections (centres ``spacing`` metres apart),
 joined by two-way roads with ``LANES_PER_DIR`` lanes per direction. Roads between intersections are
 straight or curved (a lateral bump ``A sin^4``, A in {3, 5} m, over the middle 80 % of the road, flat near the
-intersections); intersections on the grid border get straight dead-end stub roads so every
+intersections; curved roads have a painted median, each direction's lanes ``MEDIAN_HALF`` = 0.6 m off
+the centre line at the middle of the road, tapering to 0 with the bump; the roadblocks reach the centre
+line, the lanes do not); intersections on the grid border get straight dead-end stub roads so every
 intersection has four arms. Right-hand traffic (US), lane index 0 = leftmost (next to the median).
 
 Geometry (all in metres, a local frame; ``WorldMap.origin`` is added when writing the GeoPackage):
