@@ -21,8 +21,9 @@ car, a slow cyclist) when the target lane is free - and follows a route of lane 
 through the grid. It brakes for the most restrictive of its constraints (leader, stop line, lane
 end), decides once per yellow light whether to stop, does not change into a lane blocked ahead,
 slows to ``PASS_SPEED`` past static objects in or next to its lane, and accepts more lateral
-acceleration in slow turns than in fast bends (``IDMParams.a_lat_slow``). Scenario knobs per log (``SCENARIOS``) place a braking lead car, a cut-in, a lane
-blockage, a crossing pedestrian, a cyclist, or time the first light to be red.
+acceleration in slow turns than in fast bends (``IDMParams.a_lat_slow``). Scenario knobs per log
+(``SCENARIOS``) place a braking lead car, a cut-in, a lane blockage, a crossing pedestrian, a
+cyclist, or time the first light to be red.
 
 A log is rejected (and regenerated with the next sub-seed) when at any 10 Hz step the ego box
 overlaps another box or an ego footprint corner leaves the drivable area (checked with
