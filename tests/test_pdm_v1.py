@@ -124,35 +124,55 @@ def test_velocity_curvature_fit_matches_numpy():
         np.testing.assert_allclose(np.asarray(k)[0], k_ref, atol=2e-4)
 
 
-def test_spd_solve_matches_float64_batched_and_jit():
-    """The pure-jnp SPD solver (replaces LAPACK getrf, which deadlocks batched on XLA:CPU):
-    float64 numpy reference on Jacobi-scaled normal matrices like the curvature fit's, batched ==
-    looped, jit == eager, and the batched program runs no LAPACK custom call."""
+def test_tridiagonal_solve_matches_float64_batched_and_jit():
+    """The curvature fit's tridiagonal SPD solver: float64 numpy dense solve on systems like the
+    fit's (v from creeping to fast), batched == looped, jit == eager, a hand-derived 2x2, and the
+    batched fit runs no LAPACK custom call (batched getrf deadlocks XLA:CPU, pdm/README.md)."""
     rng = np.random.default_rng(3)
     M, dt = 40, 0.1
-    tri, col = np.tril(np.ones((M, M))), np.r_[dt, np.full(M - 1, dt**2)]
+    col = np.r_[dt, np.full(M - 1, dt**2)]
     q = np.full(M, S.CURVATURE_RATE_PENALTY)
     q[0] = S.INITIAL_CURVATURE_PENALTY
-    mats, rhss = [], []
-    for v in (0.01, 0.5, 3.0, 8.0, 15.0, 25.0):
+    w = q / col**2
+    w_next = np.r_[w[1:], 0.0]
+    offs, diags, rhss, dense = [], [], [], []
+    for v in (0.05, 0.5, 3.0, 8.0, 15.0, 25.0):
         vel = np.clip(v + 0.05 * rng.normal(0, 0.3 * v + 0.01, M).cumsum(), 0, None)
-        a = vel[:, None] * tri * col
-        n = a.T @ a + np.diag(q)
-        d = np.sqrt(np.diag(n))
-        mats.append(n / (d[:, None] * d[None])), rhss.append(rng.normal(0, 1, M))
-    mats, rhss = np.stack(mats), np.stack(rhss)
-    want = np.linalg.solve(mats, rhss[..., None])[..., 0]
-    got = np.asarray(jax.jit(S.spd_solve)(jnp.asarray(mats, jnp.float32), jnp.asarray(rhss, jnp.float32)))
+        diag, off = vel**2 + w + w_next, -w_next[:-1]
+        offs.append(off), diags.append(diag), rhss.append(vel * rng.normal(0, 0.02, M))
+        dense.append(np.diag(diag) + np.diag(off, 1) + np.diag(off, -1))
+    offs, diags, rhss = np.stack(offs), np.stack(diags), np.stack(rhss)
+    want = np.linalg.solve(np.stack(dense), rhss[..., None])[..., 0]
+    f32 = lambda *xs: [jnp.asarray(x, jnp.float32) for x in xs]
+    solve = jax.jit(S.tridiagonal_spd_solve)
+    got = np.asarray(solve(*f32(offs, diags, rhss)))
     scale = np.abs(want).max(-1, keepdims=True)
     assert np.max(np.abs(got - want) / scale) < 2e-3
-    looped = np.stack([np.asarray(S.spd_solve(jnp.asarray(m, jnp.float32), jnp.asarray(r, jnp.float32)))
-                       for m, r in zip(mats, rhss)])
-    np.testing.assert_allclose(got, looped, rtol=1e-5, atol=1e-6 * scale.max())
+    looped = np.stack([np.asarray(solve(*f32(o, d, r))) for o, d, r in zip(offs, diags, rhss)])
+    np.testing.assert_allclose(got, looped, rtol=1e-6, atol=1e-7 * scale.max())
+    # eager (op by op, no fusion) rounds differently; the slowest system (v ~ 0.05 m/s) is the
+    # worst conditioned, so compare per system relative to its own scale
+    eager = np.stack([np.asarray(S.tridiagonal_spd_solve(*f32(o, d, r))) for o, d, r in zip(offs, diags, rhss)])
+    assert np.max(np.abs(eager - got) / scale) < 1e-4
     # hand-derived 2x2: [[2, 1], [1, 2]] x = [3, 3] -> x = [1, 1]
-    np.testing.assert_allclose(np.asarray(S.spd_solve(jnp.array([[2.0, 1.0], [1.0, 2.0]]), jnp.array([3.0, 3.0]))),
+    np.testing.assert_allclose(np.asarray(S.tridiagonal_spd_solve(*f32([1.0], [2.0, 2.0], [3.0, 3.0]))),
                                [1.0, 1.0], rtol=1e-6)
     hlo = jax.jit(jax.vmap(S.fit_velocity_curvature)).lower(jnp.zeros((3, 4, 41, 3))).as_text()
     assert "lapack" not in hlo and "custom_call" not in hlo
+
+
+def test_curvature_fit_of_a_standing_ego_is_zero():
+    """All 41 poses equal (a standstill proposal): the fit's system is singular to float32 (only
+    the 1e-10 initial-curvature penalty); the floored pivots give curvature 0 as float64 does,
+    not NaN (a NaN here made DAC 0 on the fixture's stand_still candidate)."""
+    poses = np.zeros((2, 41, 3))
+    poses[1, :, 2] = -0.0216
+    v_ref, k_ref = R.fit_profiles(poses[1])
+    v, k = _fit(poses.astype(np.float32))
+    assert np.all(np.isfinite(np.asarray(k)))
+    np.testing.assert_allclose(np.asarray(v), 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(k), 0.0, atol=1e-6)
+    np.testing.assert_allclose(k_ref, 0.0, atol=1e-9)
 
 
 def test_lqr_step_matches_numpy():

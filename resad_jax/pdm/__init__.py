@@ -1,8 +1,8 @@
 """jnp NAVSIM PDM score: v1 PDMS (scene, simulate, metrics, score) and v2 EPDMS (metrics_v2),
 with PDM-Closed (pdm_closed) as the EP reference. See resad_jax/pdm/README.md.
 
-No LAPACK in these programs: the curvature fit solves its normal equations with
-`simulate.spd_solve` (pure jnp), because the batched `jnp.linalg.solve` (LAPACK getrf through
+No LAPACK in these programs: the curvature fit solves its (tridiagonal) normal equations with
+`simulate.tridiagonal_spd_solve` (pure jnp), because the batched `jnp.linalg.solve` (LAPACK getrf through
 `ParallelBatchMap`) intermittently deadlocked XLA:CPU in jaxlib 0.10.2 (README.md, "Deadlock").
 """
 

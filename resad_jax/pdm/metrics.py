@@ -211,21 +211,22 @@ def _xor_reduce(x, axis):
 def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
     """The crossing loop of :func:`polygon_local_bits` for one flat set of points: edges `[E', 4]`,
     grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, max_count `[W_l]`
-    (slots per word to visit: each local word runs its own loop)."""
+    (slots per word to visit: each local word runs its own loop). Each iteration gathers only its
+    `GRID_CHUNK` slots of the points' cells (one packed int32 per slot: edge index * 32 + bit)."""
     cap = grid_cells.shape[-1]
     region = cap // wl
     chunk = min(GRID_CHUNK, region)
-    rows = grid_cells[cell].T  # [CAP, N] (slots major: the reductions run over contiguous rows)
-    sbit = grid_slot_bit[cell].T
+    packed = grid_cells.astype(jnp.int32) * 32 + grid_slot_bit.astype(jnp.int32)  # [NC', CAP]
     px, py = p[None, :, 0], p[None, :, 1]
 
     def word_bits(j):
         def body(c, acc):
             start = jnp.minimum(c * chunk, region - chunk)
             fresh = (start + jnp.arange(chunk) >= c * chunk)[:, None]  # the last, clamped chunk: skip done slots
-            idx = jax.lax.dynamic_slice_in_dim(rows, j * region + start, chunk, axis=0).astype(jnp.int32)  # [chunk, N]
-            b = jax.lax.dynamic_slice_in_dim(sbit, j * region + start, chunk, axis=0).astype(jnp.uint32)
-            e = edges[idx]
+            tbl = jax.lax.dynamic_slice_in_dim(packed, j * region + start, chunk, axis=1)  # [NC', chunk]
+            slot = tbl[cell].T  # [chunk, N] (slots major: the reduction runs over contiguous rows)
+            e = edges[slot >> 5]
+            b = (slot & 31).astype(jnp.uint32)
             x1, y1, x2, y2 = e[..., 0], e[..., 1], e[..., 2], e[..., 3]
             crosses = (y1 > py) != (y2 > py)
             dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
@@ -426,71 +427,61 @@ def rear_axle_in_intersection_dense(scene, states):
 # --------------------------------------------------------------------------
 
 
-def _relative_cos(ego_xy, ego_heading, agent_xy):
-    """cos of nuPlan's get_agent_relative_angle (the angle between the ego heading and the
-    ego -> agent vector); NaN when the points coincide, where every angle test is False (as nuPlan)."""
+def _relative_cos(ego_xy, ego_unit, agent_xy):
+    """cos of nuPlan's get_agent_relative_angle (the angle between the ego heading, as the unit
+    vector `ego_unit [..., 2]`, and the ego -> agent vector); NaN when the points coincide, where
+    every angle test is False (as nuPlan)."""
     d = agent_xy - ego_xy
     n = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    return (jnp.cos(ego_heading) * d[..., 0] + jnp.sin(ego_heading) * d[..., 1]) / n
+    return (ego_unit[..., 0] * d[..., 0] + ego_unit[..., 1] * d[..., 1]) / n
 
 
 COS_AHEAD = float(np.cos(AHEAD_ANGLE))  # angle < 30 deg  <=>  cos > cos(30 deg)
 COS_BEHIND = float(np.cos(BEHIND_ANGLE))  # angle > 150 deg <=>  cos < cos(150 deg)
+EGO_HALF = (EGO_LENGTH / 2.0, EGO_WIDTH / 2.0)
+FRONT_BUMPER_HALF = (0.0, EGO_WIDTH / 2.0)  # the front bumper FL-FR as a zero-length box
 
 
-def _box_frame(boxes):
-    """Corners `[..., 4, 2]` and unit axes `[..., 2, 2]` of boxes `[..., 5]`."""
-    c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
-    axes = jnp.stack([jnp.stack([c, s], -1), jnp.stack([-s, c], -1)], -2)
-    hl, hw = boxes[..., 3] / 2, boxes[..., 4] / 2
-    sx = jnp.array([1.0, -1.0, -1.0, 1.0])
-    sy = jnp.array([1.0, 1.0, -1.0, -1.0])
-    corners = (boxes[..., None, :2] + (sx * hl[..., None])[..., None] * axes[..., None, 0, :]
-               + (sy * hw[..., None])[..., None] * axes[..., None, 1, :])
-    return corners, axes
+def heading_unit(heading):
+    """`[...]` -> `[..., 2]` (cos, sin)."""
+    return jnp.stack([jnp.cos(heading), jnp.sin(heading)], axis=-1)
 
 
-def sat_overlap(ca, axa, cb, axb):
-    """Separating-axis test from precomputed corners `[..., 4, 2]` / axes `[..., 2, 2]` (broadcast);
-    touching counts as overlapping (shapely `intersects`)."""
-    sep = None
-    for axes in (axa, axb):
-        for i in range(2):
-            ax = axes[..., i, :]
-            pa = jnp.sum(ca * ax[..., None, :], -1)
-            pb = jnp.sum(cb * ax[..., None, :], -1)
-            s_ = (jnp.max(pa, -1) < jnp.min(pb, -1)) | (jnp.max(pb, -1) < jnp.min(pa, -1))
-            sep = s_ if sep is None else sep | s_
+def obb_overlap(ca, ua, ha, cb, ub, hb):
+    """Oriented boxes overlap or touch (closed sets: shapely `intersects`), all broadcast: centres
+    `[..., 2]`, unit heading vectors `[..., 2]`, half extents (along, across the heading) `[..., 2]`
+    or a pair of floats. Separating-axis test on the 4 box axes in the centre-distance form
+    (|d . u| > r_a(u) + r_b(u)); a zero half extent gives a segment, which the same test handles
+    exactly (SAT holds for any convex set; the segment's own normal is one of the axes)."""
+    ha0, ha1 = (ha[0], ha[1]) if isinstance(ha, tuple) else (ha[..., 0], ha[..., 1])
+    hb0, hb1 = (hb[0], hb[1]) if isinstance(hb, tuple) else (hb[..., 0], hb[..., 1])
+    ua0, ua1, ub0, ub1 = ua[..., 0], ua[..., 1], ub[..., 0], ub[..., 1]
+    c = jnp.abs(ua0 * ub0 + ua1 * ub1)  # |a0 . b0| = |a1 . b1|
+    s = jnp.abs(ua0 * ub1 - ua1 * ub0)  # |a0 . b1| = |a1 . b0|
+    dx, dy = cb[..., 0] - ca[..., 0], cb[..., 1] - ca[..., 1]
+    sep = ((jnp.abs(dx * ua0 + dy * ua1) > ha0 + hb0 * c + hb1 * s)
+           | (jnp.abs(dy * ua0 - dx * ua1) > ha1 + hb0 * s + hb1 * c)
+           | (jnp.abs(dx * ub0 + dy * ub1) > hb0 + ha0 * c + ha1 * s)
+           | (jnp.abs(dy * ub0 - dx * ub1) > hb1 + ha0 * s + ha1 * c))
     return ~sep
 
 
-def _segment_hits_box(p1, p2, box):
-    """Segment p1-p2 `[..., 2]` intersects (touches) oriented box `[..., 5]`."""
-    corners = geo.box_corners(box)  # [..., 4, 2]
-    nxt = jnp.roll(corners, -1, axis=-2)
-    edges = geo.segments_intersect(p1[..., None, :], p2[..., None, :], corners, nxt)
-    c, s = jnp.cos(box[..., 2]), jnp.sin(box[..., 2])
-    d = p1 - box[..., :2]
-    lx = c * d[..., 0] + s * d[..., 1]
-    ly = -s * d[..., 0] + c * d[..., 1]
-    inside = (jnp.abs(lx) <= box[..., 3] / 2) & (jnp.abs(ly) <= box[..., 4] / 2)
-    return jnp.any(edges, axis=-1) | inside
-
-
-def _collision_terms(state, front_left, front_right, lateral_fault, agent_box, agent_valid, first_velocity,
-                     is_agent):
+def _collision_terms(state, ego_unit, lateral_fault, agent_box, agent_unit, agent_valid, first_velocity, is_agent):
     """Overlap and at-fault flags of ego states vs agents, all arguments broadcast elementwise:
-    `state [..., 11]`, ego front corners `[..., 2]`, lateral_fault `[...]` (multiple lanes or off
-    the drivable area), agent_box `[..., 5]`, agent_valid / is_agent `[...]`, first_velocity `[..., 2]`."""
-    ce, ae = _box_frame(ego_boxes(state))
-    ca, aa = _box_frame(agent_box)
-    overlap = sat_overlap(ce, ae, ca, aa) & agent_valid
+    `state [..., 11]`, its heading unit vector `[..., 2]`, lateral_fault `[...]` (multiple lanes
+    or off the drivable area), agent_box `[..., 5]` with its unit vector `[..., 2]`,
+    agent_valid / is_agent `[...]`, first_velocity `[..., 2]`."""
+    ego_centre = state[..., :2] + EGO_REAR_AXLE_TO_CENTER * ego_unit
+    agent_centre, agent_half = agent_box[..., :2], agent_box[..., 3:5] / 2.0
+    overlap = obb_overlap(ego_centre, ego_unit, EGO_HALF, agent_centre, agent_unit, agent_half) & agent_valid
     speed = jnp.hypot(state[..., VX], state[..., VY])
     ego_stopped = speed <= STOPPED_SPEED_COLLISION
     track_speed = jnp.hypot(first_velocity[..., 0], first_velocity[..., 1])
     track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
-    behind = _relative_cos(state[..., :2], state[..., HEADING], agent_box[..., :2]) < COS_BEHIND
-    front = _segment_hits_box(front_left, front_right, agent_box)
+    behind = _relative_cos(state[..., :2], ego_unit, agent_centre) < COS_BEHIND
+    # the front bumper (segment FL-FR) touches the agent box
+    front_mid = ego_centre + (EGO_LENGTH / 2.0) * ego_unit
+    front = obb_overlap(front_mid, ego_unit, FRONT_BUMPER_HALF, agent_centre, agent_unit, agent_half)
     at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral_fault)))
     return overlap, at_fault
 
@@ -503,8 +494,10 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
     Returns:
       overlap `[K, A]` (ego box touches a valid agent box), at_fault `[K, A]`.
     """
-    return _collision_terms(states_t[:, None], coords_t[:, None, 0], coords_t[:, None, 3],
-                            (multi_t | nondrive_t)[:, None], scene.agent_boxes[t][None], scene.agent_valid[t][None],
+    del coords_t  # the front bumper is taken from the state (the same segment FL-FR)
+    boxes = scene.agent_boxes[t]
+    return _collision_terms(states_t[:, None], heading_unit(states_t[:, None, HEADING]), (multi_t | nondrive_t)[:, None],
+                            boxes[None], heading_unit(boxes[None, :, 2]), scene.agent_valid[t][None],
                             scene.agent_first_velocity[None], scene.agent_is_agent[None])
 
 
@@ -636,16 +629,17 @@ def no_at_fault_collision(scene, states, coords, areas):
     centre = ego_boxes(states)[..., :2]  # [K, T, 2]
     agent_r = 0.5 * jnp.hypot(agents[..., 3], agents[..., 4])  # [T, A]
     near = _near(centre[:, :, None], EGO_RADIUS, agents[None, ..., :2], agent_r[None]) & valid[None]  # [K, T, A]
-    ego = dict(state=states, fl=coords[..., 0, :], fr=coords[..., 3, :],
+    ego = dict(state=states, unit=heading_unit(states[..., HEADING]),
                lateral=areas["multiple_lanes"] | areas["non_drivable"])  # rows: proposals
-    agent = dict(box=jnp.swapaxes(agents, 0, 1), valid=valid.T, v0=scene.agent_first_velocity,
+    boxes = jnp.swapaxes(agents, 0, 1)
+    agent = dict(box=boxes, unit=heading_unit(boxes[..., 2]), valid=valid.T, v0=scene.agent_first_velocity,
                  is_agent=scene.agent_is_agent)  # rows: agents
     return pair_min(_nc_pair, jnp.any(near, axis=1), ego, agent)
 
 
 def _nc_pair(e, g):
     """NC of (proposal, agent) pairs: e leaves `[C, T, ...]`, g leaves `[C, T, ...]` / `[C, ...]`."""
-    overlap, at_fault = _collision_terms(e["state"], e["fl"], e["fr"], e["lateral"], g["box"], g["valid"],
+    overlap, at_fault = _collision_terms(e["state"], e["unit"], e["lateral"], g["box"], g["unit"], g["valid"],
                                          g["v0"][:, None], g["is_agent"][:, None])  # [C, T]
     return _nc_reduce(overlap, at_fault, g["is_agent"], axis=1)
 
@@ -726,26 +720,31 @@ def _ttc_pairs(n_start, n_obs):
     return pairs[:, 0], pairs[:, 1]
 
 
-def _ttc_terms(ego_c, ego_ax, dxy, s, moving, pos, heading, flag, ag_c, ag_ax, agent_xy, agent_valid):
-    """TTC event flags, arguments broadcast elementwise: ego corners `[..., 4, 2]` / axes
-    `[..., 2, 2]` at the start step, dxy `[..., 2]` (speed * heading vector), s `[...]` projection
-    steps (int), moving / flag `[...]` bool, rear-axle pos `[..., 2]`, heading `[...]`, agent
-    corners / axes / centre / valid at step t + s. Returns active, counts `[...]` bool."""
+def _ttc_terms(ego_centre, ego_unit, dxy, s, moving, pos, flag, ag_centre, ag_unit, ag_half, agent_valid):
+    """TTC event flags, arguments broadcast elementwise: ego box centre `[..., 2]` and heading unit
+    vector `[..., 2]` at the start step, dxy `[..., 2]` (speed * heading vector), s `[...]`
+    projection steps (int), moving / flag `[...]` bool, rear-axle pos `[..., 2]`, agent centre /
+    unit vector / half extents / valid at step t + s. Returns active, counts `[...]` bool."""
     shift = dxy * (s.astype(jnp.float32) * DT)[..., None]
-    ce = ego_c + shift[..., None, :]
-    overlap = sat_overlap(ce, ego_ax, ag_c, ag_ax) & agent_valid
+    overlap = obb_overlap(ego_centre + shift, ego_unit, EGO_HALF, ag_centre, ag_unit, ag_half) & agent_valid
     active = overlap & moving
-    cos = _relative_cos(pos, heading, agent_xy)
+    cos = _relative_cos(pos, ego_unit, ag_centre)
     counts = (cos > COS_AHEAD) | (flag & ~(cos < COS_BEHIND))
     return active, counts
 
 
 def _ttc_setup(scene, states, areas, in_intersection):
-    boxes = ego_boxes(states)  # [K, T, 5]
+    """Per (proposal, step): ego box centre `[K, T, 2]`, heading unit vector `[K, T, 2]`, speed
+    `[K, T]`, dxy = speed * unit `[K, T, 2]`, flag (multiple lanes | off-road | rear axle in an
+    intersection) `[K, T]`; per (step, agent): agent unit vectors `[n_obs, A, 2]` and half extents."""
+    unit = heading_unit(states[..., HEADING])
+    centre = states[..., :2] + EGO_REAR_AXLE_TO_CENTER * unit
     speed = jnp.hypot(states[..., VX], states[..., VY])
-    dxy = jnp.stack([jnp.cos(states[..., HEADING]), jnp.sin(states[..., HEADING])], axis=-1) * speed[..., None]
+    dxy = unit * speed[..., None]
     flag = areas["multiple_lanes"] | areas["non_drivable"] | in_intersection  # [K, T]
-    return boxes, speed, dxy, flag
+    ag_unit = heading_unit(scene.agent_boxes[..., 2])
+    ag_half = scene.agent_boxes[..., 3:5] / 2.0
+    return centre, unit, speed, dxy, flag, ag_unit, ag_half
 
 
 def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
@@ -755,17 +754,15 @@ def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
     T = states.shape[1]
     n_obs = scene.agent_boxes.shape[0]
     n_start = T if num_start_steps is None else num_start_steps
-    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    centre, unit, speed, dxy, flag, ag_unit, ag_half = _ttc_setup(scene, states, areas, in_intersection)
     pt, ps = _ttc_pairs(n_start, n_obs)
-    ego_c, ego_ax = _box_frame(boxes)  # [K, T, 4, 2], [K, T, 2, 2]
-    ag_c, ag_ax = _box_frame(scene.agent_boxes)  # [n_obs, A, 4, 2], [n_obs, A, 2, 2]
 
     def event(t, s):
         obs = t + s
-        return _ttc_terms(ego_c[:, t, None], ego_ax[:, t, None], dxy[:, t, None], s[None, None],
-                          (speed[:, t] >= STOPPED_SPEED_TTC)[:, None], states[:, t, None, :2],
-                          states[:, t, None, HEADING], flag[:, t][:, None], ag_c[obs][None], ag_ax[obs][None],
-                          scene.agent_boxes[obs][None, :, :2], scene.agent_valid[obs][None])
+        return _ttc_terms(centre[:, t, None], unit[:, t, None], dxy[:, t, None], s[None, None],
+                          (speed[:, t] >= STOPPED_SPEED_TTC)[:, None], states[:, t, None, :2], flag[:, t][:, None],
+                          scene.agent_boxes[obs][None, :, :2], ag_unit[obs][None], ag_half[obs][None],
+                          scene.agent_valid[obs][None])
 
     return jax.lax.map(lambda ts: event(ts[0], ts[1]), jnp.stack([jnp.asarray(pt), jnp.asarray(ps)], -1))  # [E, K, A]
 
@@ -808,31 +805,29 @@ def time_to_collision(scene, states, areas, in_intersection, num_start_steps=Non
     K, T = states.shape[0], states.shape[1]
     n_obs, A = scene.agent_boxes.shape[0], scene.agent_boxes.shape[1]
     n_start = T if num_start_steps is None else num_start_steps
-    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    centre, unit, speed, dxy, flag, ag_unit, ag_half = _ttc_setup(scene, states, areas, in_intersection)
     pt, ps = _ttc_pairs(n_start, n_obs)
     obs = pt + ps
     ps_j = jnp.asarray(ps)
     moving = speed >= STOPPED_SPEED_TTC  # [K, T]
-    ego_c, ego_ax = _box_frame(boxes)
-    ag_c, ag_ax = _box_frame(scene.agent_boxes)
     agent_r = 0.5 * jnp.hypot(scene.agent_boxes[..., 3], scene.agent_boxes[..., 4])  # [n_obs, A]
     shift = dxy[:, pt] * (ps_j.astype(jnp.float32) * DT)[None, :, None]  # [K, E, 2]
-    centre = boxes[:, pt, :2] + shift
-    near = (_near(centre[:, :, None], EGO_RADIUS, scene.agent_boxes[obs][None, ..., :2], agent_r[obs][None])
+    near = (_near(centre[:, pt][:, :, None] + shift[:, :, None], EGO_RADIUS, scene.agent_boxes[obs][None, ..., :2],
+                  agent_r[obs][None])
             & scene.agent_valid[obs][None] & moving[:, pt][..., None])  # [K, E, A]
 
-    ego = dict(c=ego_c[:, pt], ax=ego_ax[:, pt], dxy=dxy[:, pt], moving=moving[:, pt], pos=states[:, pt, :2],
-               heading=states[:, pt, HEADING], flag=flag[:, pt])  # rows: proposals, [K, E, ...]
-    agent = dict(c=jnp.swapaxes(ag_c[obs], 0, 1), ax=jnp.swapaxes(ag_ax[obs], 0, 1),
-                 xy=jnp.swapaxes(scene.agent_boxes[obs, :, :2], 0, 1), valid=scene.agent_valid[obs].T,
+    ego = dict(c=centre[:, pt], u=unit[:, pt], dxy=dxy[:, pt], moving=moving[:, pt], pos=states[:, pt, :2],
+               flag=flag[:, pt])  # rows: proposals, [K, E, ...]
+    sw = lambda x: jnp.swapaxes(x[obs], 0, 1)
+    agent = dict(c=sw(scene.agent_boxes[..., :2]), u=sw(ag_unit), half=sw(ag_half), valid=scene.agent_valid[obs].T,
                  s=jnp.broadcast_to(ps_j, (A,) + ps_j.shape))  # rows: agents, [A, E, ...]
     return pair_min(_ttc_pair, jnp.any(near, axis=1), ego, agent)
 
 
 def _ttc_pair(e, g):
     """TTC of (proposal, agent) pairs over the events: leaves `[C, E, ...]`."""
-    active, counts = _ttc_terms(e["c"], e["ax"], e["dxy"], g["s"], e["moving"], e["pos"], e["heading"], e["flag"],
-                                g["c"], g["ax"], g["xy"], g["valid"])  # [C, E]
+    active, counts = _ttc_terms(e["c"], e["u"], e["dxy"], g["s"], e["moving"], e["pos"], e["flag"],
+                                g["c"], g["u"], g["half"], g["valid"])  # [C, E]
     return jnp.where(_ttc_reduce(active, counts, axis=1), 0.0, 1.0)
 
 

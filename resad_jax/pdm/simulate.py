@@ -10,10 +10,13 @@ scene's (ego frame at t = 0). Sampling: 41 states, t = 0.0 ... 4.0 s, dt = 0.1 s
 * :func:`fit_velocity_curvature`: the regularised least-squares velocity / curvature profiles
   of `batch_lqr_utils.get_velocity_curvature_profiles_with_derivatives_from_poses`. The
   velocity problem's normal matrix does not depend on the headings (cos^2 + sin^2 = 1), so its
-  pseudo-inverse is a constant precomputed in float64 on the host; the curvature problem is
-  solved per proposal in float32 with Jacobi scaling.
+  pseudo-inverse is a constant precomputed in float64 on the host; the curvature problem,
+  rewritten in the cumulative variable z = dt * curvature, has a tridiagonal SPD normal matrix
+  and is solved per proposal in O(N) (:func:`tridiagonal_spd_solve`, same minimiser).
 * :func:`lqr_command`: one step of `BatchLQRTracker.track_trajectory` (stopping P-controller,
-  one-step longitudinal LQR, 10-step lateral LQR).
+  one-step longitudinal LQR, 10-step lateral LQR; the horizon's affine error dynamics are
+  applied to the error directly instead of composing the matrices, the same numbers in exact
+  arithmetic).
 * :func:`bicycle_step`: `BatchKinematicBicycleModel.propagate_state` (Euler, first-order lags
   on acceleration (0.2 s) and steering (0.05 s), steering clipped to +-pi/3, vy = ay = 0).
 * :func:`simulate_poses` / :func:`simulate_trajectories`: the whole closed loop as a `lax.scan`.
@@ -124,29 +127,33 @@ def _velocity_fit_matrix(num_displacements: int, dt: float) -> np.ndarray:
     return np.linalg.pinv(ata + JERK_PENALTY * R.T @ R) @ coef.T
 
 
-def spd_solve(a, b):
-    """x with `a @ x = b` for symmetric positive definite `a` `[..., M, M]`, `b` `[..., M]`.
+def tridiagonal_spd_solve(off, diag, rhs, rel_floor: float = 1e-6):
+    """x with `T x = rhs` for a symmetric positive definite tridiagonal T: `diag [..., M]`,
+    `off [..., M - 1]` (T[i, i + 1] = T[i + 1, i] = off[i]), `rhs [..., M]`.
 
-    Gauss-Jordan elimination without pivoting (stable for SPD matrices), one `fori_loop` of M
-    vectorised row updates, pure jnp. Used instead of `jnp.linalg.solve` on purpose: the batched
-    LAPACK LU that XLA:CPU calls for it (`lapack_sgetrf_ffi`, jaxlib 0.10.2) splits the batch with
-    `ParallelBatchMap` over the intra-op pool and intermittently never gets its tasks run: the
-    batched scorer deadlocked (host thread in BlockUntilReady, the getrf thread on a
-    BlockingCounter, every pool worker idle), see resad_jax/pdm/README.md, "Deadlock".
+    Thomas algorithm (forward elimination, back substitution; no pivoting, stable for SPD), as
+    two unrolled sweeps of elementwise jnp ops. Deliberately no LAPACK: the batched
+    `jnp.linalg.solve` (`lapack_sgetrf_ffi`, split by `ParallelBatchMap` over the intra-op pool)
+    intermittently deadlocked XLA:CPU in jaxlib 0.10.2 (resad_jax/pdm/README.md, "Deadlock"). The pivots
+    of an SPD matrix are positive; each is floored at `rel_floor * diag` so that a matrix that is
+    singular to float32 (the curvature fit of a standing ego: v = 0, only the 1e-10 penalty on the
+    initial curvature) gives finite numbers (0 for rhs = 0, as the float64 solve) instead of 0 / 0.
     """
-    a = jnp.asarray(a)
-    M = a.shape[-1]
-    aug = jnp.concatenate([a, jnp.asarray(b, a.dtype)[..., None]], axis=-1)  # [..., M, M + 1]
-    rows = jnp.arange(M)
-
-    def body(k, aug):
-        row = jax.lax.dynamic_index_in_dim(aug, k, axis=-2, keepdims=False)  # [..., M + 1]
-        row = row / jax.lax.dynamic_index_in_dim(row, k, axis=-1, keepdims=True)
-        factor = jax.lax.dynamic_index_in_dim(aug, k, axis=-1, keepdims=False)  # [..., M]
-        eliminated = aug - factor[..., :, None] * row[..., None, :]
-        return jnp.where((rows == k)[:, None], row[..., None, :], eliminated)
-
-    return jax.lax.fori_loop(0, M, body, aug)[..., M]
+    M = diag.shape[-1]
+    pivot = lambda d, i: jnp.maximum(d, rel_floor * diag[..., i])
+    c_prime, d_prime = [], []
+    denom = pivot(diag[..., 0], 0)
+    c_prime.append(off[..., 0] / denom if M > 1 else None)
+    d_prime.append(rhs[..., 0] / denom)
+    for i in range(1, M):
+        denom = pivot(diag[..., i] - off[..., i - 1] * c_prime[i - 1], i)
+        c_prime.append(off[..., i] / denom if i < M - 1 else None)
+        d_prime.append((rhs[..., i] - off[..., i - 1] * d_prime[i - 1]) / denom)
+    x = [None] * M
+    x[M - 1] = d_prime[M - 1]
+    for i in range(M - 2, -1, -1):
+        x[i] = d_prime[i] - c_prime[i] * x[i + 1]
+    return jnp.stack(x, axis=-1)
 
 
 def fit_velocity_curvature(poses, dt: float = DT):
@@ -169,20 +176,20 @@ def fit_velocity_curvature(poses, dt: float = DT):
     v0, acc = x[..., 0], x[..., 1:]
     velocity = jnp.concatenate([v0[..., None], v0[..., None] + jnp.cumsum(acc * dt, axis=-1)], axis=-1)  # [..., M]
 
-    # curvature: A[k, 0] = v_k dt; A[k, j] = v_k dt^2 for 1 <= j <= k (k >= 1)
-    tri = jnp.asarray(np.tril(np.ones((M, M)), 0), jnp.float32)
-    col = jnp.asarray(np.r_[dt, np.full(M - 1, dt**2)], jnp.float32)
-    A = velocity[..., :, None] * tri * col  # [..., M, M]
+    # Curvature: NAVSIM solves min ||A x - dh||^2 + x' Q x with A[k, 0] = v_k dt and
+    # A[k, j] = v_k dt^2 (1 <= j <= k), x = (kappa_0, kappa rates). In z_k = dt kappa_k (the
+    # cumulative sum of col_j x_j) the same problem is sum_k (v_k z_k - dh_k)^2 + w_0 z_0^2 +
+    # sum_{j >= 1} w_j (z_j - z_{j-1})^2 with w_j = Q_j / col_j^2: its normal matrix is symmetric
+    # positive definite and tridiagonal, solved in O(M) (exactly the same minimiser).
+    col = np.r_[dt, np.full(M - 1, dt**2)]
     Q = np.full(M, CURVATURE_RATE_PENALTY)
     Q[0] = INITIAL_CURVATURE_PENALTY
-    normal = jnp.einsum("...ki,...kj->...ij", A, A) + jnp.diag(jnp.asarray(Q, jnp.float32))
-    rhs = jnp.einsum("...ki,...k->...i", A, dh)
-    d = jnp.sqrt(jnp.diagonal(normal, axis1=-2, axis2=-1))
-    scaled = normal / (d[..., :, None] * d[..., None, :])
-    y = spd_solve(scaled, rhs / d)
-    xc = y / d
-    k0, krate = xc[..., 0], xc[..., 1:]
-    curvature = jnp.concatenate([k0[..., None], k0[..., None] + jnp.cumsum(krate * dt, axis=-1)], axis=-1)
+    w = Q / col**2
+    w_next = np.r_[w[1:], 0.0]
+    diag = velocity**2 + jnp.asarray(w + w_next, jnp.float32)
+    off = jnp.broadcast_to(jnp.asarray(-w_next[:-1], jnp.float32), diag.shape[:-1] + (M - 1,))
+    z = tridiagonal_spd_solve(off, diag, velocity * dh)
+    curvature = z / dt
     return velocity, curvature
 
 
@@ -216,36 +223,23 @@ def lqr_command(state, ref_pose, ref_velocity, curvature_profile, dt: float = DT
     B_lon = TRACKING_HORIZON * dt
     lqr_accel = -1.0 / (B_lon * Q_LON * B_lon + R_LON) * B_lon * Q_LON * (v0 - ref_velocity)
 
-    # lateral: roll the affine dynamics over the horizon with v_k = v0 + k dt a
-    n = TRACKING_HORIZON
-    vel = v0[..., None] + lqr_accel[..., None] * dt * jnp.arange(n, dtype=jnp.float32)  # [..., n]
-
-    def step(carry, inp):
-        A, B, g = carry  # [..., 3, 3], [..., 3], [..., 3]
-        v, kappa = inp
-        # state matrix: I + [[0, v dt, 0], [0, 0, v dt / L], [0, 0, 0]]
+    # Lateral: NAVSIM composes the affine error dynamics over the horizon (A, B, g with
+    # e = A x0 + g); applying each step to the error itself gives the same e. Per step k, with
+    # v_k = v0 + k dt a: e0 += v_k dt e1, e1 += v_k dt / L e2 - v_k kappa_k dt; B likewise, +dt on
+    # its steering entry. Unrolled over the 10 steps, component-wise (one fused loop body).
+    e0, e1, e2 = lat_err, head_err, steer
+    b0 = b1 = jnp.zeros_like(v0)
+    b2 = jnp.zeros_like(v0)
+    for k in range(TRACKING_HORIZON):
+        v = v0 + lqr_accel * (dt * k)
         a01 = v * dt
         a12 = v * dt / wheel_base
-        A_new = A + jnp.stack([a01[..., None] * A[..., 1, :], a12[..., None] * A[..., 2, :],
-                               jnp.zeros_like(A[..., 2, :])], axis=-2)
-        B_new = B + jnp.stack([a01 * B[..., 1], a12 * B[..., 2], jnp.zeros_like(B[..., 2])], axis=-1)
-        B_new = B_new.at[..., 2].add(dt)
-        g_new = g + jnp.stack([a01 * g[..., 1], a12 * g[..., 2], jnp.zeros_like(g[..., 2])], axis=-1)
-        g_new = g_new.at[..., 1].add(-v * kappa * dt)
-        return (A_new, B_new, g_new), None
-
-    batch = v0.shape
-    A0 = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), batch + (3, 3))
-    B0 = jnp.zeros(batch + (3,), jnp.float32)
-    g0 = jnp.zeros(batch + (3,), jnp.float32)
-    (A, B, g), _ = jax.lax.scan(step, (A0, B0, g0), (jnp.moveaxis(vel, -1, 0), jnp.moveaxis(curvature_profile, -1, 0)))
-    x0 = jnp.stack([lat_err, head_err, steer], axis=-1)
-    e = jnp.einsum("...ij,...j->...i", A, x0) + g
-    e = jnp.concatenate([e[..., :1], wrap(e[..., 1:])], axis=-1)
-    q = jnp.asarray(Q_LAT, jnp.float32)
-    bq = B * q
-    inv = -1.0 / (jnp.sum(bq * B, axis=-1) + R_LAT)
-    steer_rate = inv * jnp.sum(bq * e, axis=-1)
+        e0, e1 = e0 + a01 * e1, e1 + a12 * e2 - v * curvature_profile[..., k] * dt
+        b0, b1, b2 = b0 + a01 * b1, b1 + a12 * b2, b2 + dt
+    e1, e2 = wrap(e1), wrap(e2)
+    q0, q1, q2 = (float(x) for x in Q_LAT)
+    inv = -1.0 / (q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2 + R_LAT)
+    steer_rate = inv * (q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2)
 
     accel = jnp.where(stop, stop_accel, lqr_accel)
     steer_rate = jnp.where(stop, 0.0, steer_rate)
