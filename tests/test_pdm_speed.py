@@ -223,3 +223,53 @@ def test_centerline_distance_chunked_equals_dense(scenes):
     np.testing.assert_array_equal((fast > M2.LK_DEVIATION_LIMIT)[clear], (dense > M2.LK_DEVIATION_LIMIT)[clear])
     assert (dense < M2.LK_DEVIATION_LIMIT).any() and (dense > M2.LK_DEVIATION_LIMIT).any()
     np.testing.assert_allclose(np.asarray(M2.centerline_distance(scene, pts[:50])), fast[:50], rtol=1e-5, atol=5e-5)  # eager: other rounding
+
+
+def _np_overlap_distance(a, b):
+    """float64 SAT margin of boxes a, b [5] (x, y, heading, length, width; length 0 allowed):
+    the largest gap over the 4 axes (> 0: separated by that much, <= 0: overlap / touch)."""
+    def corners(x):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        u, v = np.array([c, s]), np.array([-s, c])
+        return np.array([x[:2] + i * x[3] / 2 * u + j * x[4] / 2 * v for i, j in ((1, 1), (-1, 1), (-1, -1), (1, -1))])
+    ca, cb = corners(a), corners(b)
+    gap = -np.inf
+    for h in (a[2], a[2] + np.pi / 2, b[2], b[2] + np.pi / 2):
+        ax = np.array([np.cos(h), np.sin(h)])
+        pa, pb = ca @ ax, cb @ ax
+        gap = max(gap, pb.min() - pa.max(), pa.min() - pb.max())
+    return gap
+
+
+def test_obb_overlap_matches_float64_sat_batched_and_jit():
+    """`metrics.obb_overlap` (centre-distance SAT used by NC / TTC, also for the front bumper as a
+    zero-length box) against a float64 corner-projection SAT on random boxes (margins > 1e-4 m),
+    hand-derived touching cases, batched == looped, jit == eager."""
+    rng = np.random.default_rng(0)
+    n = 4000
+    a = np.stack([rng.uniform(-2.5, 2.5, n), rng.uniform(-2.5, 2.5, n), rng.uniform(-np.pi, np.pi, n),
+                  rng.choice([0.0, 1.0, 4.5], n), rng.uniform(0.5, 2.5, n)], -1)
+    b = np.stack([rng.uniform(-4, 4, n), rng.uniform(-4, 4, n), rng.uniform(-np.pi, np.pi, n),
+                  rng.uniform(0.3, 5.0, n), rng.uniform(0.3, 2.5, n)], -1)
+    gap = np.array([_np_overlap_distance(x, y) for x, y in zip(a, b)])
+    keep = np.abs(gap) > 1e-4
+    assert keep.sum() > 3900 and 0.2 < np.mean(gap[keep] <= 0) < 0.8
+
+    def f(a, b):
+        u = lambda x: M.heading_unit(x[..., 2])
+        return M.obb_overlap(a[..., :2], u(a), a[..., 3:5] / 2, b[..., :2], u(b), b[..., 3:5] / 2)
+
+    a32, b32 = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    got = np.asarray(jax.jit(f)(a32, b32))
+    np.testing.assert_array_equal(got[keep], (gap <= 0)[keep])
+    np.testing.assert_array_equal(np.asarray(f(a32, b32)), got)  # eager
+    looped = np.array([bool(jax.jit(f)(a32[i], b32[i])) for i in range(0, n, 97)])
+    np.testing.assert_array_equal(looped, got[::97])
+    # hand-derived: unit squares sharing an edge / a corner touch; 1 mm apart do not; a segment
+    # (length 0) ending exactly on a box edge touches it
+    sq = lambda x, y, h=0.0, l=1.0, w=1.0: jnp.array([x, y, h, l, w], jnp.float32)
+    cases = [(sq(0, 0), sq(1, 0), True), (sq(0, 0), sq(1, 1), True), (sq(0, 0), sq(1.001, 0), False),
+             (sq(0, 0, l=0.0, w=2.0), sq(0, 1.5), True), (sq(0, 0, l=0.0, w=2.0), sq(0, 1.51), False),
+             (sq(0, 0), sq(0, 0, h=np.pi / 4), True)]
+    for x, y, want in cases:
+        assert bool(f(x, y)) == want, (x, y)
