@@ -156,8 +156,8 @@ def _states(fixtures_dir, scene, name, k=48, seed=0):
 @jax.jit
 def _fast_and_dense(scene, states):
     co = M.ego_coords(states)
-    ar = M.ego_areas(scene, co)
-    ar_d = M.ego_areas_dense(scene, co)
+    ar = M.ego_areas(scene, co, rear_axle=states[..., :2])
+    ar_d = M.ego_areas_dense(scene, co, rear_axle=states[..., :2])
     rear = M.rear_axle_in_intersection(scene, states)
     return dict(
         areas=(ar, ar_d),

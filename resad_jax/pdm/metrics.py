@@ -6,7 +6,8 @@ scores, bool for masks). They follow NAVSIM v1.1 `pdm_scorer.py` / `pdm_comfort_
 
 * :func:`ego_coords` / :func:`ego_boxes`: Pacifica footprint per state (corners FL, RL, RR, FR
   and centre, as `state_array_to_coords_array`).
-* :func:`ego_areas`: `multiple_lanes`, `non_drivable`, `oncoming`, `in_intersection` per step.
+* :func:`ego_areas`: `multiple_lanes`, `non_drivable`, `oncoming`, `centre_in_intersection`
+  (and `rear_in_intersection`) per step, in one point-in-polygon pass.
 * :func:`no_at_fault_collision` (NC, {0, 0.5, 1}), :func:`drivable_area_compliance` (DAC),
   :func:`driving_direction_compliance` (DDC, weight 0 in v1), :func:`raw_progress`,
   :func:`ego_progress_v1` (EP), :func:`time_to_collision` (TTC), :func:`comfort_v1` (C).
@@ -208,10 +209,11 @@ def _xor_reduce(x, axis):
     return jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_xor, (axis,))
 
 
-def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count):
     """The crossing loop of :func:`polygon_local_bits` for one flat set of points: edges `[E', 4]`,
-    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, max_count `[W_l]`
-    (slots per word to visit: each local word runs its own loop). Each iteration gathers only its
+    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, cell_count
+    `[NC', W_l]` (filled slots per cell and local word; each word runs its own loop, as many
+    iterations as the fullest cell among these points needs). Each iteration gathers only its
     `GRID_CHUNK` slots of the points' cells (one packed int32 per slot: edge index * 32 + bit)."""
     cap = grid_cells.shape[-1]
     region = cap // wl
@@ -234,7 +236,7 @@ def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside,
             hit = crosses & (px < x_at) & fresh
             return acc ^ _xor_reduce(jnp.where(hit, jnp.left_shift(jnp.uint32(1), b), jnp.uint32(0)), 0)
 
-        n_iter = jnp.minimum((max_count[j] + chunk - 1) // chunk, -(-region // chunk))
+        n_iter = jnp.minimum((jnp.max(cell_count[cell, j]) + chunk - 1) // chunk, -(-region // chunk))
         return jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0],), jnp.uint32))
 
     bits = jnp.stack([word_bits(j) for j in range(wl)], axis=-1)
@@ -248,30 +250,30 @@ def _local_bits_core(wl: int):
     unbatched, which XLA runs much faster than batched gathers. Same numbers either way."""
 
     @jax.custom_batching.custom_vmap
-    def core(edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+    def core(edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count):
         n = cell.shape[0]
         blk = _point_block()
         if n <= blk:
-            return _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count)
+            return _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count)
         nb = -(-n // blk)
         pad = nb * blk - n
         padf = lambda x: jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((nb, blk) + x.shape[1:])
-        out = jax.lax.map(lambda a: _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, a[0], a[1], a[2], max_count),
+        out = jax.lax.map(lambda a: _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, a[0], a[1], a[2], cell_count),
                           (padf(cell), padf(p), padf(inside)))
         return out.reshape(nb * blk, -1)[:n]
 
     @core.def_vmap
-    def _rule(axis_size, in_batched, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+    def _rule(axis_size, in_batched, edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count):
         B = axis_size
         bc = lambda x, b: x if b else jnp.broadcast_to(x, (B,) + x.shape)
-        edges, grid_cells, grid_slot_bit, cell, p, inside, max_count = (
-            bc(x, b) for x, b in zip((edges, grid_cells, grid_slot_bit, cell, p, inside, max_count), in_batched))
+        edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count = (
+            bc(x, b) for x, b in zip((edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count), in_batched))
         E1, NC, N = edges.shape[1], grid_cells.shape[1], cell.shape[1]
         off_e = (jnp.arange(B, dtype=jnp.int32) * E1)[:, None, None]
         cells_flat = (grid_cells.astype(jnp.int32) + off_e).reshape(B * NC, -1)
         cell_flat = (cell + (jnp.arange(B, dtype=jnp.int32) * NC)[:, None]).reshape(-1)
         out = core(edges.reshape(B * E1, 4), cells_flat, grid_slot_bit.reshape(B * NC, -1), cell_flat,
-                   p.reshape(B * N, 2), inside.reshape(-1), jnp.max(max_count, axis=0))
+                   p.reshape(B * N, 2), inside.reshape(-1), cell_count.reshape(B * NC, -1))
         return out.reshape(B, N, -1), True
 
     return core
@@ -295,8 +297,11 @@ def polygon_local_bits(scene, points):
     ij = jnp.clip(jnp.floor(rel).astype(jnp.int32), 0, shape - 1)
     cell = ij[:, 1] * shape[0] + ij[:, 0]
     wl = scene.grid_map.shape[-1] // 32
-    bits = _local_bits_core(wl)(_edges_flat(scene), scene.grid_cells, scene.grid_slot_bit, cell, p, inside,
-                                scene.grid_max_count)
+    edges = _edges_flat(scene)
+    region = scene.grid_cells.shape[-1] // wl
+    filled = (scene.grid_cells.astype(jnp.int32) < edges.shape[0] - 1).reshape(-1, wl, region)  # unused: sentinel
+    cell_count = jnp.sum(filled, axis=-1, dtype=jnp.int32)  # [NC, W_l] (slots fill each word's region from its start)
+    bits = _local_bits_core(wl)(edges, scene.grid_cells, scene.grid_slot_bit, cell, p, inside, cell_count)
     return bits.reshape(lead + (wl,)), cell.reshape(lead)
 
 
@@ -342,6 +347,36 @@ def to_global_bits(scene, bits, cell, lo: int, n: int):
     return jnp.stack(out, axis=-1)
 
 
+def selected_global_bits(scene, bits, cell, selected, lo: int, n: int):
+    """Like :func:`to_global_bits` for the polygons with `selected [P + L]` only (global ids in
+    [lo, lo + n)): `[..., ceil(n / 32)]` uint32. Visits the set bits one at a time (a point lies in
+    a handful of lanes) instead of all 32 W_l local slots: as many iterations as the most
+    memberships of any point. Same bits as `to_global_bits(...) & polygon_words(selected[lo:lo+n])`."""
+    lead = bits.shape[:-1]
+    wl = bits.shape[-1]
+    nw = -(-n // 32)
+    lb = (bits & cell_masks(scene, selected)[cell]).reshape(-1, wl)  # [N, W_l]
+    cells = cell.reshape(-1)
+    gmap = scene.grid_map.astype(jnp.int32)
+    rounds = jnp.max(jnp.sum(jax.lax.population_count(lb).astype(jnp.int32), axis=-1))
+
+    def body(_, carry):
+        lb, out = carry
+        first = jnp.argmax(lb != 0, axis=-1)  # the first word with a bit left (0 if none)
+        w = jnp.take_along_axis(lb, first[:, None], axis=-1)[:, 0]
+        low = w & (~w + jnp.uint32(1))  # lowest set bit
+        has = w != 0
+        idx = jax.lax.population_count(low - jnp.uint32(1)).astype(jnp.int32)  # its position
+        g = jnp.clip(gmap[cells, first * 32 + idx] - lo, 0, n - 1)
+        bit = jnp.where(has, jnp.left_shift(jnp.uint32(1), (g % 32).astype(jnp.uint32)), jnp.uint32(0))
+        out = out | jnp.where(jnp.arange(nw)[None, :] == (g // 32)[:, None], bit[:, None], jnp.uint32(0))
+        lb = lb & jnp.where(jnp.arange(wl)[None, :] == first[:, None], ~low[:, None], jnp.uint32(0xFFFFFFFF))
+        return lb, out
+
+    _, out = jax.lax.fori_loop(0, rounds, body, (lb, jnp.zeros((lb.shape[0], nw), jnp.uint32)))
+    return out.reshape(lead + (nw,))
+
+
 def polygon_bits(scene, points):
     """`[..., W]` uint32 global bit sets (bit p: inside area polygon p; bit P + l: inside lane
     polygon l) of `points [..., 2]` (:func:`polygon_local_bits` translated)."""
@@ -349,31 +384,42 @@ def polygon_bits(scene, points):
     return to_global_bits(scene, bits, cell, 0, scene.area_polygons.shape[0] + scene.lane_polygons.shape[0])
 
 
-def ego_areas(scene, coords):
-    """Per-step ego areas (NAVSIM `_calculate_ego_area` + the TTC intersection test).
+def ego_areas(scene, coords, rear_axle=None):
+    """Per-step ego areas (NAVSIM `_calculate_ego_area`, plus the intersection tests of TTC and v2).
 
     Args:
       coords: `[..., T, 5, 2]` from :func:`ego_coords`.
+      rear_axle: optional `[..., T, 2]` rear-axle positions (`states[..., :2]`), tested in the same
+        point-in-polygon pass.
     Returns:
       dict of `[..., T]` bool: `multiple_lanes` (corners in > 1 lane / lane-connector polygon and
       no single one holds all 4), `non_drivable` (some corner in no roadblock / intersection /
-      car-park polygon), `oncoming` (centre in no on-route lane or lane connector). The rear-axle
-      intersection test of TTC is :func:`rear_axle_in_intersection`. Computed from
-      :func:`polygon_local_bits` (same result as :func:`ego_areas_dense`).
+      car-park polygon), `oncoming` (centre in no on-route lane or lane connector),
+      `centre_in_intersection` (box centre in an INTERSECTION polygon: v2's DDC / LK) and, with
+      `rear_axle`, `rear_in_intersection` (TTC's `is_in_layer`, as
+      :func:`rear_axle_in_intersection`). Computed from one :func:`polygon_local_bits` pass (same
+      result as :func:`ego_areas_dense`).
     """
     P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
-    bits, cell = polygon_local_bits(scene, coords)  # [..., T, 5, W_l], [..., T, 5]
+    pts = coords if rear_axle is None else jnp.concatenate([coords, rear_axle[..., None, :]], axis=-2)
+    bits, cell = polygon_local_bits(scene, pts)  # [..., T, 5 (+1), W_l], [..., T, 5 (+1)]
     in_area = inside_selected(scene, bits[..., CORNERS, :], cell[..., CORNERS], _global_selection(scene, area_sel=scene.area_valid))
     on_route = inside_selected(scene, bits[..., CENTER, :], cell[..., CENTER],
                                _global_selection(scene, lane_sel=scene.lane_valid & scene.lane_on_route))
-    lanes = to_global_bits(scene, bits[..., CORNERS, :], cell[..., CORNERS], P, L)  # [..., T, 4, LW]
-    lanes = lanes & polygon_words(scene.lane_valid)
+    lanes = selected_global_bits(scene, bits[..., CORNERS, :], cell[..., CORNERS],
+                                 _global_selection(scene, lane_sel=scene.lane_valid), P, L)  # [..., T, 4, LW]
     union = functools.reduce(jnp.bitwise_or, [lanes[..., i, :] for i in range(4)])
     inter = functools.reduce(jnp.bitwise_and, [lanes[..., i, :] for i in range(4)])
     n_lanes_touched = jnp.sum(jax.lax.population_count(union).astype(jnp.int32), axis=-1)
     multiple = (n_lanes_touched > 1) & ~jnp.any(inter != 0, axis=-1)
     non_drivable = ~jnp.all(in_area, axis=-1)
-    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=~on_route)
+    isec = cell_masks(scene, intersection_selection(scene))  # [NC, W_l]
+    in_isec = lambda i: jnp.any((bits[..., i, :] & isec[cell[..., i]]) != 0, axis=-1)
+    out = dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=~on_route,
+               centre_in_intersection=in_isec(CENTER))
+    if rear_axle is not None:
+        out["rear_in_intersection"] = in_isec(CENTER + 1)
+    return out
 
 
 def polygon_words(selected):
@@ -385,7 +431,7 @@ def polygon_words(selected):
     return jnp.sum(jnp.where(sel, vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
 
 
-def ego_areas_dense(scene, coords):
+def ego_areas_dense(scene, coords, rear_axle=None):
     """Reference of :func:`ego_areas` with the bbox-pruned per-polygon counts (tests)."""
     L, P = scene.lane_polygons.shape[0], scene.area_polygons.shape[0]
     in_lane = points_in_edge_blocks_grouped(coords, scene.lane_edge_blocks, scene.lane_block_owner, L, scene.lane_valid)  # [..., T, 5, L]
@@ -396,7 +442,12 @@ def ego_areas_dense(scene, coords):
     multiple = (n_lanes_touched > 1) & ~any_lane_all4
     non_drivable = ~jnp.all(jnp.any(in_area[..., CORNERS, :], axis=-1), axis=-1)
     oncoming = ~jnp.any(in_lane[..., CENTER, :] & scene.lane_on_route, axis=-1)
-    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming)
+    isec = scene.area_valid & (scene.area_kind == AREA_INTERSECTION)
+    out = dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming,
+               centre_in_intersection=jnp.any(in_area[..., CENTER, :] & isec, axis=-1))
+    if rear_axle is not None:
+        out["rear_in_intersection"] = rear_axle_in_intersection_dense(scene, rear_axle)
+    return out
 
 
 def intersection_selection(scene):

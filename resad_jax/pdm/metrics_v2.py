@@ -307,9 +307,9 @@ def simulate_previous(scene, previous_trajectories):
 def v2_submetrics(scene, states):
     """NC, DAC, DDC, TLC, TTC, LK and raw progress `[K]` of simulated states `[K, 41, 11]`."""
     coords = M.ego_coords(states)
-    areas = M.ego_areas(scene, coords)
-    centre_isec = centre_in_intersection(scene, coords)
-    rear_isec = M.rear_axle_in_intersection(scene, states)
+    areas = M.ego_areas(scene, coords, rear_axle=states[..., :2])
+    centre_isec = areas["centre_in_intersection"]
+    rear_isec = areas["rear_in_intersection"]
     return dict(
         nc=M.no_at_fault_collision(scene, states, coords, areas),
         dac=M.drivable_area_compliance(areas),

@@ -1079,8 +1079,8 @@ def score_proposals(scene, poses, version="v1"):
     Same values as :func:`score_proposals_reference` (the plain `metrics` / `metrics_v2` calls), with
     PDM-Closed-specific shortcuts: NC and TTC are evaluated over the observed agents only (agent
     chunks, see :func:`agent_chunked_min`), TLC over the compacted red-light edges (the forecast's
-    lights are constant), LK in closed form, and the centre-in-intersection test with the
-    edge-block point-in-polygon of `metrics.rear_axle_in_intersection`.
+    lights are constant), LK in closed form, and both intersection tests (rear axle, box
+    centre) in the same point-in-polygon pass as the ego areas (`metrics.ego_areas(rear_axle=)`).
 
     Args:
       scene: the scene to score against (PDM-Closed uses `forecast_scene(scene, collided)`).
@@ -1098,16 +1098,12 @@ def score_proposals(scene, poses, version="v1"):
     states = simulate_poses(poses, scene.ego_state)
     K = states.shape[0]
     coords = M.ego_coords(states)
-    areas = M.ego_areas(scene, coords)
+    areas = M.ego_areas(scene, coords, rear_axle=states[..., :2])  # + both intersection tests, one pass
     present = jnp.any(scene.agent_valid, axis=0)
     nc = agent_chunked_min(scene, present, lambda s: M.no_at_fault_collision(s, states, coords, areas), (K,))
     dac = M.drivable_area_compliance(areas)
     progress = M.raw_progress(scene, coords)
-    if version == "v1":
-        rear_in_isec = M.rear_axle_in_intersection(scene, states)
-    else:  # rear axle and box centre in one point-in-polygon pass
-        both = M.rear_axle_in_intersection(scene, jnp.stack([states[..., :2], coords[..., M.CENTER, :]], -2))
-        rear_in_isec, centre_in_isec = both[..., 0], both[..., 1]
+    rear_in_isec, centre_in_isec = areas["rear_in_intersection"], areas["centre_in_intersection"]
     out = dict(nc=nc, dac=dac, states=states, progress=progress)
     if version == "v1":
         multiplier = nc * dac
@@ -1149,11 +1145,11 @@ def score_proposals_reference(scene, poses, version="v1"):
 
     states = simulate_poses(poses, scene.ego_state)
     coords = M.ego_coords(states)
-    areas = M.ego_areas(scene, coords)
+    areas = M.ego_areas(scene, coords, rear_axle=states[..., :2])
     nc = M.no_at_fault_collision(scene, states, coords, areas)
     dac = M.drivable_area_compliance(areas)
     progress = M.raw_progress(scene, coords)
-    rear_in_isec = M.rear_axle_in_intersection(scene, states)
+    rear_in_isec = areas["rear_in_intersection"]
     out = dict(nc=nc, dac=dac, states=states, progress=progress)
     if version == "v1":
         multiplier = nc * dac
@@ -1163,7 +1159,7 @@ def score_proposals_reference(scene, poses, version="v1"):
     elif version == "v2":
         from resad_jax.pdm import metrics_v2 as M2
 
-        centre_in_isec = M2.centre_in_intersection(scene, coords)
+        centre_in_isec = areas["centre_in_intersection"]
         ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
         tlc = M2.traffic_light_compliance(scene, coords)
         multiplier = nc * dac * ddc * tlc

@@ -51,8 +51,8 @@ def evaluate_states_v1(scene, states):
     Returns dict of `[K]`: nc, dac, ddc, ttc, c, progress (raw, m).
     """
     coords = M.ego_coords(states)
-    areas = M.ego_areas(scene, coords)
-    in_inter = M.rear_axle_in_intersection(scene, states)
+    areas = M.ego_areas(scene, coords, rear_axle=states[..., :2])
+    in_inter = areas["rear_in_intersection"]
     nc = M.no_at_fault_collision(scene, states, coords, areas)
     dac = M.drivable_area_compliance(areas)
     ddc = M.driving_direction_compliance(coords, areas)
