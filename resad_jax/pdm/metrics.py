@@ -6,7 +6,8 @@ scores, bool for masks). They follow NAVSIM v1.1 `pdm_scorer.py` / `pdm_comfort_
 
 * :func:`ego_coords` / :func:`ego_boxes`: Pacifica footprint per state (corners FL, RL, RR, FR
   and centre, as `state_array_to_coords_array`).
-* :func:`ego_areas`: `multiple_lanes`, `non_drivable`, `oncoming`, `in_intersection` per step.
+* :func:`ego_areas`: `multiple_lanes`, `non_drivable`, `oncoming`, `centre_in_intersection`
+  (and `rear_in_intersection`) per step, in one point-in-polygon pass.
 * :func:`no_at_fault_collision` (NC, {0, 0.5, 1}), :func:`drivable_area_compliance` (DAC),
   :func:`driving_direction_compliance` (DDC, weight 0 in v1), :func:`raw_progress`,
   :func:`ego_progress_v1` (EP), :func:`time_to_collision` (TTC), :func:`comfort_v1` (C).
@@ -208,24 +209,26 @@ def _xor_reduce(x, axis):
     return jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_xor, (axis,))
 
 
-def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count):
     """The crossing loop of :func:`polygon_local_bits` for one flat set of points: edges `[E', 4]`,
-    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, max_count `[W_l]`
-    (slots per word to visit: each local word runs its own loop)."""
+    grid_cells / grid_slot_bit `[NC', CAP]`, cell `[N]`, p `[N, 2]`, inside `[N]`, cell_count
+    `[NC', W_l]` (filled slots per cell and local word; each word runs its own loop, as many
+    iterations as the fullest cell among these points needs). Each iteration gathers only its
+    `GRID_CHUNK` slots of the points' cells (one packed int32 per slot: edge index * 32 + bit)."""
     cap = grid_cells.shape[-1]
     region = cap // wl
     chunk = min(GRID_CHUNK, region)
-    rows = grid_cells[cell].T  # [CAP, N] (slots major: the reductions run over contiguous rows)
-    sbit = grid_slot_bit[cell].T
+    packed = grid_cells.astype(jnp.int32) * 32 + grid_slot_bit.astype(jnp.int32)  # [NC', CAP]
     px, py = p[None, :, 0], p[None, :, 1]
 
     def word_bits(j):
         def body(c, acc):
             start = jnp.minimum(c * chunk, region - chunk)
             fresh = (start + jnp.arange(chunk) >= c * chunk)[:, None]  # the last, clamped chunk: skip done slots
-            idx = jax.lax.dynamic_slice_in_dim(rows, j * region + start, chunk, axis=0).astype(jnp.int32)  # [chunk, N]
-            b = jax.lax.dynamic_slice_in_dim(sbit, j * region + start, chunk, axis=0).astype(jnp.uint32)
-            e = edges[idx]
+            tbl = jax.lax.dynamic_slice_in_dim(packed, j * region + start, chunk, axis=1)  # [NC', chunk]
+            slot = tbl[cell].T  # [chunk, N] (slots major: the reduction runs over contiguous rows)
+            e = edges[slot >> 5]
+            b = (slot & 31).astype(jnp.uint32)
             x1, y1, x2, y2 = e[..., 0], e[..., 1], e[..., 2], e[..., 3]
             crosses = (y1 > py) != (y2 > py)
             dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
@@ -233,7 +236,7 @@ def _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside,
             hit = crosses & (px < x_at) & fresh
             return acc ^ _xor_reduce(jnp.where(hit, jnp.left_shift(jnp.uint32(1), b), jnp.uint32(0)), 0)
 
-        n_iter = jnp.minimum((max_count[j] + chunk - 1) // chunk, -(-region // chunk))
+        n_iter = jnp.minimum((jnp.max(cell_count[cell, j]) + chunk - 1) // chunk, -(-region // chunk))
         return jax.lax.fori_loop(0, n_iter, body, jnp.zeros((p.shape[0],), jnp.uint32))
 
     bits = jnp.stack([word_bits(j) for j in range(wl)], axis=-1)
@@ -247,30 +250,30 @@ def _local_bits_core(wl: int):
     unbatched, which XLA runs much faster than batched gathers. Same numbers either way."""
 
     @jax.custom_batching.custom_vmap
-    def core(edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+    def core(edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count):
         n = cell.shape[0]
         blk = _point_block()
         if n <= blk:
-            return _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count)
+            return _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count)
         nb = -(-n // blk)
         pad = nb * blk - n
         padf = lambda x: jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((nb, blk) + x.shape[1:])
-        out = jax.lax.map(lambda a: _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, a[0], a[1], a[2], max_count),
+        out = jax.lax.map(lambda a: _local_bits_unbatched(wl, edges, grid_cells, grid_slot_bit, a[0], a[1], a[2], cell_count),
                           (padf(cell), padf(p), padf(inside)))
         return out.reshape(nb * blk, -1)[:n]
 
     @core.def_vmap
-    def _rule(axis_size, in_batched, edges, grid_cells, grid_slot_bit, cell, p, inside, max_count):
+    def _rule(axis_size, in_batched, edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count):
         B = axis_size
         bc = lambda x, b: x if b else jnp.broadcast_to(x, (B,) + x.shape)
-        edges, grid_cells, grid_slot_bit, cell, p, inside, max_count = (
-            bc(x, b) for x, b in zip((edges, grid_cells, grid_slot_bit, cell, p, inside, max_count), in_batched))
+        edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count = (
+            bc(x, b) for x, b in zip((edges, grid_cells, grid_slot_bit, cell, p, inside, cell_count), in_batched))
         E1, NC, N = edges.shape[1], grid_cells.shape[1], cell.shape[1]
         off_e = (jnp.arange(B, dtype=jnp.int32) * E1)[:, None, None]
         cells_flat = (grid_cells.astype(jnp.int32) + off_e).reshape(B * NC, -1)
         cell_flat = (cell + (jnp.arange(B, dtype=jnp.int32) * NC)[:, None]).reshape(-1)
         out = core(edges.reshape(B * E1, 4), cells_flat, grid_slot_bit.reshape(B * NC, -1), cell_flat,
-                   p.reshape(B * N, 2), inside.reshape(-1), jnp.max(max_count, axis=0))
+                   p.reshape(B * N, 2), inside.reshape(-1), cell_count.reshape(B * NC, -1))
         return out.reshape(B, N, -1), True
 
     return core
@@ -294,8 +297,11 @@ def polygon_local_bits(scene, points):
     ij = jnp.clip(jnp.floor(rel).astype(jnp.int32), 0, shape - 1)
     cell = ij[:, 1] * shape[0] + ij[:, 0]
     wl = scene.grid_map.shape[-1] // 32
-    bits = _local_bits_core(wl)(_edges_flat(scene), scene.grid_cells, scene.grid_slot_bit, cell, p, inside,
-                                scene.grid_max_count)
+    edges = _edges_flat(scene)
+    region = scene.grid_cells.shape[-1] // wl
+    filled = (scene.grid_cells.astype(jnp.int32) < edges.shape[0] - 1).reshape(-1, wl, region)  # unused: sentinel
+    cell_count = jnp.sum(filled, axis=-1, dtype=jnp.int32)  # [NC, W_l] (slots fill each word's region from its start)
+    bits = _local_bits_core(wl)(edges, scene.grid_cells, scene.grid_slot_bit, cell, p, inside, cell_count)
     return bits.reshape(lead + (wl,)), cell.reshape(lead)
 
 
@@ -341,6 +347,36 @@ def to_global_bits(scene, bits, cell, lo: int, n: int):
     return jnp.stack(out, axis=-1)
 
 
+def selected_global_bits(scene, bits, cell, selected, lo: int, n: int):
+    """Like :func:`to_global_bits` for the polygons with `selected [P + L]` only (global ids in
+    [lo, lo + n)): `[..., ceil(n / 32)]` uint32. Visits the set bits one at a time (a point lies in
+    a handful of lanes) instead of all 32 W_l local slots: as many iterations as the most
+    memberships of any point. Same bits as `to_global_bits(...) & polygon_words(selected[lo:lo+n])`."""
+    lead = bits.shape[:-1]
+    wl = bits.shape[-1]
+    nw = -(-n // 32)
+    lb = (bits & cell_masks(scene, selected)[cell]).reshape(-1, wl)  # [N, W_l]
+    cells = cell.reshape(-1)
+    gmap = scene.grid_map.astype(jnp.int32)
+    rounds = jnp.max(jnp.sum(jax.lax.population_count(lb).astype(jnp.int32), axis=-1))
+
+    def body(_, carry):
+        lb, out = carry
+        first = jnp.argmax(lb != 0, axis=-1)  # the first word with a bit left (0 if none)
+        w = jnp.take_along_axis(lb, first[:, None], axis=-1)[:, 0]
+        low = w & (~w + jnp.uint32(1))  # lowest set bit
+        has = w != 0
+        idx = jax.lax.population_count(low - jnp.uint32(1)).astype(jnp.int32)  # its position
+        g = jnp.clip(gmap[cells, first * 32 + idx] - lo, 0, n - 1)
+        bit = jnp.where(has, jnp.left_shift(jnp.uint32(1), (g % 32).astype(jnp.uint32)), jnp.uint32(0))
+        out = out | jnp.where(jnp.arange(nw)[None, :] == (g // 32)[:, None], bit[:, None], jnp.uint32(0))
+        lb = lb & jnp.where(jnp.arange(wl)[None, :] == first[:, None], ~low[:, None], jnp.uint32(0xFFFFFFFF))
+        return lb, out
+
+    _, out = jax.lax.fori_loop(0, rounds, body, (lb, jnp.zeros((lb.shape[0], nw), jnp.uint32)))
+    return out.reshape(lead + (nw,))
+
+
 def polygon_bits(scene, points):
     """`[..., W]` uint32 global bit sets (bit p: inside area polygon p; bit P + l: inside lane
     polygon l) of `points [..., 2]` (:func:`polygon_local_bits` translated)."""
@@ -348,31 +384,42 @@ def polygon_bits(scene, points):
     return to_global_bits(scene, bits, cell, 0, scene.area_polygons.shape[0] + scene.lane_polygons.shape[0])
 
 
-def ego_areas(scene, coords):
-    """Per-step ego areas (NAVSIM `_calculate_ego_area` + the TTC intersection test).
+def ego_areas(scene, coords, rear_axle=None):
+    """Per-step ego areas (NAVSIM `_calculate_ego_area`, plus the intersection tests of TTC and v2).
 
     Args:
       coords: `[..., T, 5, 2]` from :func:`ego_coords`.
+      rear_axle: optional `[..., T, 2]` rear-axle positions (`states[..., :2]`), tested in the same
+        point-in-polygon pass.
     Returns:
       dict of `[..., T]` bool: `multiple_lanes` (corners in > 1 lane / lane-connector polygon and
       no single one holds all 4), `non_drivable` (some corner in no roadblock / intersection /
-      car-park polygon), `oncoming` (centre in no on-route lane or lane connector). The rear-axle
-      intersection test of TTC is :func:`rear_axle_in_intersection`. Computed from
-      :func:`polygon_local_bits` (same result as :func:`ego_areas_dense`).
+      car-park polygon), `oncoming` (centre in no on-route lane or lane connector),
+      `centre_in_intersection` (box centre in an INTERSECTION polygon: v2's DDC / LK) and, with
+      `rear_axle`, `rear_in_intersection` (TTC's `is_in_layer`, as
+      :func:`rear_axle_in_intersection`). Computed from one :func:`polygon_local_bits` pass (same
+      result as :func:`ego_areas_dense`).
     """
     P, L = scene.area_polygons.shape[0], scene.lane_polygons.shape[0]
-    bits, cell = polygon_local_bits(scene, coords)  # [..., T, 5, W_l], [..., T, 5]
+    pts = coords if rear_axle is None else jnp.concatenate([coords, rear_axle[..., None, :]], axis=-2)
+    bits, cell = polygon_local_bits(scene, pts)  # [..., T, 5 (+1), W_l], [..., T, 5 (+1)]
     in_area = inside_selected(scene, bits[..., CORNERS, :], cell[..., CORNERS], _global_selection(scene, area_sel=scene.area_valid))
     on_route = inside_selected(scene, bits[..., CENTER, :], cell[..., CENTER],
                                _global_selection(scene, lane_sel=scene.lane_valid & scene.lane_on_route))
-    lanes = to_global_bits(scene, bits[..., CORNERS, :], cell[..., CORNERS], P, L)  # [..., T, 4, LW]
-    lanes = lanes & polygon_words(scene.lane_valid)
+    lanes = selected_global_bits(scene, bits[..., CORNERS, :], cell[..., CORNERS],
+                                 _global_selection(scene, lane_sel=scene.lane_valid), P, L)  # [..., T, 4, LW]
     union = functools.reduce(jnp.bitwise_or, [lanes[..., i, :] for i in range(4)])
     inter = functools.reduce(jnp.bitwise_and, [lanes[..., i, :] for i in range(4)])
     n_lanes_touched = jnp.sum(jax.lax.population_count(union).astype(jnp.int32), axis=-1)
     multiple = (n_lanes_touched > 1) & ~jnp.any(inter != 0, axis=-1)
     non_drivable = ~jnp.all(in_area, axis=-1)
-    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=~on_route)
+    isec = cell_masks(scene, intersection_selection(scene))  # [NC, W_l]
+    in_isec = lambda i: jnp.any((bits[..., i, :] & isec[cell[..., i]]) != 0, axis=-1)
+    out = dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=~on_route,
+               centre_in_intersection=in_isec(CENTER))
+    if rear_axle is not None:
+        out["rear_in_intersection"] = in_isec(CENTER + 1)
+    return out
 
 
 def polygon_words(selected):
@@ -384,7 +431,7 @@ def polygon_words(selected):
     return jnp.sum(jnp.where(sel, vals, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)
 
 
-def ego_areas_dense(scene, coords):
+def ego_areas_dense(scene, coords, rear_axle=None):
     """Reference of :func:`ego_areas` with the bbox-pruned per-polygon counts (tests)."""
     L, P = scene.lane_polygons.shape[0], scene.area_polygons.shape[0]
     in_lane = points_in_edge_blocks_grouped(coords, scene.lane_edge_blocks, scene.lane_block_owner, L, scene.lane_valid)  # [..., T, 5, L]
@@ -395,7 +442,12 @@ def ego_areas_dense(scene, coords):
     multiple = (n_lanes_touched > 1) & ~any_lane_all4
     non_drivable = ~jnp.all(jnp.any(in_area[..., CORNERS, :], axis=-1), axis=-1)
     oncoming = ~jnp.any(in_lane[..., CENTER, :] & scene.lane_on_route, axis=-1)
-    return dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming)
+    isec = scene.area_valid & (scene.area_kind == AREA_INTERSECTION)
+    out = dict(multiple_lanes=multiple, non_drivable=non_drivable, oncoming=oncoming,
+               centre_in_intersection=jnp.any(in_area[..., CENTER, :] & isec, axis=-1))
+    if rear_axle is not None:
+        out["rear_in_intersection"] = rear_axle_in_intersection_dense(scene, rear_axle)
+    return out
 
 
 def intersection_selection(scene):
@@ -426,71 +478,61 @@ def rear_axle_in_intersection_dense(scene, states):
 # --------------------------------------------------------------------------
 
 
-def _relative_cos(ego_xy, ego_heading, agent_xy):
-    """cos of nuPlan's get_agent_relative_angle (the angle between the ego heading and the
-    ego -> agent vector); NaN when the points coincide, where every angle test is False (as nuPlan)."""
+def _relative_cos(ego_xy, ego_unit, agent_xy):
+    """cos of nuPlan's get_agent_relative_angle (the angle between the ego heading, as the unit
+    vector `ego_unit [..., 2]`, and the ego -> agent vector); NaN when the points coincide, where
+    every angle test is False (as nuPlan)."""
     d = agent_xy - ego_xy
     n = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    return (jnp.cos(ego_heading) * d[..., 0] + jnp.sin(ego_heading) * d[..., 1]) / n
+    return (ego_unit[..., 0] * d[..., 0] + ego_unit[..., 1] * d[..., 1]) / n
 
 
 COS_AHEAD = float(np.cos(AHEAD_ANGLE))  # angle < 30 deg  <=>  cos > cos(30 deg)
 COS_BEHIND = float(np.cos(BEHIND_ANGLE))  # angle > 150 deg <=>  cos < cos(150 deg)
+EGO_HALF = (EGO_LENGTH / 2.0, EGO_WIDTH / 2.0)
+FRONT_BUMPER_HALF = (0.0, EGO_WIDTH / 2.0)  # the front bumper FL-FR as a zero-length box
 
 
-def _box_frame(boxes):
-    """Corners `[..., 4, 2]` and unit axes `[..., 2, 2]` of boxes `[..., 5]`."""
-    c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
-    axes = jnp.stack([jnp.stack([c, s], -1), jnp.stack([-s, c], -1)], -2)
-    hl, hw = boxes[..., 3] / 2, boxes[..., 4] / 2
-    sx = jnp.array([1.0, -1.0, -1.0, 1.0])
-    sy = jnp.array([1.0, 1.0, -1.0, -1.0])
-    corners = (boxes[..., None, :2] + (sx * hl[..., None])[..., None] * axes[..., None, 0, :]
-               + (sy * hw[..., None])[..., None] * axes[..., None, 1, :])
-    return corners, axes
+def heading_unit(heading):
+    """`[...]` -> `[..., 2]` (cos, sin)."""
+    return jnp.stack([jnp.cos(heading), jnp.sin(heading)], axis=-1)
 
 
-def sat_overlap(ca, axa, cb, axb):
-    """Separating-axis test from precomputed corners `[..., 4, 2]` / axes `[..., 2, 2]` (broadcast);
-    touching counts as overlapping (shapely `intersects`)."""
-    sep = None
-    for axes in (axa, axb):
-        for i in range(2):
-            ax = axes[..., i, :]
-            pa = jnp.sum(ca * ax[..., None, :], -1)
-            pb = jnp.sum(cb * ax[..., None, :], -1)
-            s_ = (jnp.max(pa, -1) < jnp.min(pb, -1)) | (jnp.max(pb, -1) < jnp.min(pa, -1))
-            sep = s_ if sep is None else sep | s_
+def obb_overlap(ca, ua, ha, cb, ub, hb):
+    """Oriented boxes overlap or touch (closed sets: shapely `intersects`), all broadcast: centres
+    `[..., 2]`, unit heading vectors `[..., 2]`, half extents (along, across the heading) `[..., 2]`
+    or a pair of floats. Separating-axis test on the 4 box axes in the centre-distance form
+    (|d . u| > r_a(u) + r_b(u)); a zero half extent gives a segment, which the same test handles
+    exactly (SAT holds for any convex set; the segment's own normal is one of the axes)."""
+    ha0, ha1 = (ha[0], ha[1]) if isinstance(ha, tuple) else (ha[..., 0], ha[..., 1])
+    hb0, hb1 = (hb[0], hb[1]) if isinstance(hb, tuple) else (hb[..., 0], hb[..., 1])
+    ua0, ua1, ub0, ub1 = ua[..., 0], ua[..., 1], ub[..., 0], ub[..., 1]
+    c = jnp.abs(ua0 * ub0 + ua1 * ub1)  # |a0 . b0| = |a1 . b1|
+    s = jnp.abs(ua0 * ub1 - ua1 * ub0)  # |a0 . b1| = |a1 . b0|
+    dx, dy = cb[..., 0] - ca[..., 0], cb[..., 1] - ca[..., 1]
+    sep = ((jnp.abs(dx * ua0 + dy * ua1) > ha0 + hb0 * c + hb1 * s)
+           | (jnp.abs(dy * ua0 - dx * ua1) > ha1 + hb0 * s + hb1 * c)
+           | (jnp.abs(dx * ub0 + dy * ub1) > hb0 + ha0 * c + ha1 * s)
+           | (jnp.abs(dy * ub0 - dx * ub1) > hb1 + ha0 * s + ha1 * c))
     return ~sep
 
 
-def _segment_hits_box(p1, p2, box):
-    """Segment p1-p2 `[..., 2]` intersects (touches) oriented box `[..., 5]`."""
-    corners = geo.box_corners(box)  # [..., 4, 2]
-    nxt = jnp.roll(corners, -1, axis=-2)
-    edges = geo.segments_intersect(p1[..., None, :], p2[..., None, :], corners, nxt)
-    c, s = jnp.cos(box[..., 2]), jnp.sin(box[..., 2])
-    d = p1 - box[..., :2]
-    lx = c * d[..., 0] + s * d[..., 1]
-    ly = -s * d[..., 0] + c * d[..., 1]
-    inside = (jnp.abs(lx) <= box[..., 3] / 2) & (jnp.abs(ly) <= box[..., 4] / 2)
-    return jnp.any(edges, axis=-1) | inside
-
-
-def _collision_terms(state, front_left, front_right, lateral_fault, agent_box, agent_valid, first_velocity,
-                     is_agent):
+def _collision_terms(state, ego_unit, lateral_fault, agent_box, agent_unit, agent_valid, first_velocity, is_agent):
     """Overlap and at-fault flags of ego states vs agents, all arguments broadcast elementwise:
-    `state [..., 11]`, ego front corners `[..., 2]`, lateral_fault `[...]` (multiple lanes or off
-    the drivable area), agent_box `[..., 5]`, agent_valid / is_agent `[...]`, first_velocity `[..., 2]`."""
-    ce, ae = _box_frame(ego_boxes(state))
-    ca, aa = _box_frame(agent_box)
-    overlap = sat_overlap(ce, ae, ca, aa) & agent_valid
+    `state [..., 11]`, its heading unit vector `[..., 2]`, lateral_fault `[...]` (multiple lanes
+    or off the drivable area), agent_box `[..., 5]` with its unit vector `[..., 2]`,
+    agent_valid / is_agent `[...]`, first_velocity `[..., 2]`."""
+    ego_centre = state[..., :2] + EGO_REAR_AXLE_TO_CENTER * ego_unit
+    agent_centre, agent_half = agent_box[..., :2], agent_box[..., 3:5] / 2.0
+    overlap = obb_overlap(ego_centre, ego_unit, EGO_HALF, agent_centre, agent_unit, agent_half) & agent_valid
     speed = jnp.hypot(state[..., VX], state[..., VY])
     ego_stopped = speed <= STOPPED_SPEED_COLLISION
     track_speed = jnp.hypot(first_velocity[..., 0], first_velocity[..., 1])
     track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
-    behind = _relative_cos(state[..., :2], state[..., HEADING], agent_box[..., :2]) < COS_BEHIND
-    front = _segment_hits_box(front_left, front_right, agent_box)
+    behind = _relative_cos(state[..., :2], ego_unit, agent_centre) < COS_BEHIND
+    # the front bumper (segment FL-FR) touches the agent box
+    front_mid = ego_centre + (EGO_LENGTH / 2.0) * ego_unit
+    front = obb_overlap(front_mid, ego_unit, FRONT_BUMPER_HALF, agent_centre, agent_unit, agent_half)
     at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral_fault)))
     return overlap, at_fault
 
@@ -503,8 +545,10 @@ def collision_classes(scene, states_t, coords_t, multi_t, nondrive_t, t):
     Returns:
       overlap `[K, A]` (ego box touches a valid agent box), at_fault `[K, A]`.
     """
-    return _collision_terms(states_t[:, None], coords_t[:, None, 0], coords_t[:, None, 3],
-                            (multi_t | nondrive_t)[:, None], scene.agent_boxes[t][None], scene.agent_valid[t][None],
+    del coords_t  # the front bumper is taken from the state (the same segment FL-FR)
+    boxes = scene.agent_boxes[t]
+    return _collision_terms(states_t[:, None], heading_unit(states_t[:, None, HEADING]), (multi_t | nondrive_t)[:, None],
+                            boxes[None], heading_unit(boxes[None, :, 2]), scene.agent_valid[t][None],
                             scene.agent_first_velocity[None], scene.agent_is_agent[None])
 
 
@@ -636,16 +680,17 @@ def no_at_fault_collision(scene, states, coords, areas):
     centre = ego_boxes(states)[..., :2]  # [K, T, 2]
     agent_r = 0.5 * jnp.hypot(agents[..., 3], agents[..., 4])  # [T, A]
     near = _near(centre[:, :, None], EGO_RADIUS, agents[None, ..., :2], agent_r[None]) & valid[None]  # [K, T, A]
-    ego = dict(state=states, fl=coords[..., 0, :], fr=coords[..., 3, :],
+    ego = dict(state=states, unit=heading_unit(states[..., HEADING]),
                lateral=areas["multiple_lanes"] | areas["non_drivable"])  # rows: proposals
-    agent = dict(box=jnp.swapaxes(agents, 0, 1), valid=valid.T, v0=scene.agent_first_velocity,
+    boxes = jnp.swapaxes(agents, 0, 1)
+    agent = dict(box=boxes, unit=heading_unit(boxes[..., 2]), valid=valid.T, v0=scene.agent_first_velocity,
                  is_agent=scene.agent_is_agent)  # rows: agents
     return pair_min(_nc_pair, jnp.any(near, axis=1), ego, agent)
 
 
 def _nc_pair(e, g):
     """NC of (proposal, agent) pairs: e leaves `[C, T, ...]`, g leaves `[C, T, ...]` / `[C, ...]`."""
-    overlap, at_fault = _collision_terms(e["state"], e["fl"], e["fr"], e["lateral"], g["box"], g["valid"],
+    overlap, at_fault = _collision_terms(e["state"], e["unit"], e["lateral"], g["box"], g["unit"], g["valid"],
                                          g["v0"][:, None], g["is_agent"][:, None])  # [C, T]
     return _nc_reduce(overlap, at_fault, g["is_agent"], axis=1)
 
@@ -726,26 +771,31 @@ def _ttc_pairs(n_start, n_obs):
     return pairs[:, 0], pairs[:, 1]
 
 
-def _ttc_terms(ego_c, ego_ax, dxy, s, moving, pos, heading, flag, ag_c, ag_ax, agent_xy, agent_valid):
-    """TTC event flags, arguments broadcast elementwise: ego corners `[..., 4, 2]` / axes
-    `[..., 2, 2]` at the start step, dxy `[..., 2]` (speed * heading vector), s `[...]` projection
-    steps (int), moving / flag `[...]` bool, rear-axle pos `[..., 2]`, heading `[...]`, agent
-    corners / axes / centre / valid at step t + s. Returns active, counts `[...]` bool."""
+def _ttc_terms(ego_centre, ego_unit, dxy, s, moving, pos, flag, ag_centre, ag_unit, ag_half, agent_valid):
+    """TTC event flags, arguments broadcast elementwise: ego box centre `[..., 2]` and heading unit
+    vector `[..., 2]` at the start step, dxy `[..., 2]` (speed * heading vector), s `[...]`
+    projection steps (int), moving / flag `[...]` bool, rear-axle pos `[..., 2]`, agent centre /
+    unit vector / half extents / valid at step t + s. Returns active, counts `[...]` bool."""
     shift = dxy * (s.astype(jnp.float32) * DT)[..., None]
-    ce = ego_c + shift[..., None, :]
-    overlap = sat_overlap(ce, ego_ax, ag_c, ag_ax) & agent_valid
+    overlap = obb_overlap(ego_centre + shift, ego_unit, EGO_HALF, ag_centre, ag_unit, ag_half) & agent_valid
     active = overlap & moving
-    cos = _relative_cos(pos, heading, agent_xy)
+    cos = _relative_cos(pos, ego_unit, ag_centre)
     counts = (cos > COS_AHEAD) | (flag & ~(cos < COS_BEHIND))
     return active, counts
 
 
 def _ttc_setup(scene, states, areas, in_intersection):
-    boxes = ego_boxes(states)  # [K, T, 5]
+    """Per (proposal, step): ego box centre `[K, T, 2]`, heading unit vector `[K, T, 2]`, speed
+    `[K, T]`, dxy = speed * unit `[K, T, 2]`, flag (multiple lanes | off-road | rear axle in an
+    intersection) `[K, T]`; per (step, agent): agent unit vectors `[n_obs, A, 2]` and half extents."""
+    unit = heading_unit(states[..., HEADING])
+    centre = states[..., :2] + EGO_REAR_AXLE_TO_CENTER * unit
     speed = jnp.hypot(states[..., VX], states[..., VY])
-    dxy = jnp.stack([jnp.cos(states[..., HEADING]), jnp.sin(states[..., HEADING])], axis=-1) * speed[..., None]
+    dxy = unit * speed[..., None]
     flag = areas["multiple_lanes"] | areas["non_drivable"] | in_intersection  # [K, T]
-    return boxes, speed, dxy, flag
+    ag_unit = heading_unit(scene.agent_boxes[..., 2])
+    ag_half = scene.agent_boxes[..., 3:5] / 2.0
+    return centre, unit, speed, dxy, flag, ag_unit, ag_half
 
 
 def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
@@ -755,17 +805,15 @@ def ttc_events(scene, states, areas, in_intersection, num_start_steps=None):
     T = states.shape[1]
     n_obs = scene.agent_boxes.shape[0]
     n_start = T if num_start_steps is None else num_start_steps
-    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    centre, unit, speed, dxy, flag, ag_unit, ag_half = _ttc_setup(scene, states, areas, in_intersection)
     pt, ps = _ttc_pairs(n_start, n_obs)
-    ego_c, ego_ax = _box_frame(boxes)  # [K, T, 4, 2], [K, T, 2, 2]
-    ag_c, ag_ax = _box_frame(scene.agent_boxes)  # [n_obs, A, 4, 2], [n_obs, A, 2, 2]
 
     def event(t, s):
         obs = t + s
-        return _ttc_terms(ego_c[:, t, None], ego_ax[:, t, None], dxy[:, t, None], s[None, None],
-                          (speed[:, t] >= STOPPED_SPEED_TTC)[:, None], states[:, t, None, :2],
-                          states[:, t, None, HEADING], flag[:, t][:, None], ag_c[obs][None], ag_ax[obs][None],
-                          scene.agent_boxes[obs][None, :, :2], scene.agent_valid[obs][None])
+        return _ttc_terms(centre[:, t, None], unit[:, t, None], dxy[:, t, None], s[None, None],
+                          (speed[:, t] >= STOPPED_SPEED_TTC)[:, None], states[:, t, None, :2], flag[:, t][:, None],
+                          scene.agent_boxes[obs][None, :, :2], ag_unit[obs][None], ag_half[obs][None],
+                          scene.agent_valid[obs][None])
 
     return jax.lax.map(lambda ts: event(ts[0], ts[1]), jnp.stack([jnp.asarray(pt), jnp.asarray(ps)], -1))  # [E, K, A]
 
@@ -808,31 +856,29 @@ def time_to_collision(scene, states, areas, in_intersection, num_start_steps=Non
     K, T = states.shape[0], states.shape[1]
     n_obs, A = scene.agent_boxes.shape[0], scene.agent_boxes.shape[1]
     n_start = T if num_start_steps is None else num_start_steps
-    boxes, speed, dxy, flag = _ttc_setup(scene, states, areas, in_intersection)
+    centre, unit, speed, dxy, flag, ag_unit, ag_half = _ttc_setup(scene, states, areas, in_intersection)
     pt, ps = _ttc_pairs(n_start, n_obs)
     obs = pt + ps
     ps_j = jnp.asarray(ps)
     moving = speed >= STOPPED_SPEED_TTC  # [K, T]
-    ego_c, ego_ax = _box_frame(boxes)
-    ag_c, ag_ax = _box_frame(scene.agent_boxes)
     agent_r = 0.5 * jnp.hypot(scene.agent_boxes[..., 3], scene.agent_boxes[..., 4])  # [n_obs, A]
     shift = dxy[:, pt] * (ps_j.astype(jnp.float32) * DT)[None, :, None]  # [K, E, 2]
-    centre = boxes[:, pt, :2] + shift
-    near = (_near(centre[:, :, None], EGO_RADIUS, scene.agent_boxes[obs][None, ..., :2], agent_r[obs][None])
+    near = (_near(centre[:, pt][:, :, None] + shift[:, :, None], EGO_RADIUS, scene.agent_boxes[obs][None, ..., :2],
+                  agent_r[obs][None])
             & scene.agent_valid[obs][None] & moving[:, pt][..., None])  # [K, E, A]
 
-    ego = dict(c=ego_c[:, pt], ax=ego_ax[:, pt], dxy=dxy[:, pt], moving=moving[:, pt], pos=states[:, pt, :2],
-               heading=states[:, pt, HEADING], flag=flag[:, pt])  # rows: proposals, [K, E, ...]
-    agent = dict(c=jnp.swapaxes(ag_c[obs], 0, 1), ax=jnp.swapaxes(ag_ax[obs], 0, 1),
-                 xy=jnp.swapaxes(scene.agent_boxes[obs, :, :2], 0, 1), valid=scene.agent_valid[obs].T,
+    ego = dict(c=centre[:, pt], u=unit[:, pt], dxy=dxy[:, pt], moving=moving[:, pt], pos=states[:, pt, :2],
+               flag=flag[:, pt])  # rows: proposals, [K, E, ...]
+    sw = lambda x: jnp.swapaxes(x[obs], 0, 1)
+    agent = dict(c=sw(scene.agent_boxes[..., :2]), u=sw(ag_unit), half=sw(ag_half), valid=scene.agent_valid[obs].T,
                  s=jnp.broadcast_to(ps_j, (A,) + ps_j.shape))  # rows: agents, [A, E, ...]
     return pair_min(_ttc_pair, jnp.any(near, axis=1), ego, agent)
 
 
 def _ttc_pair(e, g):
     """TTC of (proposal, agent) pairs over the events: leaves `[C, E, ...]`."""
-    active, counts = _ttc_terms(e["c"], e["ax"], e["dxy"], g["s"], e["moving"], e["pos"], e["heading"], e["flag"],
-                                g["c"], g["ax"], g["xy"], g["valid"])  # [C, E]
+    active, counts = _ttc_terms(e["c"], e["u"], e["dxy"], g["s"], e["moving"], e["pos"], e["flag"],
+                                g["c"], g["u"], g["half"], g["valid"])  # [C, E]
     return jnp.where(_ttc_reduce(active, counts, axis=1), 0.0, 1.0)
 
 
