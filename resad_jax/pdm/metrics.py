@@ -677,7 +677,7 @@ def no_at_fault_collision(scene, states, coords, areas):
     T = states.shape[1]
     agents = scene.agent_boxes[:T]  # [T, A, 5]
     valid = scene.agent_valid[:T]
-    centre = ego_boxes(states)[..., :2]  # [K, T, 2]
+    centre = coords[..., CENTER, :]  # [K, T, 2] box centres (already computed by ego_coords)
     agent_r = 0.5 * jnp.hypot(agents[..., 3], agents[..., 4])  # [T, A]
     near = _near(centre[:, :, None], EGO_RADIUS, agents[None, ..., :2], agent_r[None]) & valid[None]  # [K, T, A]
     ego = dict(state=states, unit=heading_unit(states[..., HEADING]),
