@@ -47,7 +47,7 @@ from resad_jax.data.synthetic_world import TURN_LEFT, TURN_RIGHT, WorldMap
 
 LOCATION = "us-nv-las-vegas-strip"
 ANN_RADIUS = 70.0
-SPLIT_IDS = {"train": 1, "test": 2}
+SPLIT_IDS = {"train": 1, "test": 2, "val": 3}
 BEHAVIOURS = ("red_light", "yield_pedestrian", "pass_obstacle", "cut_in", "lead_brake", "follow_cyclist",
               "turn_left", "turn_right", "lane_change", "yield_left_turn", "follow_vehicle", "curve",
               "start_from_stop", "stopped", "cruise")
@@ -293,7 +293,8 @@ def _progress(done, total, t0, stream=sys.stderr):
 def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image_size=(480, 270),
              num_frames: int = 30, workers: int = 2, all_cameras: bool = False, lidar_cfg=None,
              overwrite: bool = False, jpeg_quality: int = 90, train_split: str = "train",
-             test_split: str = "test", progress: bool = True, stream=sys.stderr) -> dict:
+             test_split: str = "test", progress: bool = True, stream=sys.stderr, val_logs: int = 0,
+             val_split: str = "val") -> dict:
     """Write a synthetic dataset to `out` (see module docstring). Returns {split: [log metadata]}."""
     out = Path(out)
     if num_frames < 14:
@@ -303,9 +304,9 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
     if logs_dir.exists() and any(logs_dir.rglob("*.pkl")) and not overwrite:
         raise FileExistsError(f"{logs_dir}: already has logs (pass --overwrite to replace them)")
     width, height = int(image_size[0]), int(image_size[1])
-    n = train_logs + test_logs
+    n = train_logs + test_logs + val_logs
     est = estimate_size_mb(n, num_frames, width, height, all_cameras, lidar_cfg)
-    print(f"synthetic: {train_logs} train + {test_logs} test logs x {num_frames} frames, images {width}x{height}, "
+    print(f"synthetic: {train_logs} train + {val_logs} val + {test_logs} test logs x {num_frames} frames, images {width}x{height}, "
           f"seed {seed}: estimated size {est:.0f} MB -> {out}", file=stream)
     world = _world_cache(seed)
     W.write_maps(out / "maps", {LOCATION: map_layers(world)}, overwrite=True)
@@ -313,6 +314,8 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
              jpeg_quality) for i in range(train_logs)]
     jobs += [(str(out), test_split, i, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite,
               jpeg_quality) for i in range(test_logs)]
+    jobs += [(str(out), val_split, i, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite,
+              jpeg_quality) for i in range(val_logs)]
     t0 = time.time()
     metas = []
     if progress:
@@ -336,7 +339,9 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
     for m in sorted(metas, key=lambda m: (m["split"], m["log_name"])):
         by_split[m["split"]].append(m)
     # scene filters: every window (4 + 10 frames, stride 1) of every log; all frames have a route
-    for split, name in ((train_split, "navtrain"), (test_split, "navtest")):
+    for split, name in ((train_split, "navtrain"), (test_split, "navtest"), (val_split, "navval")):
+        if split == val_split and not val_logs:
+            continue
         tokens, logs = [], []
         for m in by_split.get(split, []):
             fr = m["frames"]
@@ -548,6 +553,7 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     ap.add_argument("--train-logs", type=int, default=20)
     ap.add_argument("--test-logs", type=int, default=5)
+    ap.add_argument("--val-logs", type=int, default=0, help="logs of the validation split (disjoint from train/test)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--image-size", type=int, nargs=2, default=(480, 270), metavar=("W", "H"))
     ap.add_argument("--full-size", action="store_true", help="1920x1080 images (NAVSIM size)")
@@ -559,6 +565,7 @@ def main(argv=None):
     ap.add_argument("--jpeg-quality", type=int, default=90)
     ap.add_argument("--train-split", default="train")
     ap.add_argument("--test-split", default="test")
+    ap.add_argument("--val-split", default="val")
     ap.add_argument("--stats", action="store_true", help="print dataset statistics after writing")
     ap.add_argument("--stats-only", action="store_true", help="only print statistics of an existing dataset")
     ap.add_argument("--pdm-scenes", type=int, default=0,
@@ -571,9 +578,9 @@ def main(argv=None):
             ap.error(f"--image-size {size}: both sides must be >= 16 px")
         generate(a.out, a.train_logs, a.test_logs, a.seed, size, a.frames_per_log, a.workers, a.all_cameras,
                  dict(beams=a.lidar_beams, azimuth_steps=a.lidar_azimuth_steps), a.overwrite, a.jpeg_quality,
-                 a.train_split, a.test_split)
+                 a.train_split, a.test_split, val_logs=a.val_logs, val_split=a.val_split)
     if a.stats or a.stats_only:
-        st = dataset_stats(a.out, (a.train_split, a.test_split))
+        st = dataset_stats(a.out, (a.train_split, a.val_split, a.test_split))  # a split without logs is skipped
         if a.pdm_scenes > 0:
             for split in st:
                 st[split]["pdm"] = expert_pdm_scores(a.out, split, a.pdm_scenes)
