@@ -244,72 +244,148 @@ class ScoringScene:
 
 
 # --------------------------------------------------------------------------
-# Host-side geometry (float64 numpy)
+# Host-side geometry (float64 numpy, vectorized over sets of polygons)
 # --------------------------------------------------------------------------
+
+TOUCH_EPS = 1e-9  # [m] shapely `intersects` of two polygons / a point and a polygon: distance <= this
 
 
 def _wrap(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+class _PolySet:
+    """Simple polygons (open rings `[n_i, 2]`, float64) concatenated for vectorized tests.
+
+    `v [N, 2]` are the vertices, `w [N, 2]` each vertex's successor on its ring (edge k runs from
+    v[k] to w[k]), `owner [N]` the polygon of each vertex, `start [n]` / `count [n]` each polygon's
+    first vertex and vertex count. Every per-polygon quantity is a segmented reduction
+    (`np.*.reduceat` over `start`), so no test loops over polygons in Python."""
+
+    def __init__(self, v, count):
+        self.v = np.asarray(v, dtype=np.float64).reshape(-1, 2)
+        self.count = np.asarray(count, dtype=np.int64)
+        self.n = len(self.count)
+        self.start = np.cumsum(self.count) - self.count
+        nxt = np.arange(len(self.v)) + 1
+        if self.n:
+            nxt[self.start + self.count - 1] = self.start
+        self.w = self.v[nxt]
+        self.owner = np.repeat(np.arange(self.n), self.count)
+
+    @classmethod
+    def of(cls, polys) -> "_PolySet":
+        polys = list(polys)
+        count = np.fromiter(map(len, polys), np.int64, len(polys))
+        return cls(np.concatenate(polys, axis=0) if polys else np.zeros((0, 2)), count)
+
+    def take(self, idx) -> "_PolySet":
+        """The polygons `idx` (in that order)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        cnt = self.count[idx]
+        new_start = np.cumsum(cnt) - cnt
+        vi = np.arange(int(cnt.sum())) + np.repeat(self.start[idx] - new_start, cnt)
+        return _PolySet(self.v[vi], cnt)
+
+    def with_vertices(self, v) -> "_PolySet":
+        """Same rings, vertices replaced (e.g. moved to another frame)."""
+        return _PolySet(v, self.count)
+
+    def bounds(self):
+        """Per-polygon axis-aligned boxes lo, hi `[n, 2]`."""
+        return np.minimum.reduceat(self.v, self.start, axis=0), np.maximum.reduceat(self.v, self.start, axis=0)
+
+    def split(self):
+        """The polygons as a list of `[n_i, 2]` arrays (views)."""
+        return np.split(self.v, self.start[1:]) if self.n else []
+
+
+def _ray_hits(px, py, x1, y1, x2, y2):
+    """Does the +x ray from (px, py) cross the edge (x1, y1)-(x2, y2)? (even-odd rule, boundary
+    either side; arguments broadcast)."""
+    crosses = (y1 > py) != (y2 > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = x1 + (py - y1) * (x2 - x1) / np.where(y2 - y1 == 0, 1.0, y2 - y1)
+    return crosses & (px < x_at)
+
+
+def _segment_distance(px, py, ax, ay, bx, by):
+    """Distance of points (px, py) to segments (ax, ay)-(bx, by) (arguments broadcast)."""
+    abx, aby = bx - ax, by - ay
+    denom = abx * abx + aby * aby
+    degenerate = denom == 0
+    t = np.clip(((px - ax) * abx + (py - ay) * aby) / np.where(degenerate, 1.0, denom), 0.0, 1.0)
+    t = np.where(degenerate, 0.0, t)
+    return np.hypot(ax + t * abx - px, ay + t * aby - py)
+
+
+def _segments_cross(p1x, p1y, p2x, p2y, q1x, q1y, q2x, q2y):
+    """Do segments p1-p2 and q1-q2 cross (proper or touching orientation test; arguments broadcast)."""
+    def orient(ax, ay, bx, by, cx, cy):
+        return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+    d1, d2 = orient(q1x, q1y, q2x, q2y, p1x, p1y), orient(q1x, q1y, q2x, q2y, p2x, p2y)
+    d3, d4 = orient(p1x, p1y, p2x, p2y, q1x, q1y), orient(p1x, p1y, p2x, p2y, q2x, q2y)
+    return ((d1 > 0) != (d2 > 0)) & ((d3 > 0) != (d4 > 0)) & (d1 * d2 <= 0) & (d3 * d4 <= 0)
+
+
+def _points_in_polygon(pts, poly):
+    """Even-odd test of points `[M, 2]` against one polygon `[Q, 2]` -> `[M]` bool."""
+    q, qn = poly, np.roll(poly, -1, axis=0)
+    hits = _ray_hits(pts[:, None, 0], pts[:, None, 1], q[None, :, 0], q[None, :, 1], qn[None, :, 0], qn[None, :, 1])
+    return np.sum(hits, axis=1) % 2 == 1
+
+
+def _point_in_set(pt, ps: _PolySet):
+    """Even-odd test of one point against every polygon of `ps` -> `[n]` bool."""
+    if ps.n == 0:
+        return np.zeros(0, bool)
+    hits = _ray_hits(pt[0], pt[1], ps.v[:, 0], ps.v[:, 1], ps.w[:, 0], ps.w[:, 1])
+    return np.add.reduceat(hits.astype(np.int64), ps.start) % 2 == 1
+
+
+def _point_set_distance(pt, ps: _PolySet):
+    """shapely `distance` of one point to every polygon of `ps` (0 inside or on the boundary) -> `[n]`."""
+    pt = np.asarray(pt, dtype=np.float64)
+    if ps.n == 0:
+        return np.zeros(0)
+    d = _segment_distance(pt[0], pt[1], ps.v[:, 0], ps.v[:, 1], ps.w[:, 0], ps.w[:, 1])
+    return np.where(_point_in_set(pt, ps), 0.0, np.minimum.reduceat(d, ps.start))
+
+
+def _set_polygon_distance(ps: _PolySet, poly):
+    """shapely `distance` between every polygon of `ps` and the simple polygon `poly [Q, 2]` (0
+    when they touch or overlap) -> `[n]`. Same decisions as the per-pair version (first vertex of
+    either inside the other, any pair of edges crossing, else the smallest vertex-to-edge
+    distance), evaluated for all edge pairs at once."""
+    if ps.n == 0:
+        return np.zeros(0)
+    q = np.asarray(poly, dtype=np.float64)
+    qn = np.roll(q, -1, axis=0)
+    first_in_q = _points_in_polygon(ps.v[ps.start], q)  # [n]
+    q_in = _point_in_set(q[0], ps)  # [n]
+    v, w = ps.v[:, None, :], ps.w[:, None, :]  # [N, 1, 2]
+    a, b = q[None], qn[None]  # [1, Q, 2]
+    cross = _segments_cross(v[..., 0], v[..., 1], w[..., 0], w[..., 1], a[..., 0], a[..., 1], b[..., 0], b[..., 1])
+    d = np.minimum(_segment_distance(v[..., 0], v[..., 1], a[..., 0], a[..., 1], b[..., 0], b[..., 1]),
+                   _segment_distance(a[..., 0], a[..., 1], v[..., 0], v[..., 1], w[..., 0], w[..., 1]))  # [N, Q]
+    any_cross = np.add.reduceat(np.any(cross, axis=1).astype(np.int64), ps.start) > 0
+    best = np.minimum.reduceat(np.min(d, axis=1), ps.start)
+    return np.where(first_in_q | q_in | any_cross, 0.0, best)
+
+
 def _point_in_polygon(pt, poly) -> bool:
     """Even-odd test for one point (boundary: either side)."""
-    x, y = pt
-    xs, ys = poly[:, 0], poly[:, 1]
-    xs2, ys2 = np.roll(xs, -1), np.roll(ys, -1)
-    crosses = (ys > y) != (ys2 > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_at = xs + (y - ys) * (xs2 - xs) / np.where(ys2 - ys == 0, 1.0, ys2 - ys)
-    return bool(np.sum(crosses & (x < x_at)) % 2 == 1)
-
-
-def _point_segment_distance(p, a, b):
-    ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom == 0 else float(np.clip((p - a) @ ab / denom, 0.0, 1.0))
-    return float(np.hypot(*(a + t * ab - p)))
-
-
-def _point_polygon_distance(pt, poly) -> float:
-    """0 inside or on the boundary, else the distance to the boundary (shapely `distance`)."""
-    pt = np.asarray(pt, dtype=np.float64)
-    if _point_in_polygon(pt, poly):
-        return 0.0
-    nxt = np.roll(poly, -1, axis=0)
-    return min(_point_segment_distance(pt, a, b) for a, b in zip(poly, nxt))
-
-
-def _point_touches_polygon(pt, poly, eps=1e-9) -> bool:
-    """shapely `intersects` of a point with a polygon: inside or on the boundary."""
-    return _point_polygon_distance(pt, poly) <= eps
-
-
-def _segments_cross(p1, p2, q1, q2) -> bool:
-    def orient(a, b, c):
-        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-
-    d1, d2, d3, d4 = orient(q1, q2, p1), orient(q1, q2, p2), orient(p1, p2, q1), orient(p1, p2, q2)
-    if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and d1 * d2 <= 0 and d3 * d4 <= 0:
-        return True
-    return False
+    return bool(_points_in_polygon(np.asarray(pt, dtype=np.float64)[None], np.asarray(poly, dtype=np.float64))[0])
 
 
 def _polygon_polygon_distance(a, b) -> float:
     """shapely `distance` between two simple polygons (0 when they touch / overlap)."""
-    if _point_in_polygon(a[0], b) or _point_in_polygon(b[0], a):
-        return 0.0
-    an, bn = np.roll(a, -1, axis=0), np.roll(b, -1, axis=0)
-    best = np.inf
-    for p1, p2 in zip(a, an):
-        for q1, q2 in zip(b, bn):
-            if _segments_cross(p1, p2, q1, q2):
-                return 0.0
-            best = min(best, _point_segment_distance(p1, q1, q2), _point_segment_distance(q1, p1, p2))
-    return float(best)
+    return float(_set_polygon_distance(_PolySet.of([np.asarray(a, dtype=np.float64)]), b)[0])
 
 
 def _polygons_touch(a, b) -> bool:
-    return _polygon_polygon_distance(a, b) <= 1e-9
+    return _polygon_polygon_distance(a, b) <= TOUCH_EPS
 
 
 def _intersection_area(a, b, resolution=0.1) -> float:
@@ -325,17 +401,7 @@ def _intersection_area(a, b, resolution=0.1) -> float:
         return 0.0
     gx, gy = np.meshgrid(xs, ys)
     pts = np.stack([gx.ravel(), gy.ravel()], -1)
-
-    def inside(poly):
-        x, y = pts[:, 0:1], pts[:, 1:2]
-        x1, y1 = poly[None, :, 0], poly[None, :, 1]
-        x2, y2 = np.roll(poly[:, 0], -1)[None], np.roll(poly[:, 1], -1)[None]
-        crosses = (y1 > y) != (y2 > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xa = x1 + (y - y1) * (x2 - x1) / np.where(y2 - y1 == 0, 1.0, y2 - y1)
-        return (np.sum(crosses & (x < xa), -1) % 2) == 1
-
-    return float(np.sum(inside(a) & inside(b)) * resolution**2)
+    return float(np.sum(_points_in_polygon(pts, a) & _points_in_polygon(pts, b)) * resolution**2)
 
 
 def _path_headings(points):
@@ -380,7 +446,12 @@ def ego_corners_np(pose):
 
 
 class _Map:
-    """The scenario map read the way NAVSIM reads a nuPlan map (host side)."""
+    """The scenario map read the way NAVSIM reads a nuPlan map (host side).
+
+    Besides the id-keyed dicts, the polygons of each layer are held as one `_PolySet` (in dict /
+    file order: `rb_set` for roadblocks and connectors, `lane_set`, `isec_set`, `carpark_set`) for
+    the vectorized queries. Lane headings and lengths are computed on first use (`heading`,
+    `length`): only the lanes near the route are ever asked."""
 
     def __init__(self, data: dict):
         if not isinstance(data, dict):
@@ -412,8 +483,7 @@ class _Map:
             sl = ln.get("speed_limit_mps")
             self.lanes[str(ln["id"])] = dict(
                 id=str(ln["id"]), roadblock=rb, polygon=_poly(ln["polygon"], f"map.lanes[{i}].polygon"),
-                centerline=cl, headings=_path_headings(cl), length=_path_length(cl),
-                successors=[str(s) for s in ln.get("successors", []) or []],
+                centerline=cl, successors=[str(s) for s in ln.get("successors", []) or []],
                 speed_limit=None if sl is None else float(sl),
             )
             self.roadblocks[rb]["lanes"].append(str(ln["id"]))
@@ -438,6 +508,29 @@ class _Map:
             (str(o.get("id", i)), _poly(o["polygon"], f"map.carparks[{i}].polygon"))
             for i, o in enumerate(data.get("carparks", []) or [])
         ]
+        self.rb_ids = list(self.roadblocks)
+        self.rb_is_connector = np.array([rb["is_connector"] for rb in self.roadblocks.values()], dtype=bool)
+        self.rb_set = _PolySet.of(rb["polygon"] for rb in self.roadblocks.values())
+        self.lane_ids = list(self.lanes)
+        self.lane_index = {lid: i for i, lid in enumerate(self.lane_ids)}
+        self.lane_set = _PolySet.of(ln["polygon"] for ln in self.lanes.values())
+        self.isec_set = _PolySet.of(p for _, p in self.intersections)
+        self.carpark_set = _PolySet.of(p for _, p in self.carparks)
+        self._headings, self._lengths = {}, {}
+
+    def heading(self, lid: str) -> np.ndarray:
+        """The lane's discrete-path headings `[n]` (nuPlan: direction to the next point)."""
+        h = self._headings.get(lid)
+        if h is None:
+            h = self._headings[lid] = _path_headings(self.lanes[lid]["centerline"])
+        return h
+
+    def length(self, lid: str) -> float:
+        """The lane's baseline-path length [m]."""
+        n = self._lengths.get(lid)
+        if n is None:
+            n = self._lengths[lid] = _path_length(self.lanes[lid]["centerline"])
+        return n
 
 
 def _poly(value, field) -> np.ndarray:
@@ -445,8 +538,10 @@ def _poly(value, field) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[0] < 3 or arr.shape[1] < 2:
         raise SceneError(f"{field}: expected a list of at least 3 [x, y] points")
     arr = arr[:, :2]
-    if np.allclose(arr[0], arr[-1]) and len(arr) > 3:
-        arr = arr[:-1]  # closed ring -> open
+    # closed ring -> open (np.allclose(first, last) with its default tolerances, on two scalars)
+    (x0, y0), (x1, y1) = arr[0].tolist(), arr[-1].tolist()
+    if len(arr) > 3 and abs(x0 - x1) <= 1e-8 + 1e-5 * abs(x1) and abs(y0 - y1) <= 1e-8 + 1e-5 * abs(y1):
+        arr = arr[:-1]
     return arr
 
 
@@ -484,33 +579,30 @@ def _bfs_roadblocks(m: _Map, start: str, targets, max_depth: int, forward: bool)
 
 
 def _roadblock_candidates(m: _Map, pose, route_ids):
-    """NAVSIM get_current_roadblock_candidates (radius 1 m square query around the rear axle)."""
+    """NAVSIM get_current_roadblock_candidates (radius 1 m square query around the rear axle).
+
+    The square query tests every roadblock at once (`_set_polygon_distance`); candidates are
+    listed roadblocks first, then connectors, each in map order (as before)."""
     x, y, h = pose
     square = np.array([[x - 1, y - 1], [x + 1, y - 1], [x + 1, y + 1], [x - 1, y + 1]])
-    ordered = [k for k, v in m.roadblocks.items() if not v["is_connector"]] + [
-        k for k, v in m.roadblocks.items() if v["is_connector"]
-    ]
-    cands = [k for k in ordered if _polygons_touch(m.roadblocks[k]["polygon"], square)]
+    order = np.concatenate([np.nonzero(~m.rb_is_connector)[0], np.nonzero(m.rb_is_connector)[0]])
+    touch = _set_polygon_distance(m.rb_set, square) <= TOUCH_EPS
+    cands = [m.rb_ids[i] for i in order if touch[i]]
     if not cands:
+        dist = _point_set_distance((x, y), m.rb_set)
         for want_conn in (False, True):
-            best, best_d = None, np.inf
-            for k in ordered:
-                if m.roadblocks[k]["is_connector"] != want_conn:
-                    continue
-                d = _point_polygon_distance((x, y), m.roadblocks[k]["polygon"])
-                if d < best_d:
-                    best, best_d = k, d
-            if best is not None:
-                cands.append(best)
+            idx = order[m.rb_is_connector[order] == want_conn]
+            if len(idx):
+                cands.append(m.rb_ids[int(idx[np.argmin(dist[idx])])])  # first of the nearest
     on_route, on_route_err, other, other_err = [], [], [], []
     rb_disp = []
     for k in cands:
         lane_disp = np.inf
         for lid in m.roadblocks[k]["lanes"]:
-            ln = m.lanes[lid]
-            dists = np.hypot(ln["centerline"][:, 0] - x, ln["centerline"][:, 1] - y)
+            cl = m.lanes[lid]["centerline"]
+            dists = np.hypot(cl[:, 0] - x, cl[:, 1] - y)
             i = int(np.argmin(dists))
-            herr = abs(float(_wrap(ln["headings"][i] - h)))
+            herr = abs(float(_wrap(m.heading(lid)[i] - h)))
             derr = float(dists[i])
             lane_disp = min(lane_disp, derr)
             if herr < np.pi / 4 and derr < 3.0:
@@ -579,33 +671,29 @@ def correct_route(m: _Map, pose, route_ids) -> list[str]:
 
 
 def _starting_lane(m: _Map, pose, route_lanes: list[str]) -> str:
-    """NAVSIM AbstractPDMPlanner._get_starting_lane."""
+    """NAVSIM AbstractPDMPlanner._get_starting_lane (all lanes tested at once)."""
     x, y, h = pose
+    route_set = set(route_lanes)
+    on_route = np.array([lid in route_set for lid in m.lane_ids], dtype=bool)
+    touch = on_route & (_point_set_distance((x, y), m.lane_set) <= TOUCH_EPS)
     cands, herrs = [], []
-    for lid in m.lanes:  # drivable-map order is irrelevant: ties broken by argmin below
-        if lid not in route_lanes:
-            continue
-        ln = m.lanes[lid]
-        if not _point_touches_polygon((x, y), ln["polygon"]):
-            continue
-        d = np.hypot(ln["centerline"][:, 0] - x, ln["centerline"][:, 1] - y)
+    for i in np.nonzero(touch)[0]:  # drivable-map order is irrelevant: ties broken by argmin below
+        lid = m.lane_ids[i]
+        cl = m.lanes[lid]["centerline"]
+        d = np.hypot(cl[:, 0] - x, cl[:, 1] - y)
         cands.append(lid)
-        herrs.append(abs(float(_wrap(ln["headings"][int(np.argmin(d))] - h))))
+        herrs.append(abs(float(_wrap(m.heading(lid)[int(np.argmin(d))] - h))))
     if cands:
         return cands[int(np.argmin(herrs))]
-    centre = (x + EGO_REAR_AXLE_TO_CENTER * math.cos(h), y + EGO_REAR_AXLE_TO_CENTER * math.sin(h))
-    footprint = ego_corners_np(pose)
-    best, best_d = None, np.inf
-    for lid in route_lanes:
-        poly = m.lanes[lid]["polygon"]
-        if _point_in_polygon(centre, poly):
-            return lid
-        d = _polygon_polygon_distance(poly, footprint)
-        if d < best_d:
-            best, best_d = lid, d
-    if best is None:
+    if not route_lanes:
         raise SceneError("route_roadblock_ids: the corrected route has no lanes")
-    return best
+    centre = np.array([x + EGO_REAR_AXLE_TO_CENTER * math.cos(h), y + EGO_REAR_AXLE_TO_CENTER * math.sin(h)])
+    lanes = m.lane_set.take([m.lane_index[lid] for lid in route_lanes])
+    inside = np.nonzero(_point_in_set(centre, lanes))[0]
+    if len(inside):
+        return route_lanes[int(inside[0])]
+    d = _set_polygon_distance(lanes, ego_corners_np(pose))
+    return route_lanes[int(np.argmin(d))]
 
 
 def _dijkstra_centerline(m: _Map, start_lane: str, route: list[str], route_lanes: list[str], depth=30):
@@ -618,6 +706,7 @@ def _dijkstra_centerline(m: _Map, start_lane: str, route: list[str], route_lanes
     queue, frontier, dist, dep = [start_lane], [start_lane], [1.0], [1]
     parent = {start_lane: None}
     expanded, expanded_dist, expanded_depth = [], [], []
+    expanded_set = set()
     end, found = start_lane, False
     while queue:
         d, idx = min((v, i) for i, v in enumerate(dist))
@@ -627,13 +716,14 @@ def _dijkstra_centerline(m: _Map, start_lane: str, route: list[str], route_lanes
             end, found = cur, True
             break
         expanded.append(cur)
+        expanded_set.add(cur)
         expanded_dist.append(d)
         expanded_depth.append(cur_depth)
         for nxt in m.lanes[cur]["successors"]:
             if nxt not in allowed:
                 continue
-            alt = d + m.lanes[nxt]["length"]
-            if nxt not in expanded and nxt not in frontier:
+            alt = d + m.length(nxt)
+            if nxt not in expanded_set and nxt not in frontier:
                 parent[nxt] = cur
                 queue.append(nxt)
                 frontier.append(nxt)
@@ -734,49 +824,95 @@ def _history_10hz(hist4: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------
-# scene_from_json
+# Padding sizes (measured per scene, picked from buckets, capped by the config)
 # --------------------------------------------------------------------------
 
+# The padding sizes of a ScoringScene, by their ScoringConfig names (`grid_cells` is the layout's cell
+# count and is taken from the config as is).
+SIZE_FIELDS = ("max_polygons", "max_polygon_vertices", "max_lanes", "max_agents", "max_centerline_points",
+               "max_area_edge_blocks", "max_lane_edge_blocks", "grid_cell_capacity", "grid_local_words")
+# The smallest padding of each size: the first bucket. These are the fixed sizes the scorer used before
+# sizes were measured (every scene of the synthetic default fits them), so such scenes keep their shapes
+# and compiled programs. Larger scenes take the next bucket: base * 1.5, 2, 3, 4, 6, ... (local words:
+# powers of two), never above the config's cap.
+BASE_SIZES = dict(max_polygons=64, max_polygon_vertices=128, max_lanes=64, max_agents=64,
+                  max_centerline_points=256, max_area_edge_blocks=128, max_lane_edge_blocks=256,
+                  grid_cell_capacity=256, grid_local_words=2)
 
-def _pad_polys(polys, max_n, max_v, field_n, field_v):
-    n = len(polys)
-    if n > max_n:
-        raise SceneError(f"{field_n}: the scene has {n} polygons; raise scoring.{field_n} to at least {n}")
+
+def bucket_size(need: int, field: str, cap: int, base: Optional[int] = None, message: Optional[str] = None) -> int:
+    """The padding size for a measured `need`: the smallest bucket >= need (base, 1.5 base, 2 base,
+    3 base, 4 base, ... ; powers of two times base for `grid_local_words`), clipped to `cap`.
+
+    Raises:
+      SceneError naming `field` (scoring.<field>) when `need > cap`; `message` describes the need.
+    """
+    need, cap = int(need), int(cap)
+    if need > cap:
+        what = message or f"the scene needs {need}"
+        raise SceneError(f"{field}: {what}; raise scoring.{field} to at least {need}")
+    v = min(int(BASE_SIZES.get(field, 1) if base is None else base), cap)
+    steps = (2.0,) if field == "grid_local_words" else (1.5, 4.0 / 3.0)
+    k = 0
+    while v < need:
+        v = int(math.ceil(v * steps[k % len(steps)]))
+        k += 1
+    return min(v, cap)
+
+
+def scene_sizes(scene) -> dict:
+    """The padding sizes of a (possibly batched) `ScoringScene`, by ScoringConfig name (plus
+    `grid_cells`), read from its array shapes."""
+    sh = lambda name: np.shape(getattr(scene, name))
+    wl = sh("grid_map")[-1] // 32
+    return dict(max_polygons=sh("area_polygons")[-3], max_polygon_vertices=sh("area_polygons")[-2],
+                max_lanes=sh("lane_polygons")[-3], max_agents=sh("agent_boxes")[-2],
+                max_centerline_points=sh("centerline")[-2], max_area_edge_blocks=sh("area_edge_blocks")[-3],
+                max_lane_edge_blocks=sh("lane_edge_blocks")[-3], grid_cell_capacity=sh("grid_cells")[-1],
+                grid_local_words=wl, grid_cells=sh("grid_cells")[-2])
+
+
+def _pad_set(ps: _PolySet, max_n, max_v):
+    """Polygons -> padded `[max_n, max_v, 2]` (padding vertices repeat vertex 0), vertex mask, valid."""
     arr = np.zeros((max_n, max_v, 2))
     mask = np.zeros((max_n, max_v), dtype=bool)
-    for i, p in enumerate(polys):
-        if len(p) > max_v:
-            raise SceneError(
-                f"{field_v}: a polygon has {len(p)} vertices; raise scoring.{field_v} to at least {len(p)}"
-            )
-        arr[i, : len(p)] = p
-        arr[i, len(p):] = p[0]
-        mask[i, : len(p)] = True
-    valid = np.arange(max_n) < n
+    if ps.n:
+        j = np.arange(max_v)
+        mask[: ps.n] = j[None, :] < ps.count[:, None]
+        idx = ps.start[:, None] + np.where(mask[: ps.n], j[None, :], 0)  # padding -> the polygon's vertex 0
+        arr[: ps.n] = ps.v[idx]
+    valid = np.arange(max_n) < ps.n
     return arr, mask, valid
+
+
+def _num_edge_blocks(ps: _PolySet) -> int:
+    return int(np.sum(-(-ps.count // EDGE_BLOCK)))
+
+
+def _edge_blocks_of(ps: _PolySet, max_blocks):
+    """Polygon edges in blocks of EDGE_BLOCK: ([max_blocks, EDGE_BLOCK, 4], owner [max_blocks]).
+    Polygon i's edges fill ceil(n_i / 8) consecutive blocks; padding edges lie at y = 1e9."""
+    out = np.tile(np.array([0.0, 1e9, 0.0, 1e9]), (max_blocks, EDGE_BLOCK, 1))
+    own = np.full(max_blocks, -1, dtype=np.int32)
+    if ps.n:
+        nb = -(-ps.count // EDGE_BLOCK)
+        first_block = np.cumsum(nb) - nb
+        j = np.arange(len(ps.v)) - np.repeat(ps.start, ps.count)  # edge index within its polygon
+        block = np.repeat(first_block, ps.count) + j // EDGE_BLOCK
+        out[block, j % EDGE_BLOCK] = np.concatenate([ps.v, ps.w], axis=1)
+        own[: int(nb.sum())] = np.repeat(np.arange(ps.n), nb)
+    return out, own
 
 
 def _edge_blocks(polys, max_blocks, field):
     """Polygon edges in blocks of EDGE_BLOCK: ([B, EDGE_BLOCK, 4], owner [B])."""
-    blocks, owner = [], []
-    for i, p in enumerate(polys):
-        nxt = np.roll(p, -1, axis=0)
-        edges = np.concatenate([p, nxt], axis=1)  # [n, 4]
-        n_blocks = -(-len(edges) // EDGE_BLOCK)
-        pad = np.tile([0.0, 1e9, 0.0, 1e9], (n_blocks * EDGE_BLOCK - len(edges), 1))
-        edges = np.concatenate([edges, pad], axis=0).reshape(n_blocks, EDGE_BLOCK, 4)
-        blocks.extend(edges)
-        owner.extend([i] * n_blocks)
-    if len(blocks) > max_blocks:
+    ps = _PolySet.of([np.asarray(p, dtype=np.float64) for p in polys])
+    need = _num_edge_blocks(ps)
+    if need > max_blocks:
         raise SceneError(
-            f"{field}: the scene's polygons need {len(blocks)} edge blocks; raise scoring.{field} to at least {len(blocks)}"
+            f"{field}: the scene's polygons need {need} edge blocks; raise scoring.{field} to at least {need}"
         )
-    out = np.tile(np.array([0.0, 1e9, 0.0, 1e9]), (max_blocks, EDGE_BLOCK, 1))
-    own = np.full(max_blocks, -1, dtype=np.int32)
-    if blocks:
-        out[: len(blocks)] = np.stack(blocks)
-        own[: len(blocks)] = owner
-    return out, own
+    return _edge_blocks_of(ps, max_blocks)
 
 
 GRID_MARGIN = 0.05  # [m] cell extents are widened by this (>> float32 rounding of cell index / crossing abscissa)
@@ -804,41 +940,44 @@ def edge_grid(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_o
       capacity: CAP, slots per cell (all local words together).
       local_words: W_l, uint32 words of the per-cell polygon bit sets (32 polygons per cell each).
     Returns:
-      dict of numpy arrays: grid_cells [NC, CAP] int16 (edge index; E = BA*8 + BL*8 marks unused
-      slots), grid_slot_bit [NC, CAP] int8 (local bit of the slot's polygon within its word),
-      grid_map [NC, 32 * W_l] int16 (global polygon id of each local index, -1 unused),
-      grid_lo [2] float32, grid_cell_size [2] float32, grid_shape [2] int32, grid_max_count [W_l]
-      int32 (largest slot count of each local word over the cells).
+      dict of numpy arrays: grid_cells [NC, CAP] (edge index; E = BA*8 + BL*8 marks unused slots;
+      int16, int32 when E does not fit), grid_slot_bit [NC, CAP] int8 (local bit of the slot's
+      polygon within its word), grid_map [NC, 32 * W_l] int16 (global polygon id of each local
+      index, -1 unused), grid_lo [2] float32, grid_cell_size [2] float32, grid_shape [2] int32,
+      grid_max_count [W_l] int32 (largest slot count of each local word over the cells).
     Raises:
       SceneError (`grid_cell_capacity` / `grid_local_words`) when a cell does not fit.
     """
+    plan = _edge_grid_plan(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_owner,
+                           num_area_polygons, num_cells)
+    return _edge_grid_fill(plan, capacity, local_words)
+
+
+def _edge_grid_plan(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_owner, num_area_polygons,
+                    num_cells):
+    """Everything of :func:`edge_grid` that does not depend on the cell capacity / local words:
+    the layout, every (cell, edge) listing with the edge's local polygon number, and the sizes the
+    grid needs (`need_local_words`, `need_region`: the most slots any cell uses in one local word).
+
+    Vectorized: an edge's cells form a rectangle of the layout (a contiguous row range, found with
+    `searchsorted` on the same float64 cell bounds as the per-cell comparisons, times the columns
+    left of its x-max), so cell counts come from a 2-D prefix sum and the listings are generated
+    edge by edge with `np.repeat`, in increasing edge order within each cell."""
     blk = np.asarray(area_edge_blocks).shape[-2]
     e32 = np.concatenate([np.asarray(area_edge_blocks, np.float32).reshape(-1, 4),
                           np.asarray(lane_edge_blocks, np.float32).reshape(-1, 4)])
-    return _edge_grid(e32, np.repeat(np.asarray(area_block_owner), blk), np.repeat(np.asarray(lane_block_owner), blk),
-                      num_cells, capacity, local_words, num_area_polygons=num_area_polygons)
-
-
-def _edge_grid(e32, oa, ol, num_cells, capacity, local_words, num_area_polygons):
+    oa = np.repeat(np.asarray(area_block_owner), blk)
+    ol = np.repeat(np.asarray(lane_block_owner), blk)
     E = len(e32)
-    if E >= np.iinfo(np.int16).max:
-        raise SceneError(f"max_area_edge_blocks + max_lane_edge_blocks: {E} edges do not fit the int16 grid index")
-    P = num_area_polygons
-    owner = np.concatenate([oa, np.where(ol >= 0, ol + P, -1)])
+    P = int(num_area_polygons)
+    owner = np.concatenate([oa, np.where(ol >= 0, ol + P, -1)]).astype(np.int64)
     e = e32.astype(np.float64)
     # padding edges (y = 1e9) and horizontal edges never cross a horizontal ray
     real = np.nonzero((e[:, 1] < 1e8) & (e[:, 3] < 1e8) & (e32[:, 1] != e32[:, 3]) & (owner >= 0))[0]
-    nl = 32 * local_words
-    region = capacity // local_words
-    if region * local_words != capacity:
-        raise SceneError(f"grid_cell_capacity: {capacity} must be a multiple of grid_local_words ({local_words})")
-    table = np.full((num_cells, capacity), E, dtype=np.int16)
-    slot_bit = np.zeros((num_cells, capacity), dtype=np.int8)
-    gmap = np.full((num_cells, nl), -1, dtype=np.int16)
+    plan = dict(E=E, num_cells=num_cells, real=real)
     if len(real) == 0:
-        return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=np.zeros(2, np.float32),
-                    grid_cell_size=np.ones(2, np.float32), grid_shape=np.array([1, num_cells], np.int32),
-                    grid_max_count=np.zeros(local_words, np.int32))
+        plan.update(need_local_words=1, need_region=0)
+        return plan
     er = e[real]
     xmax = np.maximum(er[:, 0], er[:, 2])
     ymin, ymax = np.minimum(er[:, 1], er[:, 3]), np.maximum(er[:, 1], er[:, 3])
@@ -853,35 +992,97 @@ def _edge_grid(e32, oa, ol, num_cells, capacity, local_words, num_area_polygons)
         size = size32.astype(np.float64)
         x0 = lo32[0] + np.arange(nx) * size[0]
         y0 = lo32[1] + np.arange(ny) * size[1]
-        ry = (ymax[None] >= y0[:, None] - GRID_MARGIN) & (ymin[None] <= y0[:, None] + size[1] + GRID_MARGIN)  # [ny, E]
-        rx = xmax[None] >= x0[:, None] - GRID_MARGIN  # [nx, E]
-        cnt = ry.astype(np.int32) @ rx.T.astype(np.int32)  # [ny, nx]
+        # cell (iy, ix) lists edge r iff ymax >= y0[iy] - m, ymin <= y0[iy] + size_y + m, xmax >= x0[ix] - m:
+        # rows [row_lo, row_hi), columns [0, col_hi) (the bounds increase with the index)
+        row_hi = np.searchsorted(y0 - GRID_MARGIN, ymax, side="right")
+        row_lo = np.searchsorted(y0 + size[1] + GRID_MARGIN, ymin, side="left")
+        col_hi = np.searchsorted(x0 - GRID_MARGIN, xmax, side="right")
+        ok = (row_hi > row_lo) & (col_hi > 0)
+        corners = np.concatenate([row_lo * (nx + 1), row_hi * (nx + 1), row_lo * (nx + 1) + col_hi,
+                                  row_hi * (nx + 1) + col_hi])
+        weights = np.concatenate([np.ones(len(real)), -np.ones(len(real)), -np.ones(len(real)), np.ones(len(real))])
+        keep = np.tile(ok, 4)
+        diff = np.bincount(corners[keep], weights[keep], minlength=(ny + 1) * (nx + 1)).reshape(ny + 1, nx + 1)
+        cnt = np.cumsum(np.cumsum(diff, axis=0), axis=1)[:ny, :nx]
         if best is None or cnt.max() < best[0]:
-            best = (int(cnt.max()), nx, ny, size32, ry, rx)
+            best = (int(round(cnt.max())), nx, ny, size32, row_lo, row_hi, col_hi)
         nx *= 2
-    _, nx, ny, size32, ry, rx = best
+    _, nx, ny, size32, row_lo, row_hi, col_hi = best
+    # every (cell, edge) listing, edge by edge (cells of one edge in increasing cell index)
+    n_rows = np.maximum(row_hi - row_lo, 0) * (col_hi > 0)
+    per_edge = n_rows * col_hi
+    r = np.repeat(np.arange(len(real)), per_edge)
+    k = np.arange(len(r)) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
+    cell = (row_lo[r] + k // col_hi[r]) * nx + k % col_hi[r]
+    edge = real[r]
+    # edge order within each cell (real is increasing): stable sort by cell
+    order = np.argsort(cell, kind="stable")
+    cell, edge = cell[order], edge[order]
+    poly = owner[edge]
+    # local polygon numbers: rank of the polygon among the cell's distinct polygons (increasing id)
+    n_poly = int(owner.max()) + 1
+    key = cell * n_poly + poly
+    ukey, inverse = np.unique(key, return_inverse=True)
+    ucell = ukey // n_poly
+    rank = np.arange(len(ukey)) - np.searchsorted(ucell, ucell, side="left")
+    local = rank[inverse]
+    polys_per_cell = np.bincount(ucell, minlength=num_cells)
+    word = local // 32
+    # slot within (cell, word): position among that group's edges, in edge order
+    n_words = int(word.max()) + 1
+    group = cell * n_words + word
+    gorder = np.argsort(group, kind="stable")
+    gsorted = group[gorder]
+    pos = np.empty(len(group), dtype=np.int64)
+    pos[gorder] = np.arange(len(group)) - np.searchsorted(gsorted, gsorted, side="left")
+    counts = np.bincount(group, minlength=num_cells * n_words).reshape(num_cells, n_words)
+    plan.update(lo32=lo32, size32=size32, nx=nx, ny=ny, cell=cell, edge=edge, local=local, word=word, pos=pos,
+                ucell=ucell, upoly=ukey % n_poly, rank=rank, counts=counts,
+                need_local_words=max(1, -(-int(polys_per_cell.max()) // 32)), max_polys=int(polys_per_cell.max()),
+                need_region=int(counts.max()))
+    return plan
+
+
+def _grid_index_dtype(E: int):
+    return np.int16 if E < np.iinfo(np.int16).max else np.int32
+
+
+def _edge_grid_fill(plan, capacity, local_words):
+    """The grid arrays of a plan for `capacity` slots per cell and `local_words` words (see :func:`edge_grid`)."""
+    E, num_cells = plan["E"], plan["num_cells"]
+    nl = 32 * local_words
+    region = capacity // local_words
+    if region * local_words != capacity:
+        raise SceneError(f"grid_cell_capacity: {capacity} must be a multiple of grid_local_words ({local_words})")
+    table = np.full((num_cells, capacity), E, dtype=_grid_index_dtype(E))
+    slot_bit = np.zeros((num_cells, capacity), dtype=np.int8)
+    gmap = np.full((num_cells, nl), -1, dtype=np.int16)
+    if len(plan["real"]) == 0:
+        return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=np.zeros(2, np.float32),
+                    grid_cell_size=np.ones(2, np.float32), grid_shape=np.array([1, num_cells], np.int32),
+                    grid_max_count=np.zeros(local_words, np.int32))
+    if plan["max_polys"] > nl:
+        raise SceneError(f"grid_local_words: a grid cell meets {plan['max_polys']} polygons; raise "
+                         f"scoring.grid_local_words to at least {plan['need_local_words']}")
+    if plan["need_region"] > region:
+        need = plan["need_region"] * local_words
+        raise SceneError(f"grid_cell_capacity: a grid cell needs {need} edge slots; "
+                         f"raise scoring.grid_cell_capacity to at least {need} (or scoring.grid_cells)")
+    gmap[plan["ucell"], plan["rank"]] = plan["upoly"]
+    col = plan["word"] * region + plan["pos"]
+    table[plan["cell"], col] = plan["edge"]
+    slot_bit[plan["cell"], col] = plan["local"] % 32
     max_count = np.zeros(local_words, np.int32)
-    for iy in range(ny):
-        for ix in range(nx):
-            c = iy * nx + ix
-            ids = real[ry[iy] & rx[ix]]
-            polys = np.unique(owner[ids])
-            if len(polys) > nl:
-                raise SceneError(f"grid_local_words: a grid cell meets {len(polys)} polygons; raise "
-                                 f"scoring.grid_local_words to at least {-(-len(polys) // 32)}")
-            gmap[c, : len(polys)] = polys
-            local = np.searchsorted(polys, owner[ids])
-            for j in range(local_words):
-                sel = ids[local // 32 == j]
-                if len(sel) > region:
-                    raise SceneError(f"grid_cell_capacity: a grid cell needs {len(sel) * local_words} edge slots; "
-                                     f"raise scoring.grid_cell_capacity to at least {len(sel) * local_words} "
-                                     f"(or scoring.grid_cells)")
-                table[c, j * region: j * region + len(sel)] = sel
-                slot_bit[c, j * region: j * region + len(sel)] = local[local // 32 == j] % 32
-                max_count[j] = max(max_count[j], len(sel))
-    return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=lo32, grid_cell_size=size32,
-                grid_shape=np.array([nx, ny], np.int32), grid_max_count=max_count)
+    nw = plan["counts"].shape[1]
+    max_count[:nw] = plan["counts"].max(axis=0)
+    return dict(grid_cells=table, grid_slot_bit=slot_bit, grid_map=gmap, grid_lo=plan["lo32"],
+                grid_cell_size=plan["size32"], grid_shape=np.array([plan["nx"], plan["ny"]], np.int32),
+                grid_max_count=max_count)
+
+
+# --------------------------------------------------------------------------
+# scene_from_json
+# --------------------------------------------------------------------------
 
 
 def _load(path_or_dict) -> dict:
@@ -898,21 +1099,31 @@ def _load(path_or_dict) -> dict:
 
 
 def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, version: Optional[str] = None,
-                    return_info: bool = False):
+                    return_info: bool = False, min_sizes: Optional[dict] = None, as_numpy: bool = False):
     """Builds a `ScoringScene` from a scenario (file path or dict in the fixture schema).
+
+    Padding sizes are measured: the build counts what the scene needs (area polygons, lanes,
+    vertices of the largest polygon, agents, centerline points, edge blocks, the fullest grid cell,
+    the most polygons in one grid cell) and pads each to its bucket (:func:`bucket_size`: the
+    `BASE_SIZES`, then 1.5x / 2x / 3x / ... steps), so that scenes of one map family share shapes
+    and a denser map needs no config change. `config`'s size fields are the caps.
 
     Args:
       path_or_dict: the scenario JSON (README sec. 1 of the pdm_reference fixtures).
-      config: padding sizes (`max_polygons`, `max_lanes`, `max_polygon_vertices`,
-        `max_agents`, `max_centerline_points`); default `ScoringConfig()`.
+      config: `ScoringConfig`: the caps of the padding sizes (`SIZE_FIELDS`), `grid_cells` (the grid
+        layout's cell count, used as is) and `version`; default `ScoringConfig()`.
       version: "v1" (agents read from 11 2 Hz entries, t <= 5 s) or "v2" (9 entries, t <= 4 s,
         agents overlapping the ego at t = 0 removed); default `config.version`.
       return_info: also return a dict of host-side details (ids of the corrected route, the
-        centerline lanes, the starting lane, agent tokens and candidate names / poses).
+        centerline lanes, the starting lane, agent tokens and candidate names / poses, and
+        `needs` / `sizes`: the measured minimum and the chosen padding of each size).
+      min_sizes: optional dict (SIZE_FIELDS names) of sizes to pad to at least (e.g. a split's
+        common sizes), still capped by `config`.
+      as_numpy: return numpy arrays instead of jnp (host-side caches, worker processes).
     Returns:
-      `ScoringScene` (jnp arrays), or `(scene, info)`.
+      `ScoringScene` (jnp arrays, or numpy with `as_numpy`), or `(scene, info)`.
     Raises:
-      SceneError naming the field when the input is malformed or a padding size is too small.
+      SceneError naming the field when the input is malformed or a size needed exceeds its cap.
     """
     config = config or ScoringConfig()
     version = version or config.version
@@ -923,6 +1134,18 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     for key in ("map", "route_roadblock_ids", "ego"):
         if key not in d:
             raise SceneError(f"{name}: missing key {key!r}")
+    min_sizes = dict(min_sizes or {})
+    unknown = set(min_sizes) - set(SIZE_FIELDS)
+    if unknown:
+        raise SceneError(f"min_sizes: unknown size names {sorted(unknown)} (expected some of {', '.join(SIZE_FIELDS)})")
+    needs, sizes = {}, {}
+
+    def pick(field, need, message=None):
+        needs[field] = int(need)
+        sizes[field] = bucket_size(max(int(need), int(min_sizes.get(field, 0))), field, getattr(config, field),
+                                   message=message if need >= min_sizes.get(field, 0) else None)
+        return sizes[field]
+
     m = _Map(d["map"])
     ego_g = _ego_vector(d["ego"], "ego")
     pose_g = ego_g[:3].copy()
@@ -934,7 +1157,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     start_lane = _starting_lane(m, pose_g, route_lanes)
     cl_lanes = _dijkstra_centerline(m, start_lane, route, route_lanes)
     cl_pts = np.concatenate([m.lanes[l]["centerline"] for l in cl_lanes], axis=0)
-    cl_head = np.concatenate([m.lanes[l]["headings"] for l in cl_lanes], axis=0)
+    cl_head = np.concatenate([m.heading(l) for l in cl_lanes], axis=0)
 
     # --- drivable-area map: objects touching the 200 m square around the ego box centre ---
     cx = pose_g[0] + EGO_REAR_AXLE_TO_CENTER * math.cos(pose_g[2])
@@ -942,41 +1165,62 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     square = np.array([[cx - MAP_RADIUS, cy - MAP_RADIUS], [cx + MAP_RADIUS, cy - MAP_RADIUS],
                        [cx + MAP_RADIUS, cy + MAP_RADIUS], [cx - MAP_RADIUS, cy + MAP_RADIUS]])
 
-    def near(poly):
-        lo, hi = poly.min(0), poly.max(0)
-        if np.any(hi < square[0]) or np.any(lo > square[2]):
-            return False
-        return _polygons_touch(poly, square)
+    def near(ps: _PolySet):
+        """`[n]` bool: the polygon touches the square (bounding boxes first, then the exact test)."""
+        out = np.zeros(ps.n, dtype=bool)
+        if ps.n == 0:
+            return out
+        lo, hi = ps.bounds()
+        cand = np.nonzero(~(np.any(hi < square[0], axis=1) | np.any(lo > square[2], axis=1)))[0]
+        out[cand] = _set_polygon_distance(ps.take(cand), square) <= TOUCH_EPS
+        return out
 
-    areas, kinds = [], []
-    lanes, lane_ids = [], []
-    for rid, rb in m.roadblocks.items():
-        if not near(rb["polygon"]):
-            continue
+    rb_near = near(m.rb_set)
+    area_idx, kinds, lane_ids = [], [], []
+    for i in np.nonzero(rb_near)[0]:
+        rb = m.roadblocks[m.rb_ids[i]]
         if not rb["is_connector"]:
-            areas.append(rb["polygon"])
+            area_idx.append(i)
             kinds.append(AREA_ROADBLOCK)
-        for lid in rb["lanes"]:
-            lanes.append(m.lanes[lid]["polygon"])
-            lane_ids.append(lid)
-    for _, poly in m.intersections:
-        if near(poly):
-            areas.append(poly)
-            kinds.append(AREA_INTERSECTION)
-    for _, poly in m.carparks:
-        if near(poly):
-            areas.append(poly)
-            kinds.append(AREA_CARPARK)
+        lane_ids.extend(rb["lanes"])
+    isec_idx = np.nonzero(near(m.isec_set))[0]
+    park_idx = np.nonzero(near(m.carpark_set))[0]
+    kinds += [AREA_INTERSECTION] * len(isec_idx) + [AREA_CARPARK] * len(park_idx)
+    area_set = _PolySet(np.concatenate([m.rb_set.take(area_idx).v, m.isec_set.take(isec_idx).v,
+                                        m.carpark_set.take(park_idx).v]),
+                        np.concatenate([m.rb_set.count[area_idx], m.isec_set.count[isec_idx],
+                                        m.carpark_set.count[park_idx]]).astype(np.int64))
+    lane_set = m.lane_set.take([m.lane_index[lid] for lid in lane_ids])
+    areas_l = area_set.with_vertices(_to_local(area_set.v, origin))
+    lanes_l = lane_set.with_vertices(_to_local(lane_set.v, origin))
 
-    P, L, V = config.max_polygons, config.max_lanes, config.max_polygon_vertices
-    areas_l = [_to_local(p, origin) for p in areas]
-    lanes_l = [_to_local(p, origin) for p in lanes]
-    area_polygons, area_vertex_mask, area_valid = _pad_polys(areas_l, P, V, "max_polygons", "max_polygon_vertices")
-    lane_polygons, lane_vertex_mask, lane_valid = _pad_polys(lanes_l, L, V, "max_lanes", "max_polygon_vertices")
-    area_edge_blocks, area_block_owner = _edge_blocks(areas_l, config.max_area_edge_blocks, "max_area_edge_blocks")
-    lane_edge_blocks, lane_block_owner = _edge_blocks(lanes_l, config.max_lane_edge_blocks, "max_lane_edge_blocks")
-    grid = edge_grid(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_owner, P, config.grid_cells,
-                     config.grid_cell_capacity, config.grid_local_words)
+    P = pick("max_polygons", areas_l.n, f"the scene has {areas_l.n} polygons")
+    L = pick("max_lanes", lanes_l.n, f"the scene has {lanes_l.n} polygons")
+    v_need = int(max(areas_l.count.max(initial=3), lanes_l.count.max(initial=3)))
+    V = pick("max_polygon_vertices", v_need, f"a polygon has {v_need} vertices")
+    BA = pick("max_area_edge_blocks", _num_edge_blocks(areas_l),
+              f"the scene's polygons need {_num_edge_blocks(areas_l)} edge blocks")
+    BL = pick("max_lane_edge_blocks", _num_edge_blocks(lanes_l),
+              f"the scene's polygons need {_num_edge_blocks(lanes_l)} edge blocks")
+    if P + L >= np.iinfo(np.int16).max:
+        raise SceneError(f"max_polygons + max_lanes: {P + L} polygons do not fit the int16 grid map")
+    area_polygons, area_vertex_mask, area_valid = _pad_set(areas_l, P, V)
+    lane_polygons, lane_vertex_mask, lane_valid = _pad_set(lanes_l, L, V)
+    area_edge_blocks, area_block_owner = _edge_blocks_of(areas_l, BA)
+    lane_edge_blocks, lane_block_owner = _edge_blocks_of(lanes_l, BL)
+    plan = _edge_grid_plan(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_owner, P,
+                           config.grid_cells)
+    n_words = plan["need_local_words"]
+    WL = pick("grid_local_words", n_words, f"a grid cell meets {plan.get('max_polys', 0)} polygons")
+    cap_need = plan["need_region"] * WL
+    CAP = pick("grid_cell_capacity", cap_need, f"a grid cell needs {cap_need} edge slots")
+    if CAP % WL:  # a cap that is not a multiple of the words: the largest multiple below it
+        CAP = CAP // WL * WL
+        if CAP < cap_need:
+            raise SceneError(f"grid_cell_capacity: {config.grid_cell_capacity} must be a multiple of "
+                             f"grid_local_words ({WL}) and hold {cap_need} edge slots")
+        sizes["grid_cell_capacity"] = CAP
+    grid = _edge_grid_fill(plan, CAP, WL)
     area_kind = np.full(P, -1, dtype=np.int32)
     area_kind[: len(kinds)] = kinds
     lane_on_route = np.zeros(L, dtype=bool)
@@ -1015,12 +1259,8 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         lane_red[lane_index[lid]] = per_step
 
     # --- centerline (local) ---
-    C = config.max_centerline_points
     n_cl = len(cl_pts)
-    if n_cl > C:
-        raise SceneError(
-            f"max_centerline_points: the centerline has {n_cl} points; raise scoring.max_centerline_points to at least {n_cl}"
-        )
+    C = pick("max_centerline_points", n_cl, f"the centerline has {n_cl} points")
     cl_local = _to_local(cl_pts, origin)
     cl_h = np.unwrap(cl_head - origin[2])
     centerline = np.zeros((C, 3))
@@ -1037,9 +1277,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
 
     # --- agents ---
     agents = d.get("agents", []) or []
-    A = config.max_agents
-    if len(agents) > A:
-        raise SceneError(f"max_agents: the scene has {len(agents)} agents; raise scoring.max_agents to at least {len(agents)}")
+    A = pick("max_agents", len(agents), f"the scene has {len(agents)} agents")
     n_entries = 11 if version == "v1" else 9
     agent_boxes = np.zeros((NUM_OBS_STEPS, A, 5))
     agent_boxes[..., 3:] = 1.0
@@ -1051,7 +1289,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     agent_first_heading = np.zeros(A)
     agent_exists = np.zeros(A, dtype=bool)
     agent_overlap = np.zeros(A, dtype=bool)
-    ego_fp0 = ego_corners_np(np.zeros(3))
+    at_start = []  # agents observed at t = 0: their box is tested against the ego's
     tokens = []
     for i, ag in enumerate(agents):
         field = f"agents[{i}]"
@@ -1087,12 +1325,18 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         agent_first_heading[i] = head[first]
         agent_exists[i] = True
         if valid[0]:
-            box = np.array([*loc[0], head[0], float(ag["length"]), float(ag["width"])])
-            c, s = math.cos(box[2]), math.sin(box[2])
-            corners = np.array([[box[0] + a * c - b * s, box[1] + a * s + b * c]
-                                for a, b in ((box[3] / 2, box[4] / 2), (-box[3] / 2, box[4] / 2),
-                                             (-box[3] / 2, -box[4] / 2), (box[3] / 2, -box[4] / 2))])
-            agent_overlap[i] = _polygons_touch(corners, ego_fp0)
+            at_start.append(i)
+    if at_start:
+        idx = np.asarray(at_start)
+        box = agent_boxes[0, idx]  # [k, 5]
+        c = np.array([math.cos(h) for h in box[:, 2]])[:, None]
+        s = np.array([math.sin(h) for h in box[:, 2]])[:, None]
+        hl, hw = box[:, 3:4] / 2, box[:, 4:5] / 2
+        lon = np.concatenate([hl, -hl, -hl, hl], axis=1)  # [k, 4]: FL, RL, RR, FR
+        lat = np.concatenate([hw, hw, -hw, -hw], axis=1)
+        corners = np.stack([box[:, 0:1] + lon * c - lat * s, box[:, 1:2] + lon * s + lat * c], axis=-1)
+        boxes = _PolySet(corners.reshape(-1, 2), np.full(len(idx), 4))
+        agent_overlap[idx] = _set_polygon_distance(boxes, ego_corners_np(np.zeros(3))) <= TOUCH_EPS
     if version == "v2":
         agent_valid[:, agent_overlap] = False
         agent_exists &= ~agent_overlap
@@ -1120,21 +1364,22 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         if human.shape != (8, 3):
             raise SceneError(f"human_trajectory: expected 8 poses [x, y, heading], got shape {human.shape}")
 
-    f32 = lambda a: jnp.asarray(np.asarray(a, dtype=np.float32))
-    b = lambda a: jnp.asarray(np.asarray(a, dtype=bool))
+    xp = np if as_numpy else jnp
+    f32 = lambda a: xp.asarray(np.asarray(a, dtype=np.float32))
+    b = lambda a: xp.asarray(np.asarray(a, dtype=bool))
     scene = ScoringScene(
         area_polygons=f32(area_polygons), area_vertex_mask=b(area_vertex_mask), area_valid=b(area_valid),
-        area_kind=jnp.asarray(area_kind),
+        area_kind=xp.asarray(area_kind),
         lane_polygons=f32(lane_polygons), lane_vertex_mask=b(lane_vertex_mask), lane_valid=b(lane_valid),
         lane_on_route=b(lane_on_route), lane_is_connector=b(lane_is_connector),
         lane_speed_limit=f32(lane_speed_limit), lane_red=b(lane_red),
-        area_edge_blocks=f32(area_edge_blocks), area_block_owner=jnp.asarray(area_block_owner),
-        lane_edge_blocks=f32(lane_edge_blocks), lane_block_owner=jnp.asarray(lane_block_owner),
-        **{k: jnp.asarray(v) for k, v in grid.items()},
+        area_edge_blocks=f32(area_edge_blocks), area_block_owner=xp.asarray(area_block_owner),
+        lane_edge_blocks=f32(lane_edge_blocks), lane_block_owner=xp.asarray(lane_block_owner),
+        **{k: xp.asarray(v) for k, v in grid.items()},
         centerline=f32(centerline), centerline_mask=b(centerline_mask),
         centerline_progress=f32(centerline_progress), speed_limit=f32(speed_limit),
         agent_boxes=f32(agent_boxes), agent_velocity=f32(agent_velocity), agent_valid=b(agent_valid),
-        agent_type=jnp.asarray(agent_type), agent_is_agent=b(agent_is_agent),
+        agent_type=xp.asarray(agent_type), agent_is_agent=b(agent_is_agent),
         agent_first_velocity=f32(agent_first_velocity), agent_first_heading=f32(agent_first_heading),
         agent_exists=b(agent_exists), agent_overlaps_ego_at_start=b(agent_overlap),
         ego_state=f32(ego), ego_history=f32(ego_history), ego_history_10hz=f32(ego_history_10hz),
@@ -1148,6 +1393,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         name=name, version=version, route=route, route_lanes=route_lanes, starting_lane=start_lane,
         centerline_lanes=cl_lanes, lane_ids=lane_ids, agent_tokens=tokens, origin=origin.tolist(),
         candidates=[t.get("name", str(k)) for k, t in enumerate(d.get("trajectories", []) or [])],
+        needs=needs, sizes=dict(sizes, grid_cells=int(config.grid_cells)),
     )
     return scene, info
 
@@ -1173,6 +1419,131 @@ def candidate_arrays(path_or_dict):
             np.array(has_prev, dtype=bool))
 
 
-def stack_scenes(scenes) -> ScoringScene:
-    """Stacks scenes built with the same config along a new leading axis (for vmap)."""
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenes)
+def _pad_to(x, axis, new, fill):
+    """Pads axis `axis` (negative: from the end) of numpy `x` to `new` with `fill` (a scalar, or
+    "first" / "last": copies of the first / last entry along that axis)."""
+    extra = new - x.shape[axis]
+    if extra < 0:
+        raise SceneError(f"pad_scene: cannot shrink an axis of size {x.shape[axis]} to {new}")
+    if extra == 0:
+        return x
+    if isinstance(fill, str):
+        src = np.take(x, [0 if fill == "first" else -1], axis=axis)
+        pad = np.repeat(src, extra, axis=axis)
+    else:
+        shape = list(x.shape)
+        shape[axis] = extra
+        pad = np.full(shape, fill, dtype=x.dtype)
+    return np.concatenate([x, pad], axis=axis)
+
+
+def pad_scene(scene: ScoringScene, sizes: dict) -> ScoringScene:
+    """The same scene padded to larger `sizes` (SIZE_FIELDS names; missing ones stay): every
+    metric scores it identically. Padding polygons / lanes / agents / centerline points / edge
+    blocks are invalid (as `scene_from_json` pads); the edge grid is re-indexed (lane edges and the
+    empty-slot sentinel move with the area edge count, lane polygon ids with the area polygon
+    count) and its per-word slot regions grow. Works on numpy or jnp scenes (returns the same
+    kind), unbatched or batched (leading axes)."""
+    cur = scene_sizes(scene)
+    unknown = set(sizes) - set(SIZE_FIELDS) - {"grid_cells"}
+    if unknown:
+        raise SceneError(f"pad_scene: unknown size names {sorted(unknown)}")
+    if sizes.get("grid_cells", cur["grid_cells"]) != cur["grid_cells"]:
+        raise SceneError(f"pad_scene: grid_cells {cur['grid_cells']} cannot change (it sets the grid layout)")
+    new = {k: int(sizes.get(k, cur[k])) for k in SIZE_FIELDS}
+    if all(new[k] == cur[k] for k in SIZE_FIELDS):
+        return scene
+    is_jax = isinstance(scene.area_polygons, jax.Array)
+    f = {k: np.asarray(getattr(scene, k)) for k in (fl.name for fl in dataclasses.fields(ScoringScene))}
+    P0, P1 = cur["max_polygons"], new["max_polygons"]
+    V1, L1, A1, C1 = new["max_polygon_vertices"], new["max_lanes"], new["max_agents"], new["max_centerline_points"]
+    BA0, BA1, BL0, BL1 = cur["max_area_edge_blocks"], new["max_area_edge_blocks"], cur["max_lane_edge_blocks"], new["max_lane_edge_blocks"]
+    W0, W1 = cur["grid_local_words"], new["grid_local_words"]
+    R0 = cur["grid_cell_capacity"] // W0
+    if new["grid_cell_capacity"] % W1 or new["grid_cell_capacity"] // W1 < R0:
+        raise SceneError(f"pad_scene: grid_cell_capacity {new['grid_cell_capacity']} must be a multiple of "
+                         f"grid_local_words ({W1}) with at least {R0} slots per word")
+    R1 = new["grid_cell_capacity"] // W1
+    for k, axis, fill in (("area_polygons", -2, "first"), ("area_vertex_mask", -1, False),
+                          ("lane_polygons", -2, "first"), ("lane_vertex_mask", -1, False)):
+        f[k] = _pad_to(f[k], axis, V1, fill)
+    for k, axis, fill in (("area_polygons", -3, 0.0), ("area_vertex_mask", -2, False), ("area_valid", -1, False),
+                          ("area_kind", -1, -1)):
+        f[k] = _pad_to(f[k], axis, P1, fill)
+    for k, axis, fill in (("lane_polygons", -3, 0.0), ("lane_vertex_mask", -2, False), ("lane_valid", -1, False),
+                          ("lane_on_route", -1, False), ("lane_is_connector", -1, False),
+                          ("lane_speed_limit", -1, DEFAULT_SPEED_LIMIT), ("lane_red", -2, False)):
+        f[k] = _pad_to(f[k], axis, L1, fill)
+    pad_block = np.array([0.0, 1e9, 0.0, 1e9], np.float32)
+    for k, own, n in (("area_edge_blocks", "area_block_owner", BA1), ("lane_edge_blocks", "lane_block_owner", BL1)):
+        blocks = f[k]
+        extra = n - blocks.shape[-3]
+        if extra:
+            shape = blocks.shape[:-3] + (extra,) + blocks.shape[-2:]
+            f[k] = np.concatenate([blocks, np.broadcast_to(pad_block, shape).astype(blocks.dtype)], axis=-3)
+        f[own] = _pad_to(f[own], -1, n, -1)
+    # edge grid: edge indices [area edges | lane edges | sentinel], polygon ids [area | lane]
+    E_a0, E0 = BA0 * EDGE_BLOCK, (BA0 + BL0) * EDGE_BLOCK
+    E_a1, E1 = BA1 * EDGE_BLOCK, (BA1 + BL1) * EDGE_BLOCK
+    cells = f["grid_cells"].astype(np.int64)
+    cells = np.where(cells >= E0, E1, np.where(cells >= E_a0, cells + (E_a1 - E_a0), cells))
+    lead = cells.shape[:-1]
+    cells = cells.reshape(lead + (W0, R0))
+    bits = f["grid_slot_bit"].reshape(lead + (W0, R0))
+    cells = _pad_to(_pad_to(cells, -1, R1, E1), -2, W1, E1)
+    bits = _pad_to(_pad_to(bits, -1, R1, 0), -2, W1, 0)
+    f["grid_cells"] = cells.reshape(lead + (W1 * R1,)).astype(_grid_index_dtype(E1))
+    f["grid_slot_bit"] = bits.reshape(lead + (W1 * R1,))
+    gmap = f["grid_map"].astype(np.int64)
+    gmap = np.where(gmap >= P0, gmap + (P1 - P0), gmap)
+    f["grid_map"] = _pad_to(gmap, -1, 32 * W1, -1).astype(np.int16)
+    f["grid_max_count"] = _pad_to(f["grid_max_count"], -1, W1, 0)
+    for k, axis, fill in (("centerline", -2, "last"), ("centerline_mask", -1, False),
+                          ("centerline_progress", -1, "last")):
+        f[k] = _pad_to(f[k], axis, C1, fill)
+    box_pad = np.array([0.0, 0.0, 0.0, 1.0, 1.0], f["agent_boxes"].dtype)
+    extra = A1 - f["agent_boxes"].shape[-2]
+    if extra:
+        shape = f["agent_boxes"].shape[:-2] + (extra, 5)
+        f["agent_boxes"] = np.concatenate([f["agent_boxes"], np.broadcast_to(box_pad, shape)], axis=-2)
+    for k, axis, fill in (("agent_velocity", -2, 0.0), ("agent_valid", -1, False), ("agent_type", -1, 0),
+                          ("agent_is_agent", -1, False), ("agent_first_velocity", -2, 0.0),
+                          ("agent_first_heading", -1, 0.0), ("agent_exists", -1, False),
+                          ("agent_overlaps_ego_at_start", -1, False)):
+        f[k] = _pad_to(f[k], axis, A1, fill)
+    if is_jax:
+        f = {k: jnp.asarray(v) for k, v in f.items()}
+    return ScoringScene(**f)
+
+
+def common_sizes(scenes) -> dict:
+    """The elementwise largest padding sizes of `scenes` (what :func:`stack_scenes` pads to)."""
+    sizes = [scene_sizes(s) for s in scenes]
+    out = {k: max(s[k] for s in sizes) for k in SIZE_FIELDS}
+    cells = {s["grid_cells"] for s in sizes}
+    if len(cells) > 1:
+        raise SceneError(f"stack_scenes: scenes built with different grid_cells {sorted(cells)}")
+    words = out["grid_local_words"]
+    region = max(s["grid_cell_capacity"] // s["grid_local_words"] for s in sizes)
+    out["grid_cell_capacity"] = words * region
+    return out
+
+
+def stack_scenes(scenes, sizes: Optional[dict] = None) -> ScoringScene:
+    """Stacks scenes along a new leading axis (for vmap), first padding them (:func:`pad_scene`)
+    to their common sizes (or to `sizes`, at least as large): scenes of different buckets stack,
+    and each scores as it would alone. numpy scenes give a numpy batch, otherwise jnp."""
+    scenes = list(scenes)
+    if not scenes:
+        raise SceneError("stack_scenes: no scenes")
+    target = common_sizes(scenes)
+    if sizes:
+        for k, v in sizes.items():
+            if k in target:
+                target[k] = max(target[k], int(v))
+        if target["grid_cell_capacity"] % target["grid_local_words"]:
+            raise SceneError("stack_scenes: grid_cell_capacity must be a multiple of grid_local_words")
+    scenes = [pad_scene(s, target) for s in scenes]
+    numpy_only = all(isinstance(x, np.ndarray) for s in scenes for x in jax.tree_util.tree_leaves(s))
+    xp = np if numpy_only else jnp
+    return jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *scenes)
