@@ -662,7 +662,7 @@ SCORING_MAP_RADIUS_M = 150.0  # map objects within this square half-size around 
 
 
 def _poly_list(poly) -> list:
-    return [[float(x), float(y)] for x, y in np.asarray(poly, dtype=np.float64)[:, :2]]
+    return np.asarray(poly, dtype=np.float64)[:, :2].tolist()  # the same Python floats as float(x), ~20x faster
 
 
 def _local_to_global(xy, yaw, ego_pose):

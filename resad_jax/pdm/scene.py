@@ -374,6 +374,24 @@ def _set_polygon_distance(ps: _PolySet, poly):
     return np.where(first_in_q | q_in | any_cross, 0.0, best)
 
 
+BOX_MARGIN = 1e-6  # [m] bounding boxes further apart than this cannot touch (>> TOUCH_EPS + rounding)
+
+
+def _set_touches_polygon(ps: _PolySet, poly):
+    """`[n]` bool: `_set_polygon_distance(ps, poly) <= TOUCH_EPS`, computed exactly only for the
+    polygons whose bounding box comes within BOX_MARGIN of `poly`'s (the others are > BOX_MARGIN
+    away, so cannot touch)."""
+    out = np.zeros(ps.n, dtype=bool)
+    if ps.n == 0:
+        return out
+    q = np.asarray(poly, dtype=np.float64)
+    lo, hi = ps.bounds()
+    cand = np.nonzero(np.all(hi >= q.min(0) - BOX_MARGIN, axis=1) & np.all(lo <= q.max(0) + BOX_MARGIN, axis=1))[0]
+    if len(cand):
+        out[cand] = _set_polygon_distance(ps.take(cand), q) <= TOUCH_EPS
+    return out
+
+
 def _point_in_polygon(pt, poly) -> bool:
     """Even-odd test for one point (boundary: either side)."""
     return bool(_points_in_polygon(np.asarray(pt, dtype=np.float64)[None], np.asarray(poly, dtype=np.float64))[0])
@@ -586,7 +604,7 @@ def _roadblock_candidates(m: _Map, pose, route_ids):
     x, y, h = pose
     square = np.array([[x - 1, y - 1], [x + 1, y - 1], [x + 1, y + 1], [x - 1, y + 1]])
     order = np.concatenate([np.nonzero(~m.rb_is_connector)[0], np.nonzero(m.rb_is_connector)[0]])
-    touch = _set_polygon_distance(m.rb_set, square) <= TOUCH_EPS
+    touch = _set_touches_polygon(m.rb_set, square)
     cands = [m.rb_ids[i] for i in order if touch[i]]
     if not cands:
         dist = _point_set_distance((x, y), m.rb_set)
@@ -953,6 +971,24 @@ def edge_grid(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_o
     return _edge_grid_fill(plan, capacity, local_words)
 
 
+def _count_below(bounds, v, side: str):
+    """`np.searchsorted(bounds, v, side)` for the evenly spaced, increasing cell bounds of the grid:
+    a guess from the spacing, then exact corrections against `bounds` itself (a few vectorized
+    passes; same result as the binary search, several times faster for unsorted `v`)."""
+    n = len(bounds)
+    if n == 1:
+        return (bounds[0] <= v if side == "right" else bounds[0] < v).astype(np.int64)
+    step = (bounds[-1] - bounds[0]) / (n - 1)
+    g = np.clip(np.floor((v - bounds[0]) / step).astype(np.int64) + 1, 0, n)
+    before = (lambda a: a <= v) if side == "right" else (lambda a: a < v)  # bounds counted below v
+    while True:  # g = count of bounds before v: bounds[g - 1] before v, bounds[g] not
+        up = (g < n) & before(bounds[np.minimum(g, n - 1)])
+        down = (g > 0) & ~before(bounds[np.maximum(g - 1, 0)])
+        if not (up.any() or down.any()):
+            return g
+        g = g + up - down
+
+
 def _edge_grid_plan(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_block_owner, num_area_polygons,
                     num_cells):
     """Everything of :func:`edge_grid` that does not depend on the cell capacity / local words:
@@ -990,54 +1026,72 @@ def _edge_grid_plan(area_edge_blocks, lane_edge_blocks, area_block_owner, lane_b
         ny = num_cells // nx
         size32 = ((hi - lo32) / np.array([nx, ny])).astype(np.float32) * np.float32(1.0 + 1e-6)
         size = size32.astype(np.float64)
-        x0 = lo32[0] + np.arange(nx) * size[0]
         y0 = lo32[1] + np.arange(ny) * size[1]
         # cell (iy, ix) lists edge r iff ymax >= y0[iy] - m, ymin <= y0[iy] + size_y + m, xmax >= x0[ix] - m:
-        # rows [row_lo, row_hi), columns [0, col_hi) (the bounds increase with the index)
-        row_hi = np.searchsorted(y0 - GRID_MARGIN, ymax, side="right")
-        row_lo = np.searchsorted(y0 + size[1] + GRID_MARGIN, ymin, side="left")
-        col_hi = np.searchsorted(x0 - GRID_MARGIN, xmax, side="right")
-        ok = (row_hi > row_lo) & (col_hi > 0)
-        corners = np.concatenate([row_lo * (nx + 1), row_hi * (nx + 1), row_lo * (nx + 1) + col_hi,
-                                  row_hi * (nx + 1) + col_hi])
-        weights = np.concatenate([np.ones(len(real)), -np.ones(len(real)), -np.ones(len(real)), np.ones(len(real))])
-        keep = np.tile(ok, 4)
-        diff = np.bincount(corners[keep], weights[keep], minlength=(ny + 1) * (nx + 1)).reshape(ny + 1, nx + 1)
-        cnt = np.cumsum(np.cumsum(diff, axis=0), axis=1)[:ny, :nx]
-        if best is None or cnt.max() < best[0]:
-            best = (int(round(cnt.max())), nx, ny, size32, row_lo, row_hi, col_hi)
+        # rows [row_lo, row_hi) (the bounds increase with the index); its first column holds every
+        # edge of the row that any column does, so the fullest cell is a row's first
+        row_hi = _count_below(y0 - GRID_MARGIN, ymax, "right")
+        row_lo = _count_below(y0 + size[1] + GRID_MARGIN, ymin, "left")
+        in_col0 = xmax >= lo32[0] - GRID_MARGIN  # x0[0] = lo32[0]
+        ok = (row_hi > row_lo) & in_col0
+        per_row = np.cumsum(np.bincount(row_lo[ok], minlength=ny + 1) - np.bincount(row_hi[ok], minlength=ny + 1))
+        top = int(per_row.max())
+        if best is None or top < best[0]:
+            best = (top, nx, ny, size32, row_lo, row_hi)
         nx *= 2
-    _, nx, ny, size32, row_lo, row_hi, col_hi = best
-    # every (cell, edge) listing, edge by edge (cells of one edge in increasing cell index)
-    n_rows = np.maximum(row_hi - row_lo, 0) * (col_hi > 0)
-    per_edge = n_rows * col_hi
-    r = np.repeat(np.arange(len(real)), per_edge)
-    k = np.arange(len(r)) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
-    cell = (row_lo[r] + k // col_hi[r]) * nx + k % col_hi[r]
-    edge = real[r]
-    # edge order within each cell (real is increasing): stable sort by cell
-    order = np.argsort(cell, kind="stable")
-    cell, edge = cell[order], edge[order]
+    _, nx, ny, size32, row_lo, row_hi = best
+    size = size32.astype(np.float64)
+    x0 = lo32[0] + np.arange(nx) * size[0]
+    col_hi = _count_below(x0 - GRID_MARGIN, xmax, "right")  # columns [0, col_hi)
+    # every (cell, edge) listing: edge by edge, then sorted by (cell, edge)
+    n_rows = np.maximum(row_hi - row_lo, 0)
+    rr = np.repeat(np.arange(len(real)), n_rows)  # (edge, row) pairs
+    row = row_lo[rr] + np.arange(len(rr)) - np.repeat(np.cumsum(n_rows) - n_rows, n_rows)
+    per = col_hi[rr]
+    pair = np.repeat(np.arange(len(rr)), per)  # (edge, row, column) listings
+    col = np.arange(len(pair)) - np.repeat(np.cumsum(per) - per, per)
+    cell = row[pair] * nx + col
+    shift = max(int(E).bit_length(), 1)
+    key = np.sort((cell << shift) | real[rr[pair]])
+    cell, edge = key >> shift, key & ((1 << shift) - 1)
     poly = owner[edge]
-    # local polygon numbers: rank of the polygon among the cell's distinct polygons (increasing id)
-    n_poly = int(owner.max()) + 1
-    key = cell * n_poly + poly
-    ukey, inverse = np.unique(key, return_inverse=True)
-    ucell = ukey // n_poly
-    rank = np.arange(len(ukey)) - np.searchsorted(ucell, ucell, side="left")
-    local = rank[inverse]
-    polys_per_cell = np.bincount(ucell, minlength=num_cells)
-    word = local // 32
-    # slot within (cell, word): position among that group's edges, in edge order
-    n_words = int(word.max()) + 1
-    group = cell * n_words + word
-    gorder = np.argsort(group, kind="stable")
-    gsorted = group[gorder]
-    pos = np.empty(len(group), dtype=np.int64)
-    pos[gorder] = np.arange(len(group)) - np.searchsorted(gsorted, gsorted, side="left")
-    counts = np.bincount(group, minlength=num_cells * n_words).reshape(num_cells, n_words)
+    idx = np.arange(len(key))
+    start = np.ones(len(key), dtype=bool)  # first listing of its cell
+    start[1:] = cell[1:] != cell[:-1]
+    if np.all(owner[real][1:] >= owner[real][:-1]):
+        # polygons own contiguous edge ranges in increasing id (as scene_from_json lays them out): in
+        # (cell, edge) order a cell's polygons come in increasing id, so a polygon's local number is
+        # the count of polygon changes since the cell's first listing, and each (cell, local word)
+        # group of listings is contiguous, in edge order
+        new_entry = start.copy()  # first listing of each (cell, polygon)
+        new_entry[1:] |= poly[1:] != poly[:-1]
+        count = np.cumsum(new_entry)
+        local = count - count[np.maximum.accumulate(np.where(start, idx, 0))]
+        word = local // 32
+        n_words = int(word.max()) + 1
+        gstart = start.copy()
+        gstart[1:] |= word[1:] != word[:-1]
+        pos = idx - np.maximum.accumulate(np.where(gstart, idx, 0))
+    else:  # any other edge order: rank among the cell's distinct polygons, then sort by (cell, word)
+        n_poly = int(owner.max()) + 1
+        ukey, first_at, inverse = np.unique(cell * n_poly + poly, return_index=True, return_inverse=True)
+        ucell = ukey // n_poly
+        local = (np.arange(len(ukey)) - np.searchsorted(ucell, ucell, side="left"))[inverse]
+        new_entry = np.zeros(len(key), dtype=bool)
+        new_entry[first_at] = True
+        word = local // 32
+        n_words = int(word.max()) + 1
+        group = cell * n_words + word
+        order = np.argsort(group, kind="stable")
+        gs = group[order]
+        gstart = np.ones(len(gs), dtype=bool)
+        gstart[1:] = gs[1:] != gs[:-1]
+        pos = np.empty(len(group), dtype=np.int64)
+        pos[order] = idx - np.maximum.accumulate(np.where(gstart, idx, 0))
+    counts = np.bincount(cell * n_words + word, minlength=num_cells * n_words).reshape(num_cells, n_words)
+    polys_per_cell = np.bincount(cell[new_entry], minlength=num_cells)
     plan.update(lo32=lo32, size32=size32, nx=nx, ny=ny, cell=cell, edge=edge, local=local, word=word, pos=pos,
-                ucell=ucell, upoly=ukey % n_poly, rank=rank, counts=counts,
+                ucell=cell[new_entry], upoly=poly[new_entry], rank=local[new_entry], counts=counts,
                 need_local_words=max(1, -(-int(polys_per_cell.max()) // 32)), max_polys=int(polys_per_cell.max()),
                 need_region=int(counts.max()))
     return plan
@@ -1171,7 +1225,11 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         if ps.n == 0:
             return out
         lo, hi = ps.bounds()
-        cand = np.nonzero(~(np.any(hi < square[0], axis=1) | np.any(lo > square[2], axis=1)))[0]
+        box = ~(np.any(hi < square[0], axis=1) | np.any(lo > square[2], axis=1))
+        # a box strictly inside the square: its first vertex is inside, so it touches
+        inside = np.all(lo > square[0], axis=1) & np.all(hi < square[2], axis=1)
+        out[inside] = True
+        cand = np.nonzero(box & ~inside)[0]
         out[cand] = _set_polygon_distance(ps.take(cand), square) <= TOUCH_EPS
         return out
 
@@ -1336,7 +1394,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         lat = np.concatenate([hw, hw, -hw, -hw], axis=1)
         corners = np.stack([box[:, 0:1] + lon * c - lat * s, box[:, 1:2] + lon * s + lat * c], axis=-1)
         boxes = _PolySet(corners.reshape(-1, 2), np.full(len(idx), 4))
-        agent_overlap[idx] = _set_polygon_distance(boxes, ego_corners_np(np.zeros(3))) <= TOUCH_EPS
+        agent_overlap[idx] = _set_touches_polygon(boxes, ego_corners_np(np.zeros(3)))
     if version == "v2":
         agent_valid[:, agent_overlap] = False
         agent_exists &= ~agent_overlap
@@ -1364,9 +1422,9 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         if human.shape != (8, 3):
             raise SceneError(f"human_trajectory: expected 8 poses [x, y, heading], got shape {human.shape}")
 
-    xp = np if as_numpy else jnp
-    f32 = lambda a: xp.asarray(np.asarray(a, dtype=np.float32))
-    b = lambda a: xp.asarray(np.asarray(a, dtype=bool))
+    xp = np  # built on the host, moved to the device in one transfer below
+    f32 = lambda a: np.asarray(a, dtype=np.float32)
+    b = lambda a: np.asarray(a, dtype=bool)
     scene = ScoringScene(
         area_polygons=f32(area_polygons), area_vertex_mask=b(area_vertex_mask), area_valid=b(area_valid),
         area_kind=xp.asarray(area_kind),
@@ -1387,6 +1445,8 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         origin=f32(origin),
     )
     scene.validate()
+    if not as_numpy:
+        scene = jax.device_put(scene)
     if not return_info:
         return scene
     info = dict(
