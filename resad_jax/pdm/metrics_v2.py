@@ -255,7 +255,16 @@ def history_comfort_signals(states):
 
 def history_comfort(scene, states):
     """HC `[K]`: comfort on the 14 history states (t = -1.5 ... -0.2 s) followed by the 41 simulated
-    states. `scene.ego_history_10hz [16, 11]` holds t = -1.5 ... 0.0 s."""
+    states. `scene.ego_history_10hz [16, 11]` holds t = -1.5 ... 0.0 s.
+
+    Follows NAVSIM v2.2 `PDMScorer._calculate_history_comfort` (scoring/pdm_scorer.py): the metric
+    cache's past trajectory (ego states of frames -3 ... 0, `scenario.get_ego_past_trajectory(0, 1.5)`
+    in metric_cache_processor.py) sampled at `np.arange(start_us, end_us, 100_000)[:-1]` as nuPlan
+    interpolated EgoStates (angular velocity / acceleration 0), then `ego_is_comfortable` on
+    [history, simulated states] with time stamps `arange(55) * 0.1` (the -0.2 -> 0.0 s step counts as
+    one 0.1 s step), signals as in :func:`history_comfort_signals` (pdm_comfort_metrics.py, v2
+    defaults), strict bounds. tests/test_pdm_hc.py checks this against a float64 statement of that code
+    and a hand-derived steady turn. Deviation: no 8-decimal rounding (below float32 resolution)."""
     K = states.shape[0]
     hist = jnp.broadcast_to(scene.ego_history_10hz[:HISTORY_STEPS], (K, HISTORY_STEPS, states.shape[-1]))
     padded = jnp.concatenate([hist.astype(states.dtype), states], axis=1)
