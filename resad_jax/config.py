@@ -176,9 +176,11 @@ class ScoringConfig:
     `scene_from_json` measures what each scene needs and pads every size to a bucket
     (`resad_jax.pdm.scene.bucket_size`: the former fixed defaults 64 / 128 / 64 / 64 / 256 / 256 /
     128 / 256 / 2, then 1.5x, 2x, 3x, 4x, ... steps); the values here only cap them (a scene that
-    needs more raises a SceneError naming the field). The caps are far above what real NAVSIM maps
-    within the 100 m scoring radius hold (dense intersections: a few hundred lanes and lane
-    connectors, polygons of up to ~1000 vertices, ~200 annotated objects, a 30-roadblock centerline).
+    needs more raises a SceneError naming the field). The caps are set well above what we expect of
+    real NAVSIM maps within the 100 m scoring radius (an estimate, not measured on nuPlan maps here:
+    dense intersections with a few hundred lanes and lane connectors, polygons of up to ~1000
+    vertices, a few hundred annotated objects, a 30-roadblock centerline); they cost nothing until a
+    scene needs them.
     """
 
     version: Literal["v1", "v2"] = "v1"

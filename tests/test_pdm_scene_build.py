@@ -234,29 +234,36 @@ def test_dense_scene_builds_without_config_change(dense_scenario):
     assert inside[:, n_areas - 10:n_areas].any()  # points inside the combs (the last area polygons)
 
 
+K = 8  # candidates per scene in the scoring tests (one compiled program per padding size)
+BIG = dict(max_polygons=96, max_polygon_vertices=192, max_lanes=96, max_agents=96, max_centerline_points=384,
+           max_area_edge_blocks=192, max_lane_edge_blocks=384, grid_cell_capacity=1536, grid_local_words=4)
+
+
+def _k(a):
+    return np.concatenate([a, np.repeat(a[-1:], max(K - len(a), 0), 0)], 0)[:K]
+
+
 def _score_v1(scene, poses, ref):
-    return {k: np.asarray(v) for k, v in score_trajectories_jit(scene, jnp.asarray(poses), pdm_closed_states=jnp.asarray(ref)).items()}
+    out = score_trajectories_jit(scene, jnp.asarray(_k(poses)), pdm_closed_states=jnp.asarray(ref))
+    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def _assert_scores_equal(a, b):
     for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6, equal_nan=True, err_msg=k)
 
 
 def test_dense_scene_scores_as_without_the_far_polygons(fixtures_dir, dense_scenario):
-    """The combs lie behind the ego, out of every candidate's reach: the dense scene (larger buckets)
-    scores every candidate exactly as the plain one (base sizes)."""
+    """The combs lie behind the ego, out of every candidate's reach: the dense scene (larger buckets;
+    built at least at BIG so that it shares its compiled scorer with the padding test) scores every
+    candidate exactly as the plain one (base sizes)."""
     plain, dense = dense_scenario
     ref = json.loads((fixtures_dir / "pdm_reference" / "reference_v1.json").read_text())["scenarios"]
     pdm = np.asarray(ref["pub_001_curved"]["pdm_closed"]["poses_10hz"], np.float32)
     _, poses, _, _ = S.candidate_arrays(plain)
-    a = _score_v1(S.scene_from_json(plain), poses, pdm)
-    b = _score_v1(S.scene_from_json(dense), poses, pdm)
-    _assert_scores_equal(a, b)
-
-
-BIG = dict(max_polygons=96, max_polygon_vertices=192, max_lanes=96, max_agents=96, max_centerline_points=384,
-           max_area_edge_blocks=192, max_lane_edge_blocks=384, grid_cell_capacity=1024, grid_local_words=4)
+    dense_scene = S.scene_from_json(dense, min_sizes=BIG)
+    assert S.scene_sizes(dense_scene) == dict(BIG, grid_cells=1024)
+    _assert_scores_equal(_score_v1(S.scene_from_json(plain), poses, pdm), _score_v1(dense_scene, poses, pdm))
 
 
 def test_padded_scene_scores_identically_v1(fixtures_dir):
@@ -283,10 +290,8 @@ def test_padded_scene_scores_identically_v2_and_mixed_stack(fixtures_dir, dense_
     for n in names:
         d = _scenario(fixtures_dir, n)
         _, p, pp, hp = S.candidate_arrays(d)
-        K = 6
-        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], K - len(a), 0)], 0)[:K]
         scenes.append(S.scene_from_json(d, version="v2"))
-        inputs.append((pad(p), pad(pp), pad(hp), np.asarray(ref[n]["pdm_closed"]["poses_10hz"], np.float32)))
+        inputs.append((_k(p), _k(pp), _k(hp), np.asarray(ref[n]["pdm_closed"]["poses_10hz"], np.float32)))
     fn = jax.jit(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r))
     alone = [{k: np.asarray(v) for k, v in fn(s, *map(jnp.asarray, x)).items()} for s, x in zip(scenes, inputs)]
     # one scene padded to a larger bucket, then both stacked (the other is padded to match)
