@@ -787,12 +787,13 @@ def scene_to_json_dict(scene, map_radius: float = SCORING_MAP_RADIUS_M) -> dict:
     return out
 
 
-def build_scoring_scene(scene, config=None, version: str | None = None):
+def build_scoring_scene(scene, config=None, version: str | None = None, **kwargs):
     """`ScoringScene` of `scene` for the jnp PDM scorer: `scene_from_json(scene_to_json_dict(scene))`.
 
     `config` is the full `Config` (its `.scoring` is used) or a `ScoringConfig`. When the scene has
-    more agents than `max_agents`, the nearest ones (closest observed state to the ego at t = 0) are
-    kept (deviation: NAVSIM keeps all).
+    more agents than `max_agents` (a cap; the padding is measured), the nearest ones (closest
+    observed state to the ego at t = 0) are kept (deviation: NAVSIM keeps all). `kwargs` go to
+    `scene_from_json` (`min_sizes=`, `as_numpy=`, `return_info=`).
     """
     from resad_jax.pdm.scene import scene_from_json
 
@@ -806,4 +807,4 @@ def build_scoring_scene(scene, config=None, version: str | None = None):
             return min(math.hypot(s[0] - ex, s[1] - ey) for s in a["states"] if s is not None)
 
         d["agents"] = sorted(d["agents"], key=dist)[:max_agents]
-    return scene_from_json(d, scoring, version=version)
+    return scene_from_json(d, scoring, version=version, **kwargs)

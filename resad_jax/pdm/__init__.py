@@ -6,5 +6,7 @@ No LAPACK in these programs: the curvature fit solves its (tridiagonal) normal e
 `ParallelBatchMap`) intermittently deadlocked XLA:CPU in jaxlib 0.10.2 (README.md, "Deadlock").
 """
 
-from resad_jax.pdm.scene import ScoringScene, SceneError, candidate_arrays, scene_from_json, stack_scenes  # noqa: F401
+from resad_jax.pdm.scene import (  # noqa: F401
+    ScoringScene, SceneError, candidate_arrays, common_sizes, pad_scene, scene_from_json, scene_sizes, stack_scenes,
+)
 from resad_jax.pdm.score import reference_states, score_trajectories, score_trajectories_jit  # noqa: F401

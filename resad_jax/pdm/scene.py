@@ -1422,22 +1422,22 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
         if human.shape != (8, 3):
             raise SceneError(f"human_trajectory: expected 8 poses [x, y, heading], got shape {human.shape}")
 
-    xp = np  # built on the host, moved to the device in one transfer below
+    # built on the host; moved to the device in one transfer below
     f32 = lambda a: np.asarray(a, dtype=np.float32)
     b = lambda a: np.asarray(a, dtype=bool)
     scene = ScoringScene(
         area_polygons=f32(area_polygons), area_vertex_mask=b(area_vertex_mask), area_valid=b(area_valid),
-        area_kind=xp.asarray(area_kind),
+        area_kind=np.asarray(area_kind),
         lane_polygons=f32(lane_polygons), lane_vertex_mask=b(lane_vertex_mask), lane_valid=b(lane_valid),
         lane_on_route=b(lane_on_route), lane_is_connector=b(lane_is_connector),
         lane_speed_limit=f32(lane_speed_limit), lane_red=b(lane_red),
-        area_edge_blocks=f32(area_edge_blocks), area_block_owner=xp.asarray(area_block_owner),
-        lane_edge_blocks=f32(lane_edge_blocks), lane_block_owner=xp.asarray(lane_block_owner),
-        **{k: xp.asarray(v) for k, v in grid.items()},
+        area_edge_blocks=f32(area_edge_blocks), area_block_owner=np.asarray(area_block_owner),
+        lane_edge_blocks=f32(lane_edge_blocks), lane_block_owner=np.asarray(lane_block_owner),
+        **{k: np.asarray(v) for k, v in grid.items()},
         centerline=f32(centerline), centerline_mask=b(centerline_mask),
         centerline_progress=f32(centerline_progress), speed_limit=f32(speed_limit),
         agent_boxes=f32(agent_boxes), agent_velocity=f32(agent_velocity), agent_valid=b(agent_valid),
-        agent_type=xp.asarray(agent_type), agent_is_agent=b(agent_is_agent),
+        agent_type=np.asarray(agent_type), agent_is_agent=b(agent_is_agent),
         agent_first_velocity=f32(agent_first_velocity), agent_first_heading=f32(agent_first_heading),
         agent_exists=b(agent_exists), agent_overlaps_ego_at_start=b(agent_overlap),
         ego_state=f32(ego), ego_history=f32(ego_history), ego_history_10hz=f32(ego_history_10hz),
