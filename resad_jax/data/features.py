@@ -33,9 +33,8 @@ Targets (`build_targets(scene, data_config)`):
   are queried within `bev_radius_m` of the ego. The rasteriser (resad_jax/data/raster.py) is a port
   of OpenCV's fillPoly / polylines integer algorithms.
 
-Scoring scenes: `scene_to_json_dict(scene)` writes the PDM scenario-JSON schema
-(../shared/fixtures/pdm_reference/README.md sec. 1), `build_scoring_scene(scene, config)` feeds it to
-`resad_jax.pdm.scene.scene_from_json`.
+Scoring scenes (the PDM scenario JSON and `build_scoring_scene`) live in resad_jax/data/scoring.py;
+the old names here still work for one release with a DeprecationWarning.
 """
 
 from __future__ import annotations
@@ -655,155 +654,21 @@ def compact_sample(scene, config=None) -> dict:
 
 
 # =============================================================================================
-# Scoring scene (PDM scenario-JSON schema, pdm_reference/README.md sec. 1)
+# Scoring scene: moved to resad_jax.data.scoring (the one data -> pdm door)
 # =============================================================================================
 
-SCORING_MAP_RADIUS_M = 150.0  # map objects within this square half-size around the ego enter the JSON
+_MOVED_TO_SCORING = ("SCORING_MAP_RADIUS_M", "scoring_map_dict", "scoring_agents", "scene_to_json_dict",
+                     "build_scoring_scene")
 
 
-def _poly_list(poly) -> list:
-    return [[float(x), float(y)] for x, y in np.asarray(poly, dtype=np.float64)[:, :2]]
+def __getattr__(name):
+    """Deprecated names: the scoring-scene adapter lives in `resad_jax.data.scoring` now."""
+    if name in _MOVED_TO_SCORING:
+        import warnings
 
+        from resad_jax.data import scoring  # lazy: scoring imports this module
 
-def _local_to_global(xy, yaw, ego_pose):
-    """Ego-frame (x, y, yaw) of one frame -> global (x, y, heading) with that frame's ego pose."""
-    ex, ey, eh = (float(v) for v in ego_pose)
-    c, s = math.cos(eh), math.sin(eh)
-    x, y = float(xy[0]), float(xy[1])
-    h = math.atan2(math.sin(yaw + eh), math.cos(yaw + eh))
-    return ex + c * x - s * y, ey + s * x + c * y, h
-
-
-def _ego_dict(frame) -> dict:
-    x, y, h = (float(v) for v in frame.ego_pose)
-    vx, vy, ax, ay = (float(v) for v in frame.ego_dynamic_state[:4])
-    return {"x": x, "y": y, "heading": h, "vx": vx, "vy": vy, "ax": ax, "ay": ay}
-
-
-def scoring_map_dict(map_api, ego_pose, radius: float = SCORING_MAP_RADIUS_M) -> dict:
-    """The `map` object of the scenario JSON: roadblocks / connectors, lanes / lane connectors,
-    intersections and car parks whose geometry touches the square of half-size `radius` around the
-    ego (global frame). Successor lists keep only lanes that are in the dict."""
-    xy = (float(ego_pose[0]), float(ego_pose[1]))
-    objs = map_api.get_proximal_map_objects(
-        xy, radius, ["ROADBLOCK", "ROADBLOCK_CONNECTOR", "INTERSECTION", "CARPARK_AREA"]
-    )
-    roadblocks, lanes = [], []
-    for layer, lane_layer in (("ROADBLOCK", "LANE"), ("ROADBLOCK_CONNECTOR", "LANE_CONNECTOR")):
-        for rb in objs[layer]:
-            if rb.polygon is None:
-                continue
-            roadblocks.append({"id": rb.id, "polygon": _poly_list(rb.polygon), "is_connector": layer != "ROADBLOCK"})
-            for lid in rb.interior_edge_ids:
-                ln = map_api.get_map_object(lid, lane_layer)
-                if ln.polygon is None or ln.baseline_path is None or len(ln.baseline_path) < 2:
-                    continue
-                lanes.append({
-                    "id": ln.id, "roadblock": rb.id, "polygon": _poly_list(ln.polygon),
-                    "centerline": _poly_list(ln.baseline_path), "successors": list(ln.outgoing_edge_ids),
-                    "speed_limit_mps": None if ln.speed_limit_mps is None else float(ln.speed_limit_mps),
-                })
-    known = {ln["id"] for ln in lanes}
-    for ln in lanes:
-        ln["successors"] = [s for s in ln["successors"] if s in known]
-    return {
-        "roadblocks": roadblocks,
-        "lanes": lanes,
-        "intersections": [{"id": o.id, "polygon": _poly_list(o.polygon)} for o in objs["INTERSECTION"] if o.polygon is not None],
-        "carparks": [{"id": o.id, "polygon": _poly_list(o.polygon)} for o in objs["CARPARK_AREA"] if o.polygon is not None],
-    }
-
-
-def scoring_agents(scene, num_entries: int = 11) -> list:
-    """Agents of the scenario JSON: every track seen in frames current .. current + num_entries - 1
-    (2 Hz), box-centre global states [x, y, heading, vx, vy] (velocity rotated from the frame's ego
-    frame to global, as NAVSIM builds tracks), None where the track is not annotated. Size and type
-    come from the first frame that observes the track."""
-    start = scene.current_index
-    frames = scene.frames[start : start + num_entries]
-    agents: dict = {}
-    for j, fr in enumerate(frames):
-        ann = fr.annotations
-        if ann is None:
-            continue
-        eh = float(fr.ego_pose[2])
-        c, s = math.cos(eh), math.sin(eh)
-        for k in range(len(ann)):
-            tok = str(ann.track_tokens[k])
-            b = ann.boxes[k]
-            if tok not in agents:
-                agents[tok] = {
-                    "token": tok, "type": str(ann.names[k]), "length": float(b[3]), "width": float(b[4]),
-                    "height": float(b[5]), "states": [None] * num_entries,
-                }
-            x, y, h = _local_to_global(b[:2], float(b[6]), fr.ego_pose)
-            v = ann.velocity_3d[k]
-            vx, vy = float(v[0]), float(v[1])
-            agents[tok]["states"][j] = [x, y, h, c * vx - s * vy, s * vx + c * vy]
-    return list(agents.values())
-
-
-def scene_to_json_dict(scene, map_radius: float = SCORING_MAP_RADIUS_M) -> dict:
-    """The scene in the PDM scenario-JSON schema (../shared/fixtures/pdm_reference/README.md sec. 1).
-
-    Global frame = the map's CRS. `ego` / `ego_history` = rear-axle states of the current / three
-    previous frames; `agents` = 11 box-centre states at 2 Hz (t = 0 .. 5 s, None where unobserved);
-    `traffic_lights` = per lane connector 9 red flags (frames t = 0 .. 4 s); `route_roadblock_ids` =
-    the current frame's route, restricted to roadblocks inside the exported map (deviation: NAVSIM
-    keeps ids of far-away roadblocks); `human_trajectory` = the logged 8 future poses (ego frame).
-    `trajectories` is empty (add candidates before using the PDM CLI).
-    """
-    cur = scene.current_frame
-    if scene.map_api is None:
-        raise FeatureError(f"scene {scene.token}: no map (map_api is None); a scoring scene needs the map")
-    m = scoring_map_dict(scene.map_api, cur.ego_pose, map_radius)
-    ids = {rb["id"] for rb in m["roadblocks"]}
-    route = [str(r) for r in cur.roadblock_ids if str(r) in ids]
-    if not route:
-        raise FeatureError(
-            f"scene {scene.token}: none of the route roadblocks {list(cur.roadblock_ids)} is within {map_radius} m"
-        )
-    hist = [scene.frames[i] for i in range(max(0, scene.current_index - 3), scene.current_index)]
-    lights: dict = {}
-    start = scene.current_index
-    light_frames = scene.frames[start : start + 9]
-    for j, fr in enumerate(light_frames):
-        for lc, red in fr.traffic_lights:
-            lights.setdefault(str(int(lc)), [False] * 9)[j] = bool(red)
-    out = {
-        "name": str(scene.token),
-        "map": m,
-        "route_roadblock_ids": route,
-        "ego": _ego_dict(cur),
-        "agents": scoring_agents(scene),
-        "traffic_lights": [{"lane_connector_id": k, "red": v} for k, v in lights.items()],
-        "trajectories": [],
-    }
-    if len(hist) == 3:
-        out["ego_history"] = [_ego_dict(f) for f in hist]
-    if len(scene.frames) >= start + 9:
-        g = scene.global_ego_poses
-        out["human_trajectory"] = [[float(v) for v in p] for p in relative_poses(g[start], g[start + 1 : start + 9])]
-    return out
-
-
-def build_scoring_scene(scene, config=None, version: str | None = None):
-    """`ScoringScene` of `scene` for the jnp PDM scorer: `scene_from_json(scene_to_json_dict(scene))`.
-
-    `config` is the full `Config` (its `.scoring` is used) or a `ScoringConfig`. When the scene has
-    more agents than `max_agents`, the nearest ones (closest observed state to the ego at t = 0) are
-    kept (deviation: NAVSIM keeps all).
-    """
-    from resad_jax.pdm.scene import scene_from_json
-
-    scoring = getattr(config, "scoring", config)
-    d = scene_to_json_dict(scene)
-    max_agents = getattr(scoring, "max_agents", None)
-    if max_agents is not None and len(d["agents"]) > max_agents:
-        ex, ey = d["ego"]["x"], d["ego"]["y"]
-
-        def dist(a):
-            return min(math.hypot(s[0] - ex, s[1] - ey) for s in a["states"] if s is not None)
-
-        d["agents"] = sorted(d["agents"], key=dist)[:max_agents]
-    return scene_from_json(d, scoring, version=version)
+        warnings.warn(f"resad_jax.data.features.{name} moved to resad_jax.data.scoring.{name}; the old name "
+                      f"goes away in the next release", DeprecationWarning, stacklevel=2)
+        return getattr(scoring, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -12,7 +12,7 @@ frame_interval (None -> non-overlapping), dropping short windows, windows whose 
 (index num_history - 1) has no roadblock_ids (has_route), and tokens outside `tokens`; the scene
 token is the current frame's token. Deviations: log files are visited in sorted name order (NAVSIM
 uses directory order, which only matters with max_scenes), and log pickles are re-read on demand
-(LRU cache) instead of keeping every window in memory.
+(a process-wide LRU, `read_log_cached`) instead of keeping every window in memory.
 
 Sensors are lazy: `Frame.load_camera(name)` / `Frame.load_lidar()` read files only when called.
 """
@@ -342,6 +342,38 @@ def parse_scene_filter_text(text: str, name: str = "<scene filter>") -> dict:
 
 # --------------------------------------------------------------------------------------------------
 # Scene loader
+LOG_CACHE_BYTES = 256 << 20  # process-wide LRU of parsed log pickles, bounded by their file size
+
+
+_LOG_CACHE: collections.OrderedDict = collections.OrderedDict()  # (path, size, mtime_ns) -> frames
+_LOG_CACHE_LOCK = threading.Lock()
+LOG_READS = collections.Counter()  # path -> times read from disk in this process (tests, benchmarks)
+
+
+def read_log_cached(path, min_entries: int = 4) -> list:
+    """`read_log` through a small process-wide LRU (at most LOG_CACHE_BYTES of pickle files, at least
+    `min_entries` logs), keyed by the file's (path, size, mtime): every loader and thread of a
+    process shares it, so a log is read once per process while its scenes are being visited, and a
+    rewritten log is read again. The frames are shared: do not modify them."""
+    path = Path(path)
+    try:
+        st = path.stat()
+        key = (str(path), st.st_size, st.st_mtime_ns)
+    except OSError:
+        return read_log(path)  # raises naming the file
+    with _LOG_CACHE_LOCK:
+        if key in _LOG_CACHE:
+            _LOG_CACHE.move_to_end(key)
+            return _LOG_CACHE[key]
+    frames = read_log(path)
+    with _LOG_CACHE_LOCK:
+        LOG_READS[str(path)] += 1
+        _LOG_CACHE[key] = frames
+        while len(_LOG_CACHE) > max(1, min_entries) and sum(k[1] for k in _LOG_CACHE) > LOG_CACHE_BYTES:
+            _LOG_CACHE.popitem(last=False)
+    return frames
+
+
 # --------------------------------------------------------------------------------------------------
 
 
@@ -386,8 +418,6 @@ class SceneLoader:
         self.load_map = load_map
         self.log_cache_size = log_cache_size
         self.index_cache = Path(index_cache) if index_cache is not None else None
-        self._cache: collections.OrderedDict = collections.OrderedDict()
-        self._lock = threading.Lock()
         if not self.logs_dir.is_dir():
             raise FileNotFoundError(f"{self.logs_dir}: log folder not found (expected navsim_logs/{split}/*.pkl)")
         self.log_paths = sorted(self.logs_dir.glob("*.pkl"))
@@ -471,26 +501,7 @@ class SceneLoader:
             tmp.replace(self.index_cache)
 
     def _log(self, path: Path) -> list:
-        with self._lock:
-            if path in self._cache:
-                self._cache.move_to_end(path)
-                return self._cache[path]
-        frames = read_log(path)
-        with self._lock:
-            self._cache[path] = frames
-            while len(self._cache) > max(1, self.log_cache_size):
-                self._cache.popitem(last=False)
-        return frames
-
-    def __getstate__(self):
-        state = dict(self.__dict__)
-        state["_cache"] = collections.OrderedDict()
-        state["_lock"] = None
-        return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._lock = threading.Lock()
+        return read_log_cached(path, min_entries=self.log_cache_size)
 
     def __len__(self) -> int:
         return len(self.tokens)
@@ -554,6 +565,18 @@ class SceneLoader:
         return Scene(token=str(token), frames=frames, metadata=meta, map_api=map_api)
 
     get_scene_from_token = load
+
+
+def loader_from_config(config, split: str | None = None, train: bool = True) -> SceneLoader:
+    """SceneLoader for `split` (default data.train_split / data.test_split) with the config's scene
+    filter (data.train_scene_filter when `train`, else data.test_scene_filter; frame settings)."""
+    d = config.data if hasattr(config, "data") else config
+    split = split or (d.train_split if train else d.test_split)
+    overrides = dict(num_history_frames=d.num_history_frames, num_future_frames=d.num_future_frames,
+                     frame_interval=d.frame_interval, has_route=d.has_route)
+    filt_file = d.train_scene_filter if train else d.test_scene_filter
+    sf = SceneFilter.from_file(filt_file, **overrides) if filt_file else SceneFilter(**overrides)
+    return SceneLoader(d.data_root, split, sf)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -54,6 +54,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from resad_jax.data import features as F
+from resad_jax.data import scoring as S
+from resad_jax.data.navsim import loader_from_config
 
 FEATURES_VERSION = "transfuser-v1"  # bump when features.py changes its outputs
 
@@ -343,16 +345,8 @@ def _process_info(process_index, process_count):
 
 
 def make_loader(config, split: str | None = None, train: bool = True):
-    """SceneLoader for `split` with the config's scene filter (data.*_scene_filter, frame settings)."""
-    from resad_jax.data.navsim import SceneFilter, SceneLoader
-
-    d = config.data if hasattr(config, "data") else config
-    split = split or (d.train_split if train else d.test_split)
-    overrides = dict(num_history_frames=d.num_history_frames, num_future_frames=d.num_future_frames,
-                     frame_interval=d.frame_interval, has_route=d.has_route)
-    filt_file = d.train_scene_filter if train else d.test_scene_filter
-    sf = SceneFilter.from_file(filt_file, **overrides) if filt_file else SceneFilter(**overrides)
-    return SceneLoader(d.data_root, split, sf)
+    """SceneLoader for `split` with the config's scene filter (= `navsim.loader_from_config`)."""
+    return loader_from_config(config, split, train)
 
 
 class Pipeline:
