@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from resad_jax import compile_cache
 from resad_jax import config as config_lib
 
 SCORE_NAME = {"v1": "PDMS", "v2": "EPDMS"}
@@ -263,8 +264,9 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     if version != config.scoring.version:
         config = config_lib.override(config, "scoring.version", version)
     model = (model_factory or training.default_model)(config)
+    compile_cache.enable(config)
     if data is None:
-        from resad_jax.data_source import NavsimSource
+        from resad_jax.data.source import NavsimSource
 
         data = NavsimSource(config)
     sweep = sorted(set(int(k) for k in k_sweep)) if k_sweep else []

@@ -42,6 +42,7 @@ import optax
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from resad_jax import compile_cache
 from resad_jax import config as config_lib
 from resad_jax import diffusion as diffusion_lib
 from resad_jax import losses as losses_lib
@@ -582,6 +583,16 @@ def _flat_config(config) -> dict:
     return out
 
 
+def _report_compile(program: str, seconds: float, cache) -> dict:
+    """A stderr line per compiled program (trace + lower + compile, or load from the persistent
+    cache, as jax.monitoring reports them) and the `compile_s/<program>` entry that the next
+    metrics.jsonl record carries."""
+    if jax.process_index() == 0:
+        print(f"\n[train] compiled {program} in {seconds:.1f} s (persistent cache: {cache or 'off'})",
+              file=sys.stderr, flush=True)
+    return {f"compile_s/{program}": round(seconds, 3)}
+
+
 def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool = True,
                        validate_fn: Callable | None = None, stop_at_step: int | None = None) -> dict:
     """Trains `config` in `workdir` (resuming when it holds checkpoints) and validates periodically.
@@ -590,7 +601,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
       config: resolved Config (train.py applies --data-root / --max-steps / --set before).
       workdir: folder for config.json, prnorm.json, metrics.jsonl, checkpoints/, best/.
       model: the model adapter (default: the real ResAD, `default_model()`).
-      data: a data source (default: `resad_jax.data_source.NavsimSource(config)`) with
+      data: a data source (default: `resad_jax.data.source.NavsimSource(config)`) with
         `num_train_samples`, `fit_batches()`, `train_iterator(local_batch_size, seed, process_index,
         process_count)` (an iterator of numpy batches with get_state/set_state) and what the
         validation needs.
@@ -608,8 +619,10 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     workdir.mkdir(parents=True, exist_ok=True)
     _check_workdir_config(workdir, config)
     model = default_model(config) if model is None else model
+    compile_dir = compile_cache.enable(config)
+    compile_timer = compile_cache.CompileTimer()
     if data is None:
-        from resad_jax.data_source import NavsimSource
+        from resad_jax.data.source import NavsimSource
 
         data = NavsimSource(config)
     if validate_fn is None and config.training.eval_every_steps > 0:
@@ -638,6 +651,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     last_vals: dict = {}
     last_val: dict = {}
     t_window = time.perf_counter()
+    compile_notes: dict = {}  # compile_s/<program> entries for the next metrics record
     pending = None  # (step, metrics) of the previous step: checked one step late to keep the device busy
 
     def meta_for(s):
@@ -661,6 +675,8 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
             dt = time.perf_counter() - t_window
             rec["steps_per_s"] = len(window) / max(dt, 1e-9)
             rec["samples_per_s"] = rec["steps_per_s"] * config.data.batch_size
+            rec.update(compile_notes)
+            compile_notes.clear()
             _write_jsonl(metrics_path, rec)
             window.clear()
             t_window = time.perf_counter()
@@ -671,10 +687,16 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     try:
         while step < plan.total_steps:
             stage = plan.stage(step)
-            if stage not in steps:
+            first = stage not in steps
+            if first:
                 steps[stage] = make_train_step(config, tx, mesh, shard, stage, model)
+                if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
+                    it.set_stage(stage)
             batch = shard_batch(next(it), mesh)
-            state, metrics = steps[stage](state, batch)
+            with compile_timer.measure() as compiled:
+                state, metrics = steps[stage](state, batch)
+            if first:
+                compile_notes.update(_report_compile(f"train_step/{stage}", compiled.seconds, compile_dir))
             flush_pending()
             pending = (step, metrics)
             step += 1
@@ -685,11 +707,14 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                 flush_pending()
             score = None
             if eval_now:
-                last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
+                with compile_timer.measure() as compiled:
+                    last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
+                val_rec = {"step": step, "stage": stage,
+                           **{f"val_{k}": v for k, v in last_val.items() if isinstance(v, (int, float))}}
+                if compiled.seconds > 0.5:
+                    val_rec.update(_report_compile("validation", compiled.seconds, compile_dir))
                 score = last_val.get("score")
-                _write_jsonl(metrics_path, {"step": step, "stage": stage,
-                                            **{f"val_{k}": v for k, v in last_val.items()
-                                               if isinstance(v, (int, float))}})
+                _write_jsonl(metrics_path, val_rec)
             stop = stop_at_step is not None and step >= stop_at_step
             if save_now or eval_now or stop:
                 flush_pending()

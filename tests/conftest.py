@@ -22,6 +22,22 @@ def _hang_watchdog():
     yield
     faulthandler.cancel_dump_traceback_later()
 
+
+@pytest.fixture(autouse=True, scope="session")
+def _hermetic_caches(tmp_path_factory):
+    """Tests write the scoring cache into a session folder (not ~/.cache) and compile without JAX's
+    persistent cache unless a test turns them on itself."""
+    old = {k: os.environ.get(k) for k in ("RESAD_CACHE_DIR", "RESAD_COMPILE_CACHE")}
+    os.environ["RESAD_CACHE_DIR"] = str(tmp_path_factory.mktemp("resad_cache"))
+    os.environ["RESAD_COMPILE_CACHE"] = "off"
+    yield
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
 REPO = Path(__file__).resolve().parent.parent
 
 

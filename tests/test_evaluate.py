@@ -42,7 +42,7 @@ def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
     import dataclasses
 
     from resad_jax import checkpoint, evaluation
-    from resad_jax.data_source import NavsimSource
+    from resad_jax.data.source import NavsimSource
 
     monkeypatch.setattr(T, "score_candidates", fake_scores)
     config = tiny_config(max_steps=2, checkpoint_every_steps=2, eval_every_steps=2)

@@ -46,7 +46,7 @@ def test_train_export_evaluate(synthetic_root, tmp_path):
                           "--render", "1", "--batch-size", "2"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
-    from resad_jax.data_source import NavsimSource
+    from resad_jax.data.source import NavsimSource
 
     n = NavsimSource(config).num_scenes("test")
     assert summary["scenes"] == n and summary["complete"] and summary["version"] == "v1"

@@ -68,7 +68,7 @@ def time_train_step(config, batch_size: int, steps: int):
 
 
 def time_pipeline(config, batch_size: int, batches: int):
-    from resad_jax.data_source import NavsimSource
+    from resad_jax.data.source import NavsimSource
 
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=batch_size),
                                  ranker=dataclasses.replace(config.ranker, enabled=False))

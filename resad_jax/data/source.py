@@ -1,0 +1,147 @@
+"""The data side of training and evaluation: the grain pipeline (resad_jax.data.pipeline) plus the
+PDM scoring scenes (resad_jax.data.scoring) the ranker targets and the validation need.
+
+`NavsimSource(config)` offers what `training.train_and_evaluate` and `evaluation` use:
+
+  num_train_samples            scenes in the train split (after the scene filter)
+  fit_batches()                one ordered pass over the train split: {"ego_status", "trajectory"}
+                               (no sensors are read; for the PRNorm fit)
+  train_iterator(local_bs, seed, process_index, process_count)
+                               infinite shuffled batches of this process (get_state / set_state);
+                               `set_stage(stage)` says which training stage the next batches feed:
+                               only a stage that scores candidates (the ranker stage, or any stage
+                               with ranker.stage == "joint") gets `scoring`, the stacked
+                               ScoringScene of its rows; the diffusion stage reads none
+  eval_batches(split, batch_size, max_scenes=0)
+                               (batch with `scoring`, tokens [B] (None on padding), mask [B]) in token
+                               order over this process's share of the split
+
+ScoringScenes come from the persistent scoring cache (`scoring.ScoringStore`, next to the feature
+cache): the first batch that needs them builds the split's missing entries in parallel worker
+processes (progress bar on stderr), later runs read them from disk. In memory only a bounded LRU of
+scenes is kept.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from resad_jax.data import features as F
+from resad_jax.data import pipeline
+from resad_jax.data.scoring import ScoringStore
+
+
+def stage_needs_scoring(config, stage: str) -> bool:
+    """Whether the training stage `stage` scores candidates (reads ScoringScenes)."""
+    return bool(config.ranker.enabled) and (stage == "ranker" or config.ranker.stage == "joint")
+
+
+class NavsimSource:
+    def __init__(self, config, *, scoring_workers: int | None = None, progress: bool = True):
+        self.config = config
+        root = Path(config.data.data_root)
+        if not root.is_dir():
+            raise FileNotFoundError(
+                f"data.data_root {root} does not exist; generate the synthetic default with "
+                f"`python -m resad_jax.data.synthetic --out {root}` or pass --data-root to a NAVSIM download")
+        self._loaders = {}
+        self.scoring = ScoringStore(config, workers=scoring_workers, progress=progress)
+        self.train_loader = self.loader(config.data.train_split, train=True)
+        self.num_train_samples = len(self.train_loader.tokens)
+        if self.num_train_samples == 0:
+            raise pipeline.EmptyDatasetError(f"train split {config.data.train_split!r} under {root} has no scenes")
+
+    def loader(self, split: str, train: bool = False):
+        key = (split, train)
+        if key not in self._loaders:
+            self._loaders[key] = pipeline.make_loader(self.config, split, train=train)
+        return self._loaders[key]
+
+    # ---------------------------------------------------------------- PRNorm fit
+    def fit_batches(self, batch_size: int = 256) -> Iterator[dict]:
+        loader = self.train_loader
+        statuses, trajs = [], []
+        for token in loader.tokens:
+            scene = loader.load(token)
+            cur = scene.current_frame
+            statuses.append(F.ego_status_feature(cur.driving_command, cur.ego_velocity, cur.ego_acceleration))
+            trajs.append(F.trajectory_target(scene.global_ego_poses, scene.current_index,
+                                             self.config.model.num_poses))
+            if len(statuses) == batch_size:
+                yield {"ego_status": np.stack(statuses).astype(np.float32), "trajectory": np.stack(trajs).astype(np.float32)}
+                statuses, trajs = [], []
+        if statuses:
+            yield {"ego_status": np.stack(statuses).astype(np.float32), "trajectory": np.stack(trajs).astype(np.float32)}
+
+    # ---------------------------------------------------------------- scoring scenes
+    def scoring_scene(self, split: str, token: str, train: bool = False):
+        return self.scoring.get(self.loader(split, train), token)
+
+    def stack_scoring(self, split: str, tokens, train: bool = False):
+        """Stacked ScoringScenes of `tokens` (None = padding row, repeats a real scene). The first call
+        per split builds the split's missing cache entries (in parallel)."""
+        loader = self.loader(split, train)
+        self.scoring.ensure(loader)
+        return self.scoring.stack(loader, tokens)
+
+    # ---------------------------------------------------------------- iterators
+    def train_iterator(self, local_bs: int, seed: int, process_index: int, process_count: int):
+        pipe = pipeline.make_pipeline(self.config, self.config.data.train_split, train=True,
+                                      loader=self.train_loader, batch_size=local_bs * process_count, seed=seed,
+                                      process_index=process_index, process_count=process_count)
+        return _TrainIterator(self, pipe, with_scoring=self.config.ranker.enabled)
+
+    def eval_batches(self, split: str, batch_size: int, max_scenes: int = 0, process_index: int | None = None,
+                     process_count: int | None = None):
+        """Yields (batch incl. scoring, tokens list (None = padding), mask bool [B]) over this process's share."""
+        loader = self.loader(split, train=False)
+        tokens = list(loader.tokens)
+        if max_scenes:
+            tokens = tokens[:max_scenes]
+        pipe = pipeline.make_pipeline(self.config, split, train=False, loader=loader, tokens=tokens,
+                                      batch_size=batch_size, process_index=process_index,
+                                      process_count=process_count)
+        self.scoring.ensure(loader, tokens)
+        for batch in pipe:
+            mask = np.asarray(batch["mask"], bool)
+            toks = [pipe.tokens[i] if m else None for i, m in zip(np.asarray(batch["index"]), mask)]
+            if not mask.any():
+                continue
+            batch = dict(batch)
+            batch["scoring"] = self.scoring.stack(loader, toks)
+            yield batch, toks, mask
+
+    def num_scenes(self, split: str) -> int:
+        return len(self.loader(split, train=False).tokens)
+
+
+class _TrainIterator:
+    """The pipeline iterator plus (for the stages that score) scoring scenes; forwards get_state /
+    set_state. `set_stage(stage)` switches the scoring on or off for the following batches."""
+
+    def __init__(self, source: NavsimSource, pipe, with_scoring: bool):
+        self.source, self.pipe, self.with_scoring = source, pipe, with_scoring
+        self.it = iter(pipe)
+
+    def set_stage(self, stage: str) -> None:
+        self.with_scoring = stage_needs_scoring(self.source.config, stage)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        batch = dict(next(self.it))
+        if self.with_scoring:
+            toks = [self.pipe.tokens[i] for i in np.asarray(batch["index"])]
+            batch["scoring"] = self.source.stack_scoring(self.source.config.data.train_split, toks, train=True)
+        batch.pop("mask", None)
+        return batch
+
+    def get_state(self):
+        return self.it.get_state()
+
+    def set_state(self, state):
+        self.it.set_state(state)
