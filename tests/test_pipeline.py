@@ -205,7 +205,10 @@ def test_cache_cli(loader, tmp_path, capsys):
             f"data.data_root={root}"]
     assert P.main(args) == 0
     assert P.main(args) == 0
-    out = capsys.readouterr().out.strip().splitlines()
+    lines = capsys.readouterr().out.strip().splitlines()
+    out = [x for x in lines if x.startswith("feature cache")]
     assert "10 built" in out[0] and "10 reused" in out[1]
+    scoring = [x for x in lines if x.startswith("scoring cache")]  # the scoring scenes next to the features
+    assert "10 built" in scoring[0] and "10 reused" in scoring[1] and str(tmp_path) in scoring[0]
     assert P.main(["--config", cfg_file, "--split", "nope", f"data.data_root={root}",
                    "--cache-dir", str(tmp_path)]) == 1

@@ -518,33 +518,55 @@ def build_cache(config, split: str | None = None, *, loader=None, tokens=None, c
 
 
 # =============================================================================================
-# CLI: python -m resad_jax.data.pipeline --config configs/resad_navsim.py --split trainval
+# CLI: python -m resad_jax.data.pipeline --config configs/resad_navsim.py --split trainval --cache-dir /cache
 # =============================================================================================
 
 
 def main(argv=None) -> int:
-    """Build / refresh the feature cache of a split and print the report (exit 1 on failures)."""
+    """Build / refresh the feature cache and the scoring cache of a split; print the reports (exit 1 on failures)."""
     import argparse
 
     from resad_jax.config import load_config
 
     ap = argparse.ArgumentParser(prog="python -m resad_jax.data.pipeline",
-                                 description="Fill the on-disk feature cache of a split incrementally.")
+                                 description="Fill the on-disk feature cache and scoring-scene cache of a split "
+                                             "incrementally (valid entries are reused).")
     ap.add_argument("--config", required=True, help="config file (configs/*.py or a .json)")
     ap.add_argument("--split", default=None, help="split name (default: data.train_split)")
     ap.add_argument("--eval", action="store_true", help="use the test scene filter (data.test_scene_filter)")
-    ap.add_argument("--cache-dir", default=None, help="default: data.cache_dir")
+    ap.add_argument("--cache-dir", default=None, help="default: data.cache_dir (scoring cache: else $RESAD_CACHE_DIR "
+                                                      "or ~/.cache/resad_jax)")
     ap.add_argument("--skip-bad-scenes", action="store_true")
+    what = ap.add_mutually_exclusive_group()
+    what.add_argument("--features-only", action="store_true", help="only the feature cache")
+    what.add_argument("--scoring-only", action="store_true", help="only the scoring-scene cache")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="processes building scoring scenes (default: the CPU count; 0 = in this process)")
+    ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. data.data_root=/data/navsim")
     args = ap.parse_args(argv)
     config = load_config(args.config, args.overrides)
+    failed = 0
     try:
-        rep = build_cache(config, args.split, cache_dir=args.cache_dir, train=not args.eval,
-                          skip_bad_scenes=args.skip_bad_scenes or None)
-    except (EmptyDatasetError, SceneDataError, ValueError, FileNotFoundError) as e:
+        loader = make_loader(config, args.split, not args.eval)
+        if not args.scoring_only:
+            cache_dir = args.cache_dir or config.data.cache_dir
+            if not cache_dir:
+                raise ValueError("no feature-cache directory: pass --cache-dir or set data.cache_dir "
+                                 "(or --scoring-only)")
+            rep = build_cache(config, args.split, loader=loader, cache_dir=cache_dir, train=not args.eval,
+                              skip_bad_scenes=args.skip_bad_scenes or None)
+            failed += rep.failed
+        if not args.features_only:
+            srep = S.build_scoring_cache(config, args.split, loader=loader, cache_dir=args.cache_dir,
+                                         workers=args.workers, progress=not args.no_progress,
+                                         skip_bad_scenes=args.skip_bad_scenes or None, train=not args.eval)
+            print(srep, flush=True)
+            failed += srep.failed
+    except (EmptyDatasetError, SceneDataError, S.ScoringSceneError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    return 1 if rep.failed else 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -497,7 +497,8 @@ def build_scoring_cache(config, split: str | None = None, *, loader=None, tokens
                         skip_bad_scenes: bool | None = None, train: bool = True,
                         verbose: bool = False) -> ScoringCacheReport:
     """Fills the scoring cache of a split incrementally: valid entries are reused, missing / stale /
-    unreadable ones built in `workers` processes (default: the CPU count; 0 or 1 = in this process).
+    unreadable ones built in `workers` processes (default: the CPU count, in this process when fewer
+    than 4 scenes per worker are missing; 0 or 1 = in this process).
 
     Worker processes are started with "spawn" (forking a process whose JAX runtime has started its
     threads can deadlock). Raises ScoringSceneError on the first bad scene unless skip_bad_scenes
@@ -522,16 +523,17 @@ def build_scoring_cache(config, split: str | None = None, *, loader=None, tokens
                           ScoringCacheWarning, stacklevel=2)
             rebuilt.add(tok)
         todo.append(tok)
-    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    auto = workers is None
+    workers = (os.cpu_count() or 1) if auto else int(workers)
     tasks = _by_log(loader, todo, chunk=32)
     workers = max(0, min(workers, len(tasks)))
     rep.workers = max(workers, 1)
     bar = _Bar(len(todo), f"scoring cache ({split or loader.split})", progress)
+    pool = None
     try:
-        if workers <= 1 or len(todo) < 8:
+        if workers <= 1 or (auto and len(todo) < 4 * workers):  # a few scenes: not worth starting processes
             rep.workers = 1
             results = (_build_tokens(t, loader, cache) for t in tasks)
-            pool = None
         else:
             pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init,
                                                 initargs=(loader, config, str(cache.dir.parent.parent)))
