@@ -1,20 +1,29 @@
-"""Train-step benchmark: step time and samples/s (compile excluded) + the input pipeline's samples/s.
+"""Train-step benchmark: the step alone, the full training loop (data included) and the scoring-cache build.
 
     python -m resad_jax.benchmarks.train_step [--configs tiny,paper] [--steps 5] [--paper-batch 2]
-        [--data-root data/synthetic] [--pipeline-batches 10]
+        [--data-root data/synthetic] [--scenes 64] [--build-scenes 8] [--stages diffusion,ranker]
 
-For each config: one jitted train step (diffusion stage; with --ranker also the ranker stage) on a
-random batch of the config's shapes, timed over --steps calls after one warm-up (compile) call, on
-the default device. The input pipeline (grain, data.num_workers workers, features built from the
-NAVSIM-format files under --data-root) is timed in the same run over --pipeline-batches batches of
-the same batch size, so the two rates can be compared: the pipeline keeps up when its samples/s
-exceed the step's. Prints a table.
+For each config, in one run on the default device:
+  * scoring-cache build: `--build-scenes` scenes built into a fresh cache in this process (ms per
+    scene, wall and CPU of this process) and the same count again with one worker process per core;
+  * per stage (diffusion; ranker = the frozen model's K samples scored by the jnp PDM scorer):
+    - step alone: the jitted train step on one real batch, --steps calls after the compile call;
+    - full loop, warm: what `train_and_evaluate` runs per step (next batch from
+      `NavsimSource.train_iterator` -> shard -> step -> read the previous step's metrics) with the
+      feature cache and the scoring cache already filled (built first, their build times printed);
+    - full loop, cold: the same with empty caches (features from the JPEG / PCD files, scoring
+      scenes built on demand);
+    and the loop's share of the step-alone samples/s.
+The train split is cut to its first `--scenes` scenes (the caches are built for those). The paper
+config's step alone uses a random batch of its shapes (as before), its loop the same data. Compile
+times are printed (JAX's persistent compilation cache is on, so a second run loads them).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -67,23 +76,96 @@ def time_train_step(config, batch_size: int, steps: int):
             "params_m": n_params / 1e6}
 
 
-def time_pipeline(config, batch_size: int, batches: int):
+def _sub_config(config, batch_size, cache_dir, ranker=True):
+    return dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=batch_size,
+                                                                 cache_dir=str(cache_dir)),
+                               ranker=dataclasses.replace(config.ranker, enabled=ranker))
+
+
+def _source(config, scenes):
     from resad_jax.data.source import NavsimSource
 
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=batch_size),
-                                 ranker=dataclasses.replace(config.ranker, enabled=False))
-    src = NavsimSource(config)
-    it = src.train_iterator(batch_size, 0, 0, 1)
-    next(it)  # worker start-up excluded
+    src = NavsimSource(config, progress=False)
+    ld = src.train_loader
+    ld.tokens = ld.tokens[:scenes]  # the benchmark's subset of the train split
+    src.num_train_samples = len(ld.tokens)
+    return src
+
+
+def time_scoring_build(config, scenes: int, root) -> dict:
+    """ms per scene building ScoringScenes into an empty cache: in-process and with one worker per core."""
+    from resad_jax.data import navsim, scoring
+
+    loader = navsim.loader_from_config(config, config.data.train_split)
+    toks = loader.tokens[:scenes]
+    c0, t0 = time.process_time(), time.perf_counter()
+    rep1 = scoring.build_scoring_cache(config, loader=loader, tokens=toks, cache_dir=Path(root) / "seq", workers=0,
+                                       progress=False)
+    wall1, cpu1 = time.perf_counter() - t0, time.process_time() - c0
+    toks2 = loader.tokens[scenes:3 * scenes] or toks
+    workers = os.cpu_count() or 1
     t0 = time.perf_counter()
-    for _ in range(batches):
-        next(it)
-    dt = time.perf_counter() - t0
-    return {"samples_per_s": batches * batch_size / dt, "workers": config.data.num_workers}
+    rep2 = scoring.build_scoring_cache(config, loader=loader, tokens=toks2, cache_dir=Path(root) / "par",
+                                       workers=workers, progress=False)
+    wall2 = time.perf_counter() - t0
+    return {"seq_ms": 1e3 * wall1 / max(rep1.built, 1), "seq_cpu_ms": 1e3 * cpu1 / max(rep1.built, 1),
+            "par_ms": 1e3 * wall2 / max(rep2.built, 1), "par_scenes": rep2.built, "workers": rep2.workers}
+
+
+def time_stage(config, src, stage: str, steps: int) -> dict:
+    """Step alone and full loop (from the source's current caches) for one stage; the source decides cold/warm."""
+    from resad_jax import compile_cache
+    from resad_jax import training as T
+    from resad_jax.model.resad import default_prnorm
+
+    model = T.default_model(config)
+    mesh = T.make_mesh(1, jax.devices()[:1])
+    plan = T.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(
+        config.training, max_steps=1000, ranker_steps=1000)), 1)
+    state, tx = T.create_train_state(config, default_prnorm(config), plan, model)
+    shard = T.state_sharding(state, mesh)
+    state = jax.device_put(state, shard)
+    if stage == "ranker":  # the ranker stage's optimizer gate opens at step S1
+        state = state.replace(step=jax.device_put(np.asarray(plan.diffusion_steps, np.int32), shard.step))
+    step = T.make_train_step(config, tx, mesh, shard, stage, model)
+    it = src.train_iterator(config.data.batch_size, 0, 0, 1)
+    it.set_stage(stage)
+    t0 = time.perf_counter()
+    first = T.shard_batch(next(it), mesh)
+    t_first_batch = time.perf_counter() - t0
+    timer = compile_cache.CompileTimer()
+    with timer.measure() as comp:
+        state, m = step(state, first)
+        jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, first)
+        float(m["loss"])
+    alone = (time.perf_counter() - t0) / steps
+    t0 = time.perf_counter()
+    data_s = 0.0
+    prev = None
+    for _ in range(steps):
+        a = time.perf_counter()
+        batch = T.shard_batch(next(it), mesh)
+        data_s += time.perf_counter() - a
+        state, m = step(state, batch)
+        if prev is not None:
+            float(prev["loss"])  # the loop checks the previous step's metrics
+        prev = m
+    float(prev["loss"])
+    loop = (time.perf_counter() - t0) / steps
+    bs = config.data.batch_size
+    return {"alone_sps": bs / alone, "loop_sps": bs / loop, "ratio": alone / loop, "data_ms": 1e3 * data_s / steps,
+            "compile_s": comp.seconds, "first_batch_s": t_first_batch}
 
 
 def main(argv=None):
+    import tempfile
+
+    from resad_jax import compile_cache
     from resad_jax import config as C
+    from resad_jax.data import pipeline, scoring
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--configs", default="tiny,paper")
@@ -91,31 +173,61 @@ def main(argv=None):
     p.add_argument("--tiny-batch", type=int, default=8)
     p.add_argument("--paper-batch", type=int, default=2, help="per-step batch for the paper config (CPU: small)")
     p.add_argument("--data-root", default="data/synthetic")
-    p.add_argument("--pipeline-batches", type=int, default=10)
-    p.add_argument("--train-split", default="train", help="split of --data-root the pipeline reads")
-    p.add_argument("--num-workers", type=int, default=None, help="pipeline workers (default data.num_workers)")
+    p.add_argument("--train-split", default="train", help="split of --data-root the loop reads")
+    p.add_argument("--scenes", type=int, default=64, help="the loop's subset of the train split")
+    p.add_argument("--build-scenes", type=int, default=8, help="scenes per scoring-build measurement")
+    p.add_argument("--stages", default="diffusion,ranker")
+    p.add_argument("--num-workers", type=int, default=None, help="grain workers (default data.num_workers)")
+    p.add_argument("--no-loop", action="store_true", help="only the step alone on a random batch (old table)")
     args = p.parse_args(argv)
     root = Path(__file__).resolve().parents[2] / "configs"
     files = {"tiny": root / "resad_tiny.py", "paper": root / "resad_navsim.py"}
     dev = jax.devices()[0]
-    print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s); compile excluded; "
-          f"diffusion stage, K_train from the config")
-    print(f"{'config':8s} {'batch':>5s} {'params':>8s} {'step ms':>9s} {'samples/s':>10s} {'compile s':>10s} "
-          f"{'pipeline samples/s':>19s}")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
+    print(f"device: {dev.platform} ({dev.device_kind}), {jax.device_count()} device(s), {os.cpu_count()} CPUs, "
+          f"load average {load[0]:.1f} at start")
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
         sets = [f"data.data_root={args.data_root}", f"data.train_split={args.train_split}"]
         if args.num_workers is not None:
             sets.append(f"data.num_workers={args.num_workers}")
         config = C.load_config(files[name], sets)
+        compile_cache.enable(config)
         bs = args.tiny_batch if name == "tiny" else args.paper_batch
         r = time_train_step(config, bs, args.steps)
-        try:
-            pl = time_pipeline(config, bs, args.pipeline_batches)
-            pipe = f"{pl['samples_per_s']:12.1f} ({pl['workers']}w)"
-        except (FileNotFoundError, ValueError) as err:
-            pipe = f"n/a ({type(err).__name__})"
-        print(f"{name:8s} {bs:5d} {r['params_m']:7.2f}M {r['step_s'] * 1e3:9.1f} {r['samples_per_s']:10.2f} "
-              f"{r['compile_s']:10.1f} {pipe:>19s}")
+        print(f"[{name}] batch {bs}, {r['params_m']:.2f}M params, K_train {config.training.num_modes}, "
+              f"{config.data.num_workers} grain worker(s)")
+        print(f"  step alone (diffusion, random batch): {r['step_s'] * 1e3:.1f} ms = {r['samples_per_s']:.1f} "
+              f"samples/s (compile {r['compile_s']:.1f} s)")
+        if args.no_loop:
+            continue
+        with tempfile.TemporaryDirectory(prefix="resad_bench_") as tmp:
+            b = time_scoring_build(config, args.build_scenes, Path(tmp) / "build")
+            print(f"  scoring-cache build: {b['seq_ms']:.0f} ms/scene in one process (CPU {b['seq_cpu_ms']:.0f} ms), "
+                  f"{b['par_ms']:.0f} ms/scene wall with {b['workers']} worker process(es) ({b['par_scenes']} scenes)")
+            for stage in [s.strip() for s in args.stages.split(",") if s.strip()]:
+                cold_dir, warm_dir = Path(tmp) / f"cold-{stage}", Path(tmp) / "warm"
+                cfg_cold = _sub_config(config, bs, cold_dir)
+                cfg_warm = _sub_config(config, bs, warm_dir)
+                src = _source(cfg_warm, args.scenes)
+                t0 = time.perf_counter()
+                frep = pipeline.build_cache(cfg_warm, loader=src.train_loader, tokens=src.train_loader.tokens,
+                                            verbose=False)
+                t_feat = time.perf_counter() - t0
+                srep = None
+                if stage == "ranker":
+                    srep = scoring.build_scoring_cache(cfg_warm, loader=src.train_loader,
+                                                       tokens=src.train_loader.tokens, progress=False)
+                print(f"  {stage}: warm caches for {len(src.train_loader.tokens)} scenes: features {t_feat:.1f} s "
+                      f"({frep.built} built)" + (f", scoring {srep.seconds:.1f} s ({srep.built} built, "
+                                                  f"{srep.workers} workers)" if srep else ""))
+                w = time_stage(cfg_warm, src, stage, args.steps)
+                cold_src = _source(cfg_cold, args.scenes)
+                cold_src.scoring.ensure = lambda *a, **k: None  # cold: scoring scenes built on demand
+                c = time_stage(cfg_cold, cold_src, stage, args.steps)
+                print(f"    step alone {w['alone_sps']:.2f} samples/s (compile {w['compile_s']:.1f} s); "
+                      f"loop warm {w['loop_sps']:.2f} samples/s = {100 * w['ratio']:.0f} % of the step "
+                      f"(data {w['data_ms']:.0f} ms/step); loop cold {c['loop_sps']:.2f} samples/s = "
+                      f"{100 * c['ratio']:.0f} % (data {c['data_ms']:.0f} ms/step)")
 
 
 if __name__ == "__main__":
