@@ -154,6 +154,7 @@ def test_diffusion_stage_reads_no_scoring_scene(root, tmp_path, monkeypatch):
     """2 diffusion steps then 1 ranker step (batch 2) with the real data source: only the ranker
     step's 2 rows are read (before the fix every batch carried its scoring scenes: 6 reads)."""
     ranker_steps = 1
+    from resad_jax.data import source as _src
     from resad_jax.data.source import NavsimSource
 
     monkeypatch.setattr(T, "score_candidates", _fake_scores)
@@ -163,11 +164,19 @@ def test_diffusion_stage_reads_no_scoring_scene(root, tmp_path, monkeypatch):
                                        frame_interval=1, cache_dir=str(tmp_path / "cache")),
         ranker=dataclasses.replace(base.ranker, enabled=True))
     data = NavsimSource(config, scoring_workers=0, progress=False)
-    reads = []
+    reads, at_switch = [], []
     get = data.scoring.get
     monkeypatch.setattr(data.scoring, "get", lambda loader, tok: reads.append(tok) or get(loader, tok))
+    set_stage = _src._TrainIterator.set_stage
+
+    def spy(self, stage):
+        at_switch.append((stage, len(reads)))
+        set_stage(self, stage)
+
+    monkeypatch.setattr(_src._TrainIterator, "set_stage", spy)
     res = T.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False)
     assert res["step"] == 2 + ranker_steps
-    assert len(reads) == 2  # the ranker step reads its batch's scenes, the diffusion steps none
+    assert at_switch == [("diffusion", 0), ("ranker", 0)]  # nothing read while the diffusion stage ran
+    assert len(reads) >= 2  # the ranker step read its batch's scenes (+ maybe the look-ahead's)
     entries = list((tmp_path / "cache" / "scoring").glob("*/*.npz"))
     assert len(entries) == 4  # the first ranker batch builds the whole split's entries once

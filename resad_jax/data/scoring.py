@@ -307,9 +307,9 @@ def _atomic_write(path: Path, write) -> None:
 class ScoringCache:
     """Per-scene ScoringScenes in `<root>/scoring/<key>/<token>.npz` (see the module docstring)."""
 
-    def __init__(self, root, config):
+    def __init__(self, root, config, fields: dict | None = None):
         self.config = config
-        self.fields = scoring_key_fields(config)
+        self.fields = scoring_key_fields(config) if fields is None else fields  # workers get the parent's
         self.key = hashlib.sha256(json.dumps(self.fields, sort_keys=True).encode()).hexdigest()[:16]
         self.dir = Path(root) / "scoring" / self.key
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -465,8 +465,8 @@ class _Bar:
 _WORKER: dict = {}
 
 
-def _worker_init(loader, config, root):
-    _WORKER.update(loader=loader, cache=ScoringCache(root, config))
+def _worker_init(loader, config, root, fields):
+    _WORKER.update(loader=loader, cache=ScoringCache(root, config, fields))
 
 
 def _build_tokens(tokens, loader=None, cache=None) -> list:
@@ -536,7 +536,7 @@ def build_scoring_cache(config, split: str | None = None, *, loader=None, tokens
             results = (_build_tokens(t, loader, cache) for t in tasks)
         else:
             pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init,
-                                                initargs=(loader, config, str(cache.dir.parent.parent)))
+                                                initargs=(loader, config, str(cache.dir.parent.parent), cache.fields))
             results = pool.imap_unordered(_build_tokens, tasks)
         for res in results:
             for tok, err, dt in res:
@@ -577,6 +577,7 @@ class ScoringStore:
         self.workers, self.progress, self.memory_items = workers, progress, int(memory_items)
         self._mem: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
+        self._ensure_lock = threading.Lock()
         self._ensured: set = set()
         self.reads = 0
 
@@ -584,14 +585,15 @@ class ScoringStore:
         """Builds every missing / stale entry of `tokens` (default: the loader's split) once per loader."""
         tokens = list(loader.tokens if tokens is None else tokens)
         key = (id(loader), len(tokens), tokens[0] if tokens else None)
-        if key in self._ensured:
-            return None
-        rep = build_scoring_cache(self.config, loader=loader, tokens=tokens, cache=self.cache, workers=self.workers,
-                                  progress=self.progress, skip_bad_scenes=skip_bad_scenes)
-        if rep.built or rep.rebuilt or rep.failed:
-            print(rep, file=sys.stderr, flush=True)
-        self._ensured.add(key)
-        return rep
+        with self._ensure_lock:  # one build at a time (the data look-ahead thread may ask too)
+            if key in self._ensured:
+                return None
+            rep = build_scoring_cache(self.config, loader=loader, tokens=tokens, cache=self.cache,
+                                      workers=self.workers, progress=self.progress, skip_bad_scenes=skip_bad_scenes)
+            if rep.built or rep.rebuilt or rep.failed:
+                print(rep, file=sys.stderr, flush=True)
+            self._ensured.add(key)
+            return rep
 
     def get(self, loader, token: str) -> ScoringScene:
         """The ScoringScene of `token` (numpy arrays), from memory, the disk cache or built now."""
@@ -615,7 +617,13 @@ class ScoringStore:
         first = next((s for s in scenes if s is not None), None)
         if first is None:
             raise ValueError("ScoringStore.stack: a batch without any real scene")
-        return stack_scenes([first if s is None else s for s in scenes])
+        scenes = [first if s is None else s for s in scenes]
+        shapes = {k: np.shape(getattr(first, k)) for k in _FIELDS}
+        if all(np.shape(getattr(s, k)) == shapes[k] for s in scenes for k in _FIELDS):
+            # Same sizes: a host-side numpy stack (what pdm.scene.stack_scenes gives, without the
+            # round trip through device arrays); different sizes: stack_scenes pads them.
+            return ScoringScene(**{k: np.stack([getattr(s, k) for s in scenes]) for k in _FIELDS})
+        return stack_scenes(scenes)
 
 
 def scoring_scenes(config, split: str, tokens: Sequence[str] | None = None, *, cache_dir=None, train: bool = False,

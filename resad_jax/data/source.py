@@ -24,6 +24,7 @@ scenes is kept.
 
 from __future__ import annotations
 
+import concurrent.futures
 from pathlib import Path
 from typing import Iterator
 
@@ -120,11 +121,20 @@ class NavsimSource:
 
 class _TrainIterator:
     """The pipeline iterator plus (for the stages that score) scoring scenes; forwards get_state /
-    set_state. `set_stage(stage)` switches the scoring on or off for the following batches."""
+    set_state. `set_stage(stage)` switches the scoring on or off for the following batches.
 
-    def __init__(self, source: NavsimSource, pipe, with_scoring: bool):
+    One batch ahead is fetched in a background thread (grain batch + its stacked ScoringScenes from
+    the cache) while the caller runs the step; `get_state` still returns the position after the
+    last batch handed out, so a restored iterator yields the batch after it.
+    """
+
+    def __init__(self, source: NavsimSource, pipe, with_scoring: bool, lookahead: bool = True):
         self.source, self.pipe, self.with_scoring = source, pipe, with_scoring
         self.it = iter(pipe)
+        self.lookahead = lookahead
+        self._pool = None
+        self._next = None  # future of (batch, iterator state after it)
+        self._state = None  # state after the last batch handed out (None: use the pipeline's)
 
     def set_stage(self, stage: str) -> None:
         self.with_scoring = stage_needs_scoring(self.source.config, stage)
@@ -132,16 +142,52 @@ class _TrainIterator:
     def __iter__(self):
         return self
 
-    def __next__(self):
+    def _fetch(self, with_scoring: bool):
         batch = dict(next(self.it))
-        if self.with_scoring:
-            toks = [self.pipe.tokens[i] for i in np.asarray(batch["index"])]
-            batch["scoring"] = self.source.stack_scoring(self.source.config.data.train_split, toks, train=True)
+        state = self.it.get_state()
+        if with_scoring:
+            batch["scoring"] = self._scoring(batch)
         batch.pop("mask", None)
+        return batch, state
+
+    def _scoring(self, batch):
+        toks = [self.pipe.tokens[i] for i in np.asarray(batch["index"])]
+        return self.source.stack_scoring(self.source.config.data.train_split, toks, train=True)
+
+    def __next__(self):
+        if not self.lookahead:
+            batch, self._state = self._fetch(self.with_scoring)
+            return batch
+        if self._pool is None:
+            self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="resad-data")
+        if self._next is None:
+            self._next = self._pool.submit(self._fetch, self.with_scoring)
+        batch, self._state = self._next.result()
+        if self.with_scoring and "scoring" not in batch:  # fetched before a stage switch
+            batch["scoring"] = self._scoring(batch)
+        elif not self.with_scoring:
+            batch.pop("scoring", None)
+        self._next = self._pool.submit(self._fetch, self.with_scoring)
         return batch
 
+    def _drain(self):
+        if self._next is not None:
+            try:
+                self._next.result()
+            except Exception:  # noqa: BLE001 - a failed look-ahead is re-done after set_state
+                pass
+            self._next = None
+
     def get_state(self):
-        return self.it.get_state()
+        return self._state if self._state is not None else self.it.get_state()
 
     def set_state(self, state):
+        self._drain()
         self.it.set_state(state)
+        self._state = None
+
+    def close(self):
+        self._drain()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
