@@ -695,9 +695,9 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
             batch = shard_batch(next(it), mesh)
             with compile_timer.measure() as compiled:
                 state, metrics = steps[stage](state, batch)
+            flush_pending()  # the previous step's record first: the compile note belongs to this stage
             if first:
                 compile_notes.update(_report_compile(f"train_step/{stage}", compiled.seconds, compile_dir))
-            flush_pending()
             pending = (step, metrics)
             step += 1
             save_now = (step % max(t.checkpoint_every_steps, 1) == 0) or step == plan.total_steps

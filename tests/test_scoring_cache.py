@@ -4,6 +4,7 @@ rebuilt (with a warning naming the file); parallel builds equal in-process ones;
 per process; the diffusion stage reads no scoring scene, the ranker stage reads them."""
 
 import dataclasses
+import json
 import os
 import sys
 import warnings
@@ -180,3 +181,29 @@ def test_diffusion_stage_reads_no_scoring_scene(root, tmp_path, monkeypatch):
     assert len(reads) >= 2  # the ranker step read its batch's scenes (+ maybe the look-ahead's)
     entries = list((tmp_path / "cache" / "scoring").glob("*/*.npz"))
     assert len(entries) == 4  # the first ranker batch builds the whole split's entries once
+    # Compile time per program is logged on the stage's first metrics record.
+    recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs] == [2, 3]
+    assert recs[0]["compile_s/train_step/diffusion"] > 0 and recs[1]["compile_s/train_step/ranker"] > 0
+
+
+def test_compile_cache_folder_and_timer(monkeypatch, tmp_path):
+    import jax
+
+    from resad_jax import compile_cache
+
+    monkeypatch.setenv("RESAD_COMPILE_CACHE", str(tmp_path / "cc"))
+    assert compile_cache.cache_dir() == tmp_path / "cc"
+    monkeypatch.setenv("RESAD_COMPILE_CACHE", "off")
+    assert compile_cache.cache_dir() is None and compile_cache.enable() is None
+    monkeypatch.delenv("RESAD_COMPILE_CACHE")
+    monkeypatch.setenv("RESAD_CACHE_DIR", str(tmp_path / "root"))
+    if not jax.config.jax_compilation_cache_dir:  # a folder the user set through JAX wins
+        assert compile_cache.cache_dir() == tmp_path / "root" / "jax_compile"
+    timer = compile_cache.CompileTimer()
+    f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)
+    with timer.measure() as first:
+        f(jnp.ones(7)).block_until_ready()
+    with timer.measure() as second:
+        f(jnp.ones(7)).block_until_ready()
+    assert first.seconds > 0 and second.seconds == 0
