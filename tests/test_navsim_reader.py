@@ -359,6 +359,9 @@ def test_index_cache(mini, tmp_path, monkeypatch):
     assert cache.is_file()
     calls = []
     monkeypatch.setattr(nv, "read_log", lambda p: calls.append(p) or [])
+    # A fresh process-wide log LRU (it would serve the logs `a` just read; restored afterwards, so the
+    # empty logs of the stand-in reader do not outlive this test).
+    monkeypatch.setattr(nv, "_LOG_CACHE", type(nv._LOG_CACHE)())
     b = SceneLoader(mini / "dataset", "test", sf, index_cache=cache, load_map=False)
     assert b.tokens == a.tokens and calls == []  # served from the cache, no log read
     c = SceneLoader(mini / "dataset", "test", SceneFilter(frame_interval=1, tokens=a.tokens[:3]),
