@@ -42,9 +42,12 @@ class DataConfig:
 
     data_root: str = "data/synthetic"  # NAVSIM-format root (navsim_logs/, sensor_blobs/, maps/)
     train_split: str = "train"
-    val_split: str = "test"
+    # Validation (checkpoint selection) never reads the test split: a split of its own, disjoint from
+    # train and test by log (the synthetic generator's `val`, `--val-logs`).
+    val_split: str = "val"
     test_split: str = "test"
     train_scene_filter: str = ""  # optional scene-filter file (token list); "" = all scenes
+    val_scene_filter: str = ""
     test_scene_filter: str = ""
     num_history_frames: int = 4
     num_future_frames: int = 10
@@ -117,7 +120,8 @@ class ModelConfig:
     decoder: DecoderConfig = dataclasses.field(default_factory=DecoderConfig)
     # Ablation switches (paper's M0-M4 and plug-and-play tables).
     residual_modelling: bool = True  # False: predict the trajectory itself (vanilla min-max norm)
-    trajectory_head: Literal["diffusion", "mlp"] = "diffusion"  # "mlp": plain Transfuser head
+    # "mlp": plain Transfuser head; "ego_mlp": NAVSIM's blind ego-status MLP (resad_jax/model/ego_mlp.py)
+    trajectory_head: Literal["diffusion", "mlp", "ego_mlp"] = "diffusion"
     dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (params stay float32)
 
 

@@ -241,9 +241,12 @@ def _guard(path: Path, overwrite: bool):
 
 def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_steps=None, version=None,
              k_sweep=None, render: int = 0, batch_size=None, max_scenes: int = 0, allow_incomplete: bool = False,
-             overwrite: bool = False, seed: int = 0, model_factory=None, data=None, progress: bool = True) -> dict:
+             overwrite: bool = False, seed: int = 0, model_factory=None, data=None, progress: bool = True,
+             baselines: bool = True) -> dict:
     """Evaluates a checkpoint (export or workdir) on a split; writes the files listed in the module docstring.
 
+    baselines: also score the non-learned baselines (`resad_jax.baselines`) on the same scenes, with
+    the same scorer (computed once per split and cached beside the dataset); in summary["baselines"].
     Returns the summary dict.
     """
     from resad_jax import checkpoint as ckpt_lib
@@ -268,7 +271,7 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
 
         data = NavsimSource(config)
     sweep = sorted(set(int(k) for k in k_sweep)) if k_sweep else []
-    if config.model.trajectory_head == "mlp" and (k_infer != 1 or (sweep and sweep != [1])):
+    if config.model.trajectory_head in ("mlp", "ego_mlp") and (k_infer != 1 or (sweep and sweep != [1])):
         print("[evaluate] the MLP head yields one candidate: using K_infer = 1", file=sys.stderr)
         k_infer, sweep = 1, [1] if sweep else []
     out = Path(out)
@@ -327,8 +330,34 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         summary["k_sweep"] = table
     if render:
         summary["renders"] = _render(out / "render", res["kept"], data, split, version, overwrite)
+    if baselines and res["tokens"]:
+        summary["baselines"] = split_baselines_for(config, data, split, version, res["tokens"], progress)
     summary_path.write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def split_baselines_for(config, data, split, version, tokens, progress=False) -> dict:
+    """The baselines' mean sub-scores on `tokens` of `split` (resad_jax.baselines, cached per split):
+    {name: {metric: mean}}, plus "_cache" (the cache file) and "_scenes"."""
+    from resad_jax import baselines as B
+
+    scene_fn = getattr(data, "scoring_scene", None)
+    cache_dir = Path(config.data.cache_dir) / "baselines" if config.data.cache_dir else None
+    root = Path(config.data.data_root)
+    if cache_dir is None and not os_access_writable(root):
+        cache_dir = Path.home() / ".cache" / "resad_jax" / "baselines"
+    res = B.split_baselines(root, split, config, version, cache_dir=cache_dir, progress=progress,
+                            scene_fn=(lambda t: scene_fn(split, t)) if scene_fn else None)
+    out = B.subset_summary(res, tokens)
+    out["_cache"] = res["cache"]
+    out["_scenes"] = len(tokens)
+    return out
+
+
+def os_access_writable(path: Path) -> bool:
+    import os
+
+    return os.access(path, os.W_OK)
 
 
 def _render(folder: Path, kept, data, split, version, overwrite) -> list[str]:
@@ -372,6 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-incomplete", action="store_true")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-baselines", action="store_true",
+                   help="do not score the baselines (stand still, constant velocity, expert, PDM-Closed) beside it")
     return p
 
 
@@ -382,7 +413,8 @@ def main(argv=None) -> int:
         summary = evaluate(args.checkpoint, args.out, data_root=args.data_root, split=args.split,
                            k_infer=args.k_infer, num_steps=args.steps, version=args.version, k_sweep=sweep,
                            render=args.render, batch_size=args.batch_size, max_scenes=args.max_scenes,
-                           allow_incomplete=args.allow_incomplete, overwrite=args.overwrite, seed=args.seed)
+                           allow_incomplete=args.allow_incomplete, overwrite=args.overwrite, seed=args.seed,
+                           baselines=not args.no_baselines)
     except (IncompleteSplitError, FileExistsError, FileNotFoundError) as err:
         print(f"evaluate: {err}", file=sys.stderr)
         return 2
@@ -393,5 +425,14 @@ def main(argv=None) -> int:
         print(f"  {k:6s} {v:.4f}")
     if "k_sweep" in s:
         print("  K_infer sweep: " + ", ".join(f"{r['k']}: {r['score']:.4f}" for r in s["k_sweep"]))
+    if s.get("baselines"):
+        from resad_jax import baselines as B
+
+        key = "pdms" if s["version"] == "v1" else "epdms"
+        model_row = dict(s["metrics"], name=f"{s['config_name']} (K_infer {s['k_infer']})")
+        model_row[key] = s["score"]
+        print(f"same {s['scenes']} scenes, same scorer (baselines cached in {s['baselines']['_cache']}):")
+        print(B.format_table({"score_key": key, "version": s["version"]}, model_row,
+                             summary={n: s["baselines"][n] for n in B.NAMES}))
     print(f"wrote {args.out}/summary.json, scenes.csv" + (", k_sweep.csv/.png" if sweep else ""))
     return 0

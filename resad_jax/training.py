@@ -83,7 +83,12 @@ class NonFiniteError(FloatingPointError):
 
 
 def default_model(config):
-    """The adapter over resad_jax.model.resad (see resad_jax/model_adapter.py)."""
+    """The adapter over resad_jax.model.resad (see resad_jax/model_adapter.py); the ego-status MLP
+    baseline (`model.trajectory_head="ego_mlp"`) has its own (resad_jax/model/ego_mlp.py)."""
+    if config.model.trajectory_head == "ego_mlp":
+        from resad_jax.model.ego_mlp import EgoStatusMLPModel
+
+        return EgoStatusMLPModel(config)
     from resad_jax.model_adapter import ResADModel
 
     return ResADModel(config)

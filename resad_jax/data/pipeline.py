@@ -350,7 +350,12 @@ def make_loader(config, split: str | None = None, train: bool = True):
     split = split or (d.train_split if train else d.test_split)
     overrides = dict(num_history_frames=d.num_history_frames, num_future_frames=d.num_future_frames,
                      frame_interval=d.frame_interval, has_route=d.has_route)
-    filt_file = d.train_scene_filter if train else d.test_scene_filter
+    if train:
+        filt_file = d.train_scene_filter
+    elif split == d.val_split and split != d.test_split:
+        filt_file = getattr(d, "val_scene_filter", "")
+    else:
+        filt_file = d.test_scene_filter
     sf = SceneFilter.from_file(filt_file, **overrides) if filt_file else SceneFilter(**overrides)
     return SceneLoader(d.data_root, split, sf)
 

@@ -48,6 +48,13 @@ from resad_jax.data.synthetic_world import TURN_LEFT, TURN_RIGHT, WorldMap
 LOCATION = "us-nv-las-vegas-strip"
 ANN_RADIUS = 70.0
 SPLIT_IDS = {"train": 1, "test": 2, "val": 3}
+# Named datasets (`--preset NAME`). "benchmark": the leaderboard's dataset (README "Benchmark"):
+# disjoint train / val / test logs, val and test stratified over the scenario types, small images
+# (160x90 crops + resizes to the tiny config's 64x256 camera feature without upsampling).
+PRESETS = {
+    "benchmark": dict(train_logs=90, val_logs=20, test_logs=60, seed=1, image_size=(160, 90), num_frames=30,
+                      stratify=("val", "test")),
+}
 BEHAVIOURS = ("red_light", "yield_pedestrian", "pass_obstacle", "cut_in", "lead_brake", "follow_cyclist",
               "turn_left", "turn_right", "lane_change", "yield_left_turn", "follow_vehicle", "curve",
               "start_from_stop", "stopped", "cruise")
@@ -151,15 +158,45 @@ def _plain_image(width: int, height: int) -> np.ndarray:
     return img
 
 
+def stratified_scenarios(n: int, seed: int, split: str) -> list[str]:
+    """Scenario types of the `n` logs of a stratified split: every type at least once when n >= 7
+    (`SCENARIOS`), the rest allocated in proportion to `SCENARIO_WEIGHTS` (largest remainder), in an
+    order shuffled by (seed, split). With n < 7 the first n types of that shuffled order.
+
+    A random draw per log (the default) can leave a small split without a scenario type (the README
+    default's 5 test logs hold at most 5 of the 7); stratified val / test splits keep a per-type
+    breakdown meaningful."""
+    k = len(SCENARIOS)
+    w = np.asarray(SCENARIO_WEIGHTS, float) / sum(SCENARIO_WEIGHTS)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, SPLIT_IDS.get(split, 9), 1000]))
+    if n < k:
+        return [SCENARIOS[i] for i in rng.permutation(k)[:n]]
+    extra = (n - k) * w
+    counts = np.ones(k, int) + np.floor(extra).astype(int)
+    left = n - counts.sum()
+    counts[np.argsort(-(extra - np.floor(extra)), kind="stable")[:left]] += 1
+    names = [SCENARIOS[i] for i in range(k) for _ in range(counts[i])]
+    return [names[i] for i in rng.permutation(n)]
+
+
 def generate_log(args) -> dict:
-    """Simulate, render and write one log. Returns its metadata (tags, counts, timing)."""
-    (out, split, idx, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite, jpeg_q) = args
+    """Simulate, render and write one log. Returns its metadata (tags, counts, timing).
+
+    `args[-1]` (scenario) is None for the per-log random draw (weights `SCENARIO_WEIGHTS`) or a
+    scenario type chosen by `stratified_scenarios`; the draw is made either way, so the rest of the
+    log's random stream does not depend on it."""
+    (out, split, idx, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite, jpeg_q) = args[:11]
+    forced = args[11] if len(args) > 11 else None
     t_start = time.time()
     world = _world_cache(seed)
     ss = np.random.SeedSequence([seed, SPLIT_IDS.get(split, 9), idx])
     rng = np.random.default_rng(ss.spawn(1)[0])
     log_name = _log_name(rng, SPLIT_IDS.get(split, 9), idx)
     scenario = SCENARIOS[int(rng.choice(len(SCENARIOS), p=np.asarray(SCENARIO_WEIGHTS) / sum(SCENARIO_WEIGHTS)))]
+    if forced is not None:
+        if forced not in SCENARIOS:
+            raise ValueError(f"scenario {forced!r}: expected one of {SCENARIOS}")
+        scenario = forced
     ep, snaps, tries, rejects = simulate(world, ss.spawn(2)[1], scenario, num_frames)
     for sn in snaps:
         sn["t0"] = ep.t0
@@ -279,6 +316,16 @@ def estimate_size_mb(n_logs, num_frames, width, height, all_cameras, lidar_cfg) 
     return n_logs * num_frames * (jpg + pcd + pkl) / 1e6
 
 
+def _finished_log(out: Path, split: str, idx: int, seed: int):
+    """The metadata of log `idx` of `split` if a previous run finished it (meta json written last), else None."""
+    ss = np.random.SeedSequence([seed, SPLIT_IDS.get(split, 9), idx])
+    name = _log_name(np.random.default_rng(ss.spawn(1)[0]), SPLIT_IDS.get(split, 9), idx)
+    mp_ = out / "synthetic_meta" / split / f"{name}.json"
+    if not (mp_.is_file() and (out / "navsim_logs" / split / f"{name}.pkl").is_file()):
+        return None
+    return dict(json.loads(mp_.read_text()), seconds=0.0)
+
+
 def _progress(done, total, t0, stream=sys.stderr):
     n = 30
     k = int(n * done / max(total, 1))
@@ -294,15 +341,21 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
              num_frames: int = 30, workers: int = 2, all_cameras: bool = False, lidar_cfg=None,
              overwrite: bool = False, jpeg_quality: int = 90, train_split: str = "train",
              test_split: str = "test", progress: bool = True, stream=sys.stderr, val_logs: int = 0,
-             val_split: str = "val") -> dict:
-    """Write a synthetic dataset to `out` (see module docstring). Returns {split: [log metadata]}."""
+             val_split: str = "val", stratify: tuple = (), resume: bool = False) -> dict:
+    """Write a synthetic dataset to `out` (see module docstring). Returns {split: [log metadata]}.
+
+    `stratify`: split names whose log scenarios come from `stratified_scenarios` (every scenario type
+    in the split) instead of the per-log random draw; the default () keeps the README default's logs
+    as they were. `resume`: keep the logs an interrupted run finished (their synthetic_meta file is
+    written last) and (re)write the others; the result equals an uninterrupted run."""
     out = Path(out)
     if num_frames < 14:
         raise ValueError(f"num_frames={num_frames}: a NAVSIM scene needs 14 frames (4 history + 10 future)")
     lidar_cfg = {**dict(beams=32, azimuth_steps=360, max_range=80.0, noise_m=0.02), **(lidar_cfg or {})}
     logs_dir = out / "navsim_logs"
-    if logs_dir.exists() and any(logs_dir.rglob("*.pkl")) and not overwrite:
-        raise FileExistsError(f"{logs_dir}: already has logs (pass --overwrite to replace them)")
+    if logs_dir.exists() and any(logs_dir.rglob("*.pkl")) and not (overwrite or resume):
+        raise FileExistsError(f"{logs_dir}: already has logs (pass --overwrite to replace them, --resume to "
+                              f"finish an interrupted generation)")
     width, height = int(image_size[0]), int(image_size[1])
     n = train_logs + test_logs + val_logs
     est = estimate_size_mb(n, num_frames, width, height, all_cameras, lidar_cfg)
@@ -310,14 +363,24 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
           f"seed {seed}: estimated size {est:.0f} MB -> {out}", file=stream)
     world = _world_cache(seed)
     W.write_maps(out / "maps", {LOCATION: map_layers(world)}, overwrite=True)
-    jobs = [(str(out), train_split, i, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite,
-             jpeg_quality) for i in range(train_logs)]
-    jobs += [(str(out), test_split, i, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite,
-              jpeg_quality) for i in range(test_logs)]
-    jobs += [(str(out), val_split, i, seed, width, height, num_frames, all_cameras, lidar_cfg, overwrite,
-              jpeg_quality) for i in range(val_logs)]
+    unknown = set(stratify) - {train_split, val_split, test_split}
+    if unknown:
+        raise ValueError(f"stratify: {sorted(unknown)} are not among the splits {train_split, val_split, test_split}")
+    jobs, metas = [], []
+    # evaluation splits first (a long run has them ready early); the order changes no file
+    for split, n in ((test_split, test_logs), (val_split, val_logs), (train_split, train_logs)):
+        forced = stratified_scenarios(n, seed, split) if split in stratify else [None] * n
+        for i in range(n):
+            done = _finished_log(out, split, i, seed) if resume else None
+            if done is not None:
+                metas.append(done)
+                continue
+            jobs.append((str(out), split, i, seed, width, height, num_frames, all_cameras, lidar_cfg,
+                         overwrite or resume, jpeg_quality, forced[i]))
+    if resume:
+        print(f"synthetic: resuming, {len(metas)} logs already written, {len(jobs)} to go", file=stream)
     t0 = time.time()
-    metas = []
+    n_kept = len(metas)
     if progress:
         _progress(0, len(jobs), t0, stream)
     if workers > 1 and len(jobs) > 1:
@@ -329,12 +392,12 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
             for m in pool.imap_unordered(generate_log, jobs):
                 metas.append(m)
                 if progress:
-                    _progress(len(metas), len(jobs), t0, stream)
+                    _progress(len(metas) - n_kept, len(jobs), t0, stream)
     else:
         for j in jobs:
             metas.append(generate_log(j))
             if progress:
-                _progress(len(metas), len(jobs), t0, stream)
+                _progress(len(metas) - n_kept, len(jobs), t0, stream)
     by_split = collections.defaultdict(list)
     for m in sorted(metas, key=lambda m: (m["split"], m["log_name"])):
         by_split[m["split"]].append(m)
@@ -551,13 +614,18 @@ def format_stats(st: dict) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m resad_jax.data.synthetic", description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True)
-    ap.add_argument("--train-logs", type=int, default=20)
-    ap.add_argument("--test-logs", type=int, default=5)
-    ap.add_argument("--val-logs", type=int, default=0, help="logs of the validation split (disjoint from train/test)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--image-size", type=int, nargs=2, default=(480, 270), metavar=("W", "H"))
+    ap.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                    help="a named dataset (sets logs, seed, image size, stratification; see PRESETS)")
+    ap.add_argument("--train-logs", type=int, default=None, help="default 20")
+    ap.add_argument("--test-logs", type=int, default=None, help="default 5")
+    ap.add_argument("--val-logs", type=int, default=None,
+                    help="logs of the validation split (disjoint from train/test; default 0)")
+    ap.add_argument("--stratify", default=None,
+                    help="comma-separated splits whose logs cover every scenario type (default: none)")
+    ap.add_argument("--seed", type=int, default=None, help="default 0")
+    ap.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"), help="default 480 270")
     ap.add_argument("--full-size", action="store_true", help="1920x1080 images (NAVSIM size)")
-    ap.add_argument("--frames-per-log", type=int, default=30)
+    ap.add_argument("--frames-per-log", type=int, default=None, help="default 30")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--all-cameras", action="store_true", help="render all 8 cameras (default: L0, F0, R0)")
     ap.add_argument("--lidar-beams", type=int, default=32)
@@ -571,14 +639,31 @@ def main(argv=None):
     ap.add_argument("--pdm-scenes", type=int, default=0,
                     help="with --stats: score the expert on this many scenes per split with resad_jax.pdm")
     ap.add_argument("--overwrite", action="store_true")
+    ap.add_argument("--resume", action="store_true", help="finish an interrupted generation (keeps finished logs)")
     a = ap.parse_args(argv)
+    base = dict(train_logs=20, val_logs=0, test_logs=5, seed=0, image_size=(480, 270), num_frames=30, stratify=())
+    preset = PRESETS[a.preset] if a.preset else {}
+    given = dict(train_logs=a.train_logs, val_logs=a.val_logs, test_logs=a.test_logs, seed=a.seed,
+                 image_size=tuple(a.image_size) if a.image_size else None, num_frames=a.frames_per_log,
+                 stratify=tuple(x.strip() for x in a.stratify.split(",") if x.strip()) if a.stratify is not None
+                 else None)
+    clash = [k for k, v in given.items() if v is not None and k in preset and v != preset[k]]
+    if clash:
+        ap.error(f"--preset {a.preset} fixes {', '.join(clash)}; drop those flags (or the preset)")
+    opt = {k: (given[k] if given[k] is not None else preset.get(k, base[k])) for k in base}
     if not a.stats_only:
-        size = (1920, 1080) if a.full_size else tuple(a.image_size)
+        size = (1920, 1080) if a.full_size else tuple(opt["image_size"])
         if min(size) < 16:
             ap.error(f"--image-size {size}: both sides must be >= 16 px")
-        generate(a.out, a.train_logs, a.test_logs, a.seed, size, a.frames_per_log, a.workers, a.all_cameras,
-                 dict(beams=a.lidar_beams, azimuth_steps=a.lidar_azimuth_steps), a.overwrite, a.jpeg_quality,
-                 a.train_split, a.test_split, val_logs=a.val_logs, val_split=a.val_split)
+        t0, c0 = time.time(), time.process_time()
+        generate(a.out, opt["train_logs"], opt["test_logs"], opt["seed"], size, opt["num_frames"], a.workers,
+                 a.all_cameras, dict(beams=a.lidar_beams, azimuth_steps=a.lidar_azimuth_steps), a.overwrite,
+                 a.jpeg_quality, a.train_split, a.test_split, val_logs=opt["val_logs"], val_split=a.val_split,
+                 stratify=opt["stratify"], resume=a.resume)
+        if a.preset:
+            info = dict(preset=a.preset, **{k: list(v) if isinstance(v, tuple) else v for k, v in opt.items()},
+                        workers=a.workers, wall_s=round(time.time() - t0, 1), cpu_count=os.cpu_count())
+            (Path(a.out) / "preset.json").write_text(json.dumps(info, indent=1) + "\n")
     if a.stats or a.stats_only:
         st = dataset_stats(a.out, (a.train_split, a.val_split, a.test_split))  # a split without logs is skipped
         if a.pdm_scenes > 0:

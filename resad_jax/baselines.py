@@ -1,0 +1,293 @@
+"""Non-learned reference planners, scored by the same jnp PDM scorer as the model.
+
+Every baseline reads only a `ScoringScene` (ego frame at t = 0) and returns `[8, 3]` ego-frame
+rear-axle poses at t = 0.5 ... 4.0 s, the model's output format:
+
+  stand_still                  all poses at the origin (heading 0).
+  constant_velocity            the inertial reference (`resad_jax.residual.inertial_reference`,
+                               paper eq. 3: (vx t, vy t)), heading along the velocity direction
+                               (0 below 0.5 m/s). The reference ResAD's residuals are taken from.
+  constant_velocity_heading    NAVSIM's `ConstantVelocityAgent`: the current speed |v| along the
+                               current heading, heading held (x = |v| t, y = 0, heading 0).
+                               On the synthetic data (vy = 0) it equals constant_velocity.
+  expert                       the logged human future (`scene.human_trajectory`): the upper bound.
+  pdm_closed                   the scorer's own PDM-Closed (`resad_jax.pdm.pdm_closed`), its 10 Hz
+                               poses sampled at 0.5 s like any planner's output (so it is tracked
+                               by the LQR like a candidate; its EP against itself is ~1, not exactly).
+
+`score_baselines(scenes, version)` scores all five in one jitted program per batch of stacked scenes:
+PDM-Closed runs once per scene and serves both as a candidate and as the EP reference. The learned
+blind baseline (NAVSIM's ego-status MLP) is a config, `configs/ego_status_mlp.py`, trained by train.py.
+
+`split_baselines(data_root, split, config)` scores a whole split and caches the per-scene rows in
+`<data_root>/baselines_cache/<split>_<key>.json` (key: the split's log files' names, sizes and
+mtimes, the scoring config and the scorer version), so evaluate.py prints them beside any model's
+score at no cost after the first time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NAMES = ("stand_still", "constant_velocity", "constant_velocity_heading", "expert", "pdm_closed")
+LABELS = {"stand_still": "stand still", "constant_velocity": "constant velocity (inertial reference)",
+          "constant_velocity_heading": "constant velocity, heading held", "expert": "logged expert (GT)",
+          "pdm_closed": "PDM-Closed"}
+CACHE_VERSION = 1
+MOVING_MPS = 0.5  # below this speed constant_velocity keeps heading 0 (atan2 of ~0 is noise)
+
+
+def _times(num_poses: int = 8, interval_s: float = 0.5):
+    return jnp.arange(1, num_poses + 1, dtype=jnp.float32) * interval_s
+
+
+def stand_still(scene):
+    return jnp.zeros((8, 3), jnp.float32)
+
+
+def constant_velocity(scene):
+    from resad_jax.residual import inertial_reference
+
+    v = jnp.asarray(scene.ego_state[3:5], jnp.float32)
+    xy = inertial_reference(v, _times())
+    speed = jnp.hypot(v[0], v[1])
+    h = jnp.where(speed > MOVING_MPS, jnp.arctan2(v[1], v[0]), 0.0)
+    return jnp.concatenate([xy, jnp.broadcast_to(h, (8, 1))], -1).astype(jnp.float32)
+
+
+def constant_velocity_heading(scene):
+    v = jnp.asarray(scene.ego_state[3:5], jnp.float32)
+    s = jnp.hypot(v[0], v[1]) * _times()
+    return jnp.stack([s, jnp.zeros_like(s), jnp.zeros_like(s)], -1)
+
+
+def expert(scene):
+    return jnp.asarray(scene.human_trajectory, jnp.float32)
+
+
+def pdm_closed_trajectory(reference_poses_10hz):
+    """[41, 3] PDM-Closed poses (t = 0 ... 4 s, 10 Hz) -> [8, 3] at t = 0.5 ... 4.0 s."""
+    return jnp.asarray(reference_poses_10hz, jnp.float32)[5::5]
+
+
+def baseline_trajectories(scene, reference_poses_10hz):
+    """[5, 8, 3] in NAMES order."""
+    return jnp.stack([stand_still(scene), constant_velocity(scene), constant_velocity_heading(scene),
+                      expert(scene), pdm_closed_trajectory(reference_poses_10hz)])
+
+
+def score_scene(scene, version: str = "v1"):
+    """Scores of the NAMES baselines in one scene: dict metric -> [5] (see score.score_trajectories)."""
+    from resad_jax.pdm.pdm_closed import pdm_closed_poses
+    from resad_jax.pdm.score import score_trajectories
+
+    ref = pdm_closed_poses(scene, version)
+    trajs = baseline_trajectories(scene, ref)
+    return score_trajectories(scene, trajs, version=version, pdm_closed_states=ref)
+
+
+_score_batch = jax.jit(jax.vmap(score_scene, in_axes=(0, None)), static_argnames=("version",))
+
+
+def score_baselines(scenes, version: str = "v1") -> dict:
+    """Stacked ScoringScenes [B, ...] -> {metric: [B, 5]} (numpy float64), NAMES order on the last axis."""
+    out = _score_batch(scenes, version)
+    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(out).items()}
+
+
+# --------------------------------------------------------------------------
+# A split: scoring scenes, the cache
+# --------------------------------------------------------------------------
+
+
+def scoring_scenes(data_root, split: str, config, tokens=None):
+    """(tokens, iterator of host ScoringScenes) of a split: the one place that builds them here.
+
+    The scene filter and loader are the evaluation's (`data.pipeline.make_loader(config, split,
+    train=False)`); scenes are built with `features.build_scoring_scene` for `config.scoring` (the
+    on-disk scoring-scene cache, when it lands, replaces this body)."""
+    from resad_jax import config as config_lib
+    from resad_jax.data import pipeline
+    from resad_jax.data.features import build_scoring_scene
+
+    config = config_lib.override(config, "data.data_root", str(data_root))
+    loader = pipeline.make_loader(config, split, train=False)
+    toks = list(loader.tokens if tokens is None else tokens)
+
+    def gen():
+        for t in toks:
+            s = build_scoring_scene(loader.load(t), config, version=config.scoring.version)
+            yield jax.tree.map(np.asarray, s)
+
+    return toks, gen()
+
+
+def _split_files(data_root: Path, split: str) -> list:
+    logs = sorted((data_root / "navsim_logs" / split).glob("*.pkl"))
+    files = [(p.name, p.stat().st_size, int(p.stat().st_mtime)) for p in logs]
+    for f in sorted((data_root / "scene_filters").glob("*.yaml")):
+        files.append((f.name, f.stat().st_size, int(f.stat().st_mtime)))
+    return files
+
+
+def cache_key(data_root, split: str, config, version: str) -> str:
+    """Hash of the split's log files (name, size, mtime), the scene filters, the scoring config,
+    the split's scene filter settings and the scorer version."""
+    data_root = Path(data_root)
+    d = config.data
+    filt = {k: getattr(d, k) for k in ("train_scene_filter", "val_scene_filter", "test_scene_filter")
+            if hasattr(d, k)}
+    blob = json.dumps({"files": _split_files(data_root, split), "scoring": dataclasses.asdict(config.scoring),
+                       "filters": filt, "version": version, "cache": CACHE_VERSION}, sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def cache_path(data_root, split: str, config, version: str, cache_dir=None) -> Path:
+    folder = Path(cache_dir) if cache_dir else Path(data_root) / "baselines_cache"
+    return folder / f"{split}_{version}_{cache_key(data_root, split, config, version)}.json"
+
+
+def split_baselines(data_root, split: str, config, version: str = "v1", *, cache_dir=None, batch_size: int = 16,
+                    use_cache: bool = True, progress: bool = False, scene_fn=None) -> dict:
+    """Per-scene scores of every baseline on every scene of a split (cached on disk).
+
+    scene_fn: optional `token -> ScoringScene` (e.g. evaluate's data source, whose scenes are already
+    built); default :func:`scoring_scenes`.
+    Returns dict(split, version, score_key, tokens [S], scores {name: {metric: [S]}}, summary {name:
+    {metric: mean}}, scenes, seconds, cache (path), cached (bool)).
+    """
+    from resad_jax import config as config_lib
+    from resad_jax.pdm.scene import stack_scenes
+
+    if version != config.scoring.version:
+        config = config_lib.override(config, "scoring.version", version)
+    path = cache_path(data_root, split, config, version, cache_dir)
+    if use_cache and path.is_file():
+        res = json.loads(path.read_text())
+        res["cached"] = True
+        return res
+    t0 = time.perf_counter()
+    toks, scenes = scoring_scenes(data_root, split, config)
+    if scene_fn is not None:
+        scenes = (scene_fn(t) for t in toks)
+    per = {n: {} for n in NAMES}
+    buf = []
+    done = 0
+
+    def flush(buf):
+        n = len(buf)
+        pad = buf + [buf[-1]] * (batch_size - n)  # one compiled shape
+        sc = score_baselines(stack_scenes(pad), version)
+        for m, v in sc.items():
+            for j, name in enumerate(NAMES):
+                per[name].setdefault(m, []).extend(v[:n, j].tolist())
+
+    for s in scenes:
+        buf.append(s)
+        if len(buf) == batch_size:
+            flush(buf)
+            done += len(buf)
+            buf = []
+            if progress:
+                sys.stderr.write(f"\r[baselines] {split}: {done}/{len(toks)} scenes {time.perf_counter() - t0:.0f}s")
+    if buf:
+        flush(buf)
+    if progress:
+        sys.stderr.write("\n")
+    score_key = "pdms" if version == "v1" else "epdms"
+    summary = {n: {m: float(np.nanmean(v)) for m, v in per[n].items()} for n in NAMES}
+    res = {"split": split, "version": version, "score_key": score_key, "data_root": str(data_root),
+           "tokens": toks, "scores": per, "summary": summary, "scenes": len(toks),
+           "seconds": round(time.perf_counter() - t0, 2), "cache": str(path)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res))
+    tmp.replace(path)
+    res["cached"] = False
+    return res
+
+
+def subset_summary(res: dict, tokens) -> dict:
+    """{name: {metric: mean}} of the baselines over `tokens` (a subset of the split, e.g. the scenes a
+    model was scored on); raises KeyError naming a token the cache does not hold."""
+    where = {t: i for i, t in enumerate(res["tokens"])}
+    missing = [t for t in tokens if t not in where]
+    if missing:
+        raise KeyError(f"baselines of {res['split']!r} hold no scene {missing[0]!r} ({len(missing)} missing)")
+    idx = np.array([where[t] for t in tokens], int)
+    return {n: {m: float(np.nanmean(np.asarray(v, np.float64)[idx])) if len(idx) else float("nan")
+                for m, v in res["scores"][n].items()} for n in NAMES}
+
+
+def table_metrics(version: str):
+    return ("nc", "dac", "ep", "ttc", "c") if version == "v1" else ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
+
+
+def format_table(res: dict, model_row: dict | None = None, metrics=None, summary=None) -> str:
+    """Plain-text table: one row per baseline (the model first when given), the score and every sub-metric."""
+    key = res["score_key"]
+    summary = summary or res["summary"]
+    metrics = metrics or [m for m in table_metrics(res["version"]) if m in summary[NAMES[0]]]
+    cols = [key] + list(metrics)
+    lines = [f"{'planner':40s} " + " ".join(f"{c.upper():>6s}" for c in cols)]
+    rows = ([("model: " + model_row.get("name", ""), model_row)] if model_row else []) + \
+        [(LABELS[n], summary[n]) for n in NAMES]
+    for label, r in rows:
+        lines.append(f"{label[:40]:40s} " + " ".join(f"{r.get(c, float('nan')):6.3f}" for c in cols))
+    return "\n".join(lines)
+
+
+def bootstrap_mean_ci(values, n_boot: int = 2000, seed: int = 0, groups=None, alpha: float = 0.05):
+    """(mean, lo, hi): percentile bootstrap interval of the mean of `values` [S]. With `groups` [S]
+    (e.g. log names) whole groups are resampled (cluster bootstrap: overlapping windows of one log
+    are not independent). For a paired difference pass values = a - b."""
+    v = np.asarray(values, np.float64)
+    rng = np.random.default_rng(seed)
+    if groups is None:
+        idx = rng.integers(0, len(v), size=(n_boot, len(v)))
+        means = v[idx].mean(1)
+    else:
+        g = np.asarray(groups)
+        uniq, inv = np.unique(g, return_inverse=True)
+        sums = np.bincount(inv, weights=v, minlength=len(uniq))
+        cnts = np.bincount(inv, minlength=len(uniq)).astype(np.float64)
+        pick = rng.integers(0, len(uniq), size=(n_boot, len(uniq)))
+        means = sums[pick].sum(1) / cnts[pick].sum(1)
+    lo, hi = np.quantile(means, [alpha / 2, 1 - alpha / 2])
+    return float(v.mean()), float(lo), float(hi)
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    from resad_jax import config as config_lib
+
+    p = argparse.ArgumentParser(prog="python -m resad_jax.baselines", description="Score the baselines on a split.")
+    p.add_argument("--data-root", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--config", default="configs/resad_tiny.py", help="for the scoring config and scene filter")
+    p.add_argument("--version", choices=("v1", "v2"), default="v1")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--no-cache", action="store_true")
+    p.add_argument("--set", action="append", default=[])
+    a = p.parse_args(argv)
+    config = config_lib.load_config(a.config, a.set)
+    res = split_baselines(a.data_root, a.split, config, a.version, batch_size=a.batch_size,
+                          use_cache=not a.no_cache, progress=True)
+    took = "cached" if res["cached"] else f"{res['seconds']:.1f} s"
+    print(f"baselines on {a.data_root} {a.split} ({res['scenes']} scenes, {a.version}, {took})")
+    print(format_table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""The leaderboard command on a toy dataset with the stand-in model and scorer: an unfinished run is
+resumed, a finished one is skipped (neither trained nor evaluated again), the tables are written."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+
+@pytest.fixture()
+def setup(tmp_path, monkeypatch):
+    import dataclasses
+
+    from resad_jax import baselines as B
+    from resad_jax import config as C
+    from resad_jax import training as T
+    from resad_jax.data import toy
+    from test_evaluate import fake_scores
+    from train_helpers import tiny_config
+
+    root = tmp_path / "toy"
+    for i, split in enumerate(("train", "val", "test")):
+        toy.write_toy_dataset(root, split=split, full_size_log=None, overwrite=i > 0)
+    monkeypatch.setattr(T, "score_candidates", fake_scores)
+
+    def fake_batch(scenes, version):  # baselines: the ego speed as every score (checkable, no compile)
+        v = np.asarray(scenes.ego_state)[:, 3] / 100.0
+        keys = ("nc", "dac", "ep", "ttc", "c", "pdms") if version == "v1" else ("nc", "dac", "ep", "epdms")
+        return {m: np.repeat(v[:, None], len(B.NAMES), 1) for m in keys}
+
+    monkeypatch.setattr(B, "_score_batch", fake_batch)
+    config = tiny_config(max_steps=3, checkpoint_every_steps=1, eval_every_steps=3)
+    config = dataclasses.replace(config, name="toy_fake", data=dataclasses.replace(config.data, batch_size=2),
+                                 evaluation=dataclasses.replace(config.evaluation, batch_size=2, k_infer=2))
+    cfg_path = tmp_path / "toy_fake.json"
+    cfg_path.write_text(C.to_json(config))
+    return root, cfg_path, tmp_path / "lb"
+
+
+def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
+    from resad_jax import evaluation, training
+    from resad_jax.benchmarks import leaderboard as L
+    from train_helpers import FakeModel
+
+    root, cfg, out = setup
+    kw = dict(k_sweep=(1, 2), versions=("v1",), worst=3, model_factory=FakeModel)
+    # 1. interrupted at step 1
+    res = L.run_leaderboard(root, [str(cfg)], [0], out, stop_at_step=1, **kw)
+    info = json.loads((out / "runs" / "toy_fake_s0" / "train.json").read_text())
+    assert info["done"] is False and info["step"] == 1 and res["rows"] == []
+    # 2. resumed to the end, evaluated
+    calls = []
+    real = training.train_and_evaluate
+    monkeypatch.setattr(training, "train_and_evaluate", lambda *a, **k: calls.append(1) or real(*a, **k))
+    res = L.run_leaderboard(root, [str(cfg)], [0], out, **kw)
+    info = json.loads((out / "runs" / "toy_fake_s0" / "train.json").read_text())
+    assert calls == [1] and info["done"] and info["step"] == 3 and info["sessions"] == 2
+    steps = [json.loads(x)["step"] for x in (out / "runs" / "toy_fake_s0" / "train" / "metrics.jsonl")
+             .read_text().splitlines() if "loss" in x]
+    assert steps == sorted(set(steps)) and steps[-1] == 3 and 1 in steps  # step 1 trained once, then resumed
+    assert "resuming" in capsys.readouterr().out
+    s = json.loads((out / "runs" / "toy_fake_s0" / "eval_v1" / "summary.json").read_text())
+    assert s["split"] == "test" and [r["k"] for r in s["k_sweep"]] == [1, 2] and "baselines" in s
+    row = res["rows"][0]
+    assert row["config"] == "toy_fake" and row["pdms"][0] == pytest.approx(s["score"])
+    md = (out / "leaderboard.md").read_text()
+    assert "toy_fake" in md and "PDM-Closed" in md and "stand still" in md and "worst.md" in md
+    csv = (out / "leaderboard.csv").read_text().splitlines()
+    assert csv[0].startswith("config,seeds,n,pdms,pdms_ci95") and any(l.startswith("baseline:expert") for l in csv)
+    worst = (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst.csv").read_text().splitlines()
+    assert worst[0].startswith("token,") and len(worst) == 1 + min(3, s["scenes"])
+    # 3. finished: neither trained nor evaluated again
+    monkeypatch.setattr(training, "train_and_evaluate", lambda *a, **k: pytest.fail("retrained a finished run"))
+    monkeypatch.setattr(evaluation, "evaluate", lambda *a, **k: pytest.fail("re-evaluated a finished run"))
+    res2 = L.run_leaderboard(root, [str(cfg)], [0], out, **kw)
+    assert "skipping training" in capsys.readouterr().out
+    assert res2["rows"][0]["pdms"] == row["pdms"]
+
+
+def test_mean_ci():
+    from resad_jax.benchmarks.leaderboard import mean_ci
+
+    m, h = mean_ci([0.5, 0.6, 0.7])
+    assert m == pytest.approx(0.6) and h == pytest.approx(4.303 * 0.1 / np.sqrt(3))
+    assert np.isnan(mean_ci([0.4])[1]) and mean_ci([0.4])[0] == 0.4
