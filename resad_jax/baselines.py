@@ -278,15 +278,55 @@ def main(argv=None) -> int:
     p.add_argument("--version", choices=("v1", "v2"), default="v1")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--no-cache", action="store_true")
+    p.add_argument("--cache-dir", default=None, help="default: <data-root>/baselines_cache")
+    p.add_argument("--bootstrap", action="store_true",
+                   help="print 95 %% bootstrap intervals (scenes and whole logs) of each mean and of paired differences")
     p.add_argument("--set", action="append", default=[])
     a = p.parse_args(argv)
     config = config_lib.load_config(a.config, a.set)
     res = split_baselines(a.data_root, a.split, config, a.version, batch_size=a.batch_size,
-                          use_cache=not a.no_cache, progress=True)
+                          use_cache=not a.no_cache, progress=True, cache_dir=a.cache_dir)
     took = "cached" if res["cached"] else f"{res['seconds']:.1f} s"
     print(f"baselines on {a.data_root} {a.split} ({res['scenes']} scenes, {a.version}, {took})")
     print(format_table(res))
+    if a.bootstrap:
+        print(bootstrap_report(res, a.data_root))
     return 0
+
+
+def scene_logs(data_root, tokens) -> list:
+    """Log name of each token (from the log pickles' frames; '' when unknown)."""
+    from resad_jax.data.navsim import read_log
+
+    where = {}
+    for p in sorted(Path(data_root).glob("navsim_logs/*/*.pkl")):
+        for f in read_log(p):
+            where[f["token"]] = p.stem
+    return [where.get(t, "") for t in tokens]
+
+
+def bootstrap_report(res: dict, data_root) -> str:
+    """Mean and 95 % bootstrap intervals (resampling scenes, and whole logs) of every baseline's
+    score, and of the paired differences between the baselines."""
+    key = res["score_key"]
+    logs = scene_logs(data_root, res["tokens"])
+    lines = [f"95 % bootstrap intervals of the mean {key.upper()} ({res['scenes']} scenes, "
+             f"{len(set(logs))} logs; 2000 resamples):",
+             f"{'planner':40s} {'mean':>7s} {'scenes':>17s} {'logs':>17s}"]
+    for n in NAMES:
+        v = np.asarray(res["scores"][n][key], np.float64)
+        m, lo, hi = bootstrap_mean_ci(v)
+        _, lo2, hi2 = bootstrap_mean_ci(v, groups=logs)
+        lines.append(f"{LABELS[n][:40]:40s} {m:7.4f} [{lo:.4f}, {hi:.4f}] [{lo2:.4f}, {hi2:.4f}]")
+    lines.append("paired differences (row - column), log bootstrap half-width:")
+    for i, a in enumerate(NAMES):
+        for b in NAMES[i + 1:]:
+            d = np.asarray(res["scores"][a][key], np.float64) - np.asarray(res["scores"][b][key], np.float64)
+            m, lo, hi = bootstrap_mean_ci(d, groups=logs)
+            _, slo, shi = bootstrap_mean_ci(d)
+            lines.append(f"  {a} - {b}: {m:+.4f} (logs [{lo:+.4f}, {hi:+.4f}], half-width {(hi - lo) / 2:.4f}; "
+                         f"scenes half-width {(shi - slo) / 2:.4f})")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -60,7 +60,7 @@ def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
     export = checkpoint.export_from_workdir(tmp_path / "run", tmp_path / "export", model_factory=FakeModel)
     out = tmp_path / "eval"
     summary = evaluation.evaluate(export, out, k_sweep=[1, 2, 4], render=1, model_factory=FakeModel, data=data,
-                                  progress=False)
+                                  progress=False, baselines=False)  # baselines: tests/test_leaderboard.py
     assert summary["scenes"] == n_test and summary["complete"] and summary["checkpoint_step"] == 2
     rows = [l.split(",") for l in (out / "scenes.csv").read_text().splitlines() if not l.startswith("#")]
     assert rows[0] == ["token", "nc", "dac", "ddc", "ep", "ttc", "c", "score"] and len(rows) == n_test + 2

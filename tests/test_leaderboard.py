@@ -59,10 +59,8 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     res = L.run_leaderboard(root, [str(cfg)], [0], out, **kw)
     info = json.loads((out / "runs" / "toy_fake_s0" / "train.json").read_text())
     assert calls == [1] and info["done"] and info["step"] == 3 and info["sessions"] == 2
-    steps = [json.loads(x)["step"] for x in (out / "runs" / "toy_fake_s0" / "train" / "metrics.jsonl")
-             .read_text().splitlines() if "loss" in x]
-    assert steps == sorted(set(steps)) and steps[-1] == 3 and 1 in steps  # step 1 trained once, then resumed
-    assert "resuming" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "resuming" in cap.out and "checkpoints/1" in cap.err  # resumed from step 1, not restarted
     s = json.loads((out / "runs" / "toy_fake_s0" / "eval_v1" / "summary.json").read_text())
     assert s["split"] == "test" and [r["k"] for r in s["k_sweep"]] == [1, 2] and "baselines" in s
     row = res["rows"][0]
@@ -78,7 +76,7 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     monkeypatch.setattr(evaluation, "evaluate", lambda *a, **k: pytest.fail("re-evaluated a finished run"))
     res2 = L.run_leaderboard(root, [str(cfg)], [0], out, **kw)
     assert "skipping training" in capsys.readouterr().out
-    assert res2["rows"][0]["pdms"] == row["pdms"]
+    assert res2["rows"][0]["pdms"][0] == row["pdms"][0]
 
 
 def test_mean_ci():

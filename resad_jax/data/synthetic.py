@@ -52,7 +52,7 @@ SPLIT_IDS = {"train": 1, "test": 2, "val": 3}
 # disjoint train / val / test logs, val and test stratified over the scenario types, small images
 # (160x90 crops + resizes to the tiny config's 64x256 camera feature without upsampling).
 PRESETS = {
-    "benchmark": dict(train_logs=90, val_logs=20, test_logs=60, seed=1, image_size=(160, 90), num_frames=30,
+    "benchmark": dict(train_logs=50, val_logs=10, test_logs=60, seed=1, image_size=(160, 90), num_frames=30,
                       stratify=("val", "test")),
 }
 BEHAVIOURS = ("red_light", "yield_pedestrian", "pass_obstacle", "cut_in", "lead_brake", "follow_cyclist",
@@ -316,14 +316,18 @@ def estimate_size_mb(n_logs, num_frames, width, height, all_cameras, lidar_cfg) 
     return n_logs * num_frames * (jpg + pcd + pkl) / 1e6
 
 
-def _finished_log(out: Path, split: str, idx: int, seed: int):
-    """The metadata of log `idx` of `split` if a previous run finished it (meta json written last), else None."""
+def _finished_log(out: Path, split: str, idx: int, seed: int, scenario=None):
+    """The metadata of log `idx` of `split` if a previous run finished it (meta json written last) with
+    the same scenario (when one is forced), else None."""
     ss = np.random.SeedSequence([seed, SPLIT_IDS.get(split, 9), idx])
     name = _log_name(np.random.default_rng(ss.spawn(1)[0]), SPLIT_IDS.get(split, 9), idx)
     mp_ = out / "synthetic_meta" / split / f"{name}.json"
     if not (mp_.is_file() and (out / "navsim_logs" / split / f"{name}.pkl").is_file()):
         return None
-    return dict(json.loads(mp_.read_text()), seconds=0.0)
+    meta = json.loads(mp_.read_text())
+    if scenario is not None and meta.get("scenario") != scenario:
+        return None
+    return dict(meta, seconds=0.0)
 
 
 def _progress(done, total, t0, stream=sys.stderr):
@@ -371,7 +375,7 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
     for split, n in ((test_split, test_logs), (val_split, val_logs), (train_split, train_logs)):
         forced = stratified_scenarios(n, seed, split) if split in stratify else [None] * n
         for i in range(n):
-            done = _finished_log(out, split, i, seed) if resume else None
+            done = _finished_log(out, split, i, seed, forced[i]) if resume else None
             if done is not None:
                 metas.append(done)
                 continue
