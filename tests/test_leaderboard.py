@@ -47,7 +47,7 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     from train_helpers import FakeModel
 
     root, cfg, out = setup
-    kw = dict(k_sweep=(1, 2), versions=("v1",), worst=3, model_factory=FakeModel)
+    kw = dict(k_sweep=(1, 2), versions=("v1",), worst=3, model_factory=FakeModel, render=True)
     # 1. interrupted at step 1
     res = L.run_leaderboard(root, [str(cfg)], [0], out, stop_at_step=1, **kw)
     info = json.loads((out / "runs" / "toy_fake_s0" / "train.json").read_text())
@@ -71,6 +71,9 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     assert csv[0].startswith("config,seeds,n,pdms,pdms_ci95") and any(l.startswith("baseline:expert") for l in csv)
     worst = (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst.csv").read_text().splitlines()
     assert worst[0].startswith("token,") and len(worst) == 1 + min(3, s["scenes"])
+    wmd = (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst.md").read_text()
+    assert "](worst/" in wmd and "_bev.png" in wmd  # the pictures are linked
+    assert all(p.stat().st_size > 1000 for p in (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst").glob("*_bev.png"))
     # 3. finished: neither trained nor evaluated again
     monkeypatch.setattr(training, "train_and_evaluate", lambda *a, **k: pytest.fail("retrained a finished run"))
     monkeypatch.setattr(evaluation, "evaluate", lambda *a, **k: pytest.fail("re-evaluated a finished run"))
