@@ -246,13 +246,29 @@ def format_table(res: dict, model_row: dict | None = None, metrics=None, summary
     return "\n".join(lines)
 
 
-def bootstrap_mean_ci(values, n_boot: int = 2000, seed: int = 0, groups=None, alpha: float = 0.05):
+def bootstrap_mean_ci(values, n_boot: int = 2000, seed: int = 0, groups=None, alpha: float = 0.05, strata=None):
     """(mean, lo, hi): percentile bootstrap interval of the mean of `values` [S]. With `groups` [S]
     (e.g. log names) whole groups are resampled (cluster bootstrap: overlapping windows of one log
-    are not independent). For a paired difference pass values = a - b."""
+    are not independent); with `strata` [S] too (e.g. the log's scenario type, constant within a
+    group) groups are resampled within each stratum, as a stratified split was drawn. For a paired
+    difference pass values = a - b."""
     v = np.asarray(values, np.float64)
     rng = np.random.default_rng(seed)
-    if groups is None:
+    if groups is not None and strata is not None:
+        g, st = np.asarray(groups), np.asarray(strata)
+        uniq, first, inv = np.unique(g, return_index=True, return_inverse=True)
+        sums = np.bincount(inv, weights=v, minlength=len(uniq))
+        cnts = np.bincount(inv, minlength=len(uniq)).astype(np.float64)
+        gst = st[first]
+        tot_s = np.zeros(n_boot)
+        tot_c = np.zeros(n_boot)
+        for s_ in np.unique(gst):
+            idx = np.flatnonzero(gst == s_)
+            pick = idx[rng.integers(0, len(idx), size=(n_boot, len(idx)))]
+            tot_s += sums[pick].sum(1)
+            tot_c += cnts[pick].sum(1)
+        means = tot_s / tot_c
+    elif groups is None:
         idx = rng.integers(0, len(v), size=(n_boot, len(v)))
         means = v[idx].mean(1)
     else:
@@ -310,22 +326,27 @@ def bootstrap_report(res: dict, data_root) -> str:
     score, and of the paired differences between the baselines."""
     key = res["score_key"]
     logs = scene_logs(data_root, res["tokens"])
+    scen = {}
+    for mp in Path(data_root).glob("synthetic_meta/*/*.json"):
+        scen[mp.stem] = json.loads(mp.read_text()).get("scenario", "")
+    strata = [scen.get(lg, "") for lg in logs]
     lines = [f"95 % bootstrap intervals of the mean {key.upper()} ({res['scenes']} scenes, "
-             f"{len(set(logs))} logs; 2000 resamples):",
-             f"{'planner':40s} {'mean':>7s} {'scenes':>17s} {'logs':>17s}"]
+             f"{len(set(logs))} logs; 2000 resamples of scenes / of logs / of logs within scenario types):",
+             f"{'planner':40s} {'mean':>7s} {'scenes':>17s} {'logs':>17s} {'logs|scenario':>17s}"]
     for n in NAMES:
         v = np.asarray(res["scores"][n][key], np.float64)
         m, lo, hi = bootstrap_mean_ci(v)
         _, lo2, hi2 = bootstrap_mean_ci(v, groups=logs)
-        lines.append(f"{LABELS[n][:40]:40s} {m:7.4f} [{lo:.4f}, {hi:.4f}] [{lo2:.4f}, {hi2:.4f}]")
-    lines.append("paired differences (row - column), log bootstrap half-width:")
+        _, lo3, hi3 = bootstrap_mean_ci(v, groups=logs, strata=strata)
+        lines.append(f"{LABELS[n][:40]:40s} {m:7.4f} [{lo:.4f}, {hi:.4f}] [{lo2:.4f}, {hi2:.4f}] [{lo3:.4f}, {hi3:.4f}]")
+    lines.append("paired differences (row - column): half-widths of the 95 % interval (scenes / logs / logs|scenario):")
     for i, a in enumerate(NAMES):
         for b in NAMES[i + 1:]:
             d = np.asarray(res["scores"][a][key], np.float64) - np.asarray(res["scores"][b][key], np.float64)
             m, lo, hi = bootstrap_mean_ci(d, groups=logs)
             _, slo, shi = bootstrap_mean_ci(d)
-            lines.append(f"  {a} - {b}: {m:+.4f} (logs [{lo:+.4f}, {hi:+.4f}], half-width {(hi - lo) / 2:.4f}; "
-                         f"scenes half-width {(shi - slo) / 2:.4f})")
+            _, tlo, thi = bootstrap_mean_ci(d, groups=logs, strata=strata)
+            lines.append(f"  {a} - {b}: {m:+.4f}  +- {(shi - slo) / 2:.4f} / {(hi - lo) / 2:.4f} / {(thi - tlo) / 2:.4f}")
     return "\n".join(lines)
 
 

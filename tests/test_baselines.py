@@ -159,3 +159,13 @@ def test_split_cache_and_subset(tmp_path, monkeypatch):
     (root / "navsim_logs" / "test" / "a.pkl").write_bytes(b"xy")  # the data changed: recomputed
     B.split_baselines(root, "test", cfg, "v1", batch_size=2)
     assert calls == [2, 2, 2, 2]
+
+
+def test_stratified_log_bootstrap_removes_between_type_variance():
+    rng = np.random.default_rng(1)
+    logs = np.repeat(np.arange(40), 5)
+    strata = logs % 2  # two scenario types, 20 logs each, very different means
+    v = np.where(strata == 0, 0.9, 0.3) + np.repeat(rng.normal(0, 0.02, 40), 5)
+    _, lo1, hi1 = B.bootstrap_mean_ci(v, groups=logs)
+    m, lo2, hi2 = B.bootstrap_mean_ci(v, groups=logs, strata=strata)
+    assert lo2 < m < hi2 and (hi2 - lo2) < 0.2 * (hi1 - lo1)
