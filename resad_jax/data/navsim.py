@@ -569,12 +569,18 @@ class SceneLoader:
 
 def loader_from_config(config, split: str | None = None, train: bool = True) -> SceneLoader:
     """SceneLoader for `split` (default data.train_split / data.test_split) with the config's scene
-    filter (data.train_scene_filter when `train`, else data.test_scene_filter; frame settings)."""
+    filter (data.train_scene_filter when `train`; data.val_scene_filter for the val split when it is
+    not the test split; else data.test_scene_filter; frame settings)."""
     d = config.data if hasattr(config, "data") else config
     split = split or (d.train_split if train else d.test_split)
     overrides = dict(num_history_frames=d.num_history_frames, num_future_frames=d.num_future_frames,
                      frame_interval=d.frame_interval, has_route=d.has_route)
-    filt_file = d.train_scene_filter if train else d.test_scene_filter
+    if train:
+        filt_file = d.train_scene_filter
+    elif split == d.val_split and split != d.test_split:
+        filt_file = getattr(d, "val_scene_filter", "")
+    else:
+        filt_file = d.test_scene_filter
     sf = SceneFilter.from_file(filt_file, **overrides) if filt_file else SceneFilter(**overrides)
     return SceneLoader(d.data_root, split, sf)
 
