@@ -110,25 +110,19 @@ def score_baselines(scenes, version: str = "v1") -> dict:
 
 
 def scoring_scenes(data_root, split: str, config, tokens=None):
-    """(tokens, iterator of host ScoringScenes) of a split: the one place that builds them here.
+    """(tokens, iterator of host ScoringScenes) of a split: the one place that gets them here.
 
-    The scene filter and loader are the evaluation's (`data.pipeline.make_loader(config, split,
-    train=False)`); scenes are built with `features.build_scoring_scene` for `config.scoring` (the
-    on-disk scoring-scene cache, when it lands, replaces this body)."""
+    The scene filter and loader are the evaluation's (`navsim.loader_from_config(config, split,
+    train=False)`); the scenes come from the persistent scoring-scene cache
+    (`data.scoring.scoring_scenes`: read from disk, built in parallel where missing)."""
     from resad_jax import config as config_lib
-    from resad_jax.data import pipeline
-    from resad_jax.data.features import build_scoring_scene
+    from resad_jax.data import scoring as scoring_lib
+    from resad_jax.data.navsim import loader_from_config
 
     config = config_lib.override(config, "data.data_root", str(data_root))
-    loader = pipeline.make_loader(config, split, train=False)
-    toks = list(loader.tokens if tokens is None else tokens)
-
-    def gen():
-        for t in toks:
-            s = build_scoring_scene(loader.load(t), config, version=config.scoring.version)
-            yield jax.tree.map(np.asarray, s)
-
-    return toks, gen()
+    toks = list(loader_from_config(config, split, train=False).tokens if tokens is None else tokens)
+    scenes = scoring_lib.scoring_scenes(config, split, toks, stack=False, progress=True)
+    return toks, iter(scenes)
 
 
 def _split_files(data_root: Path, split: str) -> list:
