@@ -120,3 +120,24 @@ def test_training_never_opens_the_test_split(tmp_path, monkeypatch):
     # the guard itself works: evaluating on test is refused here
     with pytest.raises(AssertionError, match="test split"):
         NavsimSource(config).num_scenes("test")
+
+
+def test_resume_rewrites_only_unfinished_logs(three_splits, tmp_path):
+    import shutil
+
+    root = tmp_path / "copy"
+    shutil.copytree(three_splits, root)
+    meta = next((root / "synthetic_meta" / "test").glob("*.json"))
+    pkl = root / "navsim_logs" / "test" / f"{meta.stem}.pkl"
+    want = pkl.read_bytes()
+    filt = (root / "scene_filters" / "navtest.yaml").read_text()
+    meta.unlink()  # as if interrupted before the log finished
+    kept = {p: p.stat().st_mtime_ns for p in (root / "navsim_logs").rglob("*.pkl") if p != pkl}
+    kw = dict(train_logs=1, val_logs=1, test_logs=1, seed=0, image_size=(32, 18), num_frames=15, workers=1,
+              progress=False, stratify=("val",), lidar_cfg=dict(beams=4, azimuth_steps=36))
+    with pytest.raises(FileExistsError, match="--resume"):
+        S.generate(root, **kw)
+    S.generate(root, resume=True, **kw)
+    assert pkl.read_bytes() == want and meta.is_file()
+    assert (root / "scene_filters" / "navtest.yaml").read_text() == filt
+    assert all(p.stat().st_mtime_ns == t for p, t in kept.items())  # finished logs untouched
