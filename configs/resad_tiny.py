@@ -27,7 +27,9 @@ def get_config():
             ),
             decoder=dataclasses.replace(c.model.decoder, d_ffn=128, pos_embed_dim=16),
         ),
-        ranker=dataclasses.replace(c.ranker, num_layers=1, d_ffn=128),
+        # The ranker sees the agent queries, the BEV feature map and, per waypoint, the BEV features and the
+        # nearest predicted agent (ranker.context="perception"; TRAINING.md "What made the planner learn").
+        ranker=dataclasses.replace(c.ranker, num_layers=1, d_ffn=128, context="perception"),
         training=dataclasses.replace(
             c.training, num_modes=8, max_steps=200, learning_rate=1e-3, warmup_epochs=0.5,
             log_every_steps=10, checkpoint_every_steps=100, eval_every_steps=100, grad_clip_norm=1.0,

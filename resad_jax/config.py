@@ -118,6 +118,10 @@ class ModelConfig:
     # Ablation switches (paper's M0-M4 and plug-and-play tables).
     residual_modelling: bool = True  # False: predict the trajectory itself (vanilla min-max norm)
     trajectory_head: Literal["diffusion", "mlp"] = "diffusion"  # "mlp": plain Transfuser head
+    # Candidate headings: "head" = the decoder's independent heading output (tanh * pi); "positions" =
+    # derived from the predicted positions (direction of each displacement, previous heading kept
+    # under 0.1 m of motion), so the LQR tracker is never told to face away from where it is asked to go.
+    candidate_heading: Literal["head", "positions"] = "head"
     dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype (params stay float32)
 
 
@@ -147,6 +151,12 @@ class DiffusionConfig:
     beta_end: float = 0.02
     spacing: Literal["leading", "trailing"] = "leading"
     clip_sample: bool = True  # clip x0 to [-gamma, gamma] in DDIM steps
+    # Initial x of the sampler at the first DDIM timestep t1: "noise" = N(0, I) (whatever t1 is; with
+    # `leading` t1 = 500 that input is out of the training distribution, which there is
+    # sqrt(a_t1) x0 + sqrt(1 - a_t1) eps); "reference" = q_sample(PRNorm(0), t1, eps), the zero residual
+    # (the inertial reference itself, DiffusionDrive's truncated diffusion from its anchor) noised to t1,
+    # i.e. exactly a training input at t1 for a ground truth equal to the reference.
+    sampler_start: Literal["noise", "reference"] = "noise"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +166,13 @@ class RankerConfig:
     d_ffn: int = 1024
     vocabulary_size: int = 0  # extra k-means trajectories of the train split (0 = none)
     stage: Literal["second", "joint"] = "second"
+    # What the ranker's candidates attend to (the paper's E_env): "scene" = the encoder's keyval tokens
+    # (fused BEV grid + status token); "perception" = those plus the 30 agent queries and the BEV feature
+    # map (pooled to at most bev_tokens_side^2 tokens), and each candidate's embedding also gets the BEV
+    # feature map sampled at its waypoints (as the decoder's grid-sample attention), so collisions and
+    # road edges along the candidate are visible to the ranker.
+    context: Literal["scene", "perception"] = "scene"
+    bev_tokens_side: int = 8
     metrics_version: Literal["v1", "v2"] = "v1"  # v1 heads: nc dac ep ttc c; v2 adds ddc tlc lk
     # Selection: sum_m w_m log sigmoid(s_m) + w_imi log softmax(imi).
     weight_imitation: float = 1.0
@@ -200,6 +217,12 @@ class LossConfig:
     bev_semantic_weight: float = 14.0
     ranker_imitation_weight: float = 1.0
     ranker_metric_weight: float = 1.0
+    # Decoder per-mode score head (what picks with ranker.enabled=false, ablation M0): DiffusionDrive's
+    # classification of the mode closest to the ground truth (the mode whose last-layer prediction has
+    # the lowest mean L2 to the GT is the positive, the others negatives), sigmoid focal loss
+    # (alpha 0.25, gamma 2, summed over modes, mean over samples, summed over decoder layers) with
+    # DiffusionDrive's weight 10. 0 = no loss on the head (the old behaviour).
+    mode_score_weight: float = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -217,7 +240,7 @@ class TrainingConfig:
     checkpoint_every_steps: int = 1000
     keep_checkpoints: int = 3
     eval_every_steps: int = 5000
-    ranker_steps: int = 0  # second-stage ranker steps (0 = none)
+    ranker_steps: int = 0  # second-stage ranker steps; must be > 0 when ranker.enabled with ranker.stage="second"
     eval_max_scenes: int = 0  # validation uses the first N scenes of data.val_split (0 = all)
     mesh_model_axis: int = 1  # >1 shards params over a 'model' axis
 

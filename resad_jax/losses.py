@@ -7,6 +7,9 @@
   L1 over all 5 box parameters / #valid GT in the batch, and BCE over all slots. The matching runs in
   jnp (:mod:`resad_jax.assignment`) inside jit instead of scipy on the host.
 - :func:`bev_semantic_loss`: cross-entropy over classes, mean over pixels and batch.
+- :func:`mode_score_loss`: DiffusionDrive's classification of the decoder's per-mode score (the mode
+  closest to the ground truth is the positive), sigmoid focal loss; it trains the head that picks
+  when the ranker is off (ablation M0).
 - :func:`ranker_loss`: the paper's ranker loss: soft-target imitation cross-entropy with
   y_i = softmax_i(-||tau_gt - tau_i||^2) plus per-metric BCE against PDM sub-scores.
 
@@ -78,6 +81,37 @@ def diffusion_loss(
 def _bce_with_logits(logits, targets):
     """Elementwise numerically stable binary cross-entropy with logits (soft targets allowed)."""
     return jnp.maximum(logits, 0) - logits * targets + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+
+
+def sigmoid_focal_loss(logits, targets, alpha: float = 0.25, gamma: float = 2.0):
+    """Elementwise sigmoid focal loss (Lin et al.; torchvision / mmdet `sigmoid_focal_loss`)."""
+    p = jax.nn.sigmoid(logits)
+    ce = _bce_with_logits(logits, targets)
+    p_t = p * targets + (1 - p) * (1 - targets)
+    a_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return a_t * ce * (1 - p_t) ** gamma
+
+
+def closest_mode(pred_xy: jax.Array, target_xy: jax.Array) -> jax.Array:
+    """Index [B] of the mode whose positions [B, K, T, 2] have the lowest mean L2 to target [B, T, 2]."""
+    d = jnp.mean(jnp.linalg.norm(jax.lax.stop_gradient(pred_xy) - target_xy[:, None], axis=-1), -1)
+    return jnp.argmin(d, axis=-1)
+
+
+def mode_score_loss(logits: jax.Array, pred_xy: jax.Array, target_xy: jax.Array) -> jax.Array:
+    """DiffusionDrive's trajectory classification loss on the decoder's per-mode score.
+
+    Args:
+      logits: [B, K] score logits of one decoder layer.
+      pred_xy: [B, K, T, 2] that layer's predicted positions (metres; no gradient flows through them).
+      target_xy: [B, T, 2] ground truth.
+    Returns: scalar: sigmoid focal loss (alpha 0.25, gamma 2) against the one-hot of `closest_mode`,
+      summed over modes and averaged over samples (DiffusionDrive normalizes by the number of positives,
+      one per sample). DiffusionDrive's target is the anchor closest to the GT; ResAD's modes have no
+      fixed anchors (perturbed references + noise), so the mode whose prediction is closest is the target.
+    """
+    target = jax.nn.one_hot(closest_mode(pred_xy, target_xy), logits.shape[-1], dtype=jnp.float32)
+    return jnp.mean(jnp.sum(sigmoid_focal_loss(logits.astype(jnp.float32), target), -1))
 
 
 def agent_matching(

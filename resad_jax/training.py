@@ -221,6 +221,11 @@ class StepPlan:
     def total_steps(self) -> int:
         return self.diffusion_steps + self.ranker_steps
 
+    @property
+    def final_stage(self) -> str:
+        """The stage whose checkpoints compete for "best" (the one the exported model comes from)."""
+        return "ranker" if self.ranker_steps > 0 else "diffusion"
+
     def stage(self, step: int) -> str:
         return "diffusion" if step < self.diffusion_steps else "ranker"
 
@@ -232,6 +237,15 @@ def make_step_plan(config, steps_per_epoch: int) -> StepPlan:
     if s1 < 1:
         raise ValueError(f"training.max_steps / num_epochs give {s1} diffusion steps; need >= 1")
     return StepPlan(s1, s2, int(round(t.warmup_epochs * max(steps_per_epoch, 1))))
+
+
+def check_stages(config) -> None:
+    """Refuses a config whose ranker would never be trained (ranker.enabled, stage "second",
+    training.ranker_steps 0): it would pick with a randomly initialised ranker."""
+    if config.ranker.enabled and config.ranker.stage == "second" and config.training.ranker_steps <= 0:
+        raise ValueError("ranker.enabled=true with ranker.stage='second' needs training.ranker_steps > 0 (it is "
+                         f"{config.training.ranker_steps}): the ranker would never be trained and would pick at "
+                         "random; set training.ranker_steps, ranker.stage=joint, or ranker.enabled=false")
 
 
 def make_optimizer(config, params, plan: StepPlan) -> optax.GradientTransformation:
@@ -291,7 +305,8 @@ def loss_weights(config) -> dict[str, float]:
     lw = config.loss
     return {"trajectory": lw.trajectory_weight, "heading": lw.heading_weight, "agent_class": lw.agent_class_weight,
             "agent_box": lw.agent_box_weight, "bev_semantic": lw.bev_semantic_weight,
-            "ranker_imitation": lw.ranker_imitation_weight, "ranker_metric": lw.ranker_metric_weight}
+            "ranker_imitation": lw.ranker_imitation_weight, "ranker_metric": lw.ranker_metric_weight,
+            "mode_score": lw.mode_score_weight}
 
 
 def _features(batch):
@@ -363,6 +378,12 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
                                assignment=config.loss.assignment, mode_reduction=config.loss.mode_reduction)
             traj, heading = traj + d["trajectory"], heading + d["heading"]
         terms["trajectory"], terms["heading"] = traj, heading
+        if diffusion_head and config.loss.mode_score_weight > 0 and "logit" in dec:
+            # The decoder's per-mode score (the M0 pick): DiffusionDrive's classification of the mode
+            # closest to the GT, per layer (summed like the regression).
+            terms["mode_score"] = sum(
+                losses_lib.mode_score_loss(dec["logit"][:, :, i], to_metres(p_out) + refs, gt[..., :2])
+                for i, p_out in enumerate(preds))
         terms.update(agent_loss(context["agent_states"], context["agent_logits"], batch["agent_states"],
                                 batch["agent_labels"], config.loss.agent_class_weight, config.loss.agent_box_weight))
         terms["bev_semantic"] = bev_semantic_loss(context["bev_semantic_logits"], batch["bev_semantic"])
@@ -606,6 +627,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    check_stages(config)
     _check_workdir_config(workdir, config)
     model = default_model(config) if model is None else model
     if data is None:
@@ -693,7 +715,10 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
             stop = stop_at_step is not None and step >= stop_at_step
             if save_now or eval_now or stop:
                 flush_pending()
-                ckpt.save(step, state, it.get_state(), meta_for(step), score=score)
+                # Only the final stage's validations compete for "best": a score taken before the ranker
+                # stage would otherwise let a model with an untrained ranker be exported.
+                best_score = score if stage == plan.final_stage else None
+                ckpt.save(step, state, it.get_state(), meta_for(step), score=best_score)
             if stop:
                 break
         flush_pending()

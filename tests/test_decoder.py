@@ -81,7 +81,11 @@ def stub_context(config, batch, seed=0):
 
 @pytest.fixture(scope="module")
 def tiny():
-    return resad_tiny.get_config()
+    # The scene-token ranker (three inputs); the perception context is tested in test_planner_learning.py.
+    import dataclasses
+
+    c = resad_tiny.get_config()
+    return dataclasses.replace(c, ranker=dataclasses.replace(c.ranker, context="scene"))
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,10 @@ writes the ranker as cross-attention only).
 Metrics: v1 = nc, dac, ep, ttc, c; v2 adds ddc, tlc, lk (`ranker.metrics_version`). Metric heads are
 Linear(d_ffn)-ReLU-Linear(1); the imitation head is a 3-layer MLP.
 
+E_env (`ranker.context`): "scene" = the encoder's keyval tokens only; "perception" adds the 30 agent
+queries and the pooled BEV feature map to the keys, and to each pose of the candidate embedding the BEV
+feature map sampled at the pose and the distance to the nearest predicted agent (see `Ranker`).
+
 Selection (`selection_score`): sum_m w_m log sigmoid(s_m) + w_imi log softmax_K(s_imi), weights from
 `config.ranker.weight_*` (RESAD_DECISIONS.md).
 """
@@ -25,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from resad_jax.model.decoder import LN_EPS, _dtype, sine_position_embedding
+from resad_jax.model.decoder import LN_EPS, _dtype, grid_sample, sine_position_embedding
 
 METRICS_V1 = ("nc", "dac", "ep", "ttc", "c")
 METRICS_V2 = ("nc", "dac", "ep", "ttc", "c", "ddc", "tlc", "lk")
@@ -57,17 +61,32 @@ class Ranker(nn.Module):
     deterministic: bool = True
 
     @nn.compact
-    def __call__(self, candidates, scene_tokens, ego_status):
+    def __call__(self, candidates, scene_tokens, ego_status, agent_tokens=None, bev_feature=None,
+                 agent_states=None, agent_logits=None):
         c = self.config
         d, ffn, dt = c.model.d_model, c.ranker.d_ffn, _dtype(c)
         pe = c.model.decoder.pos_embed_dim
         xy = sine_position_embedding(candidates[..., :2], pe)
         hd = heading_embedding(candidates[..., 2], pe // 2)
-        e = jnp.concatenate([xy, hd], axis=-1)
-        e = e.reshape(e.shape[:-2] + (-1,)).astype(dt)  # [B, K, T * 1.5 pe]
+        parts = [xy, hd]
+        kv = scene_tokens.astype(dt)
+        if c.ranker.context == "perception":
+            if agent_tokens is None or bev_feature is None or agent_states is None or agent_logits is None:
+                raise ValueError("ranker.context='perception' needs agent_tokens, bev_feature, agent_states and "
+                                 "agent_logits from the encoder context")
+            # Per waypoint: the BEV feature map sampled at the candidate's point (road edges, lanes) and
+            # the distance to the nearest predicted agent centre (collisions).
+            sampled = jax.vmap(lambda v, g: grid_sample(v, g))(
+                bev_feature.astype(jnp.float32),
+                jnp.stack([candidates[..., 1], candidates[..., 0]], -1) / c.data.lidar_range_m)  # [B, K, T, D]
+            parts.append(nn.Dense(pe, dtype=dt, name="point_bev_proj")(sampled.astype(dt)).astype(jnp.float32))
+            parts.append(agent_distance_features(candidates[..., :2], agent_states, agent_logits))
+            pooled = pool_tokens(bev_feature, c.ranker.bev_tokens_side)
+            kv = jnp.concatenate([kv, agent_tokens.astype(dt), pooled.astype(dt)], axis=1)
+        e = jnp.concatenate(parts, axis=-1)
+        e = e.reshape(e.shape[:-2] + (-1,)).astype(dt)  # [B, K, T * features]
         e = nn.relu(nn.Dense(ffn, dtype=dt, name="embed_fc1")(e))
         q = nn.Dense(d, dtype=dt, name="embed_fc2")(e)
-        kv = scene_tokens.astype(dt)
         drop = nn.Dropout(c.model.decoder.dropout, deterministic=self.deterministic)
         for i in range(c.ranker.num_layers):
             a = nn.MultiHeadDotProductAttention(num_heads=c.model.num_heads, dtype=dt, name=f"layer{i}_attn")(q, kv)
@@ -85,6 +104,36 @@ class Ranker(nn.Module):
         h = nn.relu(nn.Dense(ffn, dtype=dt, name="head_imi_fc2")(h))
         out["imi"] = nn.Dense(1, dtype=dt, name="head_imi_fc3")(h)[..., 0].astype(jnp.float32)
         return out
+
+
+def pool_tokens(bev_feature: jax.Array, side: int) -> jax.Array:
+    """BEV map [B, H, W, D] -> [B, s*s, D] tokens by average pooling to s = min(side, H) per side."""
+    b, h, w, dd = bev_feature.shape
+    s = max(1, min(side, h, w))
+    fh, fw = h // s, w // s
+    x = bev_feature[:, :s * fh, :s * fw].reshape(b, s, fh, s, fw, dd).mean(axis=(2, 4))
+    return x.reshape(b, s * s, dd)
+
+
+def agent_distance_features(points: jax.Array, agent_states: jax.Array, agent_logits: jax.Array) -> jax.Array:
+    """Per waypoint [B, K, T, 2] (metres): features of the nearest predicted agent [B, K, T, 4].
+
+    agent_states [B, A, 5] (x, y, heading, length, width; the encoder's agent head), agent_logits [B, A].
+    Each agent's distance is its centre distance minus half its diagonal, plus 50 m times (1 - p) so that
+    unlikely detections count as far away; returned: log1p(clipped distance) of the nearest one, its
+    probability, and the ego-frame offset to it / 10 m. The agents are the current-frame detections
+    (no forecast), so this sees obstacles ahead, not where moving agents will be.
+    """
+    p = jax.nn.sigmoid(agent_logits.astype(jnp.float32))[:, None, None, :]  # [B, 1, 1, A]
+    a_xy = agent_states[..., :2].astype(jnp.float32)[:, None, None, :, :]  # [B, 1, 1, A, 2]
+    half_diag = 0.5 * jnp.hypot(agent_states[..., 3], agent_states[..., 4]).astype(jnp.float32)[:, None, None, :]
+    off = a_xy - points.astype(jnp.float32)[..., None, :]  # [B, K, T, A, 2]
+    dist = jnp.linalg.norm(off, axis=-1) - half_diag + 50.0 * (1.0 - p)
+    i = jnp.argmin(dist, axis=-1)
+    dmin = jnp.take_along_axis(dist, i[..., None], -1)[..., 0]
+    pmin = jnp.take_along_axis(jnp.broadcast_to(p, dist.shape), i[..., None], -1)[..., 0]
+    omin = jnp.take_along_axis(off, i[..., None, None], -2)[..., 0, :]
+    return jnp.concatenate([jnp.log1p(jnp.clip(dmin, 0.0, 100.0))[..., None], pmin[..., None], omin / 10.0], -1)
 
 
 def selection_score(logits: dict, config) -> jax.Array:

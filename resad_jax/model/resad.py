@@ -145,6 +145,9 @@ class ResAD(nn.Module):
         return self.mlp_head(context["ego_token"])
 
     def rank(self, candidates, context):
+        if self.config.ranker.context == "perception":
+            return self.ranker(candidates, context["scene_tokens"], context["ego_status"], context["agent_tokens"],
+                               context["bev_feature"], context["agent_states"], context["agent_logits"])
         return self.ranker(candidates, context["scene_tokens"], context["ego_status"])
 
     def init_all(self, features, prnorm):
@@ -323,6 +326,7 @@ def _sample_from_context(variables, context, key, num_modes, num_steps, noise, p
     ts = diffusion_lib.ddim_timesteps(num_steps, c.diffusion.num_timesteps, c.diffusion.spacing)
     prev = diffusion_lib.ddim_prev_timesteps(ts, c.diffusion.num_timesteps)
     clip = prnorm.gamma if c.diffusion.clip_sample else None
+    x = sampler_start(c, sched, int(ts[0]), x, prnorm)
 
     def body(carry, step):
         x_t, _, _ = carry
@@ -334,8 +338,44 @@ def _sample_from_context(variables, context, key, num_modes, num_steps, noise, p
     init = (x, jnp.zeros(shape, jnp.float32), jnp.zeros(shape[:-1], jnp.float32))
     (_, x0, heading), logits = jax.lax.scan(body, init, (jnp.asarray(ts), jnp.asarray(prev)))
     residuals = residual_lib.denormalize(x0, prnorm)
+    if c.model.candidate_heading == "positions":
+        heading = heading_from_positions(refs + residuals)
     cand = jnp.concatenate([refs + residuals, heading[..., None]], axis=-1)
     return {"candidates": cand, "references": refs, "residuals": residuals, "mode_logits": logits[-1]}
+
+
+def sampler_start(config, schedule, t_first: int, eps, prnorm):
+    """The sampler's input at its first timestep t_first from standard normal `eps` [B, K, T, 2].
+
+    `diffusion.sampler_start`: "noise" returns eps (N(0, I), diffusers' DDIM from pure noise); "reference"
+    returns q_sample(PRNorm(0), t_first, eps) = sqrt(a) PRNorm(0) + sqrt(1 - a) eps, the training input
+    at t_first of a ground truth equal to the inertial reference (zero residual), as DiffusionDrive's
+    truncated diffusion starts from its anchors noised to the first step.
+    """
+    if config.diffusion.sampler_start == "noise":
+        return eps
+    x0 = residual_lib.normalize(jnp.zeros_like(eps), prnorm)
+    return diffusion_lib.q_sample(schedule, x0, t_first, eps)
+
+
+def heading_from_positions(xy, min_step: float = 0.1):
+    """Headings [..., T] from positions [..., T, 2] (ego frame, start at the origin facing +x): the
+    direction of each displacement from the previous pose; a displacement under `min_step` metres keeps
+    the previous heading (0 before the first move), so a standing candidate does not spin."""
+    prev = jnp.concatenate([jnp.zeros_like(xy[..., :1, :]), xy[..., :-1, :]], axis=-2)
+    d = xy - prev
+    moving = jnp.linalg.norm(d, axis=-1) >= min_step
+    ang = jnp.arctan2(d[..., 1], d[..., 0])
+
+    def step(h_prev, inp):
+        a, m = inp
+        h = jnp.where(m, a, h_prev)
+        return h, h
+
+    a_t = jnp.moveaxis(ang, -1, 0)
+    m_t = jnp.moveaxis(moving, -1, 0)
+    _, hs = jax.lax.scan(step, jnp.zeros(ang.shape[:-1], ang.dtype), (a_t, m_t))
+    return jnp.moveaxis(hs, 0, -1)
 
 
 def _sample_impl(variables, features, key, noise, prnorm, num_modes, num_steps):

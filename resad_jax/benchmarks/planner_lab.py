@@ -1,0 +1,303 @@
+"""Planner experiments on a small dataset held in memory (the numbers of resad_jax/TRAINING.md, "What made the
+planner learn").
+
+    python -m resad_jax.benchmarks.planner_lab build --config configs/resad_tiny.py --out runs/lab/data.pkl
+    python -m resad_jax.benchmarks.planner_lab train --config configs/resad_tiny.py --data runs/lab/data.pkl \
+        --workdir runs/lab/x [--set key=value ...]
+    python -m resad_jax.benchmarks.planner_lab analyze --workdir runs/lab/x --data runs/lab/data.pkl [--k 8]
+
+`build` featurises the train and val splits once (the pipeline's features and the ScoringScenes the
+ranker and the validation need) and pickles them; `train` runs the real `training.train_and_evaluate`
+with a `MemorySource` over that file (the same batches the grain pipeline would give, without reading
+logs or building scoring scenes again), so a sweep pays the data side once. `analyze` plans every val
+scene of a workdir's best (or latest) checkpoint and prints the pick's PDMS, P_m, the oracle, the decoder
+score pick, the per-metric ranker AUC and the selection-weight search on val (test is never read).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from resad_jax import config as config_lib
+
+BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states", "agent_labels", "bev_semantic")
+
+
+def build(config, splits, out: Path) -> dict:
+    """{split: {"tokens": [...], "arrays": {key: [N, ...]}, "scoring": ScoringScene stacked [N, ...]}}."""
+    import jax
+
+    from resad_jax.data import features as F
+    from resad_jax.data import pipeline
+    from resad_jax.data_source import NavsimSource
+
+    src = NavsimSource(config)
+    data = {}
+    for split in splits:
+        train = split == config.data.train_split
+        loader = src.loader(split, train=train)
+        t0 = time.perf_counter()
+        rows, scenes = [], []
+        for i, tok in enumerate(loader.tokens):
+            rec, _ = pipeline.load_record(loader, tok, config.data)
+            out_rec = F.expand_record(rec, config.data)
+            out_rec["bev_semantic"] = np.asarray(out_rec["bev_semantic"], np.int32)
+            rows.append({k: np.asarray(out_rec[k]) for k in BATCH_KEYS})
+            scenes.append(src.scoring_scene(split, tok, train=train))
+            if (i + 1) % 20 == 0:
+                print(f"[lab] {split}: {i + 1}/{len(loader.tokens)} ({time.perf_counter() - t0:.0f} s)",
+                      file=sys.stderr)
+        data[split] = {"tokens": list(loader.tokens),
+                       "arrays": {k: np.stack([r[k] for r in rows]) for k in BATCH_KEYS},
+                       "scoring": jax.tree.map(lambda *xs: np.stack(xs), *scenes)}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "wb") as f:
+        pickle.dump(data, f, protocol=pickle.HIGHEST_PROTOCOL)
+    return data
+
+
+class _Iter:
+    def __init__(self, src, bs, seed):
+        self.src, self.bs, self.seed, self.pos = src, bs, seed, 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        n = self.src.num_train_samples
+        idx = []
+        for _ in range(self.bs):
+            epoch, i = divmod(self.pos, n)
+            idx.append(int(np.random.default_rng((self.seed, epoch)).permutation(n)[i]))
+            self.pos += 1
+        return self.src.rows(self.src.config.data.train_split, np.asarray(idx), with_scoring=self.src.with_scoring)
+
+    def get_state(self):
+        return {"pos": self.pos}
+
+    def set_state(self, state):
+        self.pos = int(state["pos"])
+
+
+class MemorySource:
+    """The data-source interface of `training.train_and_evaluate` over a `build` pickle."""
+
+    def __init__(self, config, data):
+        import jax
+
+        self.config, self.data, self._jax = config, data, jax
+        self.num_train_samples = len(data[config.data.train_split]["tokens"])
+        self.with_scoring = config.ranker.enabled
+
+    def rows(self, split, idx, with_scoring=True):
+        d = self.data[split]
+        batch = {k: v[idx] for k, v in d["arrays"].items()}
+        if with_scoring:
+            batch["scoring"] = self._jax.tree.map(lambda x: x[idx], d["scoring"])
+        return batch
+
+    def fit_batches(self, batch_size: int = 256):
+        a = self.data[self.config.data.train_split]["arrays"]
+        for i in range(0, self.num_train_samples, batch_size):
+            yield {"ego_status": a["ego_status"][i:i + batch_size], "trajectory": a["trajectory"][i:i + batch_size]}
+
+    def train_iterator(self, local_bs, seed, process_index, process_count):
+        return _Iter(self, local_bs, seed)
+
+    def eval_batches(self, split, batch_size, max_scenes=0, process_index=None, process_count=None):
+        toks = self.data[split]["tokens"]
+        n = min(len(toks), max_scenes) if max_scenes else len(toks)
+        for s in range(0, n, batch_size):
+            idx = np.arange(s, s + batch_size)
+            mask = idx < n
+            idx = np.where(mask, idx, 0)
+            yield self.rows(split, idx), [toks[i] if m else None for i, m in zip(idx, mask)], mask
+
+    def num_scenes(self, split):
+        return len(self.data[split]["tokens"])
+
+
+def load_data(path):
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+# --------------------------------------------------------------------------------------------------
+# Analysis of a trained workdir on val
+# --------------------------------------------------------------------------------------------------
+
+
+def auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """ROC AUC of `scores` for binary `labels` (ties count half); nan when one class is missing."""
+    scores, labels = np.asarray(scores, np.float64).ravel(), np.asarray(labels, bool).ravel()
+    pos, neg = scores[labels], scores[~labels]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    order = np.argsort(np.concatenate([pos, neg]), kind="mergesort")
+    allv = np.concatenate([pos, neg])[order]
+    ranks = np.empty(len(allv))
+    i = 0
+    while i < len(allv):  # average ranks over ties
+        j = i
+        while j + 1 < len(allv) and allv[j + 1] == allv[i]:
+            j += 1
+        ranks[i:j + 1] = 0.5 * (i + j) + 1
+        i = j + 1
+    r = np.empty(len(allv))
+    r[order] = ranks
+    return float((r[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def collect(config, variables, prnorm, src, split, k, seed=0, num_steps=None):
+    """Per scene: every candidate's sub-scores and PDMS, the ranker logits, the decoder logits."""
+    import jax
+    import jax.numpy as jnp
+
+    from resad_jax import training
+
+    model = training.default_model(config)
+    steps = num_steps or config.evaluation.num_steps
+
+    @jax.jit
+    def fn(variables, features, scoring, key):
+        ctx, _ = model.encode(variables, features, train=False, key=None)
+        out = model.plan_from_context(variables, ctx, key, num_modes=k, num_steps=steps, prnorm=prnorm)
+        scores = training.score_candidates(scoring, out["candidates"], config.scoring.version)
+        return {"logits": out["logits"], "mode_logits": out["mode_logits"], "scores": out["scores"],
+                "candidates": out["candidates"]}, scores
+
+    res = {"pdms": [], "metrics": {}, "logits": {}, "mode_logits": [], "sel": [], "cands": [], "gt": []}
+    key = jax.random.PRNGKey(seed)
+    for bi, (batch, toks, mask) in enumerate(src.eval_batches(split, config.evaluation.batch_size)):
+        feats = {kk: jnp.asarray(batch[kk]) for kk in ("camera", "lidar_bev", "ego_status")}
+        out, sc = jax.device_get(fn(variables, feats, batch["scoring"], jax.random.fold_in(key, bi)))
+        m = np.asarray(mask)
+        res["pdms"].append(np.asarray(sc["pdms"])[m])
+        for name, v in sc.items():
+            res["metrics"].setdefault(name, []).append(np.asarray(v)[m])
+        for name, v in out["logits"].items():
+            res["logits"].setdefault(name, []).append(np.asarray(v)[m])
+        res["mode_logits"].append(np.asarray(out["mode_logits"])[m])
+        res["sel"].append(np.asarray(out["scores"])[m])
+        res["cands"].append(np.asarray(out["candidates"])[m])
+        res["gt"].append(np.asarray(batch["trajectory"])[m])
+    cat = lambda xs: np.concatenate(xs, 0)  # noqa: E731
+    return {"pdms": cat(res["pdms"]), "metrics": {k2: cat(v) for k2, v in res["metrics"].items()},
+            "logits": {k2: cat(v) for k2, v in res["logits"].items()}, "mode_logits": cat(res["mode_logits"]),
+            "sel": cat(res["sel"]), "cands": cat(res["cands"]), "gt": cat(res["gt"])}
+
+
+def pick(values, sel):
+    idx = np.argmax(sel, axis=1)
+    return values[np.arange(len(idx)), idx]
+
+
+def selection(logits, weights):
+    from jax.nn import log_sigmoid, log_softmax
+
+    s = weights.get("imi", 0.0) * np.asarray(log_softmax(logits["imi"], axis=-1)) if "imi" in logits else 0.0
+    for m, w in weights.items():
+        if m != "imi" and w:
+            s = s + w * np.asarray(log_sigmoid(logits[m]))
+    return s
+
+
+def weight_search(r, metrics=("nc", "dac", "ep", "ttc", "c")):
+    """Grid over the imitation weight and a few metric weightings; mean PDMS of the pick on this split."""
+    rows = []
+    for w_imi in (0.0, 0.01, 0.03, 0.1, 0.3, 1.0):
+        for name, mw in {"ones": dict.fromkeys(metrics, 1.0),
+                         "safety": {"nc": 3.0, "dac": 3.0, "ep": 1.0, "ttc": 1.0, "c": 0.5},
+                         "pdm": {"nc": 1.0, "dac": 1.0, "ep": 5 / 12, "ttc": 5 / 12, "c": 2 / 12}}.items():
+            w = dict(mw, imi=w_imi)
+            rows.append((float(np.mean(pick(r["pdms"], selection(r["logits"], w)))), w_imi, name))
+    return sorted(rows, reverse=True)
+
+
+def analyze(workdir, data, k, split="val", seed=0, num_steps=None, latest=False, weights=None, overrides=()):
+    """Inference-time `overrides` (e.g. diffusion.spacing=trailing) change the sampler, not the weights."""
+    from resad_jax import checkpoint as ckpt_lib
+    from resad_jax import evaluation, training
+
+    config = config_lib.from_json((Path(workdir) / "config.json").read_text())
+    trained = config
+    config = config_lib.apply_overrides(config, overrides)
+    model = training.default_model(config)
+    target = evaluation._abstract_train_state(trained, training.default_model(trained))
+    mgr = ckpt_lib.CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
+    best = (mgr.best_step() is not None) and not latest
+    state, _, meta = mgr.restore(target, best=best)
+    mgr.close()
+    src = MemorySource(config, data)
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    r = collect(config, variables, state.prnorm, src, split, k, seed=seed, num_steps=num_steps)
+    out = {"step": meta.get("step"), "stage": meta.get("stage"), "k": k, "scenes": int(len(r["pdms"])),
+           "pick": float(np.mean(pick(r["pdms"], r["sel"]))), "p_m": float(np.mean(r["pdms"])),
+           "oracle": float(np.mean(r["pdms"].max(1))),
+           "decoder_pick": float(np.mean(pick(r["pdms"], r["mode_logits"]))),
+           "pick_metrics": {m: float(np.mean(pick(v, r["sel"]))) for m, v in r["metrics"].items()}}
+    if r["logits"]:
+        out["auc"] = {m: auc(r["logits"][m], r["metrics"][m] >= 0.5) for m in r["logits"] if m in r["metrics"]}
+        out["auc"]["imi_closest"] = auc(r["logits"]["imi"], np.eye(k, dtype=bool)[np.argmin(
+            np.sum((r["cands"][..., :2] - r["gt"][:, None, :, :2]) ** 2, axis=(-1, -2)), 1)])
+        out["weight_search"] = weight_search(r)[:6]
+        if weights:
+            out["pick_with_weights"] = float(np.mean(pick(r["pdms"], selection(r["logits"], weights))))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build")
+    b.add_argument("--config", required=True)
+    b.add_argument("--out", required=True)
+    b.add_argument("--splits", default="train,val")
+    b.add_argument("--set", action="append", default=[])
+    t = sub.add_parser("train")
+    t.add_argument("--config", required=True)
+    t.add_argument("--data", required=True)
+    t.add_argument("--workdir", required=True)
+    t.add_argument("--set", action="append", default=[])
+    a = sub.add_parser("analyze")
+    a.add_argument("--workdir", required=True)
+    a.add_argument("--data", required=True)
+    a.add_argument("--k", type=int, default=8)
+    a.add_argument("--steps", type=int, default=None)
+    a.add_argument("--latest", action="store_true")
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--weights", default="", help="e.g. imi=0.1,nc=1,dac=1,ep=1,ttc=1,c=1")
+    a.add_argument("--set", action="append", default=[], help="inference-time config override")
+    args = p.parse_args(argv)
+    if args.cmd == "build":
+        cfg = config_lib.load_config(args.config, args.set)
+        build(cfg, args.splits.split(","), Path(args.out))
+        return 0
+    if args.cmd == "train":
+        from resad_jax import training
+
+        cfg = config_lib.load_config(args.config, args.set)
+        t0 = time.perf_counter()
+        res = training.train_and_evaluate(cfg, args.workdir, data=MemorySource(cfg, load_data(args.data)),
+                                          progress=False)
+        res["wall_s"] = round(time.perf_counter() - t0, 1)
+        res["config_hash"] = config_lib.config_hash(cfg)
+        print(json.dumps({k: v for k, v in res.items() if k != "train"}, default=str))
+        (Path(args.workdir) / "lab_result.json").write_text(json.dumps(res, default=str, indent=1))
+        return 0
+    w = dict((kv.split("=")[0], float(kv.split("=")[1])) for kv in args.weights.split(",") if kv) or None
+    out = analyze(args.workdir, load_data(args.data), args.k, seed=args.seed, num_steps=args.steps,
+                  latest=args.latest, weights=w, overrides=args.set)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,312 @@
+"""What makes the planner learn (issue 14): the decoder score head's loss, a ranker that sees collisions,
+the sampler's first input, headings from positions, stage checks and best-checkpoint selection."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from configs import resad_tiny  # noqa: E402
+from resad_jax import diffusion as diffusion_lib  # noqa: E402
+from resad_jax import losses as L  # noqa: E402
+from resad_jax import residual as residual_lib  # noqa: E402
+from resad_jax import training as T  # noqa: E402
+from resad_jax.model import ranker as rk  # noqa: E402
+from resad_jax.model import resad  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return resad_tiny.get_config()
+
+
+def _stub_context(config, batch, seed=0):
+    d, s = config.model.d_model, config.model.encoder.bev_feature_size
+    r = np.random.default_rng(seed)
+    a = config.data.num_agents
+    return {
+        "bev_feature": jnp.asarray(r.normal(size=(batch, s, s, d)), jnp.float32),
+        "agent_tokens": jnp.asarray(r.normal(size=(batch, a, d)), jnp.float32),
+        "ego_token": jnp.asarray(r.normal(size=(batch, 1, d)), jnp.float32),
+        "scene_tokens": jnp.asarray(r.normal(size=(batch, 5, d)), jnp.float32),
+        "ego_status": jnp.asarray(r.normal(size=(batch, 8)), jnp.float32),
+        "agent_states": jnp.asarray(np.concatenate([r.normal(size=(batch, a, 2)) * 20, r.normal(size=(batch, a, 1)),
+                                                    np.full((batch, a, 2), 2.0)], -1), jnp.float32),
+        "agent_logits": jnp.full((batch, a), -8.0, jnp.float32),
+    }
+
+
+# ------------------------------------------------------------------------------------------ decoder score head
+
+
+def test_focal_loss_matches_numpy_and_targets_the_closest_mode():
+    logits = np.array([[0.3, -1.2, 2.0]], np.float32)
+    gt = np.zeros((1, 8, 2), np.float32)
+    pred = np.stack([np.full((8, 2), 3.0), np.full((8, 2), 0.5), np.full((8, 2), -2.0)])[None].astype(np.float32)
+    got = float(L.mode_score_loss(jnp.asarray(logits), jnp.asarray(pred), jnp.asarray(gt)))
+    y = np.array([0.0, 1.0, 0.0])  # mode 1 is closest
+    p = 1 / (1 + np.exp(-logits[0].astype(np.float64)))
+    ce = -(y * np.log(p) + (1 - y) * np.log(1 - p))
+    pt = p * y + (1 - p) * (1 - y)
+    want = np.sum((0.25 * y + 0.75 * (1 - y)) * ce * (1 - pt) ** 2)
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_decoder_score_head_loss_falls_on_a_fixed_batch(tiny):
+    """The decoder's per-mode score head (the M0 pick) is trained by the train step's mode_score term."""
+    b, k, t = 4, 6, tiny.model.num_poses
+    ctx = _stub_context(tiny, b)
+    prn = resad.default_prnorm(tiny)
+    r = np.random.default_rng(3)
+    z = jnp.asarray(r.normal(size=(b, k, t, 2)), jnp.float32)
+    ts = jnp.asarray(r.integers(0, 1000, size=(b, k)), jnp.int32)
+    refs = jnp.asarray(r.normal(size=(b, k, t, 2)) * 3, jnp.float32)
+    gt = jnp.asarray(r.normal(size=(b, t, 2)) * 3, jnp.float32)
+    from resad_jax.model.decoder import DiffusionDecoder
+
+    module = DiffusionDecoder(tiny)
+    params = jax.jit(module.init)(jax.random.key(0), residual_lib.denormalize(z, prn), ts, refs, ctx, prn)
+
+    def loss_fn(p):
+        out = module.apply(p, residual_lib.denormalize(z, prn), ts, refs, ctx, prn)
+        return sum(L.mode_score_loss(out["logit"][:, :, i], refs + residual_lib.denormalize(out["residual"][:, :, i], prn),
+                                     gt) for i in range(out["logit"].shape[2]))
+
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(p, o):
+        v, g = jax.value_and_grad(loss_fn)(p)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o, v
+
+    losses = []
+    for _ in range(25):
+        params, opt, v = step(params, opt)
+        losses.append(float(v))
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_train_step_has_a_mode_score_term(tiny):
+    assert T.loss_weights(tiny)["mode_score"] == tiny.loss.mode_score_weight > 0
+
+
+# ------------------------------------------------------------------------------------------ ranker
+
+
+def _collision_batch(config, n, k, seed):
+    """n scenes with one detected agent ahead and k straight candidates at lateral offsets; NC label 0 when a
+    candidate passes within 2.5 m of the agent's centre."""
+    r = np.random.default_rng(seed)
+    ctx = _stub_context(config, n, seed)
+    t = np.arange(1, 9) * 0.5
+    ax = r.uniform(8, 25, n)
+    ay = r.uniform(-6, 6, n)
+    states = np.asarray(ctx["agent_states"]).copy()
+    states[:, 0, :2] = np.stack([ax, ay], -1)
+    logits = np.full((n, config.data.num_agents), -8.0, np.float32)
+    logits[:, 0] = 8.0
+    ctx = dict(ctx, agent_states=jnp.asarray(states, jnp.float32), agent_logits=jnp.asarray(logits))
+    off = r.uniform(-8, 8, (n, k))
+    speed = r.uniform(6, 10, (n, k))
+    x = speed[..., None] * t
+    y = np.broadcast_to(off[..., None] * np.minimum(t / 2.0, 1.0), x.shape)
+    cand = np.stack([x, y, np.zeros_like(x)], -1).astype(np.float32)
+    d = np.hypot(x - ax[:, None, None], y - ay[:, None, None]).min(-1)
+    nc = (d > 2.5).astype(np.float32)
+    return jnp.asarray(cand), ctx, jnp.asarray(nc)
+
+
+def _train_ranker(config, steps, seed=0):
+    ranker = rk.Ranker(config)
+    cand, ctx, nc = _collision_batch(config, 16, 8, 100)
+    args = lambda c, x: (c, x["scene_tokens"], x["ego_status"], x["agent_tokens"], x["bev_feature"],  # noqa: E731
+                         x["agent_states"], x["agent_logits"])
+    params = jax.jit(ranker.init)(jax.random.key(seed), *args(cand, ctx))
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    def loss_fn(p, c, x, y):
+        out = ranker.apply(p, *args(c, x))
+        metric = {m: (y if m == "nc" else jnp.ones_like(y)) for m in rk.METRICS_V1}
+        imi = jax.nn.one_hot(jnp.zeros(c.shape[0], jnp.int32), c.shape[1])
+        lo = L.ranker_loss(out, imi, metric)
+        return lo["ranker_metric"] + lo["ranker_imitation"]
+
+    @jax.jit
+    def step(p, o, c, x, y):
+        v, g = jax.value_and_grad(loss_fn)(p, c, x, y)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o, v
+
+    losses = []
+    for i in range(steps):
+        c, x, y = _collision_batch(config, 16, 8, i)
+        params, opt, v = step(params, opt, c, x, y)
+        losses.append(float(v))
+    fixed = float(loss_fn(params, cand, ctx, nc))
+    return ranker, params, args, losses, fixed
+
+
+def test_ranker_loss_falls_on_a_fixed_batch(tiny):
+    cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context="perception"))
+    ranker = rk.Ranker(cfg)
+    cand, ctx, nc = _collision_batch(cfg, 8, 6, 0)
+    args = (cand, ctx["scene_tokens"], ctx["ego_status"], ctx["agent_tokens"], ctx["bev_feature"],
+            ctx["agent_states"], ctx["agent_logits"])
+    params = jax.jit(ranker.init)(jax.random.key(0), *args)
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    def loss_fn(p):
+        out = ranker.apply(p, *args)
+        lo = L.ranker_loss(out, jax.nn.one_hot(jnp.zeros(8, jnp.int32), 6), {m: nc for m in rk.METRICS_V1})
+        return lo["ranker_metric"] + lo["ranker_imitation"]
+
+    @jax.jit
+    def step(p, o):
+        v, g = jax.value_and_grad(loss_fn)(p)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o, v
+
+    losses = []
+    for _ in range(30):
+        params, opt, v = step(params, opt)
+        losses.append(float(v))
+    assert losses[-1] < 0.6 * losses[0], losses
+
+
+@pytest.mark.parametrize("context", ["perception", "scene"])
+def test_ranker_ranks_the_clean_candidate_first(tiny, context):
+    """Trained a few steps on scenes with a detected car ahead, the ranker (perception context) puts the
+    candidate that clears the car above the one that drives into it on an unseen scene. With the scene
+    tokens only (no agents, no BEV at the waypoints) it cannot, which is what the old ranker saw."""
+    cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context=context))
+    ranker, params, args, losses, _ = _train_ranker(cfg, 300)
+    # Unseen scenes: a car at (x in [10, 20], y = +-5); candidate 0 swerves into it, candidate 1 drives
+    # straight past it (5 m clear). Neither candidate's shape alone says which is safe.
+    cand, ctx, _ = _collision_batch(cfg, 64, 2, 999)
+    t = np.arange(1, 9) * 0.5
+    states = np.asarray(ctx["agent_states"]).copy()
+    rng = np.random.default_rng(5)
+    ax, ay = rng.uniform(10, 20, 64), rng.choice([-5.0, 5.0], 64)
+    states[:, 0, :2] = np.stack([ax, ay], -1)
+    ctx = dict(ctx, agent_states=jnp.asarray(states))
+    xs = np.broadcast_to(8.0 * t, (64, 8))
+    through = np.stack([xs, ay[:, None] * np.minimum(t / 2, 1.0), np.zeros((64, 8))], -1)
+    clear = np.stack([xs, np.zeros((64, 8)), np.zeros((64, 8))], -1)
+    two = jnp.asarray(np.stack([through, clear], 1), jnp.float32)
+    out = ranker.apply(params, *args(two, ctx))
+    nc_logit = np.asarray(out["nc"])
+    frac = float(np.mean(nc_logit[:, 1] > nc_logit[:, 0]))
+    if context == "perception":
+        assert frac > 0.9, frac
+        assert np.mean(losses[-10:]) < np.mean(losses[:10])
+    else:
+        assert frac < 0.75, frac  # blind to where the car is
+
+
+def test_selection_prefers_the_clean_candidate():
+    cfg = resad_tiny.get_config()
+    logits = {m: jnp.asarray([[2.0, 2.0]]) for m in rk.METRICS_V1}
+    logits["nc"] = jnp.asarray([[-3.0, 3.0]])  # candidate 0 predicted to collide
+    logits["ep"] = jnp.asarray([[3.0, 0.0]])  # ... but it makes more progress
+    logits["imi"] = jnp.asarray([[0.5, 0.0]])
+    assert int(jnp.argmax(rk.selection_score(logits, cfg), -1)[0]) == 1
+
+
+# ------------------------------------------------------------------------------------------ sampler
+
+
+def _first_inputs(config, prnorm, n=4000, seed=0):
+    """The x_t the decoder gets at the sampler's first step (captured from the real sampling loop)."""
+    seen = []
+
+    def fake_decode(variables, z_t, t, references, context, prnorm):
+        jax.debug.callback(lambda z, tt: seen.append((np.asarray(z), np.asarray(tt))), z_t, t)
+        zeros = jnp.zeros_like(z_t)
+        return {"residual": zeros, "heading": zeros[..., 0], "logit": zeros[..., 0, 0], "layers": {}}
+
+    import unittest.mock as mock
+
+    variables = {"params": {}, "batch_stats": {}, "config": resad.StaticConfig(config)}
+    ctx = {"ego_status": jnp.zeros((n // 8, 8), jnp.float32).at[:, 4].set(5.0)}
+    with mock.patch.object(resad, "_decode_step", fake_decode):
+        jax.block_until_ready(resad._sample_from_context(variables, ctx, jax.random.key(seed), 8, 2, None, prnorm))
+    return seen[0]
+
+
+@pytest.mark.parametrize("spacing,start,ok", [("leading", "noise", False), ("trailing", "noise", True),
+                                              ("leading", "reference", True)])
+def test_sampler_first_input_matches_training_input(tiny, spacing, start, ok):
+    """Mean and std of the sampler's first input equal those of training inputs q_sample(x0, t, eps) at that
+    t (x0 = normalized residuals of IRP references, as in training); pure noise labelled t = 500 does not."""
+    cfg = dataclasses.replace(tiny, diffusion=dataclasses.replace(tiny.diffusion, spacing=spacing, sampler_start=start))
+    # Residuals of a straight 5 m/s ground truth against IRP references (what the train step normalizes).
+    n = 4000
+    status = jnp.zeros((n, 8), jnp.float32).at[:, 4].set(5.0)
+    refs = T.make_references(jax.random.key(1), status, cfg, 1)[:, 0]
+    gt = residual_lib.inertial_reference(status[:, 4:6], residual_lib.default_times())
+    prn = residual_lib.fit_prnorm(np.asarray(gt - refs), gamma=1.0)
+    x0 = residual_lib.normalize(gt - refs, prn)
+    z, t = _first_inputs(cfg, prn, n)
+    t0 = int(np.unique(t)[0])
+    sched = diffusion_lib.make_schedule(1000, cfg.diffusion.schedule, cfg.diffusion.beta_start, cfg.diffusion.beta_end)
+    train_in = np.asarray(diffusion_lib.q_sample(sched, x0, t0, jax.random.normal(jax.random.key(2), x0.shape)))
+    z = z.reshape(-1, 8, 2)
+    mean_err = np.abs(z.mean(0) - train_in.mean(0)).max()
+    std_ratio = np.abs(z.std(0) / train_in.std(0) - 1).max()
+    matches = mean_err < 0.1 and std_ratio < 0.1
+    assert matches == ok, (t0, mean_err, std_ratio)
+
+
+def test_heading_from_positions_hand_values():
+    xy = jnp.asarray([[1.0, 0.0], [2.0, 1.0], [2.0, 1.05], [2.0, 3.0]])
+    h = np.asarray(resad.heading_from_positions(xy))
+    np.testing.assert_allclose(h, [0.0, np.pi / 4, np.pi / 4, np.pi / 2], atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------ stages, best
+
+
+def test_ranker_without_steps_is_refused(tiny, tmp_path):
+    cfg = dataclasses.replace(tiny, training=dataclasses.replace(tiny.training, ranker_steps=0))
+    with pytest.raises(ValueError, match="training.ranker_steps"):
+        T.train_and_evaluate(cfg, tmp_path / "w", model=object(), data=object())
+    T.check_stages(dataclasses.replace(cfg, ranker=dataclasses.replace(cfg.ranker, enabled=False)))
+
+
+def test_best_checkpoint_comes_from_the_ranker_stage(tmp_path, monkeypatch):
+    """A high validation score before the ranker stage must not become the exported "best" model."""
+    from train_helpers import FakeData, FakeModel, tiny_config
+
+    from resad_jax.checkpoint import CheckpointManager
+
+    config = tiny_config(max_steps=4, ranker_steps=4, eval_every_steps=2, checkpoint_every_steps=2)
+    config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
+    monkeypatch.setattr(T, "score_candidates", lambda s, c, v: {m: jnp.ones(c.shape[:2]) for m in
+                                                                ("nc", "dac", "ep", "ttc", "c")})
+    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+
+    class Data(FakeData):
+        def train_iterator(self, *a):
+            it = super().train_iterator(*a)
+            nxt = it.__next__
+            it.__class__ = type("I", (type(it),), {"__next__": lambda s: dict(nxt(), scoring=np.zeros((8, 1)))})
+            return it
+
+    scores = {2: 0.9, 4: 0.8, 6: 0.3, 8: 0.4}  # the diffusion-stage validations score higher
+    steps = iter(sorted(scores))
+    T.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=Data(config), progress=False,
+                         validate_fn=lambda *a: {"score": scores[next(steps)]})
+    mgr = CheckpointManager(tmp_path / "w")
+    assert mgr.best_step() == 8
+    mgr.close()
