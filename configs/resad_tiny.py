@@ -33,7 +33,7 @@ def get_config():
         training=dataclasses.replace(
             c.training, num_modes=8, max_steps=200, learning_rate=1e-3, warmup_epochs=0.5,
             log_every_steps=10, checkpoint_every_steps=100, eval_every_steps=100, grad_clip_norm=1.0,
-            ranker_steps=50,
+            ranker_steps=150,  # val pick 0.611 / 0.667 / 0.690 after 10 / 40 / 60 ranker steps, still rising (TRAINING.md)
         ),
         evaluation=dataclasses.replace(c.evaluation, k_infer=8, k_sweep=(1, 2, 4, 8, 16), batch_size=4),
     )
