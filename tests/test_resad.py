@@ -25,7 +25,10 @@ def _replace(config, **sections):
 
 @pytest.fixture(scope="module")
 def tiny():
-    return resad_tiny.get_config()
+    # The scene-token ranker (the stub context below has no agent detections); the perception
+    # context of the tiny config is tested in test_planner_learning.py.
+    c = resad_tiny.get_config()
+    return dataclasses.replace(c, ranker=dataclasses.replace(c.ranker, context="scene"))
 
 
 @pytest.fixture(scope="module")
