@@ -255,6 +255,15 @@ class TrainingConfig:
     keep_checkpoints: int = 3
     eval_every_steps: int = 5000
     ranker_steps: int = 0  # second-stage ranker steps; must be > 0 when ranker.enabled with ranker.stage="second"
+    # Where the second-stage ranker's inputs come from. "online": every step encodes its batch, samples
+    # K candidates and scores them with the jnp PDM scorer (the program that does all of it is compiled
+    # for the step). "cached": the body is frozen in that stage, so at its start every train scene is
+    # encoded, sampled `ranker_draws` times (K_train candidates each, fresh noise and IRP draws) and
+    # scored once; the steps then train the ranker alone on random minibatches of that cache
+    # (milliseconds per step, no scorer in the step). Memory: the ranker's context per scene (tiny
+    # config ~100 KB; the paper config's BEV map is ~4 MB per scene, so use "online" at navtrain size).
+    ranker_source: Literal["online", "cached"] = "online"
+    ranker_draws: int = 4
     eval_max_scenes: int = 0  # validation uses the first N scenes of data.val_split (0 = all)
     mesh_model_axis: int = 1  # >1 shards params over a 'model' axis
 

@@ -47,7 +47,13 @@ class ResADModel:
     def rank(self, variables, candidates, context, *, train=False, key=None):
         from resad_jax.model import resad
 
-        return resad.rank(self._bound(variables), candidates, context)
+        return resad.rank(self._bound(variables), candidates, context, train=train, key=key)
+
+    def selection(self, logits):
+        """The ranker's selection score [B, K] from its logits (what `plan` picks the argmax of)."""
+        from resad_jax.model.ranker import selection_score
+
+        return selection_score(logits, self.config)
 
     def plan(self, variables, features, key, *, num_modes, num_steps, prnorm, noise=None):
         from resad_jax.model import resad

@@ -497,6 +497,232 @@ def make_train_step(config, tx, mesh: Mesh, state_shard, stage: str, model, dona
                    donate_argnums=(0,) if donate else ())
 
 
+# --------------------------------------------------------------------------
+# The ranker stage from a cache of scored candidates (training.ranker_source="cached")
+# --------------------------------------------------------------------------
+
+RANKER_CONTEXT_KEYS = ("scene_tokens", "ego_status", "agent_tokens", "bev_feature", "agent_states", "agent_logits")
+RANKER_CACHE_FILE = "ranker_cache.npz"
+
+
+def ranker_context_keys(config) -> tuple[str, ...]:
+    """The encoder outputs the ranker reads (`ranker.context`)."""
+    return RANKER_CONTEXT_KEYS if config.ranker.context == "perception" else ("scene_tokens", "ego_status")
+
+
+_SCORE_KEY = {"v1": "pdms", "v2": "epdms"}
+_CANDIDATE_PROGRAMS: dict = {}
+
+
+def make_candidate_program(config, model, num_modes: int, num_steps: int, version: str | None = None):
+    """jit((variables, features, trajectory [B, T, 3], scoring, prnorm, key) -> dict) with the body frozen:
+    `context` (the ranker's inputs from the encoder, eval mode), `candidates` [B, K, T, 3] (K samples,
+    DDIM `num_steps`, drawn exactly as `plan` draws them for that key), `imitation` [B, K] (soft
+    targets), `targets` {metric: [B, K]} (the jnp PDM scorer's sub-scores, `scoring.version`) and `score`
+    [B, K] (PDMS / EPDMS of `version`, default `scoring.version`): what one online ranker step computes
+    before the ranker, and what a validation computes before ranking. One program per (model, K, steps,
+    versions), shared by the train cache and the validation cache when their shapes agree."""
+    names = ranker_metric_names(config)
+    train_version = config.scoring.version
+    version = version or train_version
+    keys = tuple(getattr(model, "ranker_context_keys", None) or ranker_context_keys(config))
+    cache_key = (id(model), config_lib.config_hash(config), num_modes, num_steps, version)
+    if cache_key in _CANDIDATE_PROGRAMS:
+        return _CANDIDATE_PROGRAMS[cache_key][1]
+
+    def fn(variables, features, trajectory, scoring, prnorm, key):
+        ctx, _ = model.encode(variables, features, train=False, key=None)
+        cands = model.sample(variables, ctx, features["ego_status"], key, num_modes, num_steps, prnorm)["candidates"]
+        scores = score_candidates(scoring, cands, train_version)
+        final = scores if version == train_version else score_candidates(scoring, cands, version)
+        return {"context": {k: ctx[k] for k in keys}, "candidates": cands,
+                "imitation": imitation_targets(cands[..., :2], trajectory[..., :2]),
+                "targets": {n: scores[n] for n in names}, "score": final.get(_SCORE_KEY[version])}
+
+    if len(_CANDIDATE_PROGRAMS) > 4:
+        _CANDIDATE_PROGRAMS.clear()
+    _CANDIDATE_PROGRAMS[cache_key] = (model, jax.jit(fn))  # the model is kept so its id stays unique
+    return _CANDIDATE_PROGRAMS[cache_key][1]
+
+
+def build_validation_cache(config, variables, prnorm, data, model) -> dict:
+    """Candidates, context and scores of the validation scenes (this process's share) drawn exactly as
+    `evaluation.validate` draws them (same keys, K_infer, DDIM steps, metric version), for validations
+    of the ranker stage, where only the ranker changes: {"context", "candidates", "score" [S, K]}."""
+    e = config.evaluation
+    fn = make_candidate_program(config, model, e.k_infer, e.num_steps, e.version)
+    key = jax.random.PRNGKey(config.training.seed)
+    parts = []
+    for bi, (batch, _toks, mask) in enumerate(data.eval_batches(config.data.val_split, e.batch_size,
+                                                                config.training.eval_max_scenes)):
+        feats = {k: jnp.asarray(batch[k]) for k in FEATURE_KEYS}
+        out = fn(variables, feats, jnp.asarray(batch["trajectory"]), batch["scoring"], prnorm, jax.random.fold_in(key, bi))
+        keep = np.asarray(mask, bool)
+        out = jax.device_get({k: out[k] for k in ("context", "candidates", "score")})
+        parts.append(jax.tree.map(lambda x: np.asarray(x)[keep], out))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def validate_from_cache(config, variables, cache: dict, model) -> dict:
+    """`evaluation.validate`'s summary (score of the pick, P_m, scenes) from a `build_validation_cache`:
+    the ranker ranks the cached candidates, the pick's score is read from the cached scores."""
+    if len(cache["candidates"]) == 0:
+        local = np.zeros(4)
+    else:
+        logits = model.rank(variables, jnp.asarray(cache["candidates"]), jax.tree.map(jnp.asarray, cache["context"]),
+                            train=False, key=None)
+        select = getattr(model, "selection", None)
+        if select is None:
+            from resad_jax.model.ranker import selection_score
+
+            sel = selection_score(logits, config)
+        else:
+            sel = select(logits)
+        idx = np.argmax(np.asarray(sel), axis=-1)
+        score = np.asarray(cache["score"], np.float64)
+        pick = score[np.arange(len(idx)), idx]
+        local = np.array([np.nansum(pick), np.sum(np.isfinite(pick)), np.nansum(score), np.sum(np.isfinite(score))])
+    total = local
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        total = np.asarray(multihost_utils.process_allgather(local)).sum(0)
+    return {"score": float(total[0] / max(total[1], 1.0)), "p_m": float(total[2] / max(total[3], 1.0)),
+            "scenes": int(total[1])}
+
+
+def _flatten_cache(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flatten_cache(v, f"{prefix}{k}/"))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _unflatten_cache(flat: Mapping[str, np.ndarray]) -> dict:
+    out: dict = {}
+    for k, v in flat.items():
+        node = out
+        *parents, leaf = k.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return out
+
+
+def build_ranker_cache(config, variables, prnorm, data, model, *, seed: int = 0, progress: bool = True) -> dict:
+    """Scored candidates of every train scene (this process's share), `training.ranker_draws` draws of
+    K_train candidates each (fresh noise and IRP draws per draw), as host arrays [N * draws, ...]:
+    {"context": {...}, "candidates", "imitation", "targets": {metric: ...}}."""
+    t, e = config.training, config.evaluation
+    if t.ranker_draws < 1:
+        raise ValueError(f"training.ranker_draws must be >= 1 with ranker_source='cached', got {t.ranker_draws}")
+    split = config.data.train_split
+    fn = make_candidate_program(config, model, t.num_modes, e.num_steps)
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), 0x52414E4B)  # "RANK"
+    parts, t0, done = [], time.perf_counter(), 0
+    total = t.ranker_draws * data.num_scenes(split)
+    for d in range(t.ranker_draws):
+        for bi, (batch, _toks, mask) in enumerate(data.eval_batches(split, e.batch_size)):
+            feats = {k: jnp.asarray(batch[k]) for k in FEATURE_KEYS}
+            out = fn(variables, feats, jnp.asarray(batch["trajectory"]), batch["scoring"], prnorm,
+                     jax.random.fold_in(jax.random.fold_in(base, d), bi))
+            keep = np.asarray(mask, bool)
+            out = {k: out[k] for k in ("context", "candidates", "imitation", "targets")}
+            parts.append(jax.tree.map(lambda x: np.asarray(x)[keep], jax.device_get(out)))
+            done += int(keep.sum())
+            if progress and jax.process_index() == 0:
+                rate = done / max(time.perf_counter() - t0, 1e-9)
+                sys.stderr.write(f"\r[train] ranker cache: draw {d + 1}/{t.ranker_draws}, {done}/{total} scenes "
+                                 f"scored, {rate:.1f} scenes/s   ")
+    if progress and jax.process_index() == 0:
+        sys.stderr.write("\n")
+    if not parts:
+        raise ValueError(f"ranker cache: the train split {split!r} gave no scenes")
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, model, plan: StepPlan,
+                               progress: bool = True) -> tuple[dict, float]:
+    """The ranker cache of this workdir (built at the start of the ranker stage and saved in
+    `<workdir>/ranker_cache.npz`, so a resumed run does not rebuild it), keyed by the config hash and
+    the diffusion-stage length (the frozen body it was sampled from). Returns (cache, build seconds;
+    0 when loaded)."""
+    path = Path(workdir) / (RANKER_CACHE_FILE if jax.process_count() == 1
+                            else f"ranker_cache.p{jax.process_index()}.npz")
+    key = f"{config_lib.config_hash(config)}:{plan.diffusion_steps}"
+    if path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["__key__"]) == key:
+                    return _unflatten_cache({k: z[k] for k in z.files if k != "__key__"}), 0.0
+            print(f"[train] {path} was built for another config or diffusion stage; rebuilding", file=sys.stderr)
+        except (OSError, ValueError, KeyError) as err:
+            print(f"[train] {path} is unreadable ({err}); rebuilding", file=sys.stderr)
+    t0 = time.perf_counter()
+    cache = build_ranker_cache(config, variables, prnorm, data, model, seed=config.training.seed, progress=progress)
+    seconds = time.perf_counter() - t0
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, __key__=np.asarray(key), **_flatten_cache(cache))
+    os.replace(tmp, path)
+    n = len(cache["candidates"])
+    if jax.process_index() == 0:
+        print(f"[train] ranker cache: {n} scene draws x {cache['candidates'].shape[1]} candidates in {seconds:.1f} s "
+              f"-> {path}", file=sys.stderr, flush=True)
+    return cache, seconds
+
+
+def cached_ranker_batch(cache: dict, index: int, batch_size: int, seed: int) -> dict:
+    """Minibatch `index` (0-based within the ranker stage) of the cache: consecutive slices of one random
+    permutation per epoch (seeded by (seed, epoch)), so a resumed run continues the same sequence."""
+    n = len(cache["candidates"])
+    rows = []
+    for j in range(batch_size):
+        epoch, i = divmod(index * batch_size + j, n)
+        rows.append(int(_epoch_permutation(seed, epoch, n)[i]))
+    idx = np.asarray(rows)
+    return jax.tree.map(lambda x: x[idx], cache)
+
+
+_PERMS: dict = {}
+
+
+def _epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    k = (seed, epoch, n)
+    if k not in _PERMS:
+        if len(_PERMS) > 8:
+            _PERMS.clear()
+        _PERMS[k] = np.random.default_rng((seed, 0x52414E4B, epoch)).permutation(n)
+    return _PERMS[k]
+
+
+def make_cached_ranker_step(config, tx, mesh: Mesh, state_shard, model, donate: bool = True):
+    """The jitted ranker-stage step on a cached minibatch (`cached_ranker_batch`): the ranker's forward
+    (dropout on) and loss only; same optimizer and metrics as the online ranker step."""
+    w = loss_weights(config)
+
+    def step_fn(state: TrainState, batch):
+        key = jax.random.fold_in(state.rng, state.step)
+
+        def loss_fn(params):
+            variables = {"params": params, "batch_stats": state.batch_stats}
+            logits = model.rank(variables, batch["candidates"], batch["context"], train=True, key=key)
+            terms = ranker_loss(logits, batch["imitation"], batch["targets"])
+            return sum(w[k] * v for k, v in terms.items()), terms
+
+        (total, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = dict(terms, loss=total, grad_norm=optax.tree.norm(grads))
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    rep = NamedSharding(mesh, P())
+    return jax.jit(step_fn, in_shardings=(state_shard, batch_sharding(mesh)), out_shardings=(state_shard, rep),
+                   donate_argnums=(0,) if donate else ())
+
+
 def check_finite(step: int, metrics: Mapping[str, Any]) -> dict[str, float]:
     """Host-side check of one step's metrics; raises NonFiniteError naming the step and the term."""
     vals = {k: float(v) for k, v in jax.device_get(dict(metrics)).items()}
@@ -584,7 +810,8 @@ def _check_workdir_config(workdir: Path, config) -> None:
             for k, v in _flat_config(config).items():
                 if _flat_config(old).get(k) != v:
                     diffs.append(f"{k}: {_flat_config(old).get(k)!r} -> {v!r}")
-            allowed = {"training.max_steps", "training.ranker_steps", "training.eval_every_steps",
+            allowed = {"training.max_steps", "training.ranker_steps", "training.ranker_source",
+                       "training.ranker_draws", "training.eval_every_steps",
                        "training.log_every_steps", "training.checkpoint_every_steps", "data.data_root",
                        "data.num_workers", "evaluation.batch_size"}
             blocking = [d for d in diffs if d.split(":")[0] not in allowed]
@@ -652,6 +879,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
         from resad_jax.data.source import NavsimSource
 
         data = NavsimSource(config)
+    default_validation = validate_fn is None
     if validate_fn is None and config.training.eval_every_steps > 0:
         from resad_jax.evaluation import validate as validate_fn
     t = config.training
@@ -680,6 +908,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     t_window = time.perf_counter()
     compile_notes: dict = {}  # compile_s/<program> entries for the next metrics record
     pending = None  # (step, metrics) of the previous step: checked one step late to keep the device busy
+    val_cache = None  # validation candidates of the (frozen-body) cached ranker stage
 
     def meta_for(s):
         return {"stage": plan.stage(s - 1 if s > 0 else 0), "config_hash": config_lib.config_hash(config),
@@ -715,11 +944,26 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
         while step < plan.total_steps:
             stage = plan.stage(step)
             first = stage not in steps
+            from_cache = stage == "ranker" and t.ranker_source == "cached"
             if first:
-                steps[stage] = make_train_step(config, tx, mesh, shard, stage, model)
-                if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
-                    it.set_stage(stage)
-            batch = shard_batch(next(it), mesh)
+                if from_cache:
+                    flush_pending()
+                    with compile_timer.measure() as compiled:
+                        ranker_cache, build_s = load_or_build_ranker_cache(
+                            workdir, config, variables_of(state), state.prnorm, data, model, plan, progress)
+                    if build_s:
+                        compile_notes.update(_report_compile("ranker_cache", compiled.seconds, compile_dir))
+                        compile_notes["ranker_cache_build_s"] = round(build_s, 3)
+                    steps[stage] = make_cached_ranker_step(config, tx, mesh, shard, model)
+                else:
+                    steps[stage] = make_train_step(config, tx, mesh, shard, stage, model)
+                    if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
+                        it.set_stage(stage)
+            if from_cache:
+                batch = shard_batch(cached_ranker_batch(ranker_cache, step - plan.diffusion_steps, local_bs,
+                                                        t.seed + jax.process_index()), mesh)
+            else:
+                batch = shard_batch(next(it), mesh)
             with compile_timer.measure() as compiled:
                 state, metrics = steps[stage](state, batch)
             flush_pending()  # the previous step's record first: the compile note belongs to this stage
@@ -735,7 +979,15 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
             score = None
             if eval_now:
                 with compile_timer.measure() as compiled:
-                    last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
+                    if from_cache and default_validation:
+                        # Ranker stage, body frozen: the validation scenes' candidates are drawn and
+                        # scored once; each validation only re-ranks them (same numbers as validate).
+                        if val_cache is None:
+                            val_cache = build_validation_cache(config, variables_of(state), state.prnorm, data,
+                                                               model)
+                        last_val = validate_from_cache(config, variables_of(state), val_cache, model)
+                    else:
+                        last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
                 val_rec = {"step": step, "stage": stage,
                            **{f"val_{k}": v for k, v in last_val.items() if isinstance(v, (int, float))}}
                 if compiled.seconds > 0.5:

@@ -159,6 +159,86 @@ def test_two_stages_update_the_right_parameters(monkeypatch):
     assert changed(snaps[2], snaps[4], "ranker") and not changed(snaps[2], snaps[4], "main")
 
 
+def test_cached_ranker_stage_scores_once_trains_the_ranker_and_resumes_from_the_cache(tmp_path, monkeypatch):
+    """training.ranker_source="cached": the scorer runs only while the cache is built (draws x scenes
+    candidates), the ranker steps train the ranker alone on it (its loss falls, the body stays
+    frozen), and a resumed run reads the saved cache instead of scoring again."""
+    config = tiny_config(max_steps=2, ranker_steps=60, ranker_source="cached", ranker_draws=2, log_every_steps=10,
+                         checkpoint_every_steps=31, learning_rate=1e-2)
+    config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
+    scored = []
+
+    def fake_scores(scoring, cands, version):  # progress-like: the longer candidate is the better one
+        scored.append(cands.shape)
+        prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
+        return {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
+
+    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    data = FakeData(config, num_batches=2)  # 16 train scenes
+    w = tmp_path / "w"
+    from resad_jax.checkpoint import CheckpointManager
+
+    plan = T.make_step_plan(config, 1)
+    target, _ = T.create_train_state(config, PRNormStats.identity(), plan, FakeModel(config))
+    T.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False, stop_at_step=2)
+    body, _, _ = CheckpointManager(w).restore(target)  # the end of the diffusion stage
+    T.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False, stop_at_step=33)
+    assert len(scored) == 1  # traced once: one compiled program builds the whole cache, none in the step
+    with np.load(w / T.RANKER_CACHE_FILE) as z:
+        assert z["candidates"].shape == (2 * 16, 4, 8, 3)  # draws x scenes, K_train 4
+        np.testing.assert_allclose(z["targets/ep"], np.clip(z["candidates"][..., -1, 0] / 40.0, 0, 1), rtol=1e-6)
+        np.testing.assert_allclose(z["imitation"].sum(-1), 1.0, rtol=1e-5)
+    out = T.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False)
+    assert out["step"] == 62 and len(scored) == 1  # resumed: the cache was read, nothing scored again
+    recs = [json.loads(x) for x in (w / "metrics.jsonl").read_text().splitlines()]
+    ranker = [r for r in recs if r.get("stage") == "ranker" and "ranker_metric" in r]
+    assert "ranker_cache_build_s" in ranker[0] and not any("ranker_cache_build_s" in r for r in ranker[1:])
+    assert ranker[-1]["ranker_metric"] < 0.9 * ranker[0]["ranker_metric"]
+
+    final, _, _ = CheckpointManager(w).restore(target)
+    for k in ("enc", "dec1", "dec2"):  # the body is frozen in the ranker stage
+        for a, b in zip(jax.tree.leaves(final.params[k]), jax.tree.leaves(body.params[k])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(final.params["ranker"]), jax.tree.leaves(body.params["ranker"])))
+
+
+def test_validation_from_the_cache_equals_validate(monkeypatch):
+    """The ranker stage's validations re-rank cached validation candidates: same numbers as validate."""
+    from resad_jax import evaluation
+
+    config = tiny_config()
+    config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True),
+                                 evaluation=dataclasses.replace(config.evaluation, batch_size=3))
+
+    def fake_scores(scoring, cands, version):
+        prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
+        return {"nc": prog, "dac": prog, "ep": prog, "ttc": prog, "c": prog, "pdms": prog ** 2}
+
+    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    model, _, _, state, *_ = _setup(config)
+    data = FakeData(config, num_batches=2)
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    want = evaluation.validate(config, variables, state.prnorm, data, model=model)
+    cache = T.build_validation_cache(config, variables, state.prnorm, data, model)
+    assert cache["score"].shape == (16, 4)  # 16 scenes (the padded row of the last batch of 3 dropped), K_infer 4
+    got = T.validate_from_cache(config, variables, cache, model)
+    assert got["scenes"] == want["scenes"] == 16
+    np.testing.assert_allclose([got["score"], got["p_m"]], [want["score"], want["p_m"]], rtol=1e-5)
+    assert got["score"] != pytest.approx(got["p_m"])  # the pick is not the mean (the check can tell them apart)
+
+
+def test_cached_ranker_batches_cycle_every_row_once_per_epoch():
+    cache = {"candidates": np.arange(10)[:, None], "context": {"x": np.arange(10) * 2}}
+    rows = np.concatenate([T.cached_ranker_batch(cache, i, 5, seed=3)["candidates"][:, 0] for i in range(4)])
+    assert sorted(rows[:10]) == list(range(10)) and sorted(rows[10:]) == list(range(10))
+    b = T.cached_ranker_batch(cache, 1, 5, seed=3)
+    np.testing.assert_array_equal(b["context"]["x"], b["candidates"][:, 0] * 2)
+    np.testing.assert_array_equal(b["candidates"], T.cached_ranker_batch(cache, 1, 5, seed=3)["candidates"])
+
+
 _SHARD_SCRIPT = textwrap.dedent("""
     import sys, json, jax, numpy as np, dataclasses
     sys.path.insert(0, "tests")

@@ -46,6 +46,8 @@ def _apply(p, x):
 class FakeModel:
     """Linear/MLP stand-in. Hidden size = config.model.d_model."""
 
+    ranker_context_keys = ("ego_token", "ego_status")  # what `rank` reads (training's cached ranker stage)
+
     def init(self, config, key):
         d = config.model.d_model
         ks = jax.random.split(key, 8)
@@ -129,6 +131,9 @@ class FakeModel:
         d.update({m: out[..., i + 1] for i, m in enumerate(METRICS)})
         return d
 
+    def selection(self, logits):
+        return logits["imi"]
+
     def plan(self, variables, features, key, *, num_modes, num_steps, prnorm, noise=None):
         ctx, _ = self.encode(variables, features, train=False, key=None)
         return self.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
@@ -204,3 +209,18 @@ class FakeData:
 
     def train_iterator(self, local_bs, seed, process_index, process_count):
         return _Iterator(self.batches, local_bs, process_index, process_count)
+
+    def num_scenes(self, split):
+        return self.num_train_samples
+
+    def eval_batches(self, split, batch_size, max_scenes=0, process_index=None, process_count=None):
+        """The train batches in order, cut to `batch_size`, with a placeholder `scoring` (tests patch the scorer)."""
+        rows = {k: np.concatenate([b[k] for b in self.batches]) for k in self.batches[0]}
+        n = self.num_train_samples
+        for s in range(0, n, batch_size):
+            idx = np.arange(s, s + batch_size)
+            mask = idx < n
+            idx = np.where(mask, idx, 0)
+            batch = {k: v[idx] for k, v in rows.items()}
+            batch["scoring"] = np.zeros((batch_size, 1), np.float32)
+            yield batch, [f"s{i}" if m else None for i, m in zip(idx, mask)], mask

@@ -535,11 +535,20 @@ def sample(variables, features, key, num_modes: int | None = None, num_steps: in
     return _jitted("sample")(variables, features, key, noise, _prnorm(c, prnorm), num_modes=k, num_steps=s)
 
 
-def rank(variables, candidates, context, *, config=None) -> dict:
-    """Ranker logits {metric: [B, K], "imi": [B, K]} for candidates [B, K, T, 3]."""
+def rank(variables, candidates, context, *, train: bool = False, key=None, config=None) -> dict:
+    """Ranker logits {metric: [B, K], "imi": [B, K]} for candidates [B, K, T, 3].
+
+    train=True applies the ranker's dropout (`model.decoder.dropout`) with `key` (the ranker stage's
+    train step); it is not cached and is meant to be called inside a jitted step."""
     variables = _bound(variables, config)
-    if not _config(variables).ranker.enabled:
+    c = _config(variables)
+    if not c.ranker.enabled:
         raise ValueError("rank needs ranker.enabled=True")
+    if train:
+        if key is None:
+            raise ValueError("rank(train=True) needs a dropout key")
+        return _module(c, train=True).apply(_flax_vars(variables), candidates, context, method=ResAD.rank,
+                                            rngs={"dropout": key})
     return _jitted("rank")(variables, candidates, context)
 
 
