@@ -29,11 +29,16 @@ def get_config():
         ),
         # The ranker sees the agent queries, the BEV feature map and, per waypoint, the BEV features and the
         # nearest predicted agent (ranker.context="perception"; TRAINING.md "What made the planner learn").
-        ranker=dataclasses.replace(c.ranker, num_layers=1, d_ffn=128, context="perception"),
+        # Selection weights tuned on val (TRAINING.md "Cached ranker stage"): safety metrics weighted up.
+        ranker=dataclasses.replace(c.ranker, num_layers=1, d_ffn=128, context="perception",
+                                   weight_nc=3.0, weight_dac=3.0, weight_c=0.5),
         training=dataclasses.replace(
-            c.training, num_modes=8, max_steps=200, learning_rate=1e-3, warmup_epochs=0.5,
-            log_every_steps=10, checkpoint_every_steps=100, eval_every_steps=100, grad_clip_norm=1.0,
-            ranker_steps=150,  # val pick 0.611 / 0.667 / 0.690 after 10 / 40 / 60 ranker steps, still rising (TRAINING.md)
+            c.training, num_modes=8, max_steps=300, learning_rate=1e-3, warmup_epochs=0.5,
+            log_every_steps=10, checkpoint_every_steps=100, grad_clip_norm=1.0,
+            # The ranker stage from a cache of scored candidates (4 draws of 8 per train scene): ~12 steps/s
+            # on the shared 2-core CPU against ~1.3 online. Validation only at the end of each stage (the
+            # ranker stage's re-ranks cached val candidates); "best" comes from the final stage anyway.
+            ranker_steps=1000, ranker_source="cached", ranker_draws=4, eval_every_steps=100000,
         ),
         evaluation=dataclasses.replace(c.evaluation, k_infer=8, k_sweep=(1, 2, 4, 8, 16), batch_size=4),
     )
