@@ -29,16 +29,19 @@ def get_config():
         ),
         # The ranker sees the agent queries, the BEV feature map and, per waypoint, the BEV features and the
         # nearest predicted agent (ranker.context="perception"; TRAINING.md "What made the planner learn").
-        # Selection weights tuned on val (TRAINING.md "Cached ranker stage"): safety metrics weighted up.
+        # Selection weights tuned on val (TRAINING.md, "The ranker stage from a cache"): imitation almost
+        # off (its head ranks the closest-to-GT candidate at AUC 0.57), safety metrics weighted up.
         ranker=dataclasses.replace(c.ranker, num_layers=1, d_ffn=128, context="perception",
-                                   weight_nc=3.0, weight_dac=3.0, weight_c=0.5),
+                                   weight_imitation=0.01, weight_nc=3.0, weight_dac=3.0, weight_c=0.5),
         training=dataclasses.replace(
-            c.training, num_modes=8, max_steps=300, learning_rate=1e-3, warmup_epochs=0.5,
-            log_every_steps=10, checkpoint_every_steps=100, grad_clip_norm=1.0,
-            # The ranker stage from a cache of scored candidates (4 draws of 8 per train scene): ~12 steps/s
-            # on the shared 2-core CPU against ~1.3 online. Validation only at the end of each stage (the
-            # ranker stage's re-ranks cached val candidates); "best" comes from the final stage anyway.
-            ranker_steps=1000, ranker_source="cached", ranker_draws=4, eval_every_steps=100000,
+            c.training, num_modes=8, max_steps=600, learning_rate=1e-3, warmup_epochs=0.5,
+            log_every_steps=10, checkpoint_every_steps=200, grad_clip_norm=1.0,
+            # 600 diffusion steps: val P_m 0.496 after 200, 0.684 after 600 (TRAINING.md). The ranker stage
+            # trains from a cache of scored candidates (4 draws of 8 per train scene; ~12 steps/s on the
+            # shared 2-core CPU against ~1.3 online), 2000 steps (val pick 0.735 after 1000, 0.796 after
+            # 2000 in the ranker lab). Validation at the end of each stage only (the ranker stage's
+            # re-ranks cached val candidates); "best" comes from the final stage anyway.
+            ranker_steps=2000, ranker_source="cached", ranker_draws=4, eval_every_steps=100000,
         ),
         evaluation=dataclasses.replace(c.evaluation, k_infer=8, k_sweep=(1, 2, 4, 8, 16), batch_size=4),
     )

@@ -548,7 +548,8 @@ def make_candidate_program(config, model, num_modes: int, num_steps: int, versio
 def build_validation_cache(config, variables, prnorm, data, model) -> dict:
     """Candidates, context and scores of the validation scenes (this process's share) drawn exactly as
     `evaluation.validate` draws them (same keys, K_infer, DDIM steps, metric version), for validations
-    of the ranker stage, where only the ranker changes: {"context", "candidates", "score" [S, K]}."""
+    of the ranker stage, where only the ranker changes: {"context", "candidates", "score" [S, K],
+    "targets" {metric: [S, K]} (the ranker's sub-metric targets, `scoring.version`)}."""
     e = config.evaluation
     fn = make_candidate_program(config, model, e.k_infer, e.num_steps, e.version)
     key = jax.random.PRNGKey(config.training.seed)
@@ -558,7 +559,7 @@ def build_validation_cache(config, variables, prnorm, data, model) -> dict:
         feats = {k: jnp.asarray(batch[k]) for k in FEATURE_KEYS}
         out = fn(variables, feats, jnp.asarray(batch["trajectory"]), batch["scoring"], prnorm, jax.random.fold_in(key, bi))
         keep = np.asarray(mask, bool)
-        out = jax.device_get({k: out[k] for k in ("context", "candidates", "score")})
+        out = jax.device_get({k: out[k] for k in ("context", "candidates", "score", "targets")})
         parts.append(jax.tree.map(lambda x: np.asarray(x)[keep], out))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 

@@ -253,6 +253,87 @@ def analyze(workdir, data, k, split="val", seed=0, num_steps=None, latest=False,
     return out
 
 
+def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0):
+    """Fresh rankers trained on a workdir's ranker cache (`training.ranker_source="cached"`), one per
+    variant (a list of `ranker.*` overrides), with that workdir's frozen body; each scored on val
+    (cached val candidates drawn as `evaluation.validate` draws them): pick, P_m, oracle, per-metric AUC
+    and the selection-weight search. Only the ranker is compiled per variant (seconds), so ranker
+    architecture / input / loss choices can be compared on the same candidates."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from resad_jax import checkpoint as ckpt_lib
+    from resad_jax import evaluation, training
+    from resad_jax.model.ranker import Ranker, selection_score
+
+    workdir = Path(workdir)
+    config = config_lib.from_json((workdir / "config.json").read_text())
+    target = evaluation._abstract_train_state(config, training.default_model(config))
+    mgr = ckpt_lib.CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
+    state, _, meta = mgr.restore(target)
+    mgr.close()
+    with np.load(workdir / training.RANKER_CACHE_FILE) as z:
+        cache = training._unflatten_cache({k: z[k] for k in z.files if k != "__key__"})
+    src = MemorySource(config, data)
+    body = {"params": state.params, "batch_stats": state.batch_stats}
+    t0 = time.perf_counter()
+    val = training.build_validation_cache(config, body, state.prnorm, src, training.default_model(config))
+    print(f"[lab] val cache: {len(val['candidates'])} scenes in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    n = len(cache["candidates"])
+    bs = batch_size or config.data.batch_size
+    names = training.ranker_metric_names(config)
+    rows = []
+    for overrides in variants:
+        cfg = config_lib.apply_overrides(config, overrides)
+        model = training.default_model(cfg)
+        ctx = cache["context"]
+        args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
+                             c.get("agent_states"), c.get("agent_logits"))
+        small = jax.tree.map(lambda x: jnp.asarray(x[:2]), ctx)
+        rparams = Ranker(cfg).init(jax.random.PRNGKey(seed), *args(small, jnp.asarray(cache["candidates"][:2])))["params"]
+        sched = optax.warmup_cosine_decay_schedule(lr / 3, lr, max(steps // 10, 1), steps, 1e-6)
+        tx = optax.adamw(sched, weight_decay=cfg.training.weight_decay)
+        opt = tx.init(rparams)
+        w = training.loss_weights(cfg)
+
+        @jax.jit
+        def step(rp, opt, batch, key, body):
+            def loss_fn(rp):
+                variables = {"params": dict(body["params"], ranker=rp), "batch_stats": body["batch_stats"]}
+                logits = model.rank(variables, batch["candidates"], batch["context"], train=True, key=key)
+                terms = training.ranker_loss(logits, batch["imitation"], batch["targets"])
+                return sum(w[k] * v for k, v in terms.items())
+
+            loss, g = jax.value_and_grad(loss_fn)(rp)
+            up, opt = tx.update(g, opt, rp)
+            return optax.apply_updates(rp, up), opt, loss
+
+        t0 = time.perf_counter()
+        losses = []
+        for i in range(steps):
+            b = jax.tree.map(jnp.asarray, training.cached_ranker_batch(cache, i, bs, seed))
+            rparams, opt, loss = step(rparams, opt, b, jax.random.fold_in(jax.random.PRNGKey(seed + 1), i), body)
+            if i % 100 == 0 or i == steps - 1:
+                losses.append(float(loss))
+        variables = {"params": dict(body["params"], ranker=rparams), "batch_stats": body["batch_stats"]}
+        logits = jax.device_get(model.rank(variables, jnp.asarray(val["candidates"]),
+                                           jax.tree.map(jnp.asarray, val["context"]), train=False, key=None))
+        logits = {k: np.asarray(v) for k, v in logits.items()}
+        score = np.asarray(val["score"], np.float64)
+        sel = np.asarray(selection_score(logits, cfg))
+        r = {"pdms": score, "logits": logits}
+        row = {"overrides": overrides, "steps": steps, "train_s": round(time.perf_counter() - t0, 1),
+               "loss_first_last": [round(losses[0], 3), round(losses[-1], 3)],
+               "pick": float(np.mean(pick(score, sel))), "p_m": float(np.mean(score)),
+               "oracle": float(np.mean(score.max(1))),
+               "auc": {m: round(auc(logits[m], np.asarray(val["targets"][m]) >= 0.5), 3) for m in names},
+               "weight_search": weight_search(r)[:3]}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -275,7 +356,22 @@ def main(argv=None) -> int:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--weights", default="", help="e.g. imi=0.1,nc=1,dac=1,ep=1,ttc=1,c=1")
     a.add_argument("--set", action="append", default=[], help="inference-time config override")
+    r = sub.add_parser("ranker", help="train fresh rankers on a workdir's ranker cache, compare them on val")
+    r.add_argument("--workdir", required=True)
+    r.add_argument("--data", required=True)
+    r.add_argument("--steps", type=int, default=1000)
+    r.add_argument("--lr", type=float, default=1e-3)
+    r.add_argument("--batch-size", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--variant", action="append", default=[],
+                   help="';'-separated overrides of one variant, e.g. 'ranker.num_layers=2;ranker.d_ffn=256' "
+                        "('' = the workdir's ranker); repeat for more")
     args = p.parse_args(argv)
+    if args.cmd == "ranker":
+        variants = [[o for o in v.split(";") if o] for v in (args.variant or [""])]
+        ranker_sweep(args.workdir, load_data(args.data), variants, args.steps, seed=args.seed, lr=args.lr,
+                     batch_size=args.batch_size)
+        return 0
     if args.cmd == "build":
         cfg = config_lib.load_config(args.config, args.set)
         build(cfg, args.splits.split(","), Path(args.out))
