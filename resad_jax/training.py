@@ -8,7 +8,11 @@ Stages (paper sec. 3.3; RESAD_DECISIONS.md):
     (+ the ranker loss when ranker.stage == "joint").
   * "ranker" (steps S1 .. S1+S2-1, S2 = training.ranker_steps, only when ranker.enabled): the rest of
     the model frozen (encoder in inference mode, no updates); L = w_imi L_imitation + w_m L_metric
-    with per-metric targets computed on the fly by the jnp PDM scorer on the model's own K samples.
+    with per-metric targets computed on the fly by the jnp PDM scorer on the model's own K samples
+    (`training.ranker_source="online"`), or, with "cached", computed once at the start of the stage
+    for `training.ranker_draws` draws per train scene and saved in W/ranker_cache.npz; the steps then
+    train the ranker alone on minibatches of that cache and the stage's validations re-rank cached
+    validation candidates (`build_ranker_cache`, `validate_from_cache`).
 
 One optimizer state for both stages: `optax.multi_transform` over two parameter groups ("main", and
 "ranker" = every parameter under a path component containing "ranker"), each an AdamW with its own
