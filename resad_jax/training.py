@@ -629,19 +629,21 @@ def build_ranker_cache(config, variables, prnorm, data, model, *, seed: int = 0,
     base = jax.random.fold_in(jax.random.PRNGKey(seed), 0x52414E4B)  # "RANK"
     parts, t0, done = [], time.perf_counter(), 0
     total = t.ranker_draws * data.num_scenes(split)
-    for d in range(t.ranker_draws):
-        for bi, (batch, _toks, mask) in enumerate(data.eval_batches(split, e.batch_size)):
-            feats = {k: jnp.asarray(batch[k]) for k in FEATURE_KEYS}
-            out = fn(variables, feats, jnp.asarray(batch["trajectory"]), batch["scoring"], prnorm,
-                     jax.random.fold_in(jax.random.fold_in(base, d), bi))
-            keep = np.asarray(mask, bool)
+    # Each batch is read (sensors decoded, features built, scoring scenes stacked) once and sampled
+    # `ranker_draws` times: the host work does not grow with the draws.
+    for bi, (batch, _toks, mask) in enumerate(data.eval_batches(split, e.batch_size)):
+        feats = {k: jnp.asarray(batch[k]) for k in FEATURE_KEYS}
+        traj = jnp.asarray(batch["trajectory"])
+        keep = np.asarray(mask, bool)
+        for d in range(t.ranker_draws):
+            out = fn(variables, feats, traj, batch["scoring"], prnorm, jax.random.fold_in(jax.random.fold_in(base, d), bi))
             out = {k: out[k] for k in ("context", "candidates", "imitation", "targets")}
             parts.append(jax.tree.map(lambda x: np.asarray(x)[keep], jax.device_get(out)))
             done += int(keep.sum())
-            if progress and jax.process_index() == 0:
-                rate = done / max(time.perf_counter() - t0, 1e-9)
-                sys.stderr.write(f"\r[train] ranker cache: draw {d + 1}/{t.ranker_draws}, {done}/{total} scenes "
-                                 f"scored, {rate:.1f} scenes/s   ")
+        if progress and jax.process_index() == 0:
+            rate = done / max(time.perf_counter() - t0, 1e-9)
+            sys.stderr.write(f"\r[train] ranker cache: {done}/{total} scene draws scored ({t.ranker_draws} per "
+                             f"scene), {rate:.1f} draws/s   ")
     if progress and jax.process_index() == 0:
         sys.stderr.write("\n")
     if not parts:
