@@ -25,12 +25,25 @@ def _hang_watchdog():
 
 @pytest.fixture(autouse=True, scope="session")
 def _hermetic_caches(tmp_path_factory):
-    """Tests write the scoring cache into a session folder (not ~/.cache) and compile without JAX's
-    persistent cache unless a test turns them on itself."""
+    """Tests write the scoring cache into a session folder (not ~/.cache), and JAX's persistent
+    compilation cache goes to a fresh session folder too.
+
+    The session compilation cache is what lets tests share compiled programs: the same program
+    traced from different Python functions (a lambda in each test, `score_trajectories_jit` called
+    with other keyword arguments, a new `jax.jit` wrapper) misses JAX's in-memory caches but has the
+    same HLO, so the second one is read from disk (~10x cheaper than an XLA compile on CPU). It
+    starts empty every session, so no test depends on an earlier run. `RESAD_COMPILE_CACHE` stays
+    "off": `compile_cache.enable` (train / evaluate) does not move the folder, and subprocesses a
+    test starts compile without a cache unless the test turns it on itself."""
+    import jax
+
     old = {k: os.environ.get(k) for k in ("RESAD_CACHE_DIR", "RESAD_COMPILE_CACHE")}
+    old_jax = jax.config.jax_compilation_cache_dir
     os.environ["RESAD_CACHE_DIR"] = str(tmp_path_factory.mktemp("resad_cache"))
     os.environ["RESAD_COMPILE_CACHE"] = "off"
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_compile")))
     yield
+    jax.config.update("jax_compilation_cache_dir", old_jax)
     for k, v in old.items():
         if v is None:
             os.environ.pop(k, None)

@@ -5,10 +5,12 @@ import copy
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from resad_jax import baselines as B
+from resad_jax.pdm.__main__ import _pad
 from resad_jax.pdm.scene import scene_from_json, stack_scenes
 from resad_jax.pdm.score import score_trajectories_jit
 from test_pdm_v1 import _agent, _road
@@ -110,9 +112,11 @@ def test_batched_equals_scoring_each_trajectory_alone(scored):
     np.testing.assert_allclose(trajs[1][:, 0], 10.0 * 0.5 * np.arange(1, 9), rtol=1e-6)
     np.testing.assert_allclose(trajs[3], np.asarray(sc.human_trajectory), atol=1e-6)
     np.testing.assert_allclose(trajs[4], ref[5::5], atol=1e-6)
-    alone = score_trajectories_jit(sc, trajs, version="v1")
+    # Scored alone against the same PDM-Closed poses (what score_scene passes as the EP reference),
+    # padded to 16 candidates: the scorer program test_pdm_v1 / test_pdm_scene_build compile too.
+    alone = score_trajectories_jit(sc, jnp.asarray(_pad(trajs, len(trajs))), pdm_closed_states=jnp.asarray(ref))
     for m in ("nc", "dac", "ep", "ttc", "c", "pdms"):
-        np.testing.assert_allclose(res["stopped_car"][m], np.asarray(alone[m]), atol=1e-5, err_msg=m)
+        np.testing.assert_allclose(res["stopped_car"][m], np.asarray(alone[m])[:len(trajs)], atol=1e-5, err_msg=m)
 
 
 def test_bootstrap_interval_covers_and_clusters():

@@ -25,6 +25,7 @@ import pytest
 
 import pdm_scene_reference as REF
 from resad_jax.config import ScoringConfig
+from resad_jax.pdm.__main__ import _pad
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import metrics_v2 as M2
 from resad_jax.pdm import scene as S
@@ -234,13 +235,14 @@ def test_dense_scene_builds_without_config_change(dense_scenario):
     assert inside[:, n_areas - 10:n_areas].any()  # points inside the combs (the last area polygons)
 
 
-K = 8  # candidates per scene in the scoring tests (one compiled program per padding size)
 BIG = dict(max_polygons=96, max_polygon_vertices=192, max_lanes=96, max_agents=96, max_centerline_points=384,
            max_area_edge_blocks=192, max_lane_edge_blocks=384, grid_cell_capacity=1536, grid_local_words=4)
 
 
 def _k(a):
-    return np.concatenate([a, np.repeat(a[-1:], max(K - len(a), 0), 0)], 0)[:K]
+    """Candidates padded to 16 (the CLI's PAD_CANDIDATES): one compiled scorer per padding size, and
+    at the base sizes the v1 one is the program test_pdm_v1 and test_baselines compile too."""
+    return _pad(a, len(a))
 
 
 def _score_v1(scene, poses, ref):

@@ -125,63 +125,54 @@ def _collision_batch(config, n, k, seed):
     return jnp.asarray(cand), ctx, jnp.asarray(nc)
 
 
-def _train_ranker(config, steps, seed=0):
+def _ranker_args(c, x):
+    return (c, x["scene_tokens"], x["ego_status"], x["agent_tokens"], x["bev_feature"], x["agent_states"],
+            x["agent_logits"])
+
+
+def _train_ranker(config, steps, batch=None, seed=0):
+    """Adam (3e-3) on the ranker's metric + imitation loss (NC label from `_collision_batch`, the other
+    metrics 1, candidate 0 the imitation target) for `steps` steps on fresh 16-scene x 8-candidate
+    batches, or on the fixed `batch` every step. Returns (ranker, params, losses, NC-head BCE per step,
+    loss on the first batch after training)."""
     ranker = rk.Ranker(config)
-    cand, ctx, nc = _collision_batch(config, 16, 8, 100)
-    args = lambda c, x: (c, x["scene_tokens"], x["ego_status"], x["agent_tokens"], x["bev_feature"],  # noqa: E731
-                         x["agent_states"], x["agent_logits"])
-    params = jax.jit(ranker.init)(jax.random.key(seed), *args(cand, ctx))
+    first = batch if batch is not None else _collision_batch(config, 16, 8, 100)
+    params = jax.jit(ranker.init)(jax.random.key(seed), *_ranker_args(*first[:2]))
     tx = optax.adam(3e-3)
     opt = tx.init(params)
 
     def loss_fn(p, c, x, y):
-        out = ranker.apply(p, *args(c, x))
+        out = ranker.apply(p, *_ranker_args(c, x))
         metric = {m: (y if m == "nc" else jnp.ones_like(y)) for m in rk.METRICS_V1}
         imi = jax.nn.one_hot(jnp.zeros(c.shape[0], jnp.int32), c.shape[1])
         lo = L.ranker_loss(out, imi, metric)
-        return lo["ranker_metric"] + lo["ranker_imitation"]
+        nc_bce = L.ranker_loss(out, imi, {"nc": y})["ranker_metric"]  # the head that needs the agents
+        return lo["ranker_metric"] + lo["ranker_imitation"], nc_bce
 
     @jax.jit
     def step(p, o, c, x, y):
-        v, g = jax.value_and_grad(loss_fn)(p, c, x, y)
+        (v, nc_bce), g = jax.value_and_grad(loss_fn, has_aux=True)(p, c, x, y)
         u, o = tx.update(g, o, p)
-        return optax.apply_updates(p, u), o, v
+        return optax.apply_updates(p, u), o, v, nc_bce
 
-    losses = []
+    losses, nc_losses = [], []
     for i in range(steps):
-        c, x, y = _collision_batch(config, 16, 8, i)
-        params, opt, v = step(params, opt, c, x, y)
+        c, x, y = batch if batch is not None else _collision_batch(config, 16, 8, i)
+        params, opt, v, nc_bce = step(params, opt, c, x, y)
         losses.append(float(v))
-    fixed = float(loss_fn(params, cand, ctx, nc))
-    return ranker, params, args, losses, fixed
+        nc_losses.append(float(nc_bce))
+    return ranker, params, losses, nc_losses, float(loss_fn(params, *first)[0])
 
 
 def test_ranker_loss_falls_on_a_fixed_batch(tiny):
+    # The same shapes and config as the perception case below: its compiled train step is shared
+    # (through the session's compilation cache).
     cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context="perception"))
-    ranker = rk.Ranker(cfg)
-    cand, ctx, nc = _collision_batch(cfg, 8, 6, 0)
-    args = (cand, ctx["scene_tokens"], ctx["ego_status"], ctx["agent_tokens"], ctx["bev_feature"],
-            ctx["agent_states"], ctx["agent_logits"])
-    params = jax.jit(ranker.init)(jax.random.key(0), *args)
-    tx = optax.adam(3e-3)
-    opt = tx.init(params)
-
-    def loss_fn(p):
-        out = ranker.apply(p, *args)
-        lo = L.ranker_loss(out, jax.nn.one_hot(jnp.zeros(8, jnp.int32), 6), {m: nc for m in rk.METRICS_V1})
-        return lo["ranker_metric"] + lo["ranker_imitation"]
-
-    @jax.jit
-    def step(p, o):
-        v, g = jax.value_and_grad(loss_fn)(p)
-        u, o = tx.update(g, o, p)
-        return optax.apply_updates(p, u), o, v
-
-    losses = []
-    for _ in range(30):
-        params, opt, v = step(params, opt)
-        losses.append(float(v))
+    batch = _collision_batch(cfg, 16, 8, 0)
+    _, _, losses, nc_losses, final = _train_ranker(cfg, 30, batch=batch)
     assert losses[-1] < 0.6 * losses[0], losses
+    assert nc_losses[-1] < 0.6 * nc_losses[0], nc_losses  # not only the constant-target heads
+    assert final < losses[-1]  # the fixed batch's loss after the last update is lower still
 
 
 @pytest.mark.parametrize("context", ["perception", "scene"])
@@ -190,7 +181,7 @@ def test_ranker_ranks_the_clean_candidate_first(tiny, context):
     candidate that clears the car above the one that drives into it on an unseen scene. With the scene
     tokens only (no agents, no BEV at the waypoints) it cannot, which is what the old ranker saw."""
     cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context=context))
-    ranker, params, args, losses, _ = _train_ranker(cfg, 300)
+    ranker, params, losses, _, _ = _train_ranker(cfg, 300)
     # Unseen scenes: a car at (x in [10, 20], y = +-5); candidate 0 swerves into it, candidate 1 drives
     # straight past it (5 m clear). Neither candidate's shape alone says which is safe.
     cand, ctx, _ = _collision_batch(cfg, 64, 2, 999)
@@ -204,7 +195,7 @@ def test_ranker_ranks_the_clean_candidate_first(tiny, context):
     through = np.stack([xs, ay[:, None] * np.minimum(t / 2, 1.0), np.zeros((64, 8))], -1)
     clear = np.stack([xs, np.zeros((64, 8)), np.zeros((64, 8))], -1)
     two = jnp.asarray(np.stack([through, clear], 1), jnp.float32)
-    out = ranker.apply(params, *args(two, ctx))
+    out = jax.jit(ranker.apply)(params, *_ranker_args(two, ctx))  # one compile (eager: ~4x the CPU time)
     nc_logit = np.asarray(out["nc"])
     frac = float(np.mean(nc_logit[:, 1] > nc_logit[:, 0]))
     if context == "perception":

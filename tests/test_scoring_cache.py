@@ -198,8 +198,14 @@ def test_compile_cache_folder_and_timer(monkeypatch, tmp_path):
     assert compile_cache.cache_dir() is None and compile_cache.enable() is None
     monkeypatch.delenv("RESAD_COMPILE_CACHE")
     monkeypatch.setenv("RESAD_CACHE_DIR", str(tmp_path / "root"))
-    if not jax.config.jax_compilation_cache_dir:  # a folder the user set through JAX wins
+    folder = jax.config.jax_compilation_cache_dir  # the test session sets one (conftest)
+    if folder:  # a folder the user set through JAX wins
+        assert compile_cache.cache_dir() == Path(folder)
+    try:  # without one: the default under the cache root
+        jax.config.update("jax_compilation_cache_dir", None)
         assert compile_cache.cache_dir() == tmp_path / "root" / "jax_compile"
+    finally:
+        jax.config.update("jax_compilation_cache_dir", folder)
     timer = compile_cache.CompileTimer()
     f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)
     with timer.measure() as first:
