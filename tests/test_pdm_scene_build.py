@@ -27,7 +27,6 @@ import pdm_scene_reference as REF
 from resad_jax.config import ScoringConfig
 from resad_jax.pdm.__main__ import _pad
 from resad_jax.pdm import metrics as M
-from resad_jax.pdm import metrics_v2 as M2
 from resad_jax.pdm import scene as S
 from resad_jax.pdm.score import score_trajectories_jit
 
@@ -285,26 +284,24 @@ def test_padded_scene_scores_identically_v1(fixtures_dir):
         np.testing.assert_array_equal(np.asarray(getattr(built, f)), np.asarray(getattr(padded, f)), err_msg=f)
 
 
-def test_padded_scene_scores_identically_v2_and_mixed_stack(fixtures_dir, dense_scenario):
-    names = ("pub_003_carpark", "pub_006_intersection")
-    ref = json.loads((fixtures_dir / "pdm_reference" / "reference_v2.json").read_text())["scenarios"]
-    scenes, inputs = [], []
-    for n in names:
-        d = _scenario(fixtures_dir, n)
-        _, p, pp, hp = S.candidate_arrays(d)
-        scenes.append(S.scene_from_json(d, version="v2"))
-        inputs.append((_k(p), _k(pp), _k(hp), np.asarray(ref[n]["pdm_closed"]["poses_10hz"], np.float32)))
-    fn = jax.jit(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r))
-    alone = [{k: np.asarray(v) for k, v in fn(s, *map(jnp.asarray, x)).items()} for s, x in zip(scenes, inputs)]
+def test_padded_scene_scores_identically_v2_and_mixed_stack(fixtures_dir):
+    """Scored unpadded: the rows of test_pdm_v2's batched program over all v2 fixture scenes (computed
+    once per session, `v2_fixture_batch`); here the same program on a stack of mixed buckets."""
+    from test_pdm_v2 import score_v2_batch, v2_fixture_batch
+
+    fx = v2_fixture_batch(fixtures_dir)
+    rows = [fx["names"].index(n) for n in ("pub_003_carpark", "pub_006_intersection")]
+    scenes = [fx["scenes"][i] for i in rows]
+    assert all(S.scene_sizes(s) == dict(S.BASE_SIZES, grid_cells=1024) for s in scenes)
     # one scene padded to a larger bucket, then both stacked (the other is padded to match)
     mixed = [S.pad_scene(scenes[0], BIG), scenes[1]]
     batch = S.stack_scenes(mixed)
     assert S.scene_sizes(batch) == dict(BIG, grid_cells=1024)
-    out = jax.jit(jax.vmap(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r)))(
-        batch, *[jnp.asarray(np.stack([x[i] for x in inputs])) for i in range(4)])
-    for i in range(2):
-        for k in alone[i]:
-            np.testing.assert_allclose(np.asarray(out[k][i]), alone[i][k], rtol=0, atol=1e-6, equal_nan=True, err_msg=k)
+    out = score_v2_batch(batch, *[jnp.asarray(x[np.asarray(rows)]) for x in fx["inputs"]])
+    for i, r in enumerate(rows):
+        for k in fx["out"]:
+            np.testing.assert_allclose(np.asarray(out[k][i]), fx["out"][k][r], rtol=0, atol=1e-6, equal_nan=True,
+                                       err_msg=k)
     # numpy scenes stack to a numpy batch
     npb = S.stack_scenes([jax.tree.map(np.asarray, s) for s in mixed])
     assert isinstance(npb.grid_cells, np.ndarray)

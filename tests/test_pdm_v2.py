@@ -1,6 +1,7 @@
 """EPDMS v2 (resad_jax/pdm/metrics_v2.py), result tables and P_m (resad_jax/pdm/tables.py)."""
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -274,17 +275,23 @@ def test_v2_fixture_agreement(fixtures_dir):
     check_v2_fixture_agreement(fixtures_dir)
 
 
-def check_v2_fixture_agreement(fixtures_dir):
-    """The issue's bar: NC, DAC, DDC, TLC, TTC, LK, HC, EC equal on >= 98% of candidates; |dEPDMS| <= 0.02
-    on >= 95%, mean <= 0.01 (reference EPDMS recomputed from the reference sub-metrics with EC dropped
-    where `ec_assumed`). The fixture's PDM-Closed poses are used here; tests/test_pdm_closed.py checks
-    that ours equal them."""
+V2_FIXTURE_K = 10  # candidates per scene in the batched v2 fixture program (the most any fixture has)
+
+score_v2_batch = jax.jit(jax.vmap(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r)))
+
+
+@functools.lru_cache(maxsize=1)
+def v2_fixture_batch(fixtures_dir):
+    """All public v2 scenarios scored in one batched (vmapped over scenes) program, once per session:
+    dict(names, cands, scenes (one per scenario), inputs (poses, previous poses, previous mask,
+    PDM-Closed poses; each [S, ...], candidates padded to V2_FIXTURE_K), ref, out {metric: [S, K]}).
+    test_pdm_scene_build's padding test reuses it as the unpadded scores."""
     from resad_jax.pdm.scene import candidate_arrays, scene_from_json, stack_scenes
 
-    d = fixtures_dir / "pdm_reference"
+    d = Path(fixtures_dir) / "pdm_reference"
     ref = json.loads((d / "reference_v2.json").read_text())["scenarios"]
     names = sorted(ref)
-    KP = 10
+    KP = V2_FIXTURE_K
     scenes, poses, prevs, masks, refs, cands = [], [], [], [], [], []
     for n in names:
         path = d / "scenarios" / f"{n}.json"
@@ -296,11 +303,19 @@ def check_v2_fixture_agreement(fixtures_dir):
         poses.append(pad(p)), prevs.append(pad(pp)), masks.append(pad(hp))
         refs.append(np.asarray(ref[n]["pdm_closed"]["poses_10hz"], np.float32))
         cands.append(cn)
-    batch = stack_scenes(scenes)
-    f = jax.jit(jax.vmap(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r)))
-    out = f(batch, jnp.asarray(np.stack(poses)), jnp.asarray(np.stack(prevs)), jnp.asarray(np.stack(masks)),
-            jnp.asarray(np.stack(refs)))
-    out = {k: np.asarray(v) for k, v in out.items()}
+    inputs = tuple(np.stack(x) for x in (poses, prevs, masks, refs))
+    out = score_v2_batch(stack_scenes(scenes), *map(jnp.asarray, inputs))
+    return dict(names=names, cands=cands, scenes=scenes, inputs=inputs, ref=ref,
+                out={k: np.asarray(v) for k, v in out.items()})
+
+
+def check_v2_fixture_agreement(fixtures_dir):
+    """The issue's bar: NC, DAC, DDC, TLC, TTC, LK, HC, EC equal on >= 98% of candidates; |dEPDMS| <= 0.02
+    on >= 95%, mean <= 0.01 (reference EPDMS recomputed from the reference sub-metrics with EC dropped
+    where `ec_assumed`). The fixture's PDM-Closed poses are used here; tests/test_pdm_closed.py checks
+    that ours equal them."""
+    batch = v2_fixture_batch(fixtures_dir)
+    names, cands, ref, out = batch["names"], batch["cands"], batch["ref"], batch["out"]
     keys = ["nc", "dac", "ddc", "tlc", "ttc", "lk", "hc", "ec"]
     equal = {k: [] for k in keys}
     d_epdms, d_ep = [], []
