@@ -50,8 +50,10 @@ from typing import Sequence
 
 import numpy as np
 
+from resad_jax import geometry as geo
 from resad_jax.data.features import FeatureError, relative_poses
 from resad_jax.data.navsim import loader_from_config
+from resad_jax.pdm import constants as pdm_constants
 from resad_jax.pdm import scene as pdm_scene
 from resad_jax.pdm.scene import ScoringScene, scene_from_json, stack_scenes
 
@@ -242,10 +244,11 @@ _CODE_HASH: list = []
 
 
 def _code_hash() -> str:
-    """Hash of the bytes of the code that computes a ScoringScene (this module, pdm/scene.py)."""
+    """Hash of the bytes of the code that computes a ScoringScene (this module, pdm/scene.py, the
+    constants it reads and resad_jax/geometry.py)."""
     if not _CODE_HASH:
         h = hashlib.sha256()
-        for f in (Path(__file__), Path(pdm_scene.__file__)):
+        for f in (Path(__file__), Path(pdm_scene.__file__), Path(pdm_constants.__file__), Path(geo.__file__)):
             h.update(f.read_bytes())
         _CODE_HASH.append(h.hexdigest()[:16])
     return _CODE_HASH[0]

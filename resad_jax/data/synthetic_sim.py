@@ -42,12 +42,13 @@ from resad_jax import geometry as geo
 from resad_jax.data.synthetic_world import (
     ALL_RED_S, CROSSWALK_D, LANE_W, STOP_D, TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, OPPOSITE, Path, WorldMap,
     polyline_tangents)
+from resad_jax.pdm.constants import DT, EGO_LENGTH, EGO_WIDTH
+from resad_jax.pdm.constants import EGO_REAR_AXLE_TO_CENTER as EGO_REAR_TO_CENTER
 
-DT = 0.1
 STEPS_PER_FRAME = 5  # 2 Hz logging
-# nuPlan ego (Chrysler Pacifica) dimensions.
-EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 5.176, 2.297, 1.777
-EGO_REAR_TO_CENTER = 1.461
+# nuPlan ego (Chrysler Pacifica): length, width, rear axle -> centre from pdm.constants; the height
+# only the synthetic LiDAR / camera world needs.
+EGO_HEIGHT = 1.777
 
 SCENARIOS = ("cruise", "lead_brake", "red_light", "blocked_lane", "pedestrian", "cut_in", "cyclist")
 SCENARIO_WEIGHTS = (0.10, 0.18, 0.14, 0.16, 0.16, 0.16, 0.10)

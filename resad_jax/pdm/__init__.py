@@ -1,12 +1,46 @@
-"""jnp NAVSIM PDM score: v1 PDMS (scene, simulate, metrics, score) and v2 EPDMS (metrics_v2),
+"""jnp NAVSIM PDM score: v1 PDMS (scene, simulate, metrics, score) and v2 EPDMS (metrics_v2, score),
 with PDM-Closed (pdm_closed) as the EP reference. See resad_jax/pdm/README.md.
+
+Layering (each module imports only those above it, plus `resad_jax.geometry`, numpy and jax):
+constants, config -> scene -> simulate -> metrics -> metrics_v2 -> pdm_closed -> score.
+
+The public names below (`score_trajectories`, `scene_from_json`, ...) are loaded on first use
+(PEP 562), so `resad_jax.pdm.constants` and `resad_jax.pdm.config` (which `resad_jax.config` and
+the numpy-only synthetic world import) do not pull in jax.
 
 No LAPACK in these programs: the curvature fit solves its (tridiagonal) normal equations with
 `simulate.tridiagonal_spd_solve` (pure jnp), because the batched `jnp.linalg.solve` (LAPACK getrf through
 `ParallelBatchMap`) intermittently deadlocked XLA:CPU in jaxlib 0.10.2 (README.md, "Deadlock").
 """
 
-from resad_jax.pdm.scene import (  # noqa: F401
-    ScoringScene, SceneError, candidate_arrays, common_sizes, pad_scene, scene_from_json, scene_sizes, stack_scenes,
-)
-from resad_jax.pdm.score import reference_states, score_trajectories, score_trajectories_jit  # noqa: F401
+import importlib
+
+_EXPORTS = {
+    "ScoringConfig": "config",
+    "ScoringScene": "scene",
+    "SceneError": "scene",
+    "candidate_arrays": "scene",
+    "common_sizes": "scene",
+    "pad_scene": "scene",
+    "scene_from_json": "scene",
+    "scene_sizes": "scene",
+    "stack_scenes": "scene",
+    "reference_states": "score",
+    "score_trajectories": "score",
+    "score_trajectories_jit": "score",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    """The public names, from their modules on first use (a lazy import, PEP 562)."""
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

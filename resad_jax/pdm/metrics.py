@@ -29,15 +29,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from resad_jax import geometry as geo
-from resad_jax.pdm.scene import (
+from resad_jax.pdm.constants import (
     AREA_INTERSECTION,
+    AX,
+    AY,
+    DT,
     EGO_LENGTH,
     EGO_REAR_AXLE_TO_CENTER,
     EGO_WIDTH,
+    HEADING,
+    VX,
+    VY,
+    X,
+    Y,
 )
-from resad_jax.pdm.simulate import AX, AY, HEADING, VX, VY, X, Y
-
-DT = 0.1
 STOPPED_SPEED_COLLISION = 5e-2  # nuPlan get_collision_type
 STOPPED_SPEED_TTC = 5e-3  # PDMScorerConfig.stopped_speed_threshold
 PROGRESS_DISTANCE_THRESHOLD = 5.0

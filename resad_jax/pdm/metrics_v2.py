@@ -48,10 +48,9 @@ import numpy as np
 
 from resad_jax import geometry as geo
 from resad_jax.pdm import metrics as M
-from resad_jax.pdm.scene import AREA_INTERSECTION, EGO_REAR_AXLE_TO_CENTER
-from resad_jax.pdm.simulate import ANG_ACC, ANG_VEL, AX, AY, HEADING, simulate_poses, simulate_trajectories
+from resad_jax.pdm.constants import ANG_ACC, ANG_VEL, AREA_INTERSECTION, AX, AY, DT, EGO_REAR_AXLE_TO_CENTER, HEADING
+from resad_jax.pdm.simulate import simulate_poses, simulate_trajectories
 
-DT = 0.1
 TTC_START_STEPS = 32  # range(40 - 9 + 1)
 LK_DEVIATION_LIMIT = 0.5  # [m]
 LK_STEPS = 20  # ceil(2.0 s / 0.1 s)

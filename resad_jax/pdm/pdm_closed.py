@@ -54,20 +54,29 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from resad_jax.pdm.constants import (  # noqa: F401  (DT, NUM_POSES, MAP_RADIUS, EGO_*: this module's names too)
+    DEFAULT_SPEED_LIMIT,
+    DT,
+    EGO_FRONT_LENGTH,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_REAR_LENGTH,
+    EGO_WIDTH,
+    MAP_RADIUS,
+    NUM_POSES,
+)
+
 # --- NAVSIM PDM-Closed parameters (metric_cache_processor.py) ---------------------------------------
 SPEED_LIMIT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
-FALLBACK_TARGET_VELOCITY = 15.0  # [m/s]
+FALLBACK_TARGET_VELOCITY = DEFAULT_SPEED_LIMIT  # [m/s]
 MIN_GAP_TO_LEAD_AGENT = 1.0  # [m]
 HEADWAY_TIME = 1.5  # [s]
 ACCEL_MAX = 1.5  # [m/s^2]
 DECEL_MAX = 3.0  # [m/s^2]
 ACCELERATION_EXPONENT = 10
 LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # centerline first, then lateral_offsets=[-1.0, 1.0]
-NUM_POSES = 40  # proposal_sampling: 40 x 0.1 s
-DT = 0.1
 TRAJECTORY_POSES = 50  # trajectory_sampling (corridor length uses it)
 LEADING_AGENT_UPDATE_RATE = 2
-MAP_RADIUS = 100.0
 MAX_RED_AREAS = 8  # red-light lane connectors considered by the IDM (red at t = 0, on route)
 # loop chunk sizes (padding-independent cost: loops run over the valid entries only)
 PROJECT_CHUNK = 32  # path segments per iteration in path_project
@@ -76,12 +85,10 @@ RED_EDGE_CHUNK = 32  # red-light polygon edges per iteration
 AGENT_CHUNK = 8  # objects per iteration (IDM refresh tables; NC / TTC of the proposals)
 IDM_UNROLL = 1  # lax.scan unroll of the 20 refresh steps
 
-# --- nuPlan Pacifica --------------------------------------------------------------------------------
-EGO_WIDTH = 2.297
-EGO_FRONT = 4.049  # rear axle -> front bumper
-EGO_REAR = 1.127  # rear axle -> rear bumper
-EGO_LENGTH = EGO_FRONT + EGO_REAR
-REAR_TO_CENTER = 1.461
+# --- nuPlan Pacifica (short names of the `constants` values) ----------------------------------------
+EGO_FRONT = EGO_FRONT_LENGTH  # rear axle -> front bumper
+EGO_REAR = EGO_REAR_LENGTH  # rear axle -> rear bumper
+REAR_TO_CENTER = EGO_REAR_AXLE_TO_CENTER
 
 
 class Obstacles(NamedTuple):

@@ -31,30 +31,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from resad_jax.config import ScoringConfig
-
-# --------------------------------------------------------------------------
-# Constants (nuPlan / NAVSIM)
-# --------------------------------------------------------------------------
-
-STATE_DIM = 11
-NUM_OBS_STEPS = 51  # 10 Hz, t = 0..5 s (v1 observation); v2 uses the first 41
-NUM_HISTORY_10HZ = 16  # t = -1.5 ... 0.0 s
-AGENT_TYPES = ("vehicle", "pedestrian", "bicycle")  # nuPlan AGENT_TYPES (ego excluded)
-STATIC_TYPES = ("traffic_cone", "barrier", "czone_sign", "generic_object")
-ALL_TYPES = AGENT_TYPES + STATIC_TYPES
-AREA_ROADBLOCK, AREA_INTERSECTION, AREA_CARPARK = 0, 1, 2
-DEFAULT_SPEED_LIMIT = 15.0  # [m/s] PDM-Closed fallback
-EDGE_BLOCK = 8  # polygon edges are also stored in blocks of this many (fast point-in-polygon)
-MAP_RADIUS = 100.0  # [m] drivable-area map: objects touching the 200 m square around the ego centre
-
-# nuPlan Chrysler Pacifica
-EGO_WIDTH = 2.297
-EGO_FRONT_LENGTH = 4.049
-EGO_REAR_LENGTH = 1.127
-EGO_LENGTH = EGO_FRONT_LENGTH + EGO_REAR_LENGTH
-EGO_WHEEL_BASE = 3.089
-EGO_REAR_AXLE_TO_CENTER = 1.461
+from resad_jax.pdm.config import ScoringConfig
+from resad_jax.pdm.constants import (  # noqa: F401  (re-exported: the names callers import from here)
+    AGENT_TYPES,
+    ALL_TYPES,
+    AREA_CARPARK,
+    AREA_INTERSECTION,
+    AREA_ROADBLOCK,
+    DEFAULT_SPEED_LIMIT,
+    EDGE_BLOCK,
+    EGO_FRONT_LENGTH,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_REAR_LENGTH,
+    EGO_WHEEL_BASE,
+    EGO_WIDTH,
+    MAP_RADIUS,
+    NUM_HISTORY_10HZ,
+    NUM_OBS_STEPS,
+    STATE_DIM,
+    STATIC_TYPES,
+)
 
 
 class SceneError(ValueError):

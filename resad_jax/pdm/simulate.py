@@ -33,13 +33,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from resad_jax.pdm.scene import EGO_WHEEL_BASE, STATE_DIM
+from resad_jax.pdm.constants import (  # noqa: F401  (StateIndex names re-exported)
+    ANG_ACC,
+    ANG_VEL,
+    AX,
+    AY,
+    DT,
+    EGO_WHEEL_BASE,
+    HEADING,
+    NUM_POSES,
+    STATE_DIM,
+    STEER,
+    STEER_RATE,
+    VX,
+    VY,
+    X,
+    Y,
+)
 
-# StateIndex
-X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE, ANG_VEL, ANG_ACC = range(11)
-
-DT = 0.1
-NUM_POSES = 40  # proposal_sampling.num_poses (41 states incl. t = 0)
 TRAJ_TIMES = np.arange(1, 9) * 0.5  # NAVSIM Trajectory sampling (8 poses at 0.5 s)
 
 # BatchLQRTracker defaults
