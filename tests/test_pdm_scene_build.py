@@ -28,7 +28,7 @@ from resad_jax.config import ScoringConfig
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import metrics_v2 as M2
 from resad_jax.pdm import scene as S
-from resad_jax.pdm.score import score_trajectories_jit
+from resad_jax.pdm.score import score_trajectories_jit, score_v2
 
 FIELDS = [f.name for f in dataclasses.fields(S.ScoringScene)]
 INFO_KEYS = ("route", "route_lanes", "starting_lane", "centerline_lanes", "lane_ids", "agent_tokens")
@@ -292,13 +292,13 @@ def test_padded_scene_scores_identically_v2_and_mixed_stack(fixtures_dir, dense_
         _, p, pp, hp = S.candidate_arrays(d)
         scenes.append(S.scene_from_json(d, version="v2"))
         inputs.append((_k(p), _k(pp), _k(hp), np.asarray(ref[n]["pdm_closed"]["poses_10hz"], np.float32)))
-    fn = jax.jit(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r))
+    fn = jax.jit(lambda s, t, p, m, r: score_v2(s, t, p, m, reference_poses=r))
     alone = [{k: np.asarray(v) for k, v in fn(s, *map(jnp.asarray, x)).items()} for s, x in zip(scenes, inputs)]
     # one scene padded to a larger bucket, then both stacked (the other is padded to match)
     mixed = [S.pad_scene(scenes[0], BIG), scenes[1]]
     batch = S.stack_scenes(mixed)
     assert S.scene_sizes(batch) == dict(BIG, grid_cells=1024)
-    out = jax.jit(jax.vmap(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r)))(
+    out = jax.jit(jax.vmap(lambda s, t, p, m, r: score_v2(s, t, p, m, reference_poses=r)))(
         batch, *[jnp.asarray(np.stack([x[i] for x in inputs])) for i in range(4)])
     for i in range(2):
         for k in alone[i]:

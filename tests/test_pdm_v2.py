@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import metrics_v2 as M2
+from resad_jax.pdm import score as PS
 from resad_jax.pdm import tables
 from resad_jax.pdm.simulate import ANG_ACC, ANG_VEL, AX, HEADING, VX, X, Y
 
@@ -207,7 +208,7 @@ _REF = np.stack([np.arange(41) * 0.8, np.zeros(41), np.zeros(41)], -1).astype(np
 @jax.jit
 def _score(sc, trajs, prev, mask):
     """One compiled score_v2 (K = 2, previous frame given, fixed reference) for all hand-built tests."""
-    return M2.score_v2(sc, trajs, prev, mask, reference_poses=jnp.asarray(_REF))
+    return PS.score_v2(sc, trajs, prev, mask, reference_poses=jnp.asarray(_REF))
 
 
 def test_extended_comfort_with_and_without_previous(hand):
@@ -233,9 +234,9 @@ def test_extended_comfort_with_and_without_previous(hand):
     assert float(M2.two_frame_extended_comfort(st, st)[0]) == 1.0
     nan_ec = {k: jnp.ones(1) for k in ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")}
     nan_ec["ec"] = jnp.array([jnp.nan])
-    assert float(M2.epdms(nan_ec)[0]) == pytest.approx(1.0)
+    assert float(PS.epdms(nan_ec)[0]) == pytest.approx(1.0)
     nan_ec["ec"] = jnp.array([0.0])
-    assert float(M2.epdms(nan_ec)[0]) == pytest.approx(14 / 16)
+    assert float(PS.epdms(nan_ec)[0]) == pytest.approx(14 / 16)
 
 
 def test_ep_v2_unmasked_numerator():
@@ -261,7 +262,7 @@ def test_human_filter(hand):
     without = _score(dataclasses.replace(sc, has_human=jnp.asarray(False)), trajs, prev, mask)  # synthetic scene
     assert float(without["lk"][0]) == 0.0 and float(with_f["lk"][0]) == 1.0
     assert float(with_f["epdms"][0]) == pytest.approx(float(without["epdms"][0]) + 2.0 / 14, abs=1e-6)
-    _, h = jax.jit(M2.human_penalty_filter)(sc, {k: with_f[k] for k in M2.FILTERED})
+    _, h = jax.jit(PS.human_penalty_filter)(sc, {k: with_f[k] for k in M2.FILTERED})
     assert float(h["lk"]) == 0.0 and float(h["nc"]) == 1.0 and float(h["dac"]) == 1.0
     np.testing.assert_array_equal(np.asarray(_score(hand["plain"], trajs, prev, mask)["lk"]), [0.0, 1.0])
 
@@ -297,7 +298,7 @@ def check_v2_fixture_agreement(fixtures_dir):
         refs.append(np.asarray(ref[n]["pdm_closed"]["poses_10hz"], np.float32))
         cands.append(cn)
     batch = stack_scenes(scenes)
-    f = jax.jit(jax.vmap(lambda s, t, p, m, r: M2.score_v2(s, t, p, m, reference_poses=r)))
+    f = jax.jit(jax.vmap(lambda s, t, p, m, r: PS.score_v2(s, t, p, m, reference_poses=r)))
     out = f(batch, jnp.asarray(np.stack(poses)), jnp.asarray(np.stack(prevs)), jnp.asarray(np.stack(masks)),
             jnp.asarray(np.stack(refs)))
     out = {k: np.asarray(v) for k, v in out.items()}

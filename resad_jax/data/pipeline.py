@@ -53,6 +53,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from resad_jax.config import load_config
 from resad_jax.data import features as F
 from resad_jax.data import scoring as S
 from resad_jax.data.navsim import loader_from_config
@@ -525,8 +526,6 @@ def build_cache(config, split: str | None = None, *, loader=None, tokens=None, c
 def main(argv=None) -> int:
     """Build / refresh the feature cache and the scoring cache of a split; print the reports (exit 1 on failures)."""
     import argparse
-
-    from resad_jax.config import load_config
 
     ap = argparse.ArgumentParser(prog="python -m resad_jax.data.pipeline",
                                  description="Fill the on-disk feature cache and scoring-scene cache of a split "

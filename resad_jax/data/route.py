@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from resad_jax.data.gpkg import geometry_contains_point
+from resad_jax.data.gpkg import Geometry, geometry_contains_point
 
 
 def _point_polygon_distance(pt, ring) -> float:
@@ -55,8 +55,6 @@ def current_lane(ego_xy, lanes: dict):
 
 
 def _poly(obj):
-    from resad_jax.data.gpkg import Geometry
-
     return Geometry("Polygon", [obj.polygon])
 
 

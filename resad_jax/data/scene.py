@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from resad_jax.data.format import read_jpeg, read_pcd
+
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 DRIVING_COMMANDS = ("left", "forward", "right", "unknown")
 
@@ -95,8 +97,6 @@ class Camera:
     distortion: np.ndarray
 
     def load(self) -> np.ndarray:
-        from resad_jax.data.navsim import read_jpeg  # lazy: keep scene.py import-light
-
         if self.path is None:
             raise FileNotFoundError(f"camera {self.name}: the log lists no image file (expected cams[{self.name!r}]['data_path'])")
         return read_jpeg(self.path)
@@ -148,8 +148,6 @@ class Frame:
 
     def load_lidar(self) -> np.ndarray:
         """float32 [6, N] merged point cloud (x, y, z, intensity, ring, lidar_info), ego frame as stored."""
-        from resad_jax.data.navsim import read_pcd
-
         if self.lidar_path is None:
             raise FileNotFoundError(f"frame {self.token}: the log lists no lidar file (expected 'lidar_path')")
         return read_pcd(self.lidar_path)

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax.data.crs import utm_to_lonlat, utm_zone
 from resad_jax.data.gpkg import MAP_LOCATIONS
 from resad_jax.data.navsim import ANNOTATION_KEYS, CAMERA_KEYS, REQUIRED_FRAME_KEYS, PCD_FIELDS
 from resad_jax.data.scene import CAMERA_NAMES
@@ -470,8 +471,6 @@ def write_map(path, layers: dict, crs: str = "EPSG:32611", meta: dict | None = N
     if storage_crs not in (None, crs):
         if storage_crs.upper() != "EPSG:4326":
             raise ValueError(f"storage_crs {storage_crs!r} (expected None or 'EPSG:4326')")
-        from resad_jax.data.crs import utm_to_lonlat, utm_zone
-
         utm_zone(code)  # raises unless crs is a UTM zone
         store = 4326
     path = _prepare(path, overwrite)

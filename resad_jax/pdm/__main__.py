@@ -19,6 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax.pdm.scene import SceneError, candidate_arrays, scene_from_json
+from resad_jax.pdm.score import score_trajectories_jit
+
 PAD_CANDIDATES = 16  # candidates are padded to a multiple of this so one compiled function serves all scenes
 
 V1_COLUMNS = (("NC", "nc"), ("DAC", "dac"), ("EP", "ep"), ("TTC", "ttc"), ("C", "c"), ("DDC", "ddc"), ("PDMS", "pdms"))
@@ -29,8 +32,6 @@ CONTINUOUS = {"v1": ("EP", "PDMS"), "v2": ("EP", "EPDMS")}
 FINAL = {"v1": "PDMS", "v2": "EPDMS"}
 
 def _scorer(version):
-    from resad_jax.pdm.score import score_trajectories_jit
-
     def run(scene, trajs, prev, pdm, prev_mask=None):
         return score_trajectories_jit(scene, trajs, version=version, previous_trajectories=prev,
                                       pdm_closed_states=pdm, previous_mask=prev_mask)
@@ -49,8 +50,6 @@ def _pad(a, k):
 
 def score_scenario(path, version="v1", pdm_closed_poses=None, config=None):
     """Scores every candidate of one scenario file. Returns (names, dict of numpy [K])."""
-    from resad_jax.pdm.scene import candidate_arrays, scene_from_json
-
     scene = scene_from_json(path, config=config, version=version)
     names, poses, prev, has_prev = candidate_arrays(path)
     if not names:
@@ -162,8 +161,6 @@ def compare_reference(directory, version="v1", reference_pdm_closed=False, verbo
 
 
 def _cmd_score(args):
-    from resad_jax.pdm.scene import SceneError
-
     pdm = None
     if args.pdm_closed_from:
         ref = json.loads(Path(args.pdm_closed_from).read_text())["scenarios"]

@@ -41,6 +41,8 @@ shapely boundary cases (a corner exactly on an edge) may fall either way.
 from __future__ import annotations
 
 import functools
+import importlib
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -329,69 +331,19 @@ def v2_submetrics(scene, states):
     )
 
 
-def epdms(d):
-    """EPDMS `[K]` from a dict of sub-metrics; EC NaN -> EC and its weight dropped (/ 14)."""
-    mult = d["nc"] * d["dac"] * d["ddc"] * d["tlc"]
-    base = WEIGHTS["ep"] * d["ep"] + WEIGHTS["ttc"] * d["ttc"] + WEIGHTS["lk"] * d["lk"] + WEIGHTS["hc"] * d["hc"]
-    has_ec = ~jnp.isnan(d["ec"])
-    with_ec = (base + WEIGHTS["ec"] * jnp.where(has_ec, d["ec"], 0.0)) / 16.0
-    return mult * jnp.where(has_ec, with_ec, base / 14.0)
+# --------------------------------------------------------------------------
+# Deprecated names (the v2 aggregate moved to resad_jax.pdm.score)
+# --------------------------------------------------------------------------
+
+_MOVED_TO_SCORE = ("epdms", "human_penalty_filter", "score_v2")
 
 
-def human_penalty_filter(scene, metrics, human=None):
-    """Sets every sub-metric in FILTERED on which the human trajectory scores 0 to 1 (only when
-    `scene.has_human`). `human`: dict of the human's scalar sub-metrics (computed if None)."""
-    if human is None:
-        hs = simulate_trajectories(scene.human_trajectory[None], scene.ego_state)
-        human = {k: v[0] for k, v in v2_submetrics(scene, hs).items()}
-    out = dict(metrics)
-    for k in FILTERED:
-        out[k] = jnp.where(scene.has_human & (human[k] == 0.0), 1.0, metrics[k])
-    return out, human
-
-
-def score_v2(scene, trajectories, previous_trajectories=None, previous_mask=None, reference_poses=None,
-             human_filter=True):
-    """EPDMS sub-metrics of K candidates (NAVSIM v2.2, one-stage, non-reactive agents).
-
-    Args:
-      scene: `ScoringScene` built with version "v2".
-      trajectories: `[K, 8, 3]` ego-frame rear-axle poses at 0.5 ... 4.0 s.
-      previous_trajectories: optional `[K, 8, 3]` the same model's plans one frame earlier, in the
-        frame of `scene.previous_ego`; without them EC is NaN.
-      previous_mask: optional `[K]` bool, which candidates have a previous frame (EC NaN elsewhere).
-      reference_poses: optional `[41, 3]` PDM-Closed poses (ego frame, 10 Hz); default: computed
-        with :func:`resad_jax.pdm.pdm_closed.pdm_closed_poses` (v2 ranking).
-      human_filter: apply the human penalty filter on scenes with a human trajectory (NAVSIM's
-        default `human_penalty_filter: True`).
-    Returns:
-      dict of `[K]` float32: nc, dac, ddc, tlc, ep, ttc, lk, hc, ec (NaN without a previous frame),
-      epdms. Pure jnp: jit-able and vmappable over (padded) scenes.
-    """
-    trajectories = jnp.asarray(trajectories, jnp.float32)
-    K = trajectories.shape[0]
-    if reference_poses is None:
-        from resad_jax.pdm.pdm_closed import pdm_closed_poses
-
-        reference_poses = pdm_closed_poses(scene, "v2")
-    cand_states = simulate_trajectories(trajectories, scene.ego_state)  # [K, 41, 11]
-    ref_states = simulate_poses(jnp.asarray(reference_poses, jnp.float32)[None], scene.ego_state)
-    states = jnp.concatenate([ref_states, cand_states], axis=0)
-    sub = v2_submetrics(scene, states)
-    mult = sub["nc"] * sub["dac"] * sub["ddc"] * sub["tlc"]
-    ep = ego_progress_v2(sub["progress"][1:], mult[1:], sub["progress"][0], mult[0])
-    d = {k: sub[k][1:] for k in ("nc", "dac", "ddc", "tlc", "ttc", "lk")}
-    d["ep"] = ep
-    d["hc"] = history_comfort(scene, cand_states)
-    if previous_trajectories is None:
-        d["ec"] = jnp.full((K,), jnp.nan, jnp.float32)
-    else:
-        prev_states = simulate_previous(scene, jnp.asarray(previous_trajectories, jnp.float32))
-        ec = two_frame_extended_comfort(cand_states, prev_states)
-        if previous_mask is not None:
-            ec = jnp.where(jnp.asarray(previous_mask), ec, jnp.nan)
-        d["ec"] = ec
-    if human_filter:
-        d, _ = human_penalty_filter(scene, d)
-    d["epdms"] = epdms(d)
-    return {k: d[k] for k in V2_KEYS}
+def __getattr__(name):
+    """`epdms`, `human_penalty_filter` and `score_v2` live in `resad_jax.pdm.score` now (the v1 and v2
+    aggregates side by side, above PDM-Closed); the old names go away in the next release. The
+    import is lazy because `score` imports this module (through `pdm_closed`)."""
+    if name in _MOVED_TO_SCORE:
+        warnings.warn(f"resad_jax.pdm.metrics_v2.{name} moved to resad_jax.pdm.score.{name}; the old name "
+                      f"goes away in the next release", DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module("resad_jax.pdm.score"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

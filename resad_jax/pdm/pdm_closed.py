@@ -54,6 +54,8 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from resad_jax.pdm import metrics as M
+from resad_jax.pdm import metrics_v2 as M2
 from resad_jax.pdm.constants import (  # noqa: F401  (DT, NUM_POSES, MAP_RADIUS, EGO_*: this module's names too)
     DEFAULT_SPEED_LIMIT,
     DT,
@@ -65,6 +67,7 @@ from resad_jax.pdm.constants import (  # noqa: F401  (DT, NUM_POSES, MAP_RADIUS,
     MAP_RADIUS,
     NUM_POSES,
 )
+from resad_jax.pdm.simulate import simulate_poses
 
 # --- NAVSIM PDM-Closed parameters (metric_cache_processor.py) ---------------------------------------
 SPEED_LIMIT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -1022,8 +1025,6 @@ def traffic_light_compliance_fast(scene, states):
     red lights are constant over the horizon: the ego box touches (distance 0 to) one of the
     `MAX_RED_LANES` red lane polygons at some step. The red polygons' edges are compacted, so
     the cost scales with the red edges present, not the padding."""
-    from resad_jax.pdm import metrics_v2 as M2
-
     K, T = states.shape[0], states.shape[1]
     red = scene.lane_red[:, :T] & scene.lane_valid[:, None]
     R = min(M2.MAX_RED_LANES, red.shape[0])
@@ -1066,9 +1067,6 @@ def centerline_distance_chunked(scene, points, chunk=None):
 def lane_keeping_fast(scene, coords, in_intersection):
     """`metrics_v2.lane_keeping` in closed form (no scan): the run of far-from-centerline steps since
     the last near, non-intersection step (intersection steps neither count nor reset) reaches 20."""
-    from resad_jax.pdm import metrics_v2 as M2
-    from resad_jax.pdm import metrics as M
-
     far = centerline_distance_chunked(scene, coords[..., M.CENTER, :]) > M2.LK_DEVIATION_LIMIT  # [K, T]
     inc = far & ~in_intersection
     reset = ~far & ~in_intersection
@@ -1097,9 +1095,6 @@ def score_proposals(scene, poses, version="v1"):
     Returns:
       dict of `[K]` arrays (sub-metrics and `score`) and `states` `[K, 41, 11]`.
     """
-    from resad_jax.pdm import metrics as M
-    from resad_jax.pdm.simulate import simulate_poses
-
     if version not in ("v1", "v2"):
         raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
     states = simulate_poses(poses, scene.ego_state)
@@ -1118,8 +1113,6 @@ def score_proposals(scene, poses, version="v1"):
         c = M.comfort_v1(states)
         out.update(ttc=ttc, c=c)
     else:
-        from resad_jax.pdm import metrics_v2 as M2
-
         ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
         tlc = traffic_light_compliance_fast(scene, states)
         multiplier = nc * dac * ddc * tlc
@@ -1147,9 +1140,6 @@ def _aggregate(out, multiplier, version):
 
 def score_proposals_reference(scene, poses, version="v1"):
     """:func:`score_proposals` with the plain `metrics` / `metrics_v2` functions (tests)."""
-    from resad_jax.pdm import metrics as M
-    from resad_jax.pdm.simulate import simulate_poses
-
     states = simulate_poses(poses, scene.ego_state)
     coords = M.ego_coords(states)
     areas = M.ego_areas(scene, coords, rear_axle=states[..., :2])
@@ -1164,8 +1154,6 @@ def score_proposals_reference(scene, poses, version="v1"):
         c = M.comfort_v1(states)
         out.update(ttc=ttc, c=c)
     elif version == "v2":
-        from resad_jax.pdm import metrics_v2 as M2
-
         centre_in_isec = areas["centre_in_intersection"]
         ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
         tlc = M2.traffic_light_compliance(scene, coords)
