@@ -42,9 +42,19 @@ def _ns(xp, *arrays):
 
 
 def wrap_angle(angle, xp=None):
-    """Wraps angles to [-pi, pi)."""
+    """Wraps angles to [-pi, pi) (modulo; nuPlan's `principal_value`)."""
     xp = _ns(xp, angle)
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def normalize_angle(angle, xp=None):
+    """Wraps angles to (-pi, pi] as atan2(sin, cos) (nuPlan's / NAVSIM's `normalize_angle`).
+
+    Not interchangeable with :func:`wrap_angle` bit for bit (other range end, other rounding):
+    code that reproduces a NAVSIM computation uses the variant NAVSIM's code uses there.
+    """
+    xp = _ns(xp, angle)
+    return xp.arctan2(xp.sin(angle), xp.cos(angle))
 
 
 def se2_compose(a, b, xp=None):
@@ -95,6 +105,15 @@ def _inverse_transform_points(points, pose, xp):
     dx = points[..., 0] - pose[..., 0][..., None]
     dy = points[..., 1] - pose[..., 1][..., None]
     return xp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def rotate_to_ego_frame(vectors, ego_heading, xp=None):
+    """Free vectors (velocities, displacements) `[..., 2]` in the global frame -> the ego frame of an
+    ego whose heading is `ego_heading` (scalar or broadcast against `vectors[..., 0]`): rotation by
+    -heading, no translation."""
+    xp = _ns(xp, vectors, ego_heading)
+    c, s = xp.cos(ego_heading), xp.sin(ego_heading)
+    return xp.stack([c * vectors[..., 0] + s * vectors[..., 1], -s * vectors[..., 0] + c * vectors[..., 1]], axis=-1)
 
 
 def to_ego_frame(x_global, ego_pose, xp=None):
@@ -268,3 +287,51 @@ def polygons_overlap(a, mask_a, b, mask_b, xp=None):
     a_in_b = points_in_polygon(a[..., :1, :], b, mask_b, xp=xp)[..., 0]
     b_in_a = points_in_polygon(b[..., :1, :], a, mask_a, xp=xp)[..., 0]
     return edges | a_in_b | b_in_a
+
+
+# ---------------------------------------------------------------------------
+# NAVSIM / nuPlan operation order (float64 numpy reference code reproduced to the last bit)
+# ---------------------------------------------------------------------------
+
+
+def box_corners_nuplan(boxes, xp=None):
+    """Corners of oriented boxes in nuPlan's `OrientedBox.geometry` operation order.
+
+    Same corners as :func:`box_corners` up to rounding, but computed as nuPlan does (translate
+    along the heading, then along heading + pi/2), so the BEV rasters built from them match
+    NAVSIM's pixel for pixel.
+
+    Args:
+      boxes: `[..., 5]` = (x, y, heading, length, width).
+    Returns:
+      `[..., 4, 2]`: front-left, rear-left, rear-right, front-right.
+    """
+    xp = _ns(xp, boxes)
+    h = boxes[..., 2][..., None]
+    c, s = xp.cos(h), xp.sin(h)
+    cl, sl = xp.cos(h + np.pi / 2.0), xp.sin(h + np.pi / 2.0)
+    half_l = boxes[..., 3] / 2.0
+    half_w = boxes[..., 4] / 2.0
+    lon = xp.stack([half_l, -half_l, -half_l, half_l], axis=-1)
+    lat = xp.stack([half_w, half_w, -half_w, -half_w], axis=-1)
+    x = (boxes[..., 0][..., None] + lon * c) + lat * cl
+    y = (boxes[..., 1][..., None] + lon * s) + lat * sl
+    return xp.stack([x, y], axis=-1)
+
+
+def absolute_to_relative_poses(origin, poses):
+    """Global poses `[..., 3]` -> poses relative to `origin` `[3]` (numpy float64).
+
+    NAVSIM's `convert_absolute_to_relative_se2_array` in its operation order (a rotation-matrix
+    product, then :func:`normalize_angle` of the heading difference), so trajectory targets agree
+    with NAVSIM's to the last bit. Same poses as :func:`to_ego_frame` up to rounding.
+    """
+    origin = np.asarray(origin, dtype=np.float64)
+    poses = np.asarray(poses, dtype=np.float64)
+    theta = -origin[2]
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]], dtype=np.float64)
+    rel = poses - origin[None, :] if poses.ndim == 2 else poses - origin
+    rel = np.array(rel, dtype=np.float64)
+    rel[..., :2] = rel[..., :2] @ rot.T
+    rel[..., 2] = normalize_angle(rel[..., 2], xp=np)
+    return rel

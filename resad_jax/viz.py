@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax import geometry as geo
+
 
 def _plt():
     import matplotlib
@@ -21,10 +23,8 @@ def _plt():
 
 
 def _box_corners(b):
-    x, y, h, length, width = b[:5]
-    c, s = np.cos(h), np.sin(h)
-    pts = np.array([[length / 2, width / 2], [-length / 2, width / 2], [-length / 2, -width / 2], [length / 2, -width / 2]])
-    return pts @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+    """`[4, 2]` corners (FL, RL, RR, FR) of a box (x, y, heading, length, width, ...): `geometry.box_corners`."""
+    return geo.box_corners(np.asarray(b[:5]), xp=np)
 
 
 def render_bev(path, scoring, candidates, scores, index, references=None, ground_truth=None, title: str = "",

@@ -40,10 +40,10 @@ the old names here still work for one release with a DeprecationWarning.
 from __future__ import annotations
 
 import ctypes
-import math
 
 import numpy as np
 
+from resad_jax import geometry as geo
 from resad_jax.data import raster
 
 # NAVSIM's Transfuser crop at 1920 x 1080.
@@ -403,15 +403,9 @@ def ego_status_feature(driving_command, velocity, acceleration) -> np.ndarray:
 
 
 def relative_poses(origin, poses) -> np.ndarray:
-    """float64 [T, 3]: global poses relative to `origin` (NAVSIM convert_absolute_to_relative_se2_array)."""
-    origin = np.asarray(origin, dtype=np.float64)
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    theta = -origin[2]
-    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]], dtype=np.float64)
-    rel = poses - origin[None, :]
-    rel[:, :2] = rel[:, :2] @ rot.T
-    rel[:, 2] = np.arctan2(np.sin(rel[:, 2]), np.cos(rel[:, 2]))
-    return rel
+    """float64 [T, 3]: global poses relative to `origin` (NAVSIM convert_absolute_to_relative_se2_array,
+    `geometry.absolute_to_relative_poses`)."""
+    return geo.absolute_to_relative_poses(origin, np.asarray(poses, dtype=np.float64).reshape(-1, 3))
 
 
 def trajectory_target(global_poses: np.ndarray, current_index: int = 3, num_poses: int = 8) -> np.ndarray:
@@ -452,26 +446,16 @@ def agent_targets(boxes: np.ndarray, names, num_agents: int = 30, range_m: float
 
 
 def box_corners_nuplan(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
-    """float64 [4, 2] corners FL, RL, RR, FR as nuPlan's OrientedBox.geometry (lon then lat translation)."""
-    c, s = math.cos(heading), math.sin(heading)
-    cl, sl = math.cos(heading + math.pi / 2.0), math.sin(heading + math.pi / 2.0)
-    hl, hw = length / 2.0, width / 2.0
-    out = np.empty((4, 2), dtype=np.float64)
-    for k, (fx, fy) in enumerate(((1, 1), (-1, 1), (-1, -1), (1, -1))):
-        lon, lat = fx * hl, fy * hw
-        out[k, 0] = (x + lon * c) + lat * cl
-        out[k, 1] = (y + lon * s) + lat * sl
-    return out
+    """float64 [4, 2] corners FL, RL, RR, FR as nuPlan's OrientedBox.geometry (lon then lat translation;
+    `geometry.box_corners_nuplan`)."""
+    return geo.box_corners_nuplan(np.array([x, y, heading, length, width], dtype=np.float64), xp=np)
 
 
 def to_local_coords(points: np.ndarray, ego_pose) -> np.ndarray:
-    """Global [N, 2] -> ego frame, in the operation order of NAVSIM's `_geometry_local_coords`."""
+    """Global [N, 2] -> ego frame (`geometry.to_ego_frame`: NAVSIM's `_geometry_local_coords` operation
+    order, float64)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    ex, ey, eh = (float(v) for v in ego_pose)
-    a, b = math.cos(eh), math.sin(eh)
-    tx = p[:, 0] + (-ex)
-    ty = p[:, 1] + (-ey)
-    return np.stack([a * tx + b * ty, -b * tx + a * ty], axis=-1)
+    return geo.to_ego_frame(p, np.array([float(v) for v in ego_pose], dtype=np.float64), xp=np)
 
 
 def coords_to_pixel(coords: np.ndarray, pixel_size: float, bev_width: int) -> np.ndarray:

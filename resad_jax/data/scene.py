@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from resad_jax import geometry as geo
 from resad_jax.data.format import read_jpeg, read_pcd
 
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
@@ -40,24 +41,14 @@ def quaternion_yaw(q) -> float:
 
 
 def normalize_angle(a):
-    """Wrap to (-pi, pi] with arctan2(sin, cos) (nuPlan's `normalize_angle`)."""
-    return np.arctan2(np.sin(a), np.cos(a))
+    """Wrap to (-pi, pi] with arctan2(sin, cos) (nuPlan's `normalize_angle`; `geometry.normalize_angle`)."""
+    return geo.normalize_angle(a, xp=np)
 
 
 def absolute_to_relative_poses(origin, poses) -> np.ndarray:
-    """Global poses [..., 3] -> poses relative to `origin` [3] (NAVSIM `convert_absolute_to_relative_se2_array`).
-
-    Same operation order as NAVSIM's float64 numpy code, so results agree to the last bits.
-    """
-    origin = np.asarray(origin, dtype=np.float64)
-    poses = np.asarray(poses, dtype=np.float64)
-    theta = -origin[2]
-    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]], dtype=np.float64)
-    rel = poses - origin[None, :] if poses.ndim == 2 else poses - origin
-    rel = np.array(rel, dtype=np.float64)
-    rel[..., :2] = rel[..., :2] @ rot.T
-    rel[..., 2] = normalize_angle(rel[..., 2])
-    return rel
+    """Global poses [..., 3] -> poses relative to `origin` [3] (NAVSIM `convert_absolute_to_relative_se2_array`,
+    in its operation order: `geometry.absolute_to_relative_poses`)."""
+    return geo.absolute_to_relative_poses(origin, poses)
 
 
 @dataclasses.dataclass

@@ -54,6 +54,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from resad_jax import geometry as geo
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import metrics_v2 as M2
 from resad_jax.pdm.constants import (  # noqa: F401  (DT, NUM_POSES, MAP_RADIUS, EGO_*: this module's names too)
@@ -122,18 +123,13 @@ class Obstacles(NamedTuple):
 
 
 def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    """(-pi, pi] as atan2(sin, cos), NAVSIM's `normalize_angle` (`geometry.normalize_angle`)."""
+    return geo.normalize_angle(a, xp=jnp)
 
 
 def box_corners(boxes):
-    """`[..., 5]` (x, y, heading, length, width) -> `[..., 4, 2]` FL, RL, RR, FR."""
-    c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
-    hl, hw = boxes[..., 3] / 2.0, boxes[..., 4] / 2.0
-    lx = jnp.stack([hl, -hl, -hl, hl], axis=-1)
-    ly = jnp.stack([hw, hw, -hw, -hw], axis=-1)
-    x = boxes[..., 0:1] + c[..., None] * lx - s[..., None] * ly
-    y = boxes[..., 1:2] + s[..., None] * lx + c[..., None] * ly
-    return jnp.stack([x, y], axis=-1)
+    """`[..., 5]` (x, y, heading, length, width) -> `[..., 4, 2]` FL, RL, RR, FR (`geometry.box_corners`)."""
+    return geo.box_corners(boxes, xp=jnp)
 
 
 def ego_corners(rear_pose):

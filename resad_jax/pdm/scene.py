@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from resad_jax import geometry as geo
 from resad_jax.pdm.config import ScoringConfig
 from resad_jax.pdm.constants import (  # noqa: F401  (re-exported: the names callers import from here)
     AGENT_TYPES,
@@ -247,10 +248,6 @@ class ScoringScene:
 TOUCH_EPS = 1e-9  # [m] shapely `intersects` of two polygons / a point and a polygon: distance <= this
 
 
-def _wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 class _PolySet:
     """Simple polygons (open rings `[n_i, 2]`, float64) concatenated for vectorized tests.
 
@@ -431,28 +428,23 @@ def _path_length(points) -> float:
 
 
 def _to_local(points, origin):
-    """Global [..., 2] -> ego frame of origin (x, y, heading)."""
-    c, s = math.cos(origin[2]), math.sin(origin[2])
-    d = np.asarray(points, dtype=np.float64)[..., :2] - origin[:2]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    """Global `[..., 2]` -> the ego frame of `origin` (x, y, heading), float64 (`geometry.to_ego_frame`)."""
+    p = np.asarray(points, dtype=np.float64)[..., :2]
+    return geo.to_ego_frame(p.reshape(-1, 2), np.asarray(origin, dtype=np.float64), xp=np).reshape(p.shape)
 
 
 def _rotate_to_local(vectors, origin):
-    c, s = math.cos(origin[2]), math.sin(origin[2])
-    v = np.asarray(vectors, dtype=np.float64)
-    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+    """Global free vectors `[..., 2]` (velocities) -> the ego frame of `origin`, float64."""
+    return geo.rotate_to_ego_frame(np.asarray(vectors, dtype=np.float64), origin[2], xp=np)
 
 
 def ego_corners_np(pose):
     """Pacifica footprint corners (FL, RL, RR, FR) of a rear-axle pose [3] (float64 numpy)."""
     x, y, h = pose
     c, s = math.cos(h), math.sin(h)
-    cx, cy = x + EGO_REAR_AXLE_TO_CENTER * c, y + EGO_REAR_AXLE_TO_CENTER * s
-    hl, hw = EGO_LENGTH / 2, EGO_WIDTH / 2
-    out = []
-    for lon, lat in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)):
-        out.append((cx + lon * c - lat * s, cy + lon * s + lat * c))
-    return np.array(out)
+    box = np.array([x + EGO_REAR_AXLE_TO_CENTER * c, y + EGO_REAR_AXLE_TO_CENTER * s, h, EGO_LENGTH, EGO_WIDTH],
+                   dtype=np.float64)
+    return geo.box_corners(box, xp=np)
 
 
 # --------------------------------------------------------------------------
@@ -617,7 +609,7 @@ def _roadblock_candidates(m: _Map, pose, route_ids):
             cl = m.lanes[lid]["centerline"]
             dists = np.hypot(cl[:, 0] - x, cl[:, 1] - y)
             i = int(np.argmin(dists))
-            herr = abs(float(_wrap(m.heading(lid)[i] - h)))
+            herr = abs(float(geo.wrap_angle(m.heading(lid)[i] - h)))
             derr = float(dists[i])
             lane_disp = min(lane_disp, derr)
             if herr < np.pi / 4 and derr < 3.0:
@@ -697,7 +689,7 @@ def _starting_lane(m: _Map, pose, route_lanes: list[str]) -> str:
         cl = m.lanes[lid]["centerline"]
         d = np.hypot(cl[:, 0] - x, cl[:, 1] - y)
         cands.append(lid)
-        herrs.append(abs(float(_wrap(m.heading(lid)[int(np.argmin(d))] - h))))
+        herrs.append(abs(float(geo.wrap_angle(m.heading(lid)[int(np.argmin(d))] - h))))
     if cands:
         return cands[int(np.argmin(herrs))]
     if not route_lanes:
@@ -791,7 +783,7 @@ def _interpolate_agent(states, n_entries: int):
     present = (t >= t_entries[0] - 1e-9) & (t <= t_entries[-1] + 1e-9)
     for c in range(5):
         out[:, c] = np.interp(t, t_entries, vals[:, c])
-    out[:, 2] = _wrap(out[:, 2])
+    out[:, 2] = geo.wrap_angle(out[:, 2])
     valid[:] = present
     return out, valid
 
@@ -807,7 +799,7 @@ def _ego_vector(e, field, origin=None) -> np.ndarray:
     s[:7] = (x, y, h, vx, vy, ax, ay)
     if origin is not None:
         s[:2] = _to_local(s[:2], origin)
-        s[2] = float(_wrap(h - origin[2]))
+        s[2] = float(geo.wrap_angle(h - origin[2]))
     return s
 
 
@@ -834,7 +826,7 @@ def _history_10hz(hist4: np.ndarray) -> np.ndarray:
     h = hist4.copy()
     h[:, 2] = np.unwrap(h[:, 2])
     out = np.stack([np.interp(t, t4, h[:, c]) for c in range(STATE_DIM)], axis=-1)
-    out[:, 2] = _wrap(out[:, 2])
+    out[:, 2] = geo.wrap_angle(out[:, 2])
     return out
 
 
@@ -1365,7 +1357,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
             continue
         is_agent = ag["type"] in AGENT_TYPES
         loc = _to_local(vals[:, :2], origin)
-        head = _wrap(vals[:, 2] - origin[2])
+        head = geo.wrap_angle(vals[:, 2] - origin[2])
         vel = _rotate_to_local(vals[:, 3:5], origin) if is_agent else np.zeros((NUM_OBS_STEPS, 2))
         agent_boxes[:, i, 0:2] = loc
         agent_boxes[:, i, 2] = head
@@ -1384,12 +1376,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     if at_start:
         idx = np.asarray(at_start)
         box = agent_boxes[0, idx]  # [k, 5]
-        c = np.array([math.cos(h) for h in box[:, 2]])[:, None]
-        s = np.array([math.sin(h) for h in box[:, 2]])[:, None]
-        hl, hw = box[:, 3:4] / 2, box[:, 4:5] / 2
-        lon = np.concatenate([hl, -hl, -hl, hl], axis=1)  # [k, 4]: FL, RL, RR, FR
-        lat = np.concatenate([hw, hw, -hw, -hw], axis=1)
-        corners = np.stack([box[:, 0:1] + lon * c - lat * s, box[:, 1:2] + lon * s + lat * c], axis=-1)
+        corners = geo.box_corners(box, xp=np)  # [k, 4, 2]: FL, RL, RR, FR
         boxes = _PolySet(corners.reshape(-1, 2), np.full(len(idx), 4))
         agent_overlap[idx] = _set_touches_polygon(boxes, ego_corners_np(np.zeros(3)))
     if version == "v2":

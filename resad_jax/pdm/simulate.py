@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from resad_jax import geometry as geo
 from resad_jax.pdm.constants import (  # noqa: F401  (StateIndex names re-exported)
     ANG_ACC,
     ANG_VEL,
@@ -70,8 +71,8 @@ STEER_TAU = 0.05
 
 
 def wrap(a):
-    """Principal value in [-pi, pi)."""
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+    """Principal value in [-pi, pi) (`geometry.wrap_angle`)."""
+    return geo.wrap_angle(a, xp=jnp)
 
 
 def _unwrap(h, axis=-1):
