@@ -8,6 +8,7 @@ import pytest
 
 from resad_jax import geometry as geo
 from resad_jax.data import synthetic as syn
+from resad_jax.data import synthetic_stats
 from resad_jax.data.synthetic_render import CameraRenderer, CameraRig, Lidar, GroundPainter
 from resad_jax.data.synthetic_sim import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
 from resad_jax.data.synthetic_world import WorldMap
@@ -241,7 +242,7 @@ def test_expert_pdm_share(pdm_sample):
     least 11 of 12 reach 0.9 (now 12/12; the expert before the PDM-Closed-like retune reached 7/12
     here, ~70 % of the default train split); the dataset-size numbers are in SYNTHETIC.md."""
     pytest.importorskip("jax")
-    st = syn.expert_pdm_scores(pdm_sample, "train", max_scenes=100, rows_out=True)
+    st = synthetic_stats.expert_pdm_scores(pdm_sample, "train", max_scenes=100, rows_out=True)
     assert st["scenes"] == PDM_LOGS * (FRAMES - 13), st  # none skipped for the scorer's padded sizes
     assert st["failures"]["nc"] == 0 and st["failures"]["dac"] == 0, st
     ok = sum(r["pdms"] >= 0.9 for r in st["rows"])

@@ -5,7 +5,7 @@
 Reads the evaluation's `scenes.csv` (the pick's per-scene sub-scores) and the baselines' per-scene
 scores of the same split (`resad_jax.baselines`, cached), ranks scenes by expert score minus model
 score, and writes `worst.csv` / `worst.md` in the eval folder: token, log, behaviour label
-(`data.synthetic.scene_behaviour` from `synthetic_meta`, "unknown" on real NAVSIM data), the model's
+(`data.synthetic_stats.scene_behaviour` from `synthetic_meta`, "unknown" on real NAVSIM data), the model's
 and the expert's score and the failing sub-metric (the first multiplier below 1 -- NC, DAC -- else
 the weighted sub-metric the model loses most on against the expert). `--render` plans those scenes
 again with the checkpoint and writes `worst/<token>_bev.png` (candidates, pick, ground truth) and
@@ -27,7 +27,7 @@ WEIGHTED = {"v1": ("ep", "ttc", "c"), "v2": ("tlc", "ddc", "ep", "ttc", "lk", "h
 
 def behaviour_labels(data_root) -> dict:
     """{token: (log name, scenario, behaviour)} from `<data_root>/synthetic_meta` (empty on real data)."""
-    from resad_jax.data.synthetic import scene_behaviour
+    from resad_jax.data.synthetic_stats import scene_behaviour
 
     out = {}
     for mp in sorted(Path(data_root).glob("synthetic_meta/*/*.json")):

@@ -33,6 +33,7 @@ def main(argv=None):
     ap.add_argument("--rows", default=None, help="write the per-scene scores to this JSON file")
     a = ap.parse_args(argv)
     from resad_jax.data import synthetic as syn
+    from resad_jax.data import synthetic_stats
 
     tmp = None
     out = a.out
@@ -44,13 +45,13 @@ def main(argv=None):
         syn.generate(out, a.train_logs, a.test_logs, a.seed, (16, 16), a.frames, a.workers,
                      lidar_cfg=dict(beams=2, azimuth_steps=16), overwrite=True, progress=False)
     t_gen = time.time() - t0
-    st = syn.dataset_stats(out)
+    st = synthetic_stats.dataset_stats(out)
     t1 = time.time()
     rows = {}
     for split in st:
-        st[split]["pdm"] = syn.expert_pdm_scores(out, split, a.scenes, rows_out=True)
+        st[split]["pdm"] = synthetic_stats.expert_pdm_scores(out, split, a.scenes, rows_out=True)
         rows[split] = st[split]["pdm"].pop("rows", [])
-    print(syn.format_stats(st))
+    print(synthetic_stats.format_stats(st))
     print(f"(generation {t_gen:.1f} s, scoring {time.time() - t1:.1f} s incl. compile)")
     if a.rows:
         with open(a.rows, "w") as f:

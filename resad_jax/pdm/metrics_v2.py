@@ -51,7 +51,7 @@ import numpy as np
 from resad_jax import geometry as geo
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm.constants import ANG_ACC, ANG_VEL, AREA_INTERSECTION, AX, AY, DT, EGO_REAR_AXLE_TO_CENTER, HEADING
-from resad_jax.pdm.simulate import simulate_poses, simulate_trajectories
+from resad_jax.pdm.simulate import simulate_trajectories
 
 TTC_START_STEPS = 32  # range(40 - 9 + 1)
 LK_DEVIATION_LIMIT = 0.5  # [m]

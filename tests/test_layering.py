@@ -1,0 +1,273 @@
+"""The one-way house (#15): no import cycle and no function-level project import in `resad_jax.pdm`
+and `resad_jax.data`, and `resad_jax.pdm` standalone (geometry, numpy and jax only).
+
+The scan reads the source (ast), so it sees imports that never run in a test. Two kinds of
+function-level import stay allowed: a module-level `__getattr__` (PEP 562: the lazy public names of
+`pdm/__init__.py` and the deprecated old names a module forwards to where they moved, which may lie
+downstream), and the entries of `ALLOWED` below, each with its reason.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "resad_jax"
+SCANNED = ("pdm", "data")  # subpackages held to the rule
+
+# (file relative to resad_jax/, function) -> why its project import must stay lazy
+ALLOWED = {
+    ("data/synthetic.py", "main"): "CLI: the statistics load jax, which must not be loaded before `generate` "
+                                   "forks its workers (a fork after jax started its threads can deadlock)",
+}
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _resolve(node, module: str, is_package: bool) -> list[str]:
+    """Project modules an import statement names (absolute `resad_jax...` or relative)."""
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names if a.name.split(".")[0] == "resad_jax"]
+    if node.level:
+        base = module.split(".") if is_package else module.split(".")[:-1]
+        base = base[: len(base) - (node.level - 1)]
+        mod = ".".join(base + ([node.module] if node.module else []))
+    else:
+        mod = node.module or ""
+    if mod.split(".")[0] != "resad_jax":
+        return []
+    # `from pkg import sub` imports the submodule pkg.sub when there is one
+    out = [mod]
+    for a in node.names:
+        sub = f"{mod}.{a.name}"
+        if (ROOT / Path(*sub.split("."))).with_suffix(".py").exists() or (ROOT / Path(*sub.split("."))).is_dir():
+            out.append(sub)
+    return out
+
+
+def _is_dynamic_import(node) -> bool:
+    f = node.func if isinstance(node, ast.Call) else None
+    return (isinstance(f, ast.Attribute) and f.attr == "import_module") or (isinstance(f, ast.Name) and f.id == "__import__")
+
+
+def _scan(path: Path):
+    """(module-level project imports, [(function, line, what)] function-level project imports, the
+    modules those name) -- imports in a module-level `__getattr__` are in neither."""
+    module = _module_name(path)
+    is_package = path.name == "__init__.py"
+    tree = ast.parse(path.read_text(), filename=str(path))
+    top, inner, lazy = set(), [], set()
+
+    def visit(node, func, top_getattr):
+        for ch in ast.iter_child_nodes(node):
+            f = func
+            if isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                f = getattr(ch, "name", "<lambda>") if func is None else func
+                if func is None and node is tree and getattr(ch, "name", "") == "__getattr__":
+                    visit(ch, f, True)
+                    continue
+            if isinstance(ch, (ast.Import, ast.ImportFrom)):
+                mods = _resolve(ch, module, is_package)
+                if mods and f is None:
+                    top.update(mods)
+                elif mods and not top_getattr:
+                    inner.append((f, ch.lineno, ", ".join(mods)))
+                    lazy.update(mods)
+            elif f is not None and not top_getattr and _is_dynamic_import(ch):
+                inner.append((f, ch.lineno, "importlib.import_module / __import__"))
+            visit(ch, f, top_getattr)
+
+    visit(tree, None, False)
+    return top, inner, lazy
+
+
+def _files(subpackages=SCANNED):
+    for sub in subpackages:
+        yield from sorted((PACKAGE / sub).rglob("*.py"))
+
+
+def test_no_function_level_project_import():
+    bad = []
+    for path in _files():
+        rel = path.relative_to(PACKAGE).as_posix()
+        for func, line, what in _scan(path)[1]:
+            if (rel, func) not in ALLOWED:
+                bad.append(f"resad_jax/{rel}:{line} in {func}(): imports {what}")
+    assert not bad, "function-level project imports (move them to the top; a cycle needs a new layer):\n" + "\n".join(bad)
+
+
+def test_scan_sees_function_level_and_relative_imports(tmp_path, monkeypatch):
+    """The scan can fail: a lazy import in a function (absolute, relative or importlib) is found, one in
+    a module-level `__getattr__` is not."""
+    pkg = tmp_path / "resad_jax" / "pdm"
+    pkg.mkdir(parents=True)
+    (tmp_path / "resad_jax" / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "scene.py").write_text("")
+    src = textwrap.dedent("""
+        import importlib
+        from resad_jax.pdm import scene
+
+        def f():
+            from resad_jax.pdm import scene as S
+
+        class C:
+            def g(self):
+                from . import scene
+
+        def h():
+            return importlib.import_module("resad_jax.pdm.scene")
+
+        def __getattr__(name):
+            from resad_jax.pdm import scene
+            return importlib.import_module("resad_jax.pdm.scene")
+    """)
+    (pkg / "m.py").write_text(src)
+    monkeypatch.setitem(globals(), "ROOT", tmp_path)
+    top, inner, _ = _scan(pkg / "m.py")
+    assert "resad_jax.pdm.scene" in top
+    assert [(f, line) for f, line, _ in inner] == [("f", 6), ("g", 10), ("h", 13)]
+
+
+def _graph():
+    """Project imports of every module of resad_jax, module- and function-level (importing `a.b.c`
+    runs `a.b` too); the `ALLOWED` lazy imports and those of `__getattr__` shims are left out."""
+    graph = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        name = _module_name(path)
+        rel = path.relative_to(PACKAGE).as_posix()
+        top, inner, _ = _scan(path)
+        mods = set(top)
+        for func, _, what in inner:
+            if (rel, func) not in ALLOWED and not what.startswith("importlib"):
+                mods.update(what.split(", "))
+        deps = set()
+        for mod in mods:
+            parts = mod.split(".")
+            deps.update(".".join(parts[:i]) for i in range(2, len(parts) + 1))
+        # a submodule needs its parent packages, which may import it back: not a cycle
+        parts = name.split(".")
+        deps -= {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
+        graph[name] = deps
+    return graph
+
+
+def _cycles(graph, nodes):
+    """Strongly connected components with more than one module (Tarjan), among `nodes`."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def strong(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in nodes:
+                continue
+            if w not in index:
+                strong(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(nodes):
+        if v not in index:
+            strong(v)
+    return out
+
+
+def test_no_import_cycle_in_pdm_and_data():
+    graph = _graph()
+    # pdm, data and what they import (geometry, config, residual)
+    nodes = {m for m in graph if m.split(".")[1:2] and m.split(".")[1] in SCANNED}
+    nodes |= {d for m in list(nodes) for d in graph[m]}
+    cycles = _cycles(graph, nodes)
+    assert not cycles, f"import cycles: {cycles}"
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}, {"a", "b", "c", "d"}) == [["a", "b", "c"]]
+
+
+def test_pdm_imports_only_geometry():
+    """Statically: every project import in resad_jax/pdm/ is resad_jax.geometry or resad_jax.pdm.*."""
+    bad = []
+    for path in _files(("pdm",)):
+        for mod in _scan(path)[0]:
+            if mod != "resad_jax" and mod != "resad_jax.geometry" and not mod.startswith("resad_jax.pdm"):
+                bad.append(f"{path.relative_to(ROOT)}: {mod}")
+    assert not bad, f"resad_jax.pdm imports outside geometry: {bad}"
+
+
+def test_pdm_standalone_at_runtime():
+    """Importing the scorer (all of it: the lazy public names, score, the CLI module) loads no
+    experiment config, data or model module."""
+    code = textwrap.dedent("""
+        import importlib, json, sys
+        import resad_jax.pdm as pdm
+        pdm.score_trajectories, pdm.scene_from_json, pdm.ScoringConfig  # the lazy public names
+        for m in ("score", "pdm_closed", "metrics_v2", "tables", "__main__"):
+            importlib.import_module("resad_jax.pdm." + m)
+        print(json.dumps(sorted(k for k in sys.modules if k.startswith("resad_jax"))))
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    loaded = set(json.loads(res.stdout.strip().splitlines()[-1]))
+    assert {"resad_jax.pdm.score", "resad_jax.pdm.scene", "resad_jax.pdm.__main__"} <= loaded
+    outside = sorted(m for m in loaded if m not in ("resad_jax", "resad_jax.geometry") and not m.startswith("resad_jax.pdm"))
+    assert not outside, f"importing resad_jax.pdm loaded {outside}"
+
+
+def test_config_and_synthetic_world_stay_jax_free():
+    """`resad_jax.config` (which re-exports pdm's ScoringConfig) and the synthetic generator (which forks
+    its workers only while jax is not loaded) import pdm.config / pdm.constants without jax."""
+    code = ("import sys, resad_jax.config, resad_jax.data.synthetic, resad_jax.pdm.constants; "
+            "from resad_jax.config import ScoringConfig; from resad_jax.pdm.config import ScoringConfig as S; "
+            "assert ScoringConfig is S; print('jax' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "False"
+
+
+def test_moved_names_warn_and_forward():
+    import warnings
+
+    from resad_jax.data import synthetic, synthetic_stats
+    from resad_jax.pdm import metrics_v2, score
+
+    for mod, new, names in ((metrics_v2, score, ("score_v2", "epdms", "human_penalty_filter")),
+                            (synthetic, synthetic_stats, ("dataset_stats", "expert_pdm_scores", "format_stats",
+                                                          "scene_behaviour", "BEHAVIOURS", "PDMS_OK", "EP_FAIL"))):
+        for name in names:
+            with pytest.warns(DeprecationWarning, match=f"{mod.__name__}.{name} moved to {new.__name__}.{name}"):
+                assert getattr(mod, name) is getattr(new, name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        from resad_jax.config import ScoringConfig
+        from resad_jax.data import navsim
+        from resad_jax.data.format import read_jpeg, read_log, read_pcd
+        from resad_jax.pdm.config import ScoringConfig as S
+
+        assert ScoringConfig is S and navsim.read_jpeg is read_jpeg and navsim.read_pcd is read_pcd
+        assert navsim.read_log is read_log
+    with pytest.raises(AttributeError):
+        metrics_v2.no_such_name
