@@ -48,7 +48,8 @@ def wrap_angle(angle, xp=None):
 
 
 def normalize_angle(angle, xp=None):
-    """Wraps angles to (-pi, pi] as atan2(sin, cos) (nuPlan's / NAVSIM's `normalize_angle`).
+    """Wraps angles to [-pi, pi] as atan2(sin, cos) (nuPlan's / NAVSIM's `normalize_angle`; +-pi
+    both occur, depending on the sign of the rounded sine).
 
     Not interchangeable with :func:`wrap_angle` bit for bit (other range end, other rounding):
     code that reproduces a NAVSIM computation uses the variant NAVSIM's code uses there.

@@ -212,3 +212,39 @@ def test_wrap_angle():
     assert np.all(w >= -np.pi) and np.all(w < np.pi)
     np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
     np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+
+
+def test_normalize_angle_range_and_jnp():
+    a = np.array([0.0, np.pi, -np.pi, 3 * np.pi, 7.0, -7.0, 1e-3])
+    w = g.normalize_angle(a)
+    assert np.all(np.abs(w) <= np.pi)
+    np.testing.assert_array_equal(w, np.arctan2(np.sin(a), np.cos(a)))
+    assert w[1] == np.pi and w[3] == pytest.approx(np.pi)
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+    jw = np.asarray(jax.jit(g.normalize_angle)(jnp.asarray(a, jnp.float32)))  # +-pi may flip in float32
+    assert np.all(np.abs(jw) <= np.float32(np.pi))
+    np.testing.assert_allclose(np.cos(jw), np.cos(w), atol=1e-6)
+    np.testing.assert_allclose(np.sin(jw), np.sin(w), atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rotate_to_ego_frame_and_nuplan_order_variants(seed):
+    """The NAVSIM-order variants agree with the plain functions (and the float64 references) up to
+    rounding; rotate_to_ego_frame is to_ego_frame without the translation."""
+    rng = np.random.default_rng(seed)
+    ego = np.array([rng.uniform(-500, 500), rng.uniform(-500, 500), rng.uniform(-4, 4)])
+    v = rng.normal(size=(7, 2)) * 10
+    np.testing.assert_allclose(g.rotate_to_ego_frame(v, ego[2]), g.to_ego_frame(v + ego[:2], ego), atol=1e-9)
+    np.testing.assert_allclose(g.rotate_to_ego_frame(v, ego[2]), [ref_to_ego(p, np.r_[0.0, 0.0, ego[2]]) for p in v],
+                               atol=1e-12)
+    boxes = np.concatenate([rng.uniform(-50, 50, (9, 2)), rng.uniform(-7, 7, (9, 1)), rng.uniform(0.5, 9, (9, 2))], 1)
+    np.testing.assert_allclose(g.box_corners_nuplan(boxes), [ref_corners(b) for b in boxes], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(g.box_corners_nuplan(jnp.asarray(boxes, jnp.float32))),
+                               g.box_corners(boxes), atol=1e-4)
+    poses = np.concatenate([rng.uniform(-500, 500, (6, 2)), rng.uniform(-4, 4, (6, 1))], 1)
+    rel = g.absolute_to_relative_poses(ego, poses)
+    np.testing.assert_allclose(rel[:, :2], g.to_ego_frame(poses, ego)[:, :2], atol=1e-9)
+    np.testing.assert_allclose(np.cos(rel[:, 2]), np.cos(poses[:, 2] - ego[2]), atol=1e-12)
+    assert np.all(np.abs(rel[:, 2]) <= np.pi)
+    np.testing.assert_allclose(g.absolute_to_relative_poses(ego, poses[0]), rel[0], atol=0)  # one pose [3]

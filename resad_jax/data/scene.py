@@ -41,7 +41,7 @@ def quaternion_yaw(q) -> float:
 
 
 def normalize_angle(a):
-    """Wrap to (-pi, pi] with arctan2(sin, cos) (nuPlan's `normalize_angle`; `geometry.normalize_angle`)."""
+    """Wrap to [-pi, pi] with arctan2(sin, cos) (nuPlan's `normalize_angle`; `geometry.normalize_angle`)."""
     return geo.normalize_angle(a, xp=np)
 
 

@@ -123,7 +123,7 @@ class Obstacles(NamedTuple):
 
 
 def _wrap(a):
-    """(-pi, pi] as atan2(sin, cos), NAVSIM's `normalize_angle` (`geometry.normalize_angle`)."""
+    """[-pi, pi] as atan2(sin, cos), NAVSIM's `normalize_angle` (`geometry.normalize_angle`)."""
     return geo.normalize_angle(a, xp=jnp)
 
 
