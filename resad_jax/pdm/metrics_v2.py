@@ -1,4 +1,4 @@
-"""NAVSIM v2.2 EPDMS sub-metrics in jnp and `score_v2`.
+"""NAVSIM v2.2 EPDMS sub-metrics in jnp (their aggregate, `score_v2`, is in `resad_jax.pdm.score`).
 
 Built on the v1 helpers of :mod:`resad_jax.pdm.metrics` (ego footprint, ego areas, NC, DAC, DDC,
 TTC, progress, Savitzky-Golay matrices) and :mod:`resad_jax.pdm.simulate`. Inputs are simulated

@@ -1,4 +1,6 @@
-"""`score_trajectories`: the NAVSIM PDM score of K candidate trajectories in one scene (jnp).
+"""`score_trajectories`: the NAVSIM PDM score of K candidate trajectories in one scene (jnp); the
+v1 (PDMS) and v2 (EPDMS, :func:`score_v2`) aggregates over the sub-metrics of `metrics` /
+`metrics_v2`, with PDM-Closed (`pdm_closed`) as the EP reference.
 
 Pipeline (NAVSIM v1.1 `evaluate/pdm_score.py`): candidate poses -> 41 interpolated poses ->
 LQR + kinematic bicycle simulation from the true initial state; the PDM-Closed reference is
@@ -115,7 +117,7 @@ def score_trajectories(scene, trajectories, version: str = "v1", previous_trajec
             if ref.shape[-1] != 3:
                 raise ValueError(f"pdm_closed_states: v2 expects [41, 3] poses, got shape {ref.shape}")
         return score_v2(scene, trajectories, previous_trajectories=previous_trajectories,
-                                   previous_mask=previous_mask, reference_poses=ref)
+                        previous_mask=previous_mask, reference_poses=ref)
     if version != "v1":
         raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
     ref = _as_reference_states(scene, pdm_closed_states, version)
