@@ -28,7 +28,7 @@ from resad_jax.config import ScoringConfig
 from resad_jax.pdm.__main__ import _pad
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import scene as S
-from resad_jax.pdm.score import score_trajectories_jit
+from resad_jax.pdm.score import score_trajectories_jit, score_v2
 
 FIELDS = [f.name for f in dataclasses.fields(S.ScoringScene)]
 INFO_KEYS = ("route", "route_lanes", "starting_lane", "centerline_lanes", "lane_ids", "agent_tokens")

@@ -54,20 +54,33 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from resad_jax import geometry as geo
+from resad_jax.pdm import metrics as M
+from resad_jax.pdm import metrics_v2 as M2
+from resad_jax.pdm.constants import (  # noqa: F401  (DT, NUM_POSES, MAP_RADIUS, EGO_*: this module's names too)
+    DEFAULT_SPEED_LIMIT,
+    DT,
+    EGO_FRONT_LENGTH,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_REAR_LENGTH,
+    EGO_WIDTH,
+    MAP_RADIUS,
+    NUM_POSES,
+)
+from resad_jax.pdm.simulate import simulate_poses
+
 # --- NAVSIM PDM-Closed parameters (metric_cache_processor.py) ---------------------------------------
 SPEED_LIMIT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
-FALLBACK_TARGET_VELOCITY = 15.0  # [m/s]
+FALLBACK_TARGET_VELOCITY = DEFAULT_SPEED_LIMIT  # [m/s]
 MIN_GAP_TO_LEAD_AGENT = 1.0  # [m]
 HEADWAY_TIME = 1.5  # [s]
 ACCEL_MAX = 1.5  # [m/s^2]
 DECEL_MAX = 3.0  # [m/s^2]
 ACCELERATION_EXPONENT = 10
 LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # centerline first, then lateral_offsets=[-1.0, 1.0]
-NUM_POSES = 40  # proposal_sampling: 40 x 0.1 s
-DT = 0.1
 TRAJECTORY_POSES = 50  # trajectory_sampling (corridor length uses it)
 LEADING_AGENT_UPDATE_RATE = 2
-MAP_RADIUS = 100.0
 MAX_RED_AREAS = 8  # red-light lane connectors considered by the IDM (red at t = 0, on route)
 # loop chunk sizes (padding-independent cost: loops run over the valid entries only)
 PROJECT_CHUNK = 32  # path segments per iteration in path_project
@@ -76,12 +89,10 @@ RED_EDGE_CHUNK = 32  # red-light polygon edges per iteration
 AGENT_CHUNK = 8  # objects per iteration (IDM refresh tables; NC / TTC of the proposals)
 IDM_UNROLL = 1  # lax.scan unroll of the 20 refresh steps
 
-# --- nuPlan Pacifica --------------------------------------------------------------------------------
-EGO_WIDTH = 2.297
-EGO_FRONT = 4.049  # rear axle -> front bumper
-EGO_REAR = 1.127  # rear axle -> rear bumper
-EGO_LENGTH = EGO_FRONT + EGO_REAR
-REAR_TO_CENTER = 1.461
+# --- nuPlan Pacifica (short names of the `constants` values) ----------------------------------------
+EGO_FRONT = EGO_FRONT_LENGTH  # rear axle -> front bumper
+EGO_REAR = EGO_REAR_LENGTH  # rear axle -> rear bumper
+REAR_TO_CENTER = EGO_REAR_AXLE_TO_CENTER
 
 
 class Obstacles(NamedTuple):
@@ -112,18 +123,13 @@ class Obstacles(NamedTuple):
 
 
 def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    """[-pi, pi] as atan2(sin, cos), NAVSIM's `normalize_angle` (`geometry.normalize_angle`)."""
+    return geo.normalize_angle(a, xp=jnp)
 
 
 def box_corners(boxes):
-    """`[..., 5]` (x, y, heading, length, width) -> `[..., 4, 2]` FL, RL, RR, FR."""
-    c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
-    hl, hw = boxes[..., 3] / 2.0, boxes[..., 4] / 2.0
-    lx = jnp.stack([hl, -hl, -hl, hl], axis=-1)
-    ly = jnp.stack([hw, hw, -hw, -hw], axis=-1)
-    x = boxes[..., 0:1] + c[..., None] * lx - s[..., None] * ly
-    y = boxes[..., 1:2] + s[..., None] * lx + c[..., None] * ly
-    return jnp.stack([x, y], axis=-1)
+    """`[..., 5]` (x, y, heading, length, width) -> `[..., 4, 2]` FL, RL, RR, FR (`geometry.box_corners`)."""
+    return geo.box_corners(boxes, xp=jnp)
 
 
 def ego_corners(rear_pose):
@@ -1015,8 +1021,6 @@ def traffic_light_compliance_fast(scene, states):
     red lights are constant over the horizon: the ego box touches (distance 0 to) one of the
     `MAX_RED_LANES` red lane polygons at some step. The red polygons' edges are compacted, so
     the cost scales with the red edges present, not the padding."""
-    from resad_jax.pdm import metrics_v2 as M2
-
     K, T = states.shape[0], states.shape[1]
     red = scene.lane_red[:, :T] & scene.lane_valid[:, None]
     R = min(M2.MAX_RED_LANES, red.shape[0])
@@ -1059,9 +1063,6 @@ def centerline_distance_chunked(scene, points, chunk=None):
 def lane_keeping_fast(scene, coords, in_intersection):
     """`metrics_v2.lane_keeping` in closed form (no scan): the run of far-from-centerline steps since
     the last near, non-intersection step (intersection steps neither count nor reset) reaches 20."""
-    from resad_jax.pdm import metrics_v2 as M2
-    from resad_jax.pdm import metrics as M
-
     far = centerline_distance_chunked(scene, coords[..., M.CENTER, :]) > M2.LK_DEVIATION_LIMIT  # [K, T]
     inc = far & ~in_intersection
     reset = ~far & ~in_intersection
@@ -1090,9 +1091,6 @@ def score_proposals(scene, poses, version="v1"):
     Returns:
       dict of `[K]` arrays (sub-metrics and `score`) and `states` `[K, 41, 11]`.
     """
-    from resad_jax.pdm import metrics as M
-    from resad_jax.pdm.simulate import simulate_poses
-
     if version not in ("v1", "v2"):
         raise ValueError(f"version: expected 'v1' or 'v2', got {version!r}")
     states = simulate_poses(poses, scene.ego_state)
@@ -1111,8 +1109,6 @@ def score_proposals(scene, poses, version="v1"):
         c = M.comfort_v1(states)
         out.update(ttc=ttc, c=c)
     else:
-        from resad_jax.pdm import metrics_v2 as M2
-
         ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
         tlc = traffic_light_compliance_fast(scene, states)
         multiplier = nc * dac * ddc * tlc
@@ -1140,9 +1136,6 @@ def _aggregate(out, multiplier, version):
 
 def score_proposals_reference(scene, poses, version="v1"):
     """:func:`score_proposals` with the plain `metrics` / `metrics_v2` functions (tests)."""
-    from resad_jax.pdm import metrics as M
-    from resad_jax.pdm.simulate import simulate_poses
-
     states = simulate_poses(poses, scene.ego_state)
     coords = M.ego_coords(states)
     areas = M.ego_areas(scene, coords, rear_axle=states[..., :2])
@@ -1157,8 +1150,6 @@ def score_proposals_reference(scene, poses, version="v1"):
         c = M.comfort_v1(states)
         out.update(ttc=ttc, c=c)
     elif version == "v2":
-        from resad_jax.pdm import metrics_v2 as M2
-
         centre_in_isec = areas["centre_in_intersection"]
         ddc = M.driving_direction_compliance(coords, areas, centre_in_isec)
         tlc = M2.traffic_light_compliance(scene, coords)
