@@ -52,6 +52,7 @@ from resad_jax import diffusion as diffusion_lib
 from resad_jax import losses as losses_lib
 from resad_jax import residual as residual_lib
 from resad_jax.losses import agent_loss, bev_semantic_loss, diffusion_loss, imitation_targets, ranker_loss  # noqa: F401
+from resad_jax.pdm.tables import SCORE_KEY
 
 FEATURE_KEYS = ("camera", "lidar_bev", "ego_status")
 TARGET_KEYS = ("trajectory", "agent_states", "agent_labels", "bev_semantic")
@@ -514,7 +515,6 @@ def ranker_context_keys(config) -> tuple[str, ...]:
     return RANKER_CONTEXT_KEYS if config.ranker.context == "perception" else ("scene_tokens", "ego_status")
 
 
-_SCORE_KEY = {"v1": "pdms", "v2": "epdms"}
 _CANDIDATE_PROGRAMS: dict = {}
 
 
@@ -541,7 +541,7 @@ def make_candidate_program(config, model, num_modes: int, num_steps: int, versio
         final = scores if version == train_version else score_candidates(scoring, cands, version)
         return {"context": {k: ctx[k] for k in keys}, "candidates": cands,
                 "imitation": imitation_targets(cands[..., :2], trajectory[..., :2]),
-                "targets": {n: scores[n] for n in names}, "score": final.get(_SCORE_KEY[version])}
+                "targets": {n: scores[n] for n in names}, "score": final.get(SCORE_KEY[version])}
 
     if len(_CANDIDATE_PROGRAMS) > 4:
         _CANDIDATE_PROGRAMS.clear()
@@ -712,21 +712,23 @@ def _epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
     return _PERMS[k]
 
 
+def cached_ranker_loss(params, batch_stats, batch, key, *, config, model):
+    """(weighted ranker loss, its terms) of a `cached_ranker_batch`, the ranker's dropout on."""
+    w = loss_weights(config)
+    logits = model.rank({"params": params, "batch_stats": batch_stats}, batch["candidates"], batch["context"],
+                        train=True, key=key)
+    terms = ranker_loss(logits, batch["imitation"], batch["targets"])
+    return sum(w[k] * v for k, v in terms.items()), terms
+
+
 def make_cached_ranker_step(config, tx, mesh: Mesh, state_shard, model, donate: bool = True):
     """The jitted ranker-stage step on a cached minibatch (`cached_ranker_batch`): the ranker's forward
     (dropout on) and loss only; same optimizer and metrics as the online ranker step."""
-    w = loss_weights(config)
 
     def step_fn(state: TrainState, batch):
         key = jax.random.fold_in(state.rng, state.step)
-
-        def loss_fn(params):
-            variables = {"params": params, "batch_stats": state.batch_stats}
-            logits = model.rank(variables, batch["candidates"], batch["context"], train=True, key=key)
-            terms = ranker_loss(logits, batch["imitation"], batch["targets"])
-            return sum(w[k] * v for k, v in terms.items()), terms
-
-        (total, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        (total, terms), grads = jax.value_and_grad(cached_ranker_loss, has_aux=True)(
+            state.params, state.batch_stats, batch, key, config=config, model=model)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = dict(terms, loss=total, grad_norm=optax.tree.norm(grads))

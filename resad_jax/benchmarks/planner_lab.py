@@ -295,15 +295,12 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         sched = optax.warmup_cosine_decay_schedule(lr / 3, lr, max(steps // 10, 1), steps, 1e-6)
         tx = optax.adamw(sched, weight_decay=cfg.training.weight_decay)
         opt = tx.init(rparams)
-        w = training.loss_weights(cfg)
 
         @jax.jit
         def step(rp, opt, batch, key, body):
             def loss_fn(rp):
-                variables = {"params": dict(body["params"], ranker=rp), "batch_stats": body["batch_stats"]}
-                logits = model.rank(variables, batch["candidates"], batch["context"], train=True, key=key)
-                terms = training.ranker_loss(logits, batch["imitation"], batch["targets"])
-                return sum(w[k] * v for k, v in terms.items())
+                return training.cached_ranker_loss(dict(body["params"], ranker=rp), body["batch_stats"], batch, key,
+                                                   config=cfg, model=model)[0]
 
             loss, g = jax.value_and_grad(loss_fn)(rp)
             up, opt = tx.update(g, opt, rp)

@@ -463,23 +463,13 @@ def make_pipeline(
 # =============================================================================================
 
 
-@dataclasses.dataclass
-class CacheReport:
-    total: int = 0
-    built: int = 0
-    reused: int = 0
-    rebuilt: int = 0
-    failed: int = 0
-    failures: list = dataclasses.field(default_factory=list)
-    seconds: float = 0.0
-    directory: str = ""
+class CacheReport(S.CacheReport):
+    """The feature cache's build report (the counters are `scoring.CacheReport`'s)."""
 
     def __str__(self) -> str:
-        s = (f"feature cache {self.directory}: {self.total} scenes, {self.built} built, {self.reused} reused, "
-             f"{self.rebuilt} rebuilt (source files changed), {self.failed} failed, {self.seconds:.1f} s")
-        for tok, err in self.failures[:10]:
-            s += f"\n  failed {tok}: {err}"
-        return s
+        return (f"feature cache {self.directory}: {self.total} scenes, {self.built} built, {self.reused} reused, "
+                f"{self.rebuilt} rebuilt (source files changed), {self.failed} failed, {self.seconds:.1f} s"
+                + self._failure_lines())
 
 
 def build_cache(config, split: str | None = None, *, loader=None, tokens=None, cache_dir=None,

@@ -414,7 +414,9 @@ def build_entry(cache: ScoringCache, loader, token: str) -> ScoringScene:
 
 
 @dataclasses.dataclass
-class ScoringCacheReport:
+class CacheReport:
+    """What a cache build did (the feature cache's and the scoring cache's reports extend it)."""
+
     total: int = 0
     built: int = 0
     reused: int = 0
@@ -422,9 +424,16 @@ class ScoringCacheReport:
     failed: int = 0
     failures: list = dataclasses.field(default_factory=list)
     seconds: float = 0.0  # wall time of the whole call
+    directory: str = ""
+
+    def _failure_lines(self) -> str:
+        return "".join(f"\n  failed {tok}: {err}" for tok, err in self.failures[:10])
+
+
+@dataclasses.dataclass
+class ScoringCacheReport(CacheReport):
     build_seconds: float = 0.0  # summed per-scene build time (load + JSON + scene_from_json + write)
     workers: int = 0
-    directory: str = ""
 
     @property
     def per_scene_ms(self) -> float:
@@ -435,9 +444,7 @@ class ScoringCacheReport:
         s = (f"scoring cache {self.directory}: {self.total} scenes, {self.built} built, {self.reused} reused, "
              f"{self.rebuilt} rebuilt (stale or unreadable), {self.failed} failed, {self.seconds:.1f} s "
              f"({self.workers} worker(s); {self.per_scene_ms:.0f} ms per built scene in one process)")
-        for tok, err in self.failures[:10]:
-            s += f"\n  failed {tok}: {err}"
-        return s
+        return s + self._failure_lines()
 
 
 class _Bar:
