@@ -1,0 +1,8 @@
+"""Paper ablation m0 (see configs/ablations.py) on the CPU benchmark recipe (configs/resad_bench.py)."""
+
+from configs import ablations, resad_bench
+
+
+def get_config():
+    c = ablations.component(resad_bench.get_config(), "m0_base")
+    return c
