@@ -88,9 +88,11 @@ def baseline_trajectories(scene, reference_poses_10hz):
 def score_scene(scene, version: str = "v1"):
     """Scores of the NAMES baselines in one scene: dict metric -> [5] (see score.score_trajectories)."""
     from resad_jax.pdm.pdm_closed import pdm_closed_poses
-    from resad_jax.pdm.score import score_trajectories
+    from resad_jax.pdm.score import cached_reference_poses, score_trajectories
 
-    ref = pdm_closed_poses(scene, version)
+    ref = cached_reference_poses(scene, version)  # from the scoring cache when the scene carries it
+    if ref is None:
+        ref = pdm_closed_poses(scene, version)
     trajs = baseline_trajectories(scene, ref)
     return score_trajectories(scene, trajs, version=version, pdm_closed_states=ref)
 

@@ -14,7 +14,7 @@ from resad_jax import config as C
 from resad_jax import training as T
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import FakeModel, tiny_config  # noqa: E402
+from train_helpers import FakeModel, tiny_config, fake_references  # noqa: E402
 
 METRICS = ("nc", "dac", "ddc", "ep", "ttc", "c")
 
@@ -45,6 +45,7 @@ def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
     from resad_jax.data.source import NavsimSource
 
     monkeypatch.setattr(T, "score_candidates", fake_scores)
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     config = tiny_config(max_steps=2, checkpoint_every_steps=2, eval_every_steps=2)
     config = dataclasses.replace(config, data=dataclasses.replace(
         config.data, data_root=str(toy_root), batch_size=2, train_split="train", val_split="test", test_split="test"),

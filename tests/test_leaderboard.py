@@ -20,12 +20,13 @@ def setup(tmp_path, monkeypatch):
     from resad_jax import training as T
     from resad_jax.data import toy
     from test_evaluate import fake_scores
-    from train_helpers import tiny_config
+    from train_helpers import tiny_config, fake_references
 
     root = tmp_path / "toy"
     for i, split in enumerate(("train", "val", "test")):
         toy.write_toy_dataset(root, split=split, full_size_log=None, overwrite=i > 0)
     monkeypatch.setattr(T, "score_candidates", fake_scores)
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
 
     def fake_batch(scenes, version):  # baselines: the ego speed as every score (checkable, no compile)
         v = np.asarray(scenes.ego_state)[:, 3] / 100.0

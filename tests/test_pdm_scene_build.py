@@ -30,7 +30,7 @@ from resad_jax.pdm import metrics as M
 from resad_jax.pdm import scene as S
 from resad_jax.pdm.score import score_trajectories_jit, score_v2
 
-FIELDS = [f.name for f in dataclasses.fields(S.ScoringScene)]
+FIELDS = list(S.ARRAY_FIELDS)  # the built arrays (not the optional cached PDM-Closed reference)
 INFO_KEYS = ("route", "route_lanes", "starting_lane", "centerline_lanes", "lane_ids", "agent_tokens")
 OLD_SIZES = ScoringConfig(**S.BASE_SIZES)  # the former fixed defaults (the reference pads to these)
 

@@ -2,6 +2,7 @@
 
 import gc
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -198,7 +199,11 @@ def test_process_defaults_from_jax(cfg, loader):
         _pipe(cfg, loader, batch_size=3, process_index=0, process_count=2)
 
 
-def test_cache_cli(loader, tmp_path, capsys):
+def test_cache_cli(loader, tmp_path, capsys, monkeypatch):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from train_helpers import fake_references
+
+    fake_references(monkeypatch)  # the CLI's PDM-Closed references, without compiling PDM-Closed
     root = loader.data_root
     cfg_file = str(Path(__file__).resolve().parents[1] / "configs" / "resad_tiny.py")
     args = ["--config", cfg_file, "--split", "test", "--cache-dir", str(tmp_path),
@@ -210,5 +215,7 @@ def test_cache_cli(loader, tmp_path, capsys):
     assert "10 built" in out[0] and "10 reused" in out[1]
     scoring = [x for x in lines if x.startswith("scoring cache")]  # the scoring scenes next to the features
     assert "10 built" in scoring[0] and "10 reused" in scoring[1] and str(tmp_path) in scoring[0]
+    refs = [x for x in lines if x.startswith("PDM-Closed references")]  # and PDM-Closed's poses with them
+    assert "10 computed" in refs[0] and "10 reused" in refs[1]
     assert P.main(["--config", cfg_file, "--split", "nope", f"data.data_root={root}",
                    "--cache-dir", str(tmp_path)]) == 1

@@ -277,7 +277,7 @@ def test_ranker_without_steps_is_refused(tiny, tmp_path):
 
 def test_best_checkpoint_comes_from_the_ranker_stage(tmp_path, monkeypatch):
     """A high validation score before the ranker stage must not become the exported "best" model."""
-    from train_helpers import FakeData, FakeModel, tiny_config
+    from train_helpers import FakeData, FakeModel, tiny_config, fake_references
 
     from resad_jax.checkpoint import CheckpointManager
 
@@ -286,6 +286,7 @@ def test_best_checkpoint_comes_from_the_ranker_stage(tmp_path, monkeypatch):
     monkeypatch.setattr(T, "score_candidates", lambda s, c, v: {m: jnp.ones(c.shape[:2]) for m in
                                                                 ("nc", "dac", "ep", "ttc", "c")})
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
 
     class Data(FakeData):
         def train_iterator(self, *a):

@@ -21,7 +21,7 @@ from resad_jax.data import scoring as S
 from resad_jax.data.navsim import SceneFilter, SceneLoader
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import FakeModel, tiny_config  # noqa: E402
+from train_helpers import FakeModel, tiny_config, fake_references  # noqa: E402
 
 LOGS = [("2021.06.03.14.10.45_veh-35_00001_00100", 15, {"seed": 0}),
         ("2021.06.04.10.00.00_veh-36_00200_00300", 15, {"seed": 1})]  # 2 + 2 scenes (frame_interval 1)
@@ -46,6 +46,8 @@ def _loader(root):
 
 def _assert_same(a, b):
     for f in dataclasses.fields(a):
+        if f.name == "pdm_closed":  # the cached reference (tests/test_reference_cache.py)
+            continue
         x, y = np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name))
         assert x.dtype == y.dtype and x.shape == y.shape, f.name
         np.testing.assert_array_equal(x, y, err_msg=f.name)
@@ -96,7 +98,7 @@ def test_changed_config_or_touched_log_rebuilds(root, tmp_path):
     assert S.ScoringCache(tmp_path / "cache", cfg2).key != S.ScoringCache(tmp_path / "cache", cfg).key
     rep = S.build_scoring_cache(cfg2, loader=loader, workers=0, progress=False)
     assert rep.built == 4 and rep.reused == 0
-    assert np.shape(S.ScoringStore(cfg2).get(loader, loader.tokens[0]).agent_boxes)[-2] == 32
+    assert np.shape(S.ScoringStore(cfg2, references=False).get(loader, loader.tokens[0]).agent_boxes)[-2] == 32
     # A touched log: its scenes are stale (warning names the entry), the other log's are reused.
     log = loader._index[loader.tokens[0]][0]
     st = os.stat(log)
@@ -116,11 +118,11 @@ def test_truncated_entry_is_rebuilt_with_a_warning(root, tmp_path):
     S.build_scoring_cache(cfg, loader=loader, workers=0, progress=False)
     cache = S.ScoringCache(tmp_path / "cache", cfg)
     tok = loader.tokens[1]
-    good = S.ScoringStore(cfg).get(loader, tok)
+    good = S.ScoringStore(cfg, references=False).get(loader, tok)
     p = cache.path(tok)
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
     assert cache.check(tok)[0] == "corrupt"
-    store = S.ScoringStore(cfg)
+    store = S.ScoringStore(cfg, references=False)
     with pytest.warns(S.ScoringCacheWarning, match=f"{p}.*corrupt"):
         again = store.get(loader, tok)
     _assert_same(again, good)
@@ -139,7 +141,7 @@ def test_parallel_build_equals_in_process_and_reads_each_log_once(root, tmp_path
     cfg_seq = _cfg(root, tmp_path / "seq")
     S.build_scoring_cache(cfg_seq, loader=loader, workers=0, progress=False)
     assert sorted(navsim.LOG_READS.values()) == [1, 1]  # two logs, each read once for its 2 scenes
-    par, seq = S.ScoringStore(cfg), S.ScoringStore(cfg_seq)
+    par, seq = S.ScoringStore(cfg, references=False), S.ScoringStore(cfg_seq, references=False)
     for tok in loader.tokens:
         _assert_same(par.get(loader, tok), seq.get(loader, tok))
 
@@ -159,6 +161,7 @@ def test_diffusion_stage_reads_no_scoring_scene(root, tmp_path, monkeypatch):
     from resad_jax.data.source import NavsimSource
 
     monkeypatch.setattr(T, "score_candidates", _fake_scores)
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     base = tiny_config(max_steps=2, checkpoint_every_steps=10, eval_every_steps=0, ranker_steps=ranker_steps)
     config = dataclasses.replace(
         base, data=dataclasses.replace(base.data, data_root=str(root), batch_size=2, train_split="train",
@@ -179,7 +182,7 @@ def test_diffusion_stage_reads_no_scoring_scene(root, tmp_path, monkeypatch):
     assert res["step"] == 2 + ranker_steps
     assert at_switch == [("diffusion", 0), ("ranker", 0)]  # nothing read while the diffusion stage ran
     assert len(reads) >= 2  # the ranker step read its batch's scenes (+ maybe the look-ahead's)
-    entries = list((tmp_path / "cache" / "scoring").glob("*/*.npz"))
+    entries = [p for p in (tmp_path / "cache" / "scoring").glob("*/*.npz") if ".pdm_closed_" not in p.name]
     assert len(entries) == 4  # the first ranker batch builds the whole split's entries once
     # Compile time per program is logged on the stage's first metrics record.
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

@@ -91,7 +91,7 @@ def test_training_never_opens_the_test_split(tmp_path, monkeypatch):
     from resad_jax.data import navsim, toy
     from resad_jax.data_source import NavsimSource
     from test_evaluate import fake_scores
-    from train_helpers import FakeModel, tiny_config
+    from train_helpers import FakeModel, tiny_config, fake_references
 
     root = tmp_path / "toy"
     for i, split in enumerate(("train", "val", "test")):
@@ -107,6 +107,7 @@ def test_training_never_opens_the_test_split(tmp_path, monkeypatch):
 
     monkeypatch.setattr(navsim.SceneLoader, "__init__", guarded)
     monkeypatch.setattr(T, "score_candidates", fake_scores)
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     config = tiny_config(max_steps=2, checkpoint_every_steps=2, eval_every_steps=1, ranker_steps=1)
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, data_root=str(root), batch_size=2),
                                  ranker=RankerConfig(enabled=True),

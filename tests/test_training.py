@@ -18,7 +18,7 @@ from resad_jax import training as T
 from resad_jax.residual import PRNormStats
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import FakeData, FakeModel, random_batch, tiny_config  # noqa: E402
+from train_helpers import FakeData, FakeModel, random_batch, tiny_config, fake_references  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -137,6 +137,7 @@ def test_two_stages_update_the_right_parameters(monkeypatch):
         return {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
 
     monkeypatch.setattr(T, "score_candidates", fake_scores)
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     model, mesh, batch, state, tx, shard, plan = _setup(config)
     batch = dict(batch, scoring=np.zeros((config.data.batch_size, 1), np.float32))
@@ -174,6 +175,7 @@ def test_cached_ranker_stage_scores_once_trains_the_ranker_and_resumes_from_the_
         return {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
 
     monkeypatch.setattr(T, "score_candidates", fake_scores)
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     data = FakeData(config, num_batches=2)  # 16 train scenes
     w = tmp_path / "w"
@@ -217,6 +219,7 @@ def test_validation_from_the_cache_equals_validate(monkeypatch):
         return {"nc": prog, "dac": prog, "ep": prog, "ttc": prog, "c": prog, "pdms": prog ** 2}
 
     monkeypatch.setattr(T, "score_candidates", fake_scores)
+    fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     model, _, _, state, *_ = _setup(config)
     data = FakeData(config, num_batches=2)

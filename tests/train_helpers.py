@@ -224,3 +224,18 @@ class FakeData:
             batch = {k: v[idx] for k, v in rows.items()}
             batch["scoring"] = np.zeros((batch_size, 1), np.float32)
             yield batch, [f"s{i}" if m else None for i, m in zip(idx, mask)], mask
+
+
+def fake_reference_program(version: str):
+    """Stand-in for `resad_jax.data.scoring._reference_program` in tests that fake the scorer: the
+    'PDM-Closed poses' of a scene are its global origin repeated (+1 for v2), so tests can tell
+    them apart, and nothing compiles PDM-Closed."""
+    off = 1.0 if version == "v2" else 0.0
+    return jax.jit(jax.vmap(lambda sc: jnp.broadcast_to(jnp.asarray(sc.origin, jnp.float32) + off, (41, 3))))
+
+
+def fake_references(monkeypatch) -> None:
+    """Makes the scoring store compute `fake_reference_program` references (see its docstring)."""
+    from resad_jax.data import scoring
+
+    monkeypatch.setattr(scoring, "_reference_program", fake_reference_program)

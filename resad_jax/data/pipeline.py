@@ -518,8 +518,9 @@ def main(argv=None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m resad_jax.data.pipeline",
-                                 description="Fill the on-disk feature cache and scoring-scene cache of a split "
-                                             "incrementally (valid entries are reused).")
+                                 description="Fill the on-disk feature cache and scoring-scene cache (with "
+                                             "PDM-Closed's reference poses) of a split incrementally (valid "
+                                             "entries are reused).")
     ap.add_argument("--config", required=True, help="config file (configs/*.py or a .json)")
     ap.add_argument("--split", default=None, help="split name (default: data.train_split)")
     ap.add_argument("--eval", action="store_true", help="use the test scene filter (data.test_scene_filter)")
@@ -532,6 +533,10 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=None,
                     help="processes building scoring scenes (default: the CPU count; 0 = in this process)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--no-references", action="store_true",
+                    help="do not compute PDM-Closed's reference poses into the scoring cache (by default they "
+                         "are, for scoring.version and evaluation.version: one compile of PDM-Closed here "
+                         "instead of one inside every scoring program)")
     ap.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. data.data_root=/data/navsim")
     args = ap.parse_args(argv)
     config = load_config(args.config, args.overrides)
@@ -552,6 +557,13 @@ def main(argv=None) -> int:
                                          skip_bad_scenes=args.skip_bad_scenes or None, train=not args.eval)
             print(srep, flush=True)
             failed += srep.failed
+            if not args.no_references:
+                bad = {t for t, _ in srep.failures}
+                cache = S.ScoringCache(S.default_cache_root(config, args.cache_dir), config)
+                rrep = S.build_references(cache, [t for t in loader.tokens if t not in bad],
+                                          S.reference_versions(config), progress=not args.no_progress,
+                                          label=loader.split)
+                print(rrep, flush=True)
     except (EmptyDatasetError, SceneDataError, S.ScoringSceneError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

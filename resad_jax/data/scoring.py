@@ -17,6 +17,16 @@ entry is never used. Entries are written atomically (temporary file + rename), s
 leaves no half-written entry behind. Each entry also stores the scene's padded sizes (`sizes`), which
 `resad_jax.pdm.scene` may choose per scene; `pdm.scene.stack_scenes` pads scenes of different sizes.
 
+PDM-Closed references (`build_references`, `ScoringStore`): PDM-Closed's trajectory does not
+depend on the model, so, like NAVSIM's metric cache, the store computes its 41 poses once per scene
+and metric version (`reference_versions(config)`: scoring.version and evaluation.version) with one
+batched jitted program and keeps them beside the entry (`<token>.pdm_closed_<version>.npz`, valid
+while that entry and the bytes of resad_jax/pdm and geometry are unchanged; stale or unreadable ones
+are recomputed with a `ScoringCacheWarning`). Scenes handed out carry them (`ScoringScene.pdm_closed`)
+and `pdm.score.score_trajectories` uses them, so the training, validation, evaluation and baseline
+scoring programs no longer contain PDM-Closed: it compiles once, in the reference program, instead
+of once per scoring program (each K_infer, batch shape and stage).
+
 Cache root: the `cache_dir` argument, else data.cache_dir, else $RESAD_CACHE_DIR, else
 $XDG_CACHE_HOME/resad_jax (~/.cache/resad_jax).
 
@@ -48,14 +58,16 @@ import zipfile
 from pathlib import Path
 from typing import Sequence
 
+import jax
 import numpy as np
 
 from resad_jax import geometry as geo
 from resad_jax.data.features import FeatureError, relative_poses
 from resad_jax.data.navsim import loader_from_config
 from resad_jax.pdm import constants as pdm_constants
+from resad_jax.pdm import pdm_closed as pdm_closed_lib
 from resad_jax.pdm import scene as pdm_scene
-from resad_jax.pdm.scene import ScoringScene, scene_from_json, stack_scenes
+from resad_jax.pdm.scene import ARRAY_FIELDS, NUM_REFERENCE_POSES, ScoringScene, scene_from_json, stack_scenes, with_pdm_closed
 
 SCORING_CACHE_VERSION = "scoring-v1"  # bump when the entry layout changes
 
@@ -286,11 +298,12 @@ def scene_sizes(scene: ScoringScene) -> dict:
             "W": sh(scene.grid_map)[-1]}
 
 
-_FIELDS = tuple(f.name for f in dataclasses.fields(ScoringScene))
+_FIELDS = ARRAY_FIELDS
 
 
 def to_numpy(scene: ScoringScene) -> ScoringScene:
-    return ScoringScene(**{k: np.asarray(getattr(scene, k)) for k in _FIELDS})
+    refs = None if scene.pdm_closed is None else {v: np.asarray(p) for v, p in scene.pdm_closed.items()}
+    return ScoringScene(**{k: np.asarray(getattr(scene, k)) for k in _FIELDS}, pdm_closed=refs)
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -379,6 +392,48 @@ class ScoringCache:
     def sizes(self, token: str) -> dict:
         with np.load(self.path(token), allow_pickle=False) as z:
             return json.loads(str(z["__meta__"]))["sizes"]
+
+    # PDM-Closed references: `<token>.pdm_closed_<version>.npz` beside the scene entry, valid while
+    # the scene entry (size, mtime) and the bytes of the PDM code are those it was computed from.
+    def reference_path(self, token: str, version: str) -> Path:
+        return self.dir / f"{token}.pdm_closed_{version}.npz"
+
+    def _reference_meta(self, token: str, version: str) -> dict:
+        st = os.stat(self.path(token))
+        return {"key": self.key, "token": token, "version": version, "code": _pdm_code_hash(),
+                "entry": [int(st.st_size), int(st.st_mtime_ns)]}
+
+    def load_reference(self, token: str, version: str, warn: bool = True) -> np.ndarray | None:
+        """PDM-Closed's poses `[41, 3]` of `token` for `version`, or None when missing, stale (the scene
+        entry or the PDM code changed since) or unreadable (those warn, naming the file)."""
+        p = self.reference_path(token, version)
+        if not p.exists():
+            return None
+        reason = ""
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                meta, poses = json.loads(str(z["__meta__"])), np.asarray(z["poses"])
+            if meta != self._reference_meta(token, version):
+                reason = "stale: computed for another scene entry, config or PDM code"
+            elif poses.shape != (NUM_REFERENCE_POSES, 3) or not np.all(np.isfinite(poses)):
+                reason = f"corrupt: poses of shape {poses.shape} (expected ({NUM_REFERENCE_POSES}, 3), finite)"
+        except Exception as e:  # noqa: BLE001 - a corrupt reference is recomputed
+            reason = f"unreadable ({type(e).__name__}: {e})"
+        if reason:
+            if warn:
+                warnings.warn(f"PDM-Closed reference {p} is {reason}; recomputing it", ScoringCacheWarning,
+                              stacklevel=2)
+            return None
+        return poses
+
+    def save_reference(self, token: str, version: str, poses) -> None:
+        poses = np.asarray(poses, np.float32)
+        if poses.shape != (NUM_REFERENCE_POSES, 3) or not np.all(np.isfinite(poses)):
+            raise ScoringSceneError(f"scene {token}: PDM-Closed ({version}) gave poses of shape {poses.shape} "
+                                    f"with non-finite values; not cached")
+        meta = json.dumps(self._reference_meta(token, version))
+        _atomic_write(self.reference_path(token, version),
+                      lambda f: np.savez(f, poses=poses, __meta__=np.asarray(meta)))
 
 
 def _log_path(loader, token) -> Path | None:
@@ -573,18 +628,130 @@ def build_scoring_cache(config, split: str | None = None, *, loader=None, tokens
     return rep
 
 
+# ---------------------------------------------------------------------------------- PDM-Closed references
+
+REFERENCE_CHUNK = 8  # scenes per call of the reference program (fixed: one compile per size bucket)
+_PDM_CODE_HASH: list = []
+_REFERENCE_PROGRAMS: dict = {}
+
+
+def _pdm_code_hash() -> str:
+    """Hash of the bytes of the code PDM-Closed's reference depends on (every module of resad_jax/pdm
+    and resad_jax/geometry.py)."""
+    if not _PDM_CODE_HASH:
+        h = hashlib.sha256()
+        for f in sorted(Path(pdm_scene.__file__).parent.glob("*.py")) + [Path(geo.__file__)]:
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+        _PDM_CODE_HASH.append(h.hexdigest()[:16])
+    return _PDM_CODE_HASH[0]
+
+
+def reference_versions(config) -> tuple:
+    """The metric versions whose PDM-Closed reference a run scores with: scoring.version (ranker
+    targets) and evaluation.version (validation, evaluate.py)."""
+    versions = {config.scoring.version}
+    e = getattr(config, "evaluation", None)
+    if e is not None and getattr(e, "version", None):
+        versions.add(e.version)
+    return tuple(sorted(versions))
+
+
+def _reference_program(version: str):
+    """jit(vmap(pdm_closed_poses)) over stacked scenes: [B, ...] -> [B, 41, 3]."""
+    if version not in _REFERENCE_PROGRAMS:
+        _REFERENCE_PROGRAMS[version] = jax.jit(jax.vmap(lambda sc: pdm_closed_lib.pdm_closed_poses(sc, version)))
+    return _REFERENCE_PROGRAMS[version]
+
+
+def compute_references(scenes, version: str) -> np.ndarray:
+    """PDM-Closed's poses `[N, 41, 3]` for a list of (unstacked) ScoringScenes, REFERENCE_CHUNK at a
+    time (the last chunk padded by repeating a scene), scenes of one padded size per call."""
+    out = [None] * len(scenes)
+    groups: dict = collections.defaultdict(list)
+    for i, sc in enumerate(scenes):
+        groups[json.dumps(scene_sizes(sc), sort_keys=True)].append(i)
+    fn = _reference_program(version)
+    for idx in groups.values():
+        for j in range(0, len(idx), REFERENCE_CHUNK):
+            part = idx[j:j + REFERENCE_CHUNK]
+            rows = [with_pdm_closed(scenes[i], None) for i in part]
+            rows += [rows[-1]] * (REFERENCE_CHUNK - len(rows))
+            poses = np.asarray(jax.device_get(fn(stack_scenes(rows))))
+            for k, i in enumerate(part):
+                out[i] = poses[k]
+    return np.stack(out) if out else np.zeros((0, NUM_REFERENCE_POSES, 3), np.float32)
+
+
+@dataclasses.dataclass
+class ReferenceReport(CacheReport):
+    versions: tuple = ()
+
+    def __str__(self) -> str:
+        return (f"PDM-Closed references {self.directory} ({', '.join(self.versions)}): {self.total} scenes, "
+                f"{self.built} computed, {self.reused} reused, {self.rebuilt} recomputed (stale or unreadable), "
+                f"{self.seconds:.1f} s")
+
+
+def build_references(cache: "ScoringCache", tokens, versions, *, progress: bool = True,
+                     label: str = "") -> ReferenceReport:
+    """Computes and stores the PDM-Closed reference of every token (whose scene entry must be valid)
+    lacking a valid one, for each of `versions`. Model independent: once per scene and version."""
+    tokens = list(tokens)
+    rep = ReferenceReport(total=len(tokens), directory=str(cache.dir), versions=tuple(versions))
+    t0 = time.perf_counter()
+    for v in versions:
+        todo, stale = [], set()
+        for tok in tokens:
+            p = cache.reference_path(tok, v)
+            if cache.load_reference(tok, v) is not None:
+                rep.reused += 1
+                continue
+            if p.exists():
+                stale.add(tok)
+            todo.append(tok)
+        bar = _Bar(len(todo), f"PDM-Closed references {v}{' (' + label + ')' if label else ''}", progress)
+        try:
+            for j in range(0, len(todo), 4 * REFERENCE_CHUNK):
+                part = todo[j:j + 4 * REFERENCE_CHUNK]
+                scenes = []
+                for tok in part:
+                    sc, status = cache.load(tok)
+                    if sc is None:
+                        raise ScoringSceneError(f"scene {tok}: no valid scoring-cache entry ({status}) to compute "
+                                                f"PDM-Closed's reference from; build the scoring cache first")
+                    scenes.append(sc)
+                for tok, poses in zip(part, compute_references(scenes, v)):
+                    cache.save_reference(tok, v, poses)
+                    if tok in stale:
+                        rep.rebuilt += 1
+                    else:
+                        rep.built += 1
+                bar.add(len(part))
+        finally:
+            bar.close()
+    rep.total = len(tokens) * len(versions)
+    rep.seconds = time.perf_counter() - t0
+    return rep
+
+
 # ---------------------------------------------------------------------------------- reading
 
 
 class ScoringStore:
     """Reads ScoringScenes from the disk cache (bounded in-memory LRU of `memory_items` scenes),
     building missing entries. Thread-safe. `reads` counts the scenes handed out (tests check that
-    the diffusion stage asks for none)."""
+    the diffusion stage asks for none). With `references` (default: the versions of
+    `reference_versions(config)`; False: none) every scene handed out carries PDM-Closed's cached
+    poses (`ScoringScene.pdm_closed`), computed by `ensure` for the split (or for one scene by `get`)."""
 
     def __init__(self, config, cache_dir=None, *, workers: int | None = None, progress: bool = True,
-                 memory_items: int = 64):
+                 memory_items: int = 64, references: bool | Sequence[str] = True):
         self.config = config
         self.cache = ScoringCache(default_cache_root(config, cache_dir), config)
+        if references is True:
+            references = reference_versions(config)
+        self.reference_versions = tuple(references or ())
         self.workers, self.progress, self.memory_items = workers, progress, int(memory_items)
         self._mem: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
@@ -603,6 +770,12 @@ class ScoringStore:
                                       workers=self.workers, progress=self.progress, skip_bad_scenes=skip_bad_scenes)
             if rep.built or rep.rebuilt or rep.failed:
                 print(rep, file=sys.stderr, flush=True)
+            if self.reference_versions:
+                bad = {t for t, _ in rep.failures}
+                rrep = build_references(self.cache, [t for t in tokens if t not in bad], self.reference_versions,
+                                        progress=self.progress, label=loader.split)
+                if rrep.built or rrep.rebuilt:
+                    print(rrep, file=sys.stderr, flush=True)
             self._ensured.add(key)
             return rep
 
@@ -616,11 +789,20 @@ class ScoringStore:
         scene, _ = self.cache.load(token, _log_path(loader, token))
         if scene is None:
             scene = build_entry(self.cache, loader, token)
+        scene = with_pdm_closed(scene, self._references(token) if self.reference_versions else None)
         with self._lock:
             self._mem[token] = scene
             while len(self._mem) > max(self.memory_items, 0):
                 self._mem.popitem(last=False)
         return scene
+
+    def _references(self, token: str) -> dict:
+        refs = {v: self.cache.load_reference(token, v) for v in self.reference_versions}
+        missing = [v for v, p in refs.items() if p is None]
+        if missing:  # not computed by `ensure` (a scene asked for alone, or rebuilt since)
+            build_references(self.cache, [token], missing, progress=False)
+            refs.update({v: self.cache.load_reference(token, v) for v in missing})
+        return refs
 
     def stack(self, loader, tokens) -> ScoringScene:
         """Stacked scenes of `tokens` along a new leading axis; None rows (padding) repeat a real scene."""
@@ -633,7 +815,11 @@ class ScoringStore:
         if all(np.shape(getattr(s, k)) == shapes[k] for s in scenes for k in _FIELDS):
             # Same sizes: a host-side numpy stack (what pdm.scene.stack_scenes gives, without the
             # round trip through device arrays); different sizes: stack_scenes pads them.
-            return ScoringScene(**{k: np.stack([getattr(s, k) for s in scenes]) for k in _FIELDS})
+            refs = {s.pdm_closed is None or tuple(sorted(s.pdm_closed)) for s in scenes}
+            pdmc = None
+            if len(refs) == 1 and first.pdm_closed is not None:
+                pdmc = {v: np.stack([s.pdm_closed[v] for s in scenes]) for v in first.pdm_closed}
+            return ScoringScene(**{k: np.stack([getattr(s, k) for s in scenes]) for k in _FIELDS}, pdm_closed=pdmc)
         return stack_scenes(scenes)
 
 

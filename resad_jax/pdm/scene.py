@@ -50,9 +50,13 @@ from resad_jax.pdm.constants import (  # noqa: F401  (re-exported: the names cal
     MAP_RADIUS,
     NUM_HISTORY_10HZ,
     NUM_OBS_STEPS,
+    NUM_POSES,
     STATE_DIM,
     STATIC_TYPES,
 )
+
+
+NUM_REFERENCE_POSES = NUM_POSES + 1  # PDM-Closed's poses at 10 Hz, t = 0 ... 4 s
 
 
 class SceneError(ValueError):
@@ -107,6 +111,11 @@ class ScoringScene:
       previous_ego [11] (t = -0.5, for EC).
     Human: human_trajectory [8, 3] (ego frame, t = 0.5 ... 4.0 s), has_human [] bool.
     origin [3]: the global rear-axle pose of the ego at t = 0 (float32; informational).
+    PDM-Closed reference (optional, model-independent, so computed once per scene and cached with it,
+      as NAVSIM's metric cache stores PDM-Closed's trajectory): pdm_closed = None, or a dict
+      {version: [41, 3]} of PDM-Closed's ego-frame poses at 10 Hz ranked with that version's metrics
+      (`pdm_closed.pdm_closed_poses`). `score.score_trajectories` uses the entry of its version instead
+      of simulating PDM-Closed inside the scoring program (the largest part of its compile).
     """
 
     area_polygons: Any
@@ -151,6 +160,7 @@ class ScoringScene:
     human_trajectory: Any
     has_human: Any
     origin: Any
+    pdm_closed: Any = None
 
     def validate(self) -> "ScoringScene":
         """Checks shapes, dtypes and mask consistency; raises SceneError naming the field."""
@@ -220,6 +230,14 @@ class ScoringScene:
                 raise SceneError(f"ScoringScene.{name}: expected an integer dtype, got {dt}")
         if T != NUM_OBS_STEPS:
             raise SceneError(f"ScoringScene.agent_boxes: expected {NUM_OBS_STEPS} time steps, got {T}")
+        if self.pdm_closed is not None:
+            if not isinstance(self.pdm_closed, dict) or not set(self.pdm_closed) <= {"v1", "v2"}:
+                raise SceneError("ScoringScene.pdm_closed: expected None or a dict {'v1' / 'v2': [41, 3] poses}")
+            for v, poses in self.pdm_closed.items():
+                got = tuple(np.shape(poses))
+                if got[-2:] != (NUM_REFERENCE_POSES, 3):
+                    raise SceneError(f"ScoringScene.pdm_closed[{v!r}]: expected trailing shape "
+                                     f"({NUM_REFERENCE_POSES}, 3), got {got}")
         cm = np.asarray(self.centerline_mask)
         if cm.ndim == 1:
             if cm.sum() < 2:
@@ -239,6 +257,16 @@ class ScoringScene:
             if not np.all(np.isfinite(np.asarray(getattr(self, name)))):
                 raise SceneError(f"ScoringScene.{name}: contains non-finite values")
         return self
+
+
+# The array fields (every field but the optional `pdm_closed` dict): what the builders fill, padding
+# changes and the disk cache stores per scene.
+ARRAY_FIELDS = tuple(f.name for f in dataclasses.fields(ScoringScene) if f.name != "pdm_closed")
+
+
+def with_pdm_closed(scene: ScoringScene, poses: dict | None) -> ScoringScene:
+    """`scene` carrying PDM-Closed's reference poses {version: [..., 41, 3]} (None: without)."""
+    return dataclasses.replace(scene, pdm_closed=None if poses is None else dict(poses))
 
 
 # --------------------------------------------------------------------------
@@ -1498,7 +1526,7 @@ def pad_scene(scene: ScoringScene, sizes: dict) -> ScoringScene:
     if all(new[k] == cur[k] for k in SIZE_FIELDS):
         return scene
     is_jax = isinstance(scene.area_polygons, jax.Array)
-    f = {k: np.asarray(getattr(scene, k)) for k in (fl.name for fl in dataclasses.fields(ScoringScene))}
+    f = {k: np.asarray(getattr(scene, k)) for k in ARRAY_FIELDS}
     P0, P1 = cur["max_polygons"], new["max_polygons"]
     V1, L1, A1, C1 = new["max_polygon_vertices"], new["max_lanes"], new["max_agents"], new["max_centerline_points"]
     BA0, BA1, BL0, BL1 = cur["max_area_edge_blocks"], new["max_area_edge_blocks"], cur["max_lane_edge_blocks"], new["max_lane_edge_blocks"]
@@ -1557,7 +1585,7 @@ def pad_scene(scene: ScoringScene, sizes: dict) -> ScoringScene:
         f[k] = _pad_to(f[k], axis, A1, fill)
     if is_jax:
         f = {k: jnp.asarray(v) for k, v in f.items()}
-    return ScoringScene(**f)
+    return ScoringScene(**f, pdm_closed=scene.pdm_closed)  # poses do not depend on the padding
 
 
 def common_sizes(scenes) -> dict:
@@ -1576,7 +1604,9 @@ def common_sizes(scenes) -> dict:
 def stack_scenes(scenes, sizes: Optional[dict] = None) -> ScoringScene:
     """Stacks scenes along a new leading axis (for vmap), first padding them (:func:`pad_scene`)
     to their common sizes (or to `sizes`, at least as large): scenes of different buckets stack,
-    and each scores as it would alone. numpy scenes give a numpy batch, otherwise jnp."""
+    and each scores as it would alone. numpy scenes give a numpy batch, otherwise jnp. The cached
+    PDM-Closed references (`pdm_closed`) stack when every scene has the same versions, else none is
+    kept."""
     scenes = list(scenes)
     if not scenes:
         raise SceneError("stack_scenes: no scenes")
@@ -1588,6 +1618,9 @@ def stack_scenes(scenes, sizes: Optional[dict] = None) -> ScoringScene:
         if target["grid_cell_capacity"] % target["grid_local_words"]:
             raise SceneError("stack_scenes: grid_cell_capacity must be a multiple of grid_local_words")
     scenes = [pad_scene(s, target) for s in scenes]
+    refs = {None if s.pdm_closed is None else tuple(sorted(s.pdm_closed)) for s in scenes}
+    if len(refs) > 1:  # some scenes lack a cached PDM-Closed reference: the scorer computes every one
+        scenes = [with_pdm_closed(s, None) for s in scenes]
     numpy_only = all(isinstance(x, np.ndarray) for s in scenes for x in jax.tree_util.tree_leaves(s))
     xp = np if numpy_only else jnp
     return jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *scenes)

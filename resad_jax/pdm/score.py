@@ -45,6 +45,12 @@ def reference_states(scene, version: str = "v1"):
     return simulate_poses(reference_poses(scene, version), scene.ego_state)
 
 
+def cached_reference_poses(scene, version: str):
+    """The scene's cached PDM-Closed poses `[41, 3]` for `version` (`ScoringScene.pdm_closed`), or None."""
+    refs = getattr(scene, "pdm_closed", None)
+    return None if refs is None else refs.get(version)
+
+
 def _as_reference_states(scene, pdm_closed_states, version):
     if pdm_closed_states is None:
         return reference_states(scene, version)
@@ -102,7 +108,9 @@ def score_trajectories(scene, trajectories, version: str = "v1", previous_trajec
         `previous_mask` `[K]` bool says which candidates have one.
       pdm_closed_states: PDM-Closed reference, `[41, 3]` ego-frame poses at 10 Hz (e.g. the
         fixture's `pdm_closed.poses_10hz`; simulated here) or, v1 only, `[41, 11]` already
-        simulated states; None: computed by :func:`reference_states` (PDM-Closed in jnp).
+        simulated states; None: the scene's cached poses (`scene.pdm_closed[version]`, see
+        `resad_jax.data.scoring`) when it carries them, else computed by :func:`reference_states`
+        (PDM-Closed in jnp, the largest part of a scoring program's compile).
     Returns:
       v1: dict of `[K]` float32: nc, dac, ep, ttc, c, pdms (+ ddc, weight 0, and raw progress in m).
       v2: nc, dac, ddc, tlc, ep, ttc, lk, hc, ec, epdms.
@@ -110,6 +118,8 @@ def score_trajectories(scene, trajectories, version: str = "v1", previous_trajec
     trajectories = jnp.asarray(trajectories, jnp.float32)
     if trajectories.ndim != 3 or trajectories.shape[-2:] != (8, 3):
         raise ValueError(f"trajectories: expected [K, 8, 3], got shape {trajectories.shape}")
+    if pdm_closed_states is None:
+        pdm_closed_states = cached_reference_poses(scene, version)
     if version == "v2":
         ref = None
         if pdm_closed_states is not None:
