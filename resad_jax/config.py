@@ -222,7 +222,11 @@ class TrainingConfig:
     min_learning_rate: float = 1e-6
     weight_decay: float = 1e-4
     warmup_epochs: float = 3.0
-    grad_clip_norm: float = 0.0  # 0 = off
+    grad_clip_norm: float = 0.0  # 0 = off; global-norm clip of the body's ("main") gradients
+    # Global-norm clip of the ranker's gradients (0 = off). Separate from grad_clip_norm: clipping the
+    # ranker at 1.0 cost 0.016-0.033 of val pick on the tiny recipe (TRAINING.md, "The in-training vs lab
+    # ranker gap").
+    ranker_grad_clip_norm: float = 0.0
     log_every_steps: int = 50
     checkpoint_every_steps: int = 1000
     keep_checkpoints: int = 3

@@ -260,7 +260,8 @@ def check_stages(config) -> None:
 
 
 def make_optimizer(config, params, plan: StepPlan) -> optax.GradientTransformation:
-    """AdamW + warm-up/cosine per stage group, global-norm clipping (training.grad_clip_norm > 0)."""
+    """AdamW + warm-up/cosine per stage group; global-norm clipping per group (training.grad_clip_norm
+    for the body, training.ranker_grad_clip_norm for the ranker; 0 = off)."""
     t = config.training
     s1, s2 = plan.diffusion_steps, plan.ranker_steps
     main = optax.adamw(_schedule(t.learning_rate, t.min_learning_rate, plan.warmup_steps, s1),
@@ -274,8 +275,33 @@ def make_optimizer(config, params, plan: StepPlan) -> optax.GradientTransformati
         "main": _gated(main, lambda c: c < s1),
         "ranker": _gated(ranker, (lambda c: c < s1 + s2) if joint else (lambda c: (c >= s1) & (c < s1 + s2))),
     }
-    chain = [optax.clip_by_global_norm(t.grad_clip_norm)] if t.grad_clip_norm > 0 else []
+    norms = {"main": t.grad_clip_norm, "ranker": t.ranker_grad_clip_norm}
+    chain = [clip_by_group_norm(norms, param_labels(params))] if any(v > 0 for v in norms.values()) else []
     return optax.chain(*chain, optax.multi_transform(groups, param_labels(params)))
+
+
+def clip_by_group_norm(max_norms: dict, labels) -> optax.GradientTransformation:
+    """Global-norm clipping per parameter group: the leaves labelled g (a tree like the gradients, as
+    `param_labels` gives) are scaled together so that their joint norm is at most max_norms[g];
+    groups with max_norms[g] <= 0 pass unchanged. Stateless (optax.EmptyState, as
+    optax.clip_by_global_norm, so checkpoints of either restore into the other)."""
+
+    def update(updates, state, params=None):
+        del params
+        flat, treedef = jax.tree_util.tree_flatten(updates)
+        labs = treedef.flatten_up_to(labels)
+        out = list(flat)
+        for group, max_norm in max_norms.items():
+            idx = [i for i, lab in enumerate(labs) if lab == group]
+            if max_norm <= 0 or not idx:
+                continue
+            norm = optax.tree.norm([flat[i] for i in idx])
+            scale = jnp.where(norm > max_norm, max_norm / jnp.maximum(norm, 1e-30), 1.0)
+            for i in idx:
+                out[i] = (flat[i] * scale).astype(flat[i].dtype)
+        return jax.tree_util.tree_unflatten(treedef, out), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
 @struct.dataclass

@@ -12,6 +12,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from resad_jax import training as T
@@ -332,3 +333,47 @@ def test_two_processes_equal_single():
     for a, b in zip(one["metrics"], two["metrics"]):
         for k in a:
             assert b[k] == pytest.approx(a[k], rel=1e-5, abs=1e-6), k
+
+
+def test_ranker_gradients_are_clipped_by_their_own_norm_only():
+    """training.grad_clip_norm clips the body; the ranker's gradients have their own clip
+    (ranker_grad_clip_norm, default off). Clipping the ranker with the body's 1.0 cost val pick on the
+    tiny recipe (TRAINING.md); before, one global-norm clip covered both."""
+    params = {"encoder": {"w": jnp.zeros(4)}, "ranker": {"w": jnp.zeros(4)}}
+    labels = T.param_labels(params)
+    g = {"encoder": {"w": jnp.full(4, 3.0)}, "ranker": {"w": jnp.full(4, 5.0)}}  # norms 6 and 10
+    out, _ = T.clip_by_group_norm({"main": 1.0, "ranker": 0.0}, labels).update(g, optax.EmptyState())
+    np.testing.assert_allclose(np.linalg.norm(out["encoder"]["w"]), 1.0, rtol=1e-6)
+    np.testing.assert_array_equal(out["ranker"]["w"], g["ranker"]["w"])
+    out, _ = T.clip_by_group_norm({"main": 100.0, "ranker": 2.0}, labels).update(g, optax.EmptyState())
+    np.testing.assert_array_equal(out["encoder"]["w"], g["encoder"]["w"])  # under its max: untouched
+    np.testing.assert_allclose(np.linalg.norm(out["ranker"]["w"]), 2.0, rtol=1e-6)
+    # One group: the same as optax's global-norm clip.
+    one = {"encoder": {"w": jnp.arange(4.0)}}
+    ref, _ = optax.clip_by_global_norm(1.5).update(one, optax.clip_by_global_norm(1.5).init(one))
+    got, _ = T.clip_by_group_norm({"main": 1.5}, T.param_labels(one)).update(one, optax.EmptyState())
+    np.testing.assert_allclose(got["encoder"]["w"], ref["encoder"]["w"], rtol=1e-6)
+
+    # Through make_optimizer: in the ranker stage, large gradients of changing scale move the ranker as
+    # if nothing were clipped (grad_clip_norm 1.0 vs effectively off), while the body is clipped.
+    plan = T.StepPlan(diffusion_steps=3, ranker_steps=3, warmup_steps=0)
+
+    def run(clip):
+        config = tiny_config(grad_clip_norm=clip)
+        tx = T.make_optimizer(config, params, plan)
+        state, p, ups = tx.init(params), params, []
+        for scale in (1.0, 50.0, 5.0, 50.0, 5.0, 20.0):  # 3 diffusion steps, then 3 ranker steps
+            grads = {"encoder": {"w": jnp.full(4, scale)}, "ranker": {"w": jnp.full(4, scale) * jnp.arange(1.0, 5.0)}}
+            u, state = tx.update(grads, state, p)
+            p = optax.apply_updates(p, u)
+            ups.append(u)
+        return ups
+
+    clipped, free = run(1.0), run(1e9)
+    for a, b in zip(clipped[3:], free[3:]):
+        np.testing.assert_allclose(a["ranker"]["w"], b["ranker"]["w"], rtol=1e-6, atol=1e-9)
+    assert np.abs(np.asarray(clipped[4]["ranker"]["w"])).max() > 0  # the ranker did move
+    # The body's gradients are still clipped: its [1, 50, 5]-scaled steps differ from unclipped Adam's.
+    assert not np.allclose(clipped[2]["encoder"]["w"], free[2]["encoder"]["w"], rtol=1e-3)
+    state_c = T.make_optimizer(tiny_config(grad_clip_norm=1.0), params, plan).init(params)
+    assert isinstance(state_c[0], optax.EmptyState)  # the state layout of optax.clip_by_global_norm

@@ -285,15 +285,24 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     names = training.ranker_metric_names(config)
     rows = []
     for overrides in variants:
-        cfg = config_lib.apply_overrides(config, overrides)
+        # "lab.warmup=N" (warm-up steps; default steps // 10) and "lab.clip=X" (global-norm clip; default
+        # none) set the lab's own optimizer, to compare it with the training's ranker stage.
+        lab = {o.split("=", 1)[0][4:]: float(o.split("=", 1)[1]) for o in overrides if o.startswith("lab.")}
+        unknown = set(lab) - {"warmup", "clip"}
+        if unknown:
+            raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip)")
+        cfg = config_lib.apply_overrides(config, [o for o in overrides if not o.startswith("lab.")])
         model = training.default_model(cfg)
         ctx = cache["context"]
         args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
                              c.get("agent_states"), c.get("agent_logits"))
         small = jax.tree.map(lambda x: jnp.asarray(x[:2]), ctx)
         rparams = Ranker(cfg).init(jax.random.PRNGKey(seed), *args(small, jnp.asarray(cache["candidates"][:2])))["params"]
-        sched = optax.warmup_cosine_decay_schedule(lr / 3, lr, max(steps // 10, 1), steps, 1e-6)
+        warm = int(lab.get("warmup", max(steps // 10, 1)))
+        sched = optax.warmup_cosine_decay_schedule(lr / 3 if warm else lr, lr, warm, steps, 1e-6)
         tx = optax.adamw(sched, weight_decay=cfg.training.weight_decay)
+        if lab.get("clip", 0) > 0:
+            tx = optax.chain(optax.clip_by_global_norm(lab["clip"]), tx)
         opt = tx.init(rparams)
 
         @jax.jit
