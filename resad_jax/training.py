@@ -686,10 +686,11 @@ def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, m
     path = Path(workdir) / (RANKER_CACHE_FILE if jax.process_count() == 1
                             else f"ranker_cache.p{jax.process_index()}.npz")
     # What the cached candidates depend on: everything but the ranker stage's length and the loop's
-    # bookkeeping (so a longer ranker stage or another ranker learning rate reuses the cache).
+    # bookkeeping (so a longer ranker stage, another ranker clip or selection weights reuse the cache).
     t = config.training
     key_config = dataclasses.replace(config, training=dataclasses.replace(
-        t, ranker_steps=0, eval_every_steps=0, log_every_steps=0, checkpoint_every_steps=0, keep_checkpoints=0),
+        t, ranker_steps=0, eval_every_steps=0, log_every_steps=0, checkpoint_every_steps=0, keep_checkpoints=0,
+        ranker_grad_clip_norm=0.0),
         ranker=dataclasses.replace(config.ranker, **{f"weight_{m}": 0.0 for m in
                                                      ("imitation", "nc", "dac", "ep", "ttc", "c", "ddc", "tlc", "lk")}))
     key = f"{config_lib.config_hash(key_config)}:{plan.diffusion_steps}"
