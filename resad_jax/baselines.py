@@ -111,7 +111,7 @@ def score_baselines(scenes, version: str = "v1") -> dict:
 # --------------------------------------------------------------------------
 
 
-def scoring_scenes(data_root, split: str, config, tokens=None):
+def scoring_scenes(data_root, split: str, config, tokens=None, references=True):
     """(tokens, iterator of host ScoringScenes) of a split: the one place that gets them here.
 
     The scene filter and loader are the evaluation's (`navsim.loader_from_config(config, split,
@@ -123,7 +123,7 @@ def scoring_scenes(data_root, split: str, config, tokens=None):
 
     config = config_lib.override(config, "data.data_root", str(data_root))
     toks = list(loader_from_config(config, split, train=False).tokens if tokens is None else tokens)
-    scenes = scoring_lib.scoring_scenes(config, split, toks, stack=False, progress=True)
+    scenes = scoring_lib.scoring_scenes(config, split, toks, stack=False, progress=True, references=references)
     return toks, iter(scenes)
 
 
@@ -172,7 +172,7 @@ def split_baselines(data_root, split: str, config, version: str = "v1", *, cache
         res["cached"] = True
         return res
     t0 = time.perf_counter()
-    toks, scenes = scoring_scenes(data_root, split, config)
+    toks, scenes = scoring_scenes(data_root, split, config, references=(version,))
     if scene_fn is not None:
         scenes = (scene_fn(t) for t in toks)
     per = {n: {} for n in NAMES}

@@ -271,7 +271,7 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     if data is None:
         from resad_jax.data.source import NavsimSource
 
-        data = NavsimSource(config)
+        data = NavsimSource(config, reference_versions=(version,))  # only this version's PDM-Closed
     sweep = sorted(set(int(k) for k in k_sweep)) if k_sweep else []
     if config.model.trajectory_head in ("mlp", "ego_mlp") and (k_infer != 1 or (sweep and sweep != [1])):
         print("[evaluate] the MLP head yields one candidate: using K_infer = 1", file=sys.stderr)

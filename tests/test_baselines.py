@@ -150,7 +150,7 @@ def test_split_cache_and_subset(tmp_path, monkeypatch):
     (root / "navsim_logs" / "test").mkdir(parents=True)
     (root / "navsim_logs" / "test" / "a.pkl").write_bytes(b"x")
     scenes = {f"t{i}": scene_from_json(_road(ego_v=float(i))) for i in range(3)}
-    monkeypatch.setattr(B, "scoring_scenes", lambda r, s, c, tokens=None: (list(scenes), iter(scenes.values())))
+    monkeypatch.setattr(B, "scoring_scenes", lambda r, s, c, tokens=None, references=True: (list(scenes), iter(scenes.values())))
     cfg = Config()
     res = B.split_baselines(root, "test", cfg, "v1", batch_size=2)
     assert not res["cached"] and res["tokens"] == ["t0", "t1", "t2"] and calls == [2, 2]

@@ -824,15 +824,17 @@ class ScoringStore:
 
 
 def scoring_scenes(config, split: str, tokens: Sequence[str] | None = None, *, cache_dir=None, train: bool = False,
-                   workers: int | None = None, progress: bool = True, stack: bool = True):
+                   workers: int | None = None, progress: bool = True, stack: bool = True,
+                   references: bool | Sequence[str] = True):
     """ScoringScenes of `tokens` (default: every scene) of `split`, read from the disk cache and built
     where missing (in parallel). Returns the stacked ScoringScene (`stack=True`) or a list.
 
     `train` picks the scene filter (data.train_scene_filter vs test_scene_filter); a token's scene is
-    the same either way."""
+    the same either way. `references`: as ScoringStore's (the PDM-Closed versions the scenes carry)."""
     loader = loader_from_config(config, split, train)
     tokens = list(loader.tokens if tokens is None else tokens)
-    store = ScoringStore(config, cache_dir, workers=workers, progress=progress, memory_items=0)
+    store = ScoringStore(config, cache_dir, workers=workers, progress=progress, memory_items=0,
+                         references=references)
     store.ensure(loader, tokens)
     scenes = [store.get(loader, t) for t in tokens]
     return stack_scenes(scenes) if stack else scenes

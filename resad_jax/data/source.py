@@ -41,7 +41,8 @@ def stage_needs_scoring(config, stage: str) -> bool:
 
 
 class NavsimSource:
-    def __init__(self, config, *, scoring_workers: int | None = None, progress: bool = True):
+    def __init__(self, config, *, scoring_workers: int | None = None, progress: bool = True,
+                 reference_versions=True):
         self.config = config
         root = Path(config.data.data_root)
         if not root.is_dir():
@@ -49,7 +50,10 @@ class NavsimSource:
                 f"data.data_root {root} does not exist; generate the synthetic default with "
                 f"`python -m resad_jax.data.synthetic --out {root}` or pass --data-root to a NAVSIM download")
         self._loaders = {}
-        self.scoring = ScoringStore(config, workers=scoring_workers, progress=progress)
+        # PDM-Closed references of the metric versions this source's consumer scores with (True: those of
+        # scoring.reference_versions(config), i.e. scoring.version and evaluation.version).
+        self.scoring = ScoringStore(config, workers=scoring_workers, progress=progress,
+                                    references=reference_versions)
         self.train_loader = self.loader(config.data.train_split, train=True)
         self.num_train_samples = len(self.train_loader.tokens)
         if self.num_train_samples == 0:
