@@ -83,7 +83,11 @@ class NavsimSource:
 
     # ---------------------------------------------------------------- scoring scenes
     def scoring_scene(self, split: str, token: str, train: bool = False):
-        return self.scoring.get(self.loader(split, train), token)
+        """One ScoringScene; the first call per split builds the split's missing cache entries and
+        PDM-Closed references in batches (rather than scene by scene)."""
+        loader = self.loader(split, train)
+        self.scoring.ensure(loader)
+        return self.scoring.get(loader, token)
 
     def stack_scoring(self, split: str, tokens, train: bool = False):
         """Stacked ScoringScenes of `tokens` (None = padding row, repeats a real scene). The first call
