@@ -66,8 +66,10 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     assert s["split"] == "test" and [r["k"] for r in s["k_sweep"]] == [1, 2] and "baselines" in s
     row = res["rows"][0]
     assert row["config"] == "toy_fake" and row["pdms"][0] == pytest.approx(s["score"])
+    assert row["gain"][0] == pytest.approx(s["score"] - s["p_m"])  # the pick's gain over P_m
     md = (out / "leaderboard.md").read_text()
     assert "toy_fake" in md and "PDM-Closed" in md and "stand still" in md and "worst.md" in md
+    assert "| pick - P_m |" in md
     csv = (out / "leaderboard.csv").read_text().splitlines()
     assert csv[0].startswith("config,seeds,n,pdms,pdms_ci95") and any(l.startswith("baseline:expert") for l in csv)
     worst = (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst.csv").read_text().splitlines()

@@ -13,7 +13,8 @@ Per run (config x seed) in `<out>/runs/<config name>_s<seed>/`:
 A run whose train.json says done and whose eval folders hold a summary is skipped, so the table
 can be built across several sessions. Then, in `<out>`:
   leaderboard.md / .csv   per config: mean and 95 % interval over seeds (t interval; one seed: no
-              interval) of PDMS, every v1 sub-metric, P_m, EPDMS, train time and steps; the
+              interval) of PDMS, every v1 sub-metric, P_m, pick - P_m (the selection's gain over a
+              random candidate, paired per seed), EPDMS, train time and steps; the
               baselines (resad_jax.baselines: same test scenes, same scorer); the worst ten scenes
               of each config's first seed linked
   k_sweep.png  PDMS of the pick, P_m and oracle best-of-K against K_infer, one colour per config
@@ -123,6 +124,9 @@ def aggregate(runs: list[dict]) -> list[dict]:
         for m in V1:
             row[m] = mean_ci([s.get("metrics", {}).get(m) for s in v1])
         row["p_m"] = mean_ci([s.get("p_m") for s in v1])
+        # The selection's gain over a random candidate, per seed (paired), then over seeds.
+        row["gain"] = mean_ci([s["score"] - s["p_m"] for s in v1 if s.get("score") is not None
+                               and s.get("p_m") is not None])
         row["epdms"] = mean_ci([s.get("score") for s in v2])
         for m in V2:
             row[f"v2_{m}"] = mean_ci([s.get("metrics", {}).get(m) for s in v2])
@@ -151,9 +155,9 @@ def _fmt(mc, digits=3):
 def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, split: str) -> tuple[Path, Path]:
     from resad_jax import baselines as B
 
-    cols = ["pdms"] + list(V1) + ["p_m", "epdms", "train_s", "steps"]
-    head = ["config", "seeds"] + [c.upper() if c not in ("p_m", "train_s", "steps") else
-                                  {"p_m": "P_m", "train_s": "train s", "steps": "steps"}[c] for c in cols]
+    cols = ["pdms"] + list(V1) + ["p_m", "gain", "epdms", "train_s", "steps"]
+    names = {"p_m": "P_m", "gain": "pick - P_m", "train_s": "train s", "steps": "steps"}
+    head = ["config", "seeds"] + [names.get(c, c.upper()) for c in cols]
     md = [f"Test split `{split}`: {rows[0]['scenes'] if rows else '?'} scenes; mean ± 95 % t interval over seeds "
           f"(one seed: no interval). Device: {device}.", "",
           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -168,7 +172,7 @@ def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, spli
         s1 = v1b["summary"][n] if v1b else {}
         s2 = v2b["summary"][n] if v2b else {}
         vals = [s1.get("pdms", float("nan"))] + [s1.get(m, float("nan")) for m in V1] + \
-            [float("nan"), s2.get("epdms", float("nan")), float("nan"), float("nan")]
+            [float("nan"), float("nan"), s2.get("epdms", float("nan")), float("nan"), float("nan")]
         md.append("| " + " | ".join([f"*{B.LABELS[n]}*", "-"] + [_fmt((v, float("nan"))) for v in vals]) + " |")
         csv.append(",".join([f"baseline:{n}", "", "0"] + [f"{v:.6g},nan" for v in vals] + [""]))
     if v1b:
