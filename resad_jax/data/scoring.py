@@ -67,7 +67,8 @@ from resad_jax.data.navsim import loader_from_config
 from resad_jax.pdm import constants as pdm_constants
 from resad_jax.pdm import pdm_closed as pdm_closed_lib
 from resad_jax.pdm import scene as pdm_scene
-from resad_jax.pdm.scene import ARRAY_FIELDS, NUM_REFERENCE_POSES, ScoringScene, scene_from_json, stack_scenes, with_pdm_closed
+from resad_jax.pdm.scene import (ARRAY_FIELDS, NUM_REFERENCE_POSES, ScoringScene, align_pdm_closed, scene_from_json,
+                                 stack_scenes, with_pdm_closed)
 
 SCORING_CACHE_VERSION = "scoring-v1"  # bump when the entry layout changes
 
@@ -255,14 +256,21 @@ def default_cache_root(config=None, cache_dir=None) -> Path:
 _CODE_HASH: list = []
 
 
+def _hash_files(files, with_names: bool = False) -> str:
+    h = hashlib.sha256()
+    for f in files:
+        if with_names:
+            h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _code_hash() -> str:
     """Hash of the bytes of the code that computes a ScoringScene (this module, pdm/scene.py, the
     constants it reads and resad_jax/geometry.py)."""
     if not _CODE_HASH:
-        h = hashlib.sha256()
-        for f in (Path(__file__), Path(pdm_scene.__file__), Path(pdm_constants.__file__), Path(geo.__file__)):
-            h.update(f.read_bytes())
-        _CODE_HASH.append(h.hexdigest()[:16])
+        _CODE_HASH.append(_hash_files((Path(__file__), Path(pdm_scene.__file__), Path(pdm_constants.__file__),
+                                       Path(geo.__file__))))
     return _CODE_HASH[0]
 
 
@@ -639,11 +647,8 @@ def _pdm_code_hash() -> str:
     """Hash of the bytes of the code PDM-Closed's reference depends on (every module of resad_jax/pdm
     and resad_jax/geometry.py)."""
     if not _PDM_CODE_HASH:
-        h = hashlib.sha256()
-        for f in sorted(Path(pdm_scene.__file__).parent.glob("*.py")) + [Path(geo.__file__)]:
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
-        _PDM_CODE_HASH.append(h.hexdigest()[:16])
+        files = sorted(Path(pdm_scene.__file__).parent.glob("*.py")) + [Path(geo.__file__)]
+        _PDM_CODE_HASH.append(_hash_files(files, with_names=True))
     return _PDM_CODE_HASH[0]
 
 
@@ -698,7 +703,7 @@ def build_references(cache: "ScoringCache", tokens, versions, *, progress: bool 
     """Computes and stores the PDM-Closed reference of every token (whose scene entry must be valid)
     lacking a valid one, for each of `versions`. Model independent: once per scene and version."""
     tokens = list(tokens)
-    rep = ReferenceReport(total=len(tokens), directory=str(cache.dir), versions=tuple(versions))
+    rep = ReferenceReport(total=len(tokens) * len(versions), directory=str(cache.dir), versions=tuple(versions))
     t0 = time.perf_counter()
     for v in versions:
         todo, stale = [], set()
@@ -730,7 +735,6 @@ def build_references(cache: "ScoringCache", tokens, versions, *, progress: bool 
                 bar.add(len(part))
         finally:
             bar.close()
-    rep.total = len(tokens) * len(versions)
     rep.seconds = time.perf_counter() - t0
     return rep
 
@@ -815,11 +819,7 @@ class ScoringStore:
         if all(np.shape(getattr(s, k)) == shapes[k] for s in scenes for k in _FIELDS):
             # Same sizes: a host-side numpy stack (what pdm.scene.stack_scenes gives, without the
             # round trip through device arrays); different sizes: stack_scenes pads them.
-            refs = {s.pdm_closed is None or tuple(sorted(s.pdm_closed)) for s in scenes}
-            pdmc = None
-            if len(refs) == 1 and first.pdm_closed is not None:
-                pdmc = {v: np.stack([s.pdm_closed[v] for s in scenes]) for v in first.pdm_closed}
-            return ScoringScene(**{k: np.stack([getattr(s, k) for s in scenes]) for k in _FIELDS}, pdm_closed=pdmc)
+            return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *align_pdm_closed(scenes))
         return stack_scenes(scenes)
 
 

@@ -269,6 +269,14 @@ def with_pdm_closed(scene: ScoringScene, poses: dict | None) -> ScoringScene:
     return dataclasses.replace(scene, pdm_closed=None if poses is None else dict(poses))
 
 
+def align_pdm_closed(scenes) -> list:
+    """`scenes` as they stack: their cached PDM-Closed references kept when every scene has the same
+    versions, else dropped from all (the scorer then computes every one)."""
+    scenes = list(scenes)
+    refs = {None if s.pdm_closed is None else tuple(sorted(s.pdm_closed)) for s in scenes}
+    return scenes if len(refs) <= 1 else [with_pdm_closed(s, None) for s in scenes]
+
+
 # --------------------------------------------------------------------------
 # Host-side geometry (float64 numpy, vectorized over sets of polygons)
 # --------------------------------------------------------------------------
@@ -1617,10 +1625,7 @@ def stack_scenes(scenes, sizes: Optional[dict] = None) -> ScoringScene:
                 target[k] = max(target[k], int(v))
         if target["grid_cell_capacity"] % target["grid_local_words"]:
             raise SceneError("stack_scenes: grid_cell_capacity must be a multiple of grid_local_words")
-    scenes = [pad_scene(s, target) for s in scenes]
-    refs = {None if s.pdm_closed is None else tuple(sorted(s.pdm_closed)) for s in scenes}
-    if len(refs) > 1:  # some scenes lack a cached PDM-Closed reference: the scorer computes every one
-        scenes = [with_pdm_closed(s, None) for s in scenes]
+    scenes = align_pdm_closed([pad_scene(s, target) for s in scenes])
     numpy_only = all(isinstance(x, np.ndarray) for s in scenes for x in jax.tree_util.tree_leaves(s))
     xp = np if numpy_only else jnp
     return jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *scenes)
