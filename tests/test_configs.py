@@ -54,3 +54,26 @@ def test_plug_and_play_transfuser():
         assert f["model.trajectory_head"] == "mlp" and not f["ranker.enabled"] and not f["residual.use_perturbation"]
         assert (f["model.residual_modelling"], f["residual.use_prnorm"]) == (trm, prn)
         assert f["training.num_modes"] == 1 and f["evaluation.k_infer"] == 1
+
+
+def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
+    """The leaderboard's rows on data/bench (configs/bench_*.py) are the benchmark recipe with the
+    ablation switches flipped; the Transfuser rows also keep the recipe's step budget and learning rate."""
+    recipe = _flat(C.load_config(CONFIGS / "resad_bench.py"))
+    ladder = {"bench_m0_base.py": (False, False, False, False), "bench_m1_ranker.py": (False, False, False, True),
+              "bench_m2_trm.py": (True, False, False, True), "bench_m3_prnorm.py": (True, True, False, True)}
+    for name, values in ladder.items():
+        f = _flat(C.load_config(CONFIGS / name))
+        assert tuple(f[k] for k in SWITCHES) == values, name
+        assert {k for k in f if f[k] != recipe[k]} - {"name"} <= set(SWITCHES), name
+    for name, (trm, prn) in {"bench_transfuser.py": (False, False), "bench_transfuser_trm.py": (True, False),
+                             "bench_transfuser_trm_prnorm.py": (True, True)}.items():
+        f = _flat(C.load_config(CONFIGS / name))
+        assert f["model.trajectory_head"] == "mlp" and f["training.num_modes"] == 1, name
+        assert (f["model.residual_modelling"], f["residual.use_prnorm"]) == (trm, prn), name
+        for k in ("data.data_root", "training.max_steps", "training.learning_rate", "training.warmup_epochs",
+                  "data.batch_size", "model.d_model"):
+            assert f[k] == recipe[k], (name, k)
+    mlp = _flat(C.load_config(CONFIGS / "bench_ego_status_mlp.py"))
+    assert mlp["model.trajectory_head"] == "ego_mlp" and mlp["data.data_root"] == recipe["data.data_root"]
+    assert mlp["training.max_steps"] == recipe["training.max_steps"] and mlp["data.val_split"] == "val"

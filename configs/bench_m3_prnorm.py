@@ -1,0 +1,7 @@
+"""Paper ablation m3 (see configs/ablations.py) on the CPU benchmark recipe (configs/resad_bench.py)."""
+
+from configs import ablations, resad_bench
+
+
+def get_config():
+    return ablations.component(resad_bench.get_config(), "m3_prnorm")
