@@ -38,6 +38,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from resad_jax import config as config_lib
+from resad_jax.data import scoring as scoring_lib
+from resad_jax.data.navsim import loader_from_config, read_log
+from resad_jax.pdm.pdm_closed import pdm_closed_poses
+from resad_jax.pdm.scene import stack_scenes
+from resad_jax.pdm.score import cached_reference_poses, score_trajectories
+from resad_jax.residual import inertial_reference
+
 NAMES = ("stand_still", "constant_velocity", "constant_velocity_heading", "expert", "pdm_closed")
 LABELS = {"stand_still": "stand still", "constant_velocity": "constant velocity (inertial reference)",
           "constant_velocity_heading": "constant velocity, heading held", "expert": "logged expert (GT)",
@@ -55,8 +63,6 @@ def stand_still(scene):
 
 
 def constant_velocity(scene):
-    from resad_jax.residual import inertial_reference
-
     v = jnp.asarray(scene.ego_state[3:5], jnp.float32)
     xy = inertial_reference(v, _times())
     speed = jnp.hypot(v[0], v[1])
@@ -87,9 +93,6 @@ def baseline_trajectories(scene, reference_poses_10hz):
 
 def score_scene(scene, version: str = "v1"):
     """Scores of the NAMES baselines in one scene: dict metric -> [5] (see score.score_trajectories)."""
-    from resad_jax.pdm.pdm_closed import pdm_closed_poses
-    from resad_jax.pdm.score import cached_reference_poses, score_trajectories
-
     ref = cached_reference_poses(scene, version)  # from the scoring cache when the scene carries it
     if ref is None:
         ref = pdm_closed_poses(scene, version)
@@ -117,10 +120,6 @@ def scoring_scenes(data_root, split: str, config, tokens=None, references=True):
     The scene filter and loader are the evaluation's (`navsim.loader_from_config(config, split,
     train=False)`); the scenes come from the persistent scoring-scene cache
     (`data.scoring.scoring_scenes`: read from disk, built in parallel where missing)."""
-    from resad_jax import config as config_lib
-    from resad_jax.data import scoring as scoring_lib
-    from resad_jax.data.navsim import loader_from_config
-
     config = config_lib.override(config, "data.data_root", str(data_root))
     toks = list(loader_from_config(config, split, train=False).tokens if tokens is None else tokens)
     scenes = scoring_lib.scoring_scenes(config, split, toks, stack=False, progress=True, references=references)
@@ -161,9 +160,6 @@ def split_baselines(data_root, split: str, config, version: str = "v1", *, cache
     Returns dict(split, version, score_key, tokens [S], scores {name: {metric: [S]}}, summary {name:
     {metric: mean}}, scenes, seconds, cache (path), cached (bool)).
     """
-    from resad_jax import config as config_lib
-    from resad_jax.pdm.scene import stack_scenes
-
     if version != config.scoring.version:
         config = config_lib.override(config, "scoring.version", version)
     path = cache_path(data_root, split, config, version, cache_dir)
@@ -281,8 +277,6 @@ def bootstrap_mean_ci(values, n_boot: int = 2000, seed: int = 0, groups=None, al
 def main(argv=None) -> int:
     import argparse
 
-    from resad_jax import config as config_lib
-
     p = argparse.ArgumentParser(prog="python -m resad_jax.baselines", description="Score the baselines on a split.")
     p.add_argument("--data-root", required=True)
     p.add_argument("--split", default="test")
@@ -308,8 +302,6 @@ def main(argv=None) -> int:
 
 def scene_logs(data_root, tokens) -> list:
     """Log name of each token (from the log pickles' frames; '' when unknown)."""
-    from resad_jax.data.navsim import read_log
-
     where = {}
     for p in sorted(Path(data_root).glob("navsim_logs/*/*.pkl")):
         for f in read_log(p):

@@ -6,7 +6,7 @@ agent: 4 linear layers of 512 with ReLU, L1 loss on the poses, Adam lr 1e-4. Her
 `model.d_model` (the config sets 512) and the loss is the project's trajectory + heading loss
 (`training.compute_losses`, MLP branch: metres without PRNorm, the raw trajectory without TRM).
 
-`EgoStatusMLPModel` follows the model adapter API of `resad_jax.training` (like `ResADModel`), so
+`EgoStatusMLPModel` follows the model adapter API of `resad_jax.model_adapter` (like `ResADModel`), so
 train.py, checkpoints, evaluate.py and the leaderboard treat it like any config
 (`configs/ego_status_mlp.py`, `model.trajectory_head="ego_mlp"`). Its context has no perception: the
 auxiliary agent / BEV outputs are zeros of the target shapes and their loss weights are 0 in the
@@ -18,6 +18,8 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from resad_jax.residual import inertial_reference
 
 
 class EgoStatusMLP(nn.Module):
@@ -66,8 +68,6 @@ class EgoStatusMLPModel:
     def sample(self, variables, context, ego_status, key, num_modes, num_steps, prnorm):
         traj = context["mlp"]
         if self.config.model.residual_modelling:
-            from resad_jax.residual import inertial_reference
-
             ref = inertial_reference(ego_status[:, 4:6])
             traj = jnp.concatenate([traj[..., :2] + ref, traj[..., 2:]], -1)
         else:

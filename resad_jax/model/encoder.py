@@ -48,7 +48,7 @@ import numpy as np
 import flax.linen as nn
 
 from resad_jax.config import Config
-from resad_jax.model.resnet import ResNet, stage_widths
+from resad_jax.model.resnet import ResNet, _to_numpy, import_torch_resnet, stage_widths
 
 CONTEXT_KEYS = ("bev_feature", "agent_tokens", "ego_token", "scene_tokens", "ego_status", "agent_states",
                 "agent_logits", "bev_semantic_logits")
@@ -518,8 +518,6 @@ def import_torch_transfuser(state_dict: Mapping[str, Any], config: Config, prefi
     Returns {"params", "batch_stats"} (float32 numpy). Raises KeyError naming a missing key and
     ValueError naming a key whose shape does not fit `config`.
     """
-    from resad_jax.model.resnet import _to_numpy, import_torch_resnet
-
     sd = {k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}
 
     def get(key):

@@ -55,6 +55,7 @@ import flax.linen as nn
 from resad_jax import diffusion as diffusion_lib
 from resad_jax import residual as residual_lib
 from resad_jax.config import Config
+from resad_jax.model import encoder as encoder_lib
 from resad_jax.model.decoder import DiffusionDecoder
 from resad_jax.model.ranker import Ranker, selection_score
 
@@ -120,8 +121,6 @@ class ResAD(nn.Module):
     train: bool = False
 
     def setup(self):
-        from resad_jax.model import encoder as encoder_lib  # owned by the encoder helper
-
         c = self.config
         self.encoder = encoder_lib.TransfuserEncoder(c)
         if c.model.trajectory_head == "diffusion":
