@@ -1,7 +1,7 @@
 """Train ResAD: `python train.py --config configs/resad_tiny.py --workdir runs/tiny`.
 
 Thin entry point: parses flags, builds the config, optionally joins a multi-host run, and calls
-`resad_jax.training.train_and_evaluate(config, workdir)`. A rerun in the same workdir resumes.
+`resad_jax.experiment.train_and_evaluate(config, workdir)`. A rerun in the same workdir resumes.
 """
 
 import argparse
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
                       process_id=args.process_id)
         jax.distributed.initialize(**kw)
     from resad_jax import config as config_lib
-    from resad_jax import training
+    from resad_jax import experiment
 
     overrides = list(args.set)
     if args.data_root:
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     if args.export and os.path.exists(args.export) and not args.overwrite:
         print(f"train.py: export folder {args.export} exists; pass --overwrite to replace it", file=sys.stderr)
         return 2
-    result = training.train_and_evaluate(config, args.workdir, progress=not args.no_progress)
+    result = experiment.train_and_evaluate(config, args.workdir, progress=not args.no_progress)
     if args.export and jax.process_index() == 0:
         from resad_jax import checkpoint
 

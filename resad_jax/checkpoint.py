@@ -18,22 +18,36 @@ An export (`export(...)`) is a self-contained inference checkpoint folder:
     E/config.json  the resolved training config (resad_jax.config.to_json)
     E/export.json  code version, step, config hash, validation score, PRNorm stats (readable)
 
-`export` refuses to write into an existing folder unless `overwrite=True`.
+`export` refuses to write into an existing folder unless `overwrite=True`. `load_for_inference`
+reads an export or a training workdir back (what evaluation and the benchmarks plan with).
+
+Layering: this module imports only downward (config, residual, the train state `resad_jax.state`,
+the model factory `resad_jax.model_adapter.default_model`); training and evaluation import it. The
+command line is `resad_jax.export` (`python -m resad_jax.export --workdir W --out E`; the old
+`python -m resad_jax.checkpoint export ...` still works for one release).
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 import shutil
 import subprocess
+import sys
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+import resad_jax
 from resad_jax import config as config_lib
+from resad_jax import model_adapter
+from resad_jax import state as state_lib
+from resad_jax.residual import PRNormStats
 
 
 class CheckpointMismatchError(ValueError):
@@ -206,8 +220,6 @@ class CheckpointManager:
 
 def code_version() -> str:
     """`resad_jax <version> (<git sha>[+dirty])`, the git part when the package is a git checkout."""
-    import resad_jax
-
     version = getattr(resad_jax, "__version__", "0")
     root = Path(__file__).resolve().parent.parent
     try:
@@ -276,18 +288,65 @@ def load_export(path: str | Path, target=None):
     return config, tree, info
 
 
+# --------------------------------------------------------------------------
+# Loading for inference (an export or a training workdir)
+# --------------------------------------------------------------------------
+
+
+def _abstract_variables(config, model):
+    return jax.eval_shape(lambda k: model.init(config, k), jax.random.PRNGKey(0))
+
+
+def _prnorm_target(config):
+    t = config.model.num_poses
+    z = jax.ShapeDtypeStruct((t, 2), jnp.float32)
+    return PRNormStats(r_min=z, r_max=z, gamma=float(config.residual.gamma), eps=float(config.residual.eps))
+
+
+def load_for_inference(path, model_factory=None):
+    """(config, variables {"params", "batch_stats"}, prnorm, info) from an export or a training workdir.
+
+    A workdir gives its best checkpoint (highest validation score) or else its latest. Restores are
+    strict: a checkpoint that does not match the model built from its config raises
+    CheckpointMismatchError listing the missing / unexpected / mismatched keys.
+    """
+    path = Path(path)
+    if is_export(path):
+        config = config_lib.from_json((path / "config.json").read_text())
+        model = (model_factory or model_adapter.default_model)(config)
+        abstract = _abstract_variables(config, model)
+        target = {"params": abstract["params"], "batch_stats": abstract.get("batch_stats") or {},
+                  "prnorm": _prnorm_target(config)}
+        _, tree, info = load_export(path, target)
+        info = dict(info, source="export", path=str(path))
+        return config, {"params": tree["params"], "batch_stats": tree["batch_stats"]}, tree["prnorm"], info
+    if (path / "config.json").is_file() and ((path / "checkpoints").is_dir() or (path / "best").is_dir()):
+        config = config_lib.from_json((path / "config.json").read_text())
+        model = (model_factory or model_adapter.default_model)(config)
+        target = state_lib.abstract_train_state(config, model)
+        mgr = CheckpointManager(path, max(config.training.keep_checkpoints, 1))
+        try:
+            best = mgr.best_step() is not None
+            state, _, meta = mgr.restore(target, best=best)
+        finally:
+            mgr.close()
+        info = dict(meta, source="workdir-best" if best else "workdir-latest", path=str(path),
+                    code_version=code_version(), config_hash=config_lib.config_hash(config))
+        return config, {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm, info
+    raise FileNotFoundError(f"{path}: neither an exported checkpoint (export.json, variables/, config.json) "
+                            f"nor a training workdir (config.json + checkpoints/)")
+
+
 def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bool = False, model_factory=None) -> Path:
     """Exports the best (default when a validation ran, else the latest) train state of `workdir`."""
-    from resad_jax import evaluation
-
     workdir = Path(workdir)
     if Path(out).exists() and not overwrite:
         raise FileExistsError(f"export folder {out} already exists; pass --overwrite (overwrite=True) to replace it")
-    config, variables, prnorm, info = evaluation.load_for_inference(workdir, model_factory)
+    config, variables, prnorm, info = load_for_inference(workdir, model_factory)
     if best is False:
         mgr = CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
         try:
-            target = evaluation._abstract_train_state(config, (model_factory or _default_model)(config))
+            target = state_lib.abstract_train_state(config, (model_factory or model_adapter.default_model)(config))
             state, _, info = mgr.restore(target)
         finally:
             mgr.close()
@@ -296,33 +355,28 @@ def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bo
                   score=info.get("score"), extra={"source": str(workdir)}, overwrite=overwrite)
 
 
-def _default_model(config):
-    from resad_jax import training
+# --------------------------------------------------------------------------
+# Names that moved (importable from here for one release)
+# --------------------------------------------------------------------------
 
-    return training.default_model(config)
+_MOVED = {"main": "resad_jax.export", "_default_model": "resad_jax.model_adapter"}
 
 
-def main(argv=None) -> int:
-    """`python -m resad_jax.checkpoint export --workdir W --out E [--latest] [--overwrite]`."""
-    import argparse
-    import sys
-
-    p = argparse.ArgumentParser(description="Export an inference checkpoint from a training workdir.")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    e = sub.add_parser("export")
-    e.add_argument("--workdir", required=True)
-    e.add_argument("--out", required=True)
-    e.add_argument("--latest", action="store_true", help="the latest checkpoint instead of the best")
-    e.add_argument("--overwrite", action="store_true")
-    args = p.parse_args(argv)
-    try:
-        path = export_from_workdir(args.workdir, args.out, best=False if args.latest else None, overwrite=args.overwrite)
-    except (FileExistsError, FileNotFoundError, CheckpointMismatchError) as err:
-        print(f"export: {err}", file=sys.stderr)
-        return 2
-    print(f"exported {path}")
-    return 0
+def __getattr__(name):
+    """The moved names, from their new modules with a DeprecationWarning (PEP 562)."""
+    if name in _MOVED:
+        new = "default_model" if name == "_default_model" else name
+        warnings.warn(f"{__name__}.{name} moved to {_MOVED[name]}.{new}; this alias goes away in the next release",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(_MOVED[name]), new)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # The old command, `python -m resad_jax.checkpoint export --workdir W --out E ...`, for one release.
+    # Only when run as a program (never on import), so not an import edge of this module.
+    from resad_jax.export import main
+
+    warnings.warn("`python -m resad_jax.checkpoint export` is now `python -m resad_jax.export`",
+                  DeprecationWarning, stacklevel=1)
+    raise SystemExit(main(sys.argv[1:]))

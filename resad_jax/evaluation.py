@@ -1,6 +1,11 @@
 """Evaluation: plan every scene of a split, score it with the jnp PDM scorer, write tables and pictures.
 
-`evaluate.py` calls :func:`main`; training's periodic validation calls :func:`validate`.
+`evaluate.py` (the command line) calls :func:`evaluate`; the training loop's periodic validation
+(`resad_jax.experiment`) calls :func:`validate`. Checkpoints are read by
+`resad_jax.checkpoint.load_for_inference`; the model comes from `resad_jax.model_adapter.default_model`
+and the candidates are scored by `resad_jax.pdm.score.score_candidates`. This module imports neither
+`training` nor `experiment` and parses no arguments; old names that moved are still importable from
+here for one release, with a DeprecationWarning (`__getattr__` at the end).
 
 Per batch one jitted program encodes, samples K candidates (DDIM), ranks them, and scores *all* K
 candidates with the PDM scorer (vmapped over the batch). The pick's sub-scores are read at the
@@ -22,19 +27,29 @@ planned or scored is refused unless --allow-incomplete.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
+import importlib
+import importlib.util
 import json
+import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
+from resad_jax import baselines as B
+from resad_jax import checkpoint as ckpt_lib
 from resad_jax import compile_cache
 from resad_jax import config as config_lib
+from resad_jax import model_adapter
+from resad_jax import viz
+from resad_jax.data import source as source_lib
+from resad_jax.pdm import score as pdm_score
+from resad_jax.pdm import tables
 
 SCORE_NAME = {"v1": "PDMS", "v2": "EPDMS"}
 SCORE_KEY = {"v1": "pdms", "v2": "epdms"}
@@ -45,92 +60,16 @@ class IncompleteSplitError(RuntimeError):
 
 
 # --------------------------------------------------------------------------
-# Loading a checkpoint for inference
-# --------------------------------------------------------------------------
-
-
-def _abstract_variables(config, model):
-    return jax.eval_shape(lambda k: model.init(config, k), jax.random.PRNGKey(0))
-
-
-def _prnorm_target(config):
-    from resad_jax.residual import PRNormStats
-
-    t = config.model.num_poses
-    z = jax.ShapeDtypeStruct((t, 2), jnp.float32)
-    return PRNormStats(r_min=z, r_max=z, gamma=float(config.residual.gamma), eps=float(config.residual.eps))
-
-
-def load_for_inference(path, model_factory=None):
-    """(config, variables {"params", "batch_stats"}, prnorm, info) from an export or a training workdir.
-
-    A workdir gives its best checkpoint (highest validation score) or else its latest. Restores are
-    strict: a checkpoint that does not match the model built from its config raises
-    CheckpointMismatchError listing the missing / unexpected / mismatched keys.
-    """
-    from resad_jax import checkpoint as ckpt_lib
-    from resad_jax import training
-
-    path = Path(path)
-    if ckpt_lib.is_export(path):
-        config = config_lib.from_json((path / "config.json").read_text())
-        model = (model_factory or training.default_model)(config)
-        abstract = _abstract_variables(config, model)
-        target = {"params": abstract["params"], "batch_stats": abstract.get("batch_stats") or {},
-                  "prnorm": _prnorm_target(config)}
-        _, tree, info = ckpt_lib.load_export(path, target)
-        info = dict(info, source="export", path=str(path))
-        return config, {"params": tree["params"], "batch_stats": tree["batch_stats"]}, tree["prnorm"], info
-    if (path / "config.json").is_file() and ((path / "checkpoints").is_dir() or (path / "best").is_dir()):
-        config = config_lib.from_json((path / "config.json").read_text())
-        model = (model_factory or training.default_model)(config)
-        target = _abstract_train_state(config, model)
-        mgr = ckpt_lib.CheckpointManager(path, max(config.training.keep_checkpoints, 1))
-        try:
-            best = mgr.best_step() is not None
-            state, _, meta = mgr.restore(target, best=best)
-        finally:
-            mgr.close()
-        info = dict(meta, source="workdir-best" if best else "workdir-latest", path=str(path),
-                    code_version=ckpt_lib.code_version(), config_hash=config_lib.config_hash(config))
-        return config, {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm, info
-    raise FileNotFoundError(f"{path}: neither an exported checkpoint (export.json, variables/, config.json) "
-                            f"nor a training workdir (config.json + checkpoints/)")
-
-
-def _abstract_train_state(config, model):
-    from resad_jax import training
-
-    plan = training.make_step_plan(config, 1)
-
-    def build(k):
-        state, _ = training.create_train_state(config, _zeros_prnorm(config), plan, model, key=k)
-        return state
-
-    return jax.eval_shape(build, jax.random.PRNGKey(0))
-
-
-def _zeros_prnorm(config):
-    from resad_jax.residual import PRNormStats
-
-    t = config.model.num_poses
-    return PRNormStats(r_min=jnp.zeros((t, 2)), r_max=jnp.ones((t, 2)), gamma=float(config.residual.gamma),
-                       eps=float(config.residual.eps))
-
-
-# --------------------------------------------------------------------------
 # Plan + score
 # --------------------------------------------------------------------------
 
 
 def make_plan_and_score(config, model, num_modes: int, num_steps: int, version: str):
     """jit((variables, features, scoring, prnorm, key) -> (plan outputs, candidate scores dict [B, K]))."""
-    from resad_jax.training import score_candidates
-
     def fn(variables, features, scoring, prnorm, key):
         ctx, _ = model.encode(variables, features, train=False, key=None)
         out = model.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
-        scores = score_candidates(scoring, out["candidates"], version)
+        scores = pdm_score.score_candidates(scoring, out["candidates"], version)
         keep = {k: out[k] for k in ("trajectory", "index", "scores", "candidates", "references") if k in out}
         return keep, scores
 
@@ -210,9 +149,7 @@ def k_sweep_table(cand_score: np.ndarray, sel_score: np.ndarray, ks) -> list[dic
 
 def validate(config, variables, prnorm, data, model=None) -> dict:
     """Mean validation score on data.val_split (training.eval_max_scenes scenes, 0 = all), all processes."""
-    from resad_jax import training
-
-    model = model or training.default_model(config)
+    model = model or model_adapter.default_model(config)
     e = config.evaluation
     res = run_split(config, variables, prnorm, data, config.data.val_split, model=model, num_modes=e.k_infer,
                     num_steps=e.num_steps, version=e.version, batch_size=e.batch_size,
@@ -222,8 +159,6 @@ def validate(config, variables, prnorm, data, model=None) -> dict:
     total = np.array([np.nansum(vals), np.sum(np.isfinite(vals)), np.nansum(res["cand_score"])
                       if res["cand_score"].size else 0.0, np.sum(np.isfinite(res["cand_score"]))], np.float64)
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         total = np.asarray(multihost_utils.process_allgather(total)).sum(0)
     n = max(total[1], 1.0)
     return {"score": float(total[0] / n), "p_m": float(total[2] / max(total[3], 1.0)), "scenes": int(total[1])}
@@ -250,12 +185,8 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     the same scorer (computed once per split and cached beside the dataset); in summary["baselines"].
     Returns the summary dict.
     """
-    from resad_jax import checkpoint as ckpt_lib
-    from resad_jax import training
-    from resad_jax.pdm import tables
-
     t0 = time.perf_counter()
-    config, variables, prnorm, info = load_for_inference(checkpoint, model_factory)
+    config, variables, prnorm, info = ckpt_lib.load_for_inference(checkpoint, model_factory)
     if data_root:
         config = config_lib.override(config, "data.data_root", str(data_root))
     e = config.evaluation
@@ -266,12 +197,10 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     batch_size = int(batch_size or e.batch_size)
     if version != config.scoring.version:
         config = config_lib.override(config, "scoring.version", version)
-    model = (model_factory or training.default_model)(config)
+    model = (model_factory or model_adapter.default_model)(config)
     compile_cache.enable(config)
     if data is None:
-        from resad_jax.data.source import NavsimSource
-
-        data = NavsimSource(config, reference_versions=(version,))  # only this version's PDM-Closed
+        data = source_lib.NavsimSource(config, reference_versions=(version,))  # only this version's PDM-Closed
     sweep = sorted(set(int(k) for k in k_sweep)) if k_sweep else []
     if config.model.trajectory_head in ("mlp", "ego_mlp") and (k_infer != 1 or (sweep and sweep != [1])):
         print("[evaluate] the MLP head yields one candidate: using K_infer = 1", file=sys.stderr)
@@ -320,8 +249,6 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         "seconds": round(time.perf_counter() - t0, 2),
     }
     if sweep:
-        from resad_jax import viz
-
         table = k_sweep_table(cand, sel, sweep)
         lines = ["k_infer,score,p_m,oracle"] + [f"{r['k']},{r['score']:.6f},{r['p_m']:.6f},{r['oracle']:.6f}"
                                                 for r in table]
@@ -341,8 +268,6 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
 def split_baselines_for(config, data, split, version, tokens, progress=False) -> dict:
     """The baselines' mean sub-scores on `tokens` of `split` (resad_jax.baselines, cached per split):
     {name: {metric: mean}}, plus "_cache" (the cache file) and "_scenes"."""
-    from resad_jax import baselines as B
-
     scene_fn = getattr(data, "scoring_scene", None)
     cache_dir = Path(config.data.cache_dir) / "baselines" if config.data.cache_dir else None
     root = Path(config.data.data_root)
@@ -357,15 +282,10 @@ def split_baselines_for(config, data, split, version, tokens, progress=False) ->
 
 
 def os_access_writable(path: Path) -> bool:
-    import os
-
     return os.access(path, os.W_OK)
 
 
 def _render(folder: Path, kept, data, split, version, overwrite) -> list[str]:
-    from resad_jax import viz
-    from resad_jax.pdm.scene import ScoringScene  # noqa: F401  (type of k["scoring"])
-
     written = []
     for k in kept:
         tok = k["token"]
@@ -387,54 +307,38 @@ def _render(folder: Path, kept, data, split, version, overwrite) -> list[str]:
     return written
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description="Evaluate a ResAD checkpoint with the jnp PDM scorer.")
-    p.add_argument("--checkpoint", required=True, help="an exported checkpoint folder or a training workdir")
-    p.add_argument("--data-root", default=None, help="NAVSIM-format dataset root (default: the checkpoint config's)")
-    p.add_argument("--split", default=None, help="split name (default: data.test_split)")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--k-infer", type=int, default=None, help="candidates per scene (default evaluation.k_infer)")
-    p.add_argument("--steps", type=int, default=None, help="DDIM steps (default evaluation.num_steps)")
-    p.add_argument("--version", choices=("v1", "v2"), default=None, help="PDMS (v1) or EPDMS (v2)")
-    p.add_argument("--k-sweep", default=None, help="comma-separated K_infer values, e.g. 1,2,5,10,20")
-    p.add_argument("--render", type=int, default=0, help="write BEV + front-camera pictures for N scenes")
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--max-scenes", type=int, default=0, help="only the first N scenes (needs --allow-incomplete)")
-    p.add_argument("--allow-incomplete", action="store_true")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-baselines", action="store_true",
-                   help="do not score the baselines (stand still, constant velocity, expert, PDM-Closed) beside it")
-    return p
+# --------------------------------------------------------------------------
+# Names that moved (importable from here for one release)
+# --------------------------------------------------------------------------
+
+_MOVED = {"load_for_inference": ("resad_jax.checkpoint", "load_for_inference"),
+          "_abstract_variables": ("resad_jax.checkpoint", "_abstract_variables"),
+          "_prnorm_target": ("resad_jax.checkpoint", "_prnorm_target"),
+          "_abstract_train_state": ("resad_jax.state", "abstract_train_state"),
+          "_zeros_prnorm": ("resad_jax.state", "zeros_prnorm")}
+_CLI = ("main", "build_parser")  # the command line, now in the repository's evaluate.py
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    sweep = [int(x) for x in args.k_sweep.split(",") if x.strip()] if args.k_sweep else None
-    try:
-        summary = evaluate(args.checkpoint, args.out, data_root=args.data_root, split=args.split,
-                           k_infer=args.k_infer, num_steps=args.steps, version=args.version, k_sweep=sweep,
-                           render=args.render, batch_size=args.batch_size, max_scenes=args.max_scenes,
-                           allow_incomplete=args.allow_incomplete, overwrite=args.overwrite, seed=args.seed,
-                           baselines=not args.no_baselines)
-    except (IncompleteSplitError, FileExistsError, FileNotFoundError) as err:
-        print(f"evaluate: {err}", file=sys.stderr)
-        return 2
-    s = summary
-    print(f"{s['score_name']} {s['score']:.4f} on {s['split']} ({s['scenes']} scenes, K_infer {s['k_infer']}, "
-          f"{s['num_steps']} steps, P_m {s['p_m']:.4f}){'' if s['complete'] else '  [INCOMPLETE]'}")
-    for k, v in s["metrics"].items():
-        print(f"  {k:6s} {v:.4f}")
-    if "k_sweep" in s:
-        print("  K_infer sweep: " + ", ".join(f"{r['k']}: {r['score']:.4f}" for r in s["k_sweep"]))
-    if s.get("baselines"):
-        from resad_jax import baselines as B
+def _evaluate_script():
+    """The repository's evaluate.py as a module (where `main` / `build_parser` moved)."""
+    path = Path(__file__).resolve().parent.parent / "evaluate.py"
+    if not path.is_file():
+        raise AttributeError(f"{__name__}.main moved to evaluate.py, which is not beside this package ({path})")
+    spec = importlib.util.spec_from_file_location("_resad_evaluate_cli", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
-        key = "pdms" if s["version"] == "v1" else "epdms"
-        model_row = dict(s["metrics"], name=f"{s['config_name']} (K_infer {s['k_infer']})")
-        model_row[key] = s["score"]
-        print(f"same {s['scenes']} scenes, same scorer (baselines cached in {s['baselines']['_cache']}):")
-        print(B.format_table({"score_key": key, "version": s["version"]}, model_row,
-                             summary={n: s["baselines"][n] for n in B.NAMES}))
-    print(f"wrote {args.out}/summary.json, scenes.csv" + (", k_sweep.csv/.png" if sweep else ""))
-    return 0
+
+def __getattr__(name):
+    """The moved names, from their new homes with a DeprecationWarning (PEP 562)."""
+    if name in _MOVED:
+        mod, new = _MOVED[name]
+        warnings.warn(f"{__name__}.{name} moved to {mod}.{new}; this alias goes away in the next release",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(mod), new)
+    if name in _CLI:
+        warnings.warn(f"{__name__}.{name} moved to evaluate.py (the command line); this alias goes away in the "
+                      "next release", DeprecationWarning, stacklevel=2)
+        return getattr(_evaluate_script(), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

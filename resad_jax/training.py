@@ -1,6 +1,10 @@
-"""Training: TrainState, the jitted train step (losses, optimizer, stages), mesh + sharding, the loop.
+"""Training: the losses, the jitted train step (stages), mesh + sharding, PRNorm fit, the ranker caches.
 
-Entry point: :func:`train_and_evaluate(config, workdir)` (what `train.py` calls).
+The loop that trains and validates is `resad_jax.experiment.train_and_evaluate(config, workdir)`
+(what `train.py` calls); the TrainState, the step plan and the optimizer are in `resad_jax.state`;
+the model factory is `resad_jax.model_adapter.default_model`. This module imports neither the
+checkpoints nor the evaluation (the layers above it). Old names that moved are still importable from
+here for one release, with a DeprecationWarning (`__getattr__` at the end).
 
 Stages (paper sec. 3.3; RESAD_DECISIONS.md):
   * "diffusion" (steps 0 .. S1-1, S1 = training.max_steps or num_epochs * steps_per_epoch):
@@ -31,27 +35,31 @@ count; each process builds its share (batch_size / process_count) from its own d
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from resad_jax import compile_cache
 from resad_jax import config as config_lib
 from resad_jax import diffusion as diffusion_lib
 from resad_jax import losses as losses_lib
 from resad_jax import residual as residual_lib
+from resad_jax import state as state_lib
 from resad_jax.losses import agent_loss, bev_semantic_loss, diffusion_loss, imitation_targets, ranker_loss  # noqa: F401
+from resad_jax.model import resad as model_resad
+from resad_jax.model.ranker import ranker_metrics, selection_score
+from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.tables import SCORE_KEY
 
 FEATURE_KEYS = ("camera", "lidar_bev", "ego_status")
@@ -69,41 +77,12 @@ class NonFiniteError(FloatingPointError):
 
 
 # --------------------------------------------------------------------------
-# Model access (the model helper's resad.py API, wrapped in one place)
+# Model access (the model adapter API: resad_jax/model_adapter.py)
 # --------------------------------------------------------------------------
-
-
-# The train step talks to the model through a small adapter object (`model=`), so the loop is tested
-# with a tiny stand-in model and runs the real ResAD through `default_model()`. The adapter API:
-#   init(config, key) -> {"params", "batch_stats"}
-#   train_forward(variables, features, z_t [B,K,T,2] | None, t [B,K] | None, references [B,K,T,2],
-#       prnorm, key) -> (outputs, new batch_stats); outputs = the context dict (aux heads) plus
-#       "decoder": dict(residual [B,K,L,T,2] normalized, heading [B,K,L,T]) or "mlp": [B,T,3]
-#   encode(variables, features, *, train, key) -> (context dict, batch_stats)      (eval mode)
-#   sample(variables, context, ego_status, key, num_modes, num_steps, prnorm)
-#       -> dict(candidates [B,K,T,3], references [B,K,T,2], residuals [B,K,T,2] metres)
-#   rank(variables, candidates, context, *, train, key) -> dict of logits [B, K] ("imi" + metrics)
-#   plan(variables, features, key, *, num_modes, num_steps, prnorm) -> dict(trajectory [B,T,3],
-#       candidates [B,K,T,3], references [B,K,T,2], scores [B,K], index [B])
-#   plan_from_context(variables, context, key, *, num_modes, num_steps, prnorm) -> as plan
-
-
-def default_model(config):
-    """The adapter over resad_jax.model.resad (see resad_jax/model_adapter.py); the ego-status MLP
-    baseline (`model.trajectory_head="ego_mlp"`) has its own (resad_jax/model/ego_mlp.py)."""
-    if config.model.trajectory_head == "ego_mlp":
-        from resad_jax.model.ego_mlp import EgoStatusMLPModel
-
-        return EgoStatusMLPModel(config)
-    from resad_jax.model_adapter import ResADModel
-
-    return ResADModel(config)
 
 
 def ranker_metric_names(config) -> tuple[str, ...]:
     """PDM sub-metrics the ranker predicts (and the scorer must provide) for this config."""
-    from resad_jax.model.ranker import ranker_metrics
-
     return tuple(ranker_metrics(config))
 
 
@@ -120,9 +99,7 @@ def make_references(key, ego_status: jax.Array, config, num_modes: int) -> jax.A
     (`model.residual_modelling=False`) the references are zeros (the model predicts the trajectory).
     One definition: the model's `resad.make_references` (sampling uses the same function).
     """
-    from resad_jax.model.resad import make_references as model_references
-
-    return model_references(config, jnp.asarray(ego_status), key, num_modes)
+    return model_resad.make_references(config, jnp.asarray(ego_status), key, num_modes)
 
 
 def prnorm_granularity(config) -> str:
@@ -182,72 +159,8 @@ def load_or_fit_prnorm(workdir: Path, config, batches_fn: Callable[[], Any]) -> 
 
 
 # --------------------------------------------------------------------------
-# Optimizer and state
+# Stages (the optimizer and the TrainState are in resad_jax/state.py)
 # --------------------------------------------------------------------------
-
-
-def _gated(inner: optax.GradientTransformation, active_fn: Callable[[jax.Array], jax.Array]):
-    """Applies `inner` only on steps where `active_fn(count)`; elsewhere zero updates, state unchanged."""
-
-    def init(params):
-        return (jnp.zeros([], jnp.int32), inner.init(params))
-
-    def update(updates, state, params=None):
-        count, inner_state = state
-        active = active_fn(count)
-        new_updates, new_inner = inner.update(updates, inner_state, params)
-        new_updates = jax.tree.map(lambda u: jnp.where(active, u, jnp.zeros_like(u)), new_updates)
-        new_inner = jax.tree.map(lambda n, o: jnp.where(active, n, o), new_inner, inner_state)
-        return new_updates, (count + 1, new_inner)
-
-    return optax.GradientTransformation(init, update)
-
-
-def _schedule(peak: float, end: float, warmup_steps: int, total_steps: int):
-    total_steps = max(int(total_steps), 1)
-    warmup_steps = int(min(max(warmup_steps, 0), total_steps - 1))
-    # DiffusionDrive's WarmupCosLR: linear warm-up from lr/3, cosine to min_lr.
-    return optax.warmup_cosine_decay_schedule(peak / 3.0 if warmup_steps else peak, peak, warmup_steps,
-                                              total_steps, end_value=end)
-
-
-def param_labels(params) -> Any:
-    """'ranker' for parameters under a path component containing 'ranker', else 'main'."""
-    def label(path, _):
-        names = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
-        return "ranker" if any("ranker" in n.lower() for n in names) else "main"
-
-    return jax.tree_util.tree_map_with_path(label, params)
-
-
-@dataclasses.dataclass(frozen=True)
-class StepPlan:
-    """How many steps each stage runs and the warm-up length (all in optimizer steps)."""
-
-    diffusion_steps: int
-    ranker_steps: int
-    warmup_steps: int
-
-    @property
-    def total_steps(self) -> int:
-        return self.diffusion_steps + self.ranker_steps
-
-    @property
-    def final_stage(self) -> str:
-        """The stage whose checkpoints compete for "best" (the one the exported model comes from)."""
-        return "ranker" if self.ranker_steps > 0 else "diffusion"
-
-    def stage(self, step: int) -> str:
-        return "diffusion" if step < self.diffusion_steps else "ranker"
-
-
-def make_step_plan(config, steps_per_epoch: int) -> StepPlan:
-    t = config.training
-    s1 = t.max_steps if t.max_steps > 0 else int(t.num_epochs * max(steps_per_epoch, 1))
-    s2 = t.ranker_steps if config.ranker.enabled else 0
-    if s1 < 1:
-        raise ValueError(f"training.max_steps / num_epochs give {s1} diffusion steps; need >= 1")
-    return StepPlan(s1, s2, int(round(t.warmup_epochs * max(steps_per_epoch, 1))))
 
 
 def check_stages(config) -> None:
@@ -258,79 +171,6 @@ def check_stages(config) -> None:
                          f"{config.training.ranker_steps}): the ranker would never be trained and would pick at "
                          "random; set training.ranker_steps, ranker.stage=joint, or ranker.enabled=false")
 
-
-def make_optimizer(config, params, plan: StepPlan) -> optax.GradientTransformation:
-    """AdamW + warm-up/cosine per stage group; global-norm clipping per group (training.grad_clip_norm
-    for the body, training.ranker_grad_clip_norm for the ranker; 0 = off)."""
-    t = config.training
-    s1, s2 = plan.diffusion_steps, plan.ranker_steps
-    main = optax.adamw(_schedule(t.learning_rate, t.min_learning_rate, plan.warmup_steps, s1),
-                       weight_decay=t.weight_decay)
-    joint = config.ranker.stage == "joint"
-    ranker_total = s1 + s2 if joint else s2
-    ranker_warm = plan.warmup_steps if joint else min(plan.warmup_steps, max(s2 // 10, 0))
-    ranker = optax.adamw(_schedule(t.learning_rate, t.min_learning_rate, ranker_warm, ranker_total),
-                         weight_decay=t.weight_decay)
-    groups = {
-        "main": _gated(main, lambda c: c < s1),
-        "ranker": _gated(ranker, (lambda c: c < s1 + s2) if joint else (lambda c: (c >= s1) & (c < s1 + s2))),
-    }
-    norms = {"main": t.grad_clip_norm, "ranker": t.ranker_grad_clip_norm}
-    chain = [clip_by_group_norm(norms, param_labels(params))] if any(v > 0 for v in norms.values()) else []
-    return optax.chain(*chain, optax.multi_transform(groups, param_labels(params)))
-
-
-def clip_by_group_norm(max_norms: dict, labels) -> optax.GradientTransformation:
-    """Global-norm clipping per parameter group: the leaves labelled g (a tree like the gradients, as
-    `param_labels` gives) are scaled together so that their joint norm is at most max_norms[g];
-    groups with max_norms[g] <= 0 pass unchanged. Stateless (optax.EmptyState, as
-    optax.clip_by_global_norm, so checkpoints of either restore into the other)."""
-
-    def update(updates, state, params=None):
-        del params
-        flat, treedef = jax.tree_util.tree_flatten(updates)
-        labs = treedef.flatten_up_to(labels)
-        out = list(flat)
-        for group, max_norm in max_norms.items():
-            idx = [i for i, lab in enumerate(labs) if lab == group]
-            if max_norm <= 0 or not idx:
-                continue
-            norm = optax.tree.norm([flat[i] for i in idx])
-            scale = jnp.where(norm > max_norm, max_norm / jnp.maximum(norm, 1e-30), 1.0)
-            for i in idx:
-                out[i] = (flat[i] * scale).astype(flat[i].dtype)
-        return jax.tree_util.tree_unflatten(treedef, out), state
-
-    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
-
-
-@struct.dataclass
-class TrainState:
-    """Everything that changes during training (a pytree; checkpointed as a whole).
-
-    step: int32 []; params / batch_stats: flax variable trees; opt_state: optax state;
-    rng: uint32 [2] base key (the step key is fold_in(rng, step)); prnorm: PRNormStats (constant).
-    """
-
-    step: jax.Array
-    params: Any
-    batch_stats: Any
-    opt_state: Any
-    rng: jax.Array
-    prnorm: Any
-
-
-def create_train_state(config, prnorm, plan: StepPlan, model, key=None) -> tuple[TrainState, optax.GradientTransformation]:
-    """Fresh state: model.init(config, key) params/batch_stats, optimizer state, rng, PRNorm stats."""
-    key = jax.random.PRNGKey(config.training.seed) if key is None else key
-    k_init, k_rng = jax.random.split(key)
-    variables = model.init(config, k_init)
-    params = variables["params"]
-    batch_stats = variables.get("batch_stats", {})
-    tx = make_optimizer(config, params, plan)
-    state = TrainState(step=jnp.zeros([], jnp.int32), params=params, batch_stats=batch_stats,
-                       opt_state=tx.init(params), rng=k_rng, prnorm=prnorm)
-    return state, tx
 
 
 # --------------------------------------------------------------------------
@@ -348,13 +188,6 @@ def loss_weights(config) -> dict[str, float]:
 
 def _features(batch):
     return {k: batch[k] for k in FEATURE_KEYS}
-
-
-def score_candidates(scoring, candidates, version: str):
-    """jnp PDM scores of candidates [B, K, 8, 3] against a batched ScoringScene -> dict of [B, K]."""
-    from resad_jax.pdm.score import score_trajectories
-
-    return jax.vmap(lambda s, c: score_trajectories(s, c, version=version))(scoring, candidates)
 
 
 def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule, stage: str, model):
@@ -433,7 +266,7 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
         sample = m.sample(variables, jax.lax.stop_gradient(context), batch["ego_status"], k_sample, k_modes,
                           config.evaluation.num_steps, prnorm)
         cands = jax.lax.stop_gradient(sample["candidates"])
-        scores = score_candidates(batch["scoring"], cands, config.scoring.version)
+        scores = pdm_score.score_candidates(batch["scoring"], cands, config.scoring.version)
         names = ranker_metric_names(config)
         logits = m.rank(variables, cands, context, train=True, key=k_rank)
         terms.update(ranker_loss(logits, imitation_targets(cands[..., :2], gt[..., :2]),
@@ -474,9 +307,9 @@ def param_sharding(tree, mesh: Mesh):
     return jax.tree.map(spec, tree)
 
 
-def state_sharding(state: TrainState, mesh: Mesh):
+def state_sharding(state: state_lib.TrainState, mesh: Mesh):
     rep = NamedSharding(mesh, P())
-    return TrainState(step=rep, params=param_sharding(state.params, mesh),
+    return state_lib.TrainState(step=rep, params=param_sharding(state.params, mesh),
                       batch_stats=jax.tree.map(lambda _: rep, state.batch_stats),
                       opt_state=param_sharding(state.opt_state, mesh), rng=rep,
                       prnorm=jax.tree.map(lambda _: rep, state.prnorm))
@@ -512,7 +345,7 @@ def make_train_step(config, tx, mesh: Mesh, state_shard, stage: str, model, dona
     schedule = diffusion_lib.make_schedule(config.diffusion.num_timesteps, config.diffusion.schedule,
                                            config.diffusion.beta_start, config.diffusion.beta_end)
 
-    def step_fn(state: TrainState, batch):
+    def step_fn(state: state_lib.TrainState, batch):
         key = jax.random.fold_in(state.rng, state.step)
         grad_fn = jax.value_and_grad(compute_losses, has_aux=True)
         (total, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, state.prnorm,
@@ -563,8 +396,8 @@ def make_candidate_program(config, model, num_modes: int, num_steps: int, versio
     def fn(variables, features, trajectory, scoring, prnorm, key):
         ctx, _ = model.encode(variables, features, train=False, key=None)
         cands = model.sample(variables, ctx, features["ego_status"], key, num_modes, num_steps, prnorm)["candidates"]
-        scores = score_candidates(scoring, cands, train_version)
-        final = scores if version == train_version else score_candidates(scoring, cands, version)
+        scores = pdm_score.score_candidates(scoring, cands, train_version)
+        final = scores if version == train_version else pdm_score.score_candidates(scoring, cands, version)
         return {"context": {k: ctx[k] for k in keys}, "candidates": cands,
                 "imitation": imitation_targets(cands[..., :2], trajectory[..., :2]),
                 "targets": {n: scores[n] for n in names}, "score": final.get(SCORE_KEY[version])}
@@ -604,8 +437,6 @@ def validate_from_cache(config, variables, cache: dict, model) -> dict:
                             train=False, key=None)
         select = getattr(model, "selection", None)
         if select is None:
-            from resad_jax.model.ranker import selection_score
-
             sel = selection_score(logits, config)
         else:
             sel = select(logits)
@@ -677,7 +508,7 @@ def build_ranker_cache(config, variables, prnorm, data, model, *, seed: int = 0,
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
 
-def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, model, plan: StepPlan,
+def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, model, plan: state_lib.StepPlan,
                                progress: bool = True) -> tuple[dict, float]:
     """The ranker cache of this workdir (built at the start of the ranker stage and saved in
     `<workdir>/ranker_cache.npz`, so a resumed run does not rebuild it), keyed by the config hash and
@@ -752,7 +583,7 @@ def make_cached_ranker_step(config, tx, mesh: Mesh, state_shard, model, donate: 
     """The jitted ranker-stage step on a cached minibatch (`cached_ranker_batch`): the ranker's forward
     (dropout on) and loss only; same optimizer and metrics as the online ranker step."""
 
-    def step_fn(state: TrainState, batch):
+    def step_fn(state: state_lib.TrainState, batch):
         key = jax.random.fold_in(state.rng, state.step)
         (total, terms), grads = jax.value_and_grad(cached_ranker_loss, has_aux=True)(
             state.params, state.batch_stats, batch, key, config=config, model=model)
@@ -775,288 +606,25 @@ def check_finite(step: int, metrics: Mapping[str, Any]) -> dict[str, float]:
 
 
 # --------------------------------------------------------------------------
-# The loop
+# Names that moved (importable from here for one release)
 # --------------------------------------------------------------------------
 
-
-class _Progress:
-    """One-line progress bar on stderr: step, stage, loss, steps/s, ETA."""
-
-    def __init__(self, total: int, start: int, enabled: bool):
-        self.total, self.start, self.enabled = total, start, enabled and jax.process_index() == 0
-        self.t0 = time.perf_counter()
-        self.last = 0.0
-
-    def update(self, step: int, stage: str, loss: float):
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if now - self.last < 0.5 and step != self.total:
-            return
-        self.last = now
-        done = step - self.start
-        dt = max(time.perf_counter() - self.t0, 1e-9)
-        rate = done / dt
-        eta = (self.total - step) / rate if rate > 0 else float("inf")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) else "?"
-        width = 24
-        fill = int(width * step / max(self.total, 1))
-        sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {step}/{self.total} {stage:9s} "
-                         f"loss {loss:8.4f} | {rate:6.2f} steps/s | ETA {eta_s}  ")
-        sys.stderr.flush()
-
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
+_MOVED = {
+    **{n: "resad_jax.state" for n in ("TrainState", "StepPlan", "make_step_plan", "make_optimizer",
+                                      "clip_by_group_norm", "param_labels", "create_train_state", "_gated",
+                                      "_schedule")},
+    "default_model": "resad_jax.model_adapter",
+    "score_candidates": "resad_jax.pdm.score",
+    **{n: "resad_jax.experiment" for n in ("train_and_evaluate", "_Progress", "_mean_metrics", "_tensorboard",
+                                           "_write_jsonl", "_check_workdir_config", "_flat_config",
+                                           "_report_compile")},
+}
 
 
-def _mean_metrics(window: list[dict]) -> dict[str, float]:
-    keys = list(dict.fromkeys(k for w in window for k in w))
-    return {k: float(np.mean([w[k] for w in window if k in w])) for k in keys}
-
-
-_TB: dict = {}
-
-
-def _tensorboard(workdir: Path):
-    """A tensorboardX SummaryWriter on W/tensorboard when that optional package is installed."""
-    if "w" not in _TB or _TB.get("dir") != str(workdir):
-        try:
-            from tensorboardX import SummaryWriter  # optional
-
-            _TB.update(w=SummaryWriter(str(workdir / "tensorboard")), dir=str(workdir))
-        except ImportError:
-            _TB.update(w=None, dir=str(workdir))
-    return _TB["w"]
-
-
-def _write_jsonl(path: Path, record: dict):
-    if jax.process_index() == 0:
-        with open(path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        tb = _tensorboard(path.parent)
-        if tb is not None:
-            for k, v in record.items():
-                if isinstance(v, (int, float)) and k != "step":
-                    tb.add_scalar(k, v, record["step"])
-            tb.flush()
-
-
-def _check_workdir_config(workdir: Path, config) -> None:
-    """Writes W/config.json, or checks that a resumed workdir was trained with the same config."""
-    path = workdir / "config.json"
-    text = config_lib.to_json(config)
-    if path.exists():
-        old = config_lib.from_json(path.read_text())
-        if config_lib.config_hash(old) != config_lib.config_hash(config):
-            diffs = []
-            for k, v in _flat_config(config).items():
-                if _flat_config(old).get(k) != v:
-                    diffs.append(f"{k}: {_flat_config(old).get(k)!r} -> {v!r}")
-            allowed = {"training.max_steps", "training.ranker_steps", "training.ranker_source",
-                       "training.ranker_draws", "training.eval_every_steps",
-                       "training.log_every_steps", "training.checkpoint_every_steps", "data.data_root",
-                       "data.num_workers", "evaluation.batch_size"}
-            blocking = [d for d in diffs if d.split(":")[0] not in allowed]
-            if blocking:
-                raise ValueError(f"workdir {workdir} holds a run with a different config; use a new --workdir "
-                                 f"or the same settings. Differences:\n  " + "\n  ".join(blocking))
-    if jax.process_index() == 0:
-        path.write_text(text)
-
-
-def _flat_config(config) -> dict:
-    out = {}
-
-    def walk(d, prefix):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                walk(v, prefix + k + ".")
-            else:
-                out[prefix + k] = v
-
-    walk(config_lib.to_dict(config), "")
-    return out
-
-
-def _report_compile(program: str, seconds: float, cache) -> dict:
-    """A stderr line per compiled program (trace + lower + compile, or load from the persistent
-    cache, as jax.monitoring reports them) and the `compile_s/<program>` entry that the next
-    metrics.jsonl record carries."""
-    if jax.process_index() == 0:
-        print(f"\n[train] compiled {program} in {seconds:.1f} s (persistent cache: {cache or 'off'})",
-              file=sys.stderr, flush=True)
-    return {f"compile_s/{program}": round(seconds, 3)}
-
-
-def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool = True,
-                       validate_fn: Callable | None = None, stop_at_step: int | None = None) -> dict:
-    """Trains `config` in `workdir` (resuming when it holds checkpoints) and validates periodically.
-
-    Args:
-      config: resolved Config (train.py applies --data-root / --max-steps / --set before).
-      workdir: folder for config.json, prnorm.json, metrics.jsonl, checkpoints/, best/.
-      model: the model adapter (default: the real ResAD, `default_model()`).
-      data: a data source (default: `resad_jax.data.source.NavsimSource(config)`) with
-        `num_train_samples`, `fit_batches()`, `train_iterator(local_batch_size, seed, process_index,
-        process_count)` (an iterator of numpy batches with get_state/set_state) and what the
-        validation needs.
-      validate_fn: `(config, variables, prnorm, data) -> dict(score=..., ...)`; default:
-        `resad_jax.evaluation.validate` (mean PDMS on data.val_split); skipped when
-        training.eval_every_steps == 0.
-      stop_at_step: stop (after saving a checkpoint) once this step is reached, as if interrupted;
-        a later call in the same workdir resumes. Ctrl-C does the same at the current step.
-    Returns:
-      dict(step, stage, final training metrics, last validation summary, workdir).
-    """
-    from resad_jax.checkpoint import CheckpointManager
-
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    check_stages(config)
-    _check_workdir_config(workdir, config)
-    model = default_model(config) if model is None else model
-    compile_dir = compile_cache.enable(config)
-    compile_timer = compile_cache.CompileTimer()
-    if data is None:
-        from resad_jax.data.source import NavsimSource
-
-        data = NavsimSource(config)
-    default_validation = validate_fn is None
-    if validate_fn is None and config.training.eval_every_steps > 0:
-        from resad_jax.evaluation import validate as validate_fn
-    t = config.training
-    mesh = make_mesh(t.mesh_model_axis)
-    local_bs = local_batch_size(config, mesh)
-    steps_per_epoch = max(data.num_train_samples // config.data.batch_size, 1)
-    plan = make_step_plan(config, steps_per_epoch)
-    prnorm = load_or_fit_prnorm(workdir, config, data.fit_batches)
-    state, tx = create_train_state(config, prnorm, plan, model)
-    shard = state_sharding(state, mesh)
-    ckpt = CheckpointManager(workdir, t.keep_checkpoints)
-    it = data.train_iterator(local_bs, t.seed, jax.process_index(), jax.process_count())
-    metrics_path = workdir / "metrics.jsonl"
-    if ckpt.latest_step() is not None:
-        state, data_state, meta = ckpt.restore(state)
-        if data_state:
-            it.set_state(data_state)
-        print(f"[train] resumed from {workdir}/checkpoints/{int(state.step)} ({meta.get('stage')})", file=sys.stderr)
-    state = jax.device_put(state, shard)
-    steps = {}
-    step = int(state.step)
-    bar = _Progress(plan.total_steps, step, progress)
-    window: list[dict] = []
-    last_vals: dict = {}
-    last_val: dict = {}
-    t_window = time.perf_counter()
-    compile_notes: dict = {}  # compile_s/<program> entries for the next metrics record
-    pending = None  # (step, metrics) of the previous step: checked one step late to keep the device busy
-    val_cache = None  # validation candidates of the (frozen-body) cached ranker stage
-
-    def meta_for(s):
-        return {"stage": plan.stage(s - 1 if s > 0 else 0), "config_hash": config_lib.config_hash(config),
-                "total_steps": plan.total_steps}
-
-    def flush_pending():
-        nonlocal pending, t_window
-        if pending is None:
-            return
-        s, mtr = pending
-        pending = None
-        vals = check_finite(s, mtr)
-        last_vals.clear()
-        last_vals.update(vals)
-        window.append(vals)
-        bar.update(s + 1, plan.stage(s), vals["loss"])
-        stage_ends = plan.stage(s) != plan.stage(s + 1)
-        if (s + 1) % max(t.log_every_steps, 1) == 0 or s + 1 == plan.total_steps or stage_ends:
-            rec = {"step": s + 1, "stage": plan.stage(s), **_mean_metrics(window)}
-            dt = time.perf_counter() - t_window
-            rec["steps_per_s"] = len(window) / max(dt, 1e-9)
-            rec["samples_per_s"] = rec["steps_per_s"] * config.data.batch_size
-            rec.update(compile_notes)
-            compile_notes.clear()
-            _write_jsonl(metrics_path, rec)
-            window.clear()
-            t_window = time.perf_counter()
-
-    def variables_of(st):
-        return {"params": st.params, "batch_stats": st.batch_stats}
-
-    try:
-        while step < plan.total_steps:
-            stage = plan.stage(step)
-            first = stage not in steps
-            from_cache = stage == "ranker" and t.ranker_source == "cached"
-            if first:
-                if from_cache:
-                    flush_pending()
-                    with compile_timer.measure() as compiled:
-                        ranker_cache, build_s = load_or_build_ranker_cache(
-                            workdir, config, variables_of(state), state.prnorm, data, model, plan, progress)
-                    if build_s:
-                        compile_notes.update(_report_compile("ranker_cache", compiled.seconds, compile_dir))
-                        compile_notes["ranker_cache_build_s"] = round(build_s, 3)
-                    steps[stage] = make_cached_ranker_step(config, tx, mesh, shard, model)
-                else:
-                    steps[stage] = make_train_step(config, tx, mesh, shard, stage, model)
-                    if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
-                        it.set_stage(stage)
-            if from_cache:
-                batch = shard_batch(cached_ranker_batch(ranker_cache, step - plan.diffusion_steps, local_bs,
-                                                        t.seed + jax.process_index()), mesh)
-            else:
-                batch = shard_batch(next(it), mesh)
-            with compile_timer.measure() as compiled:
-                state, metrics = steps[stage](state, batch)
-            flush_pending()  # the previous step's record first: the compile note belongs to this stage
-            if first:
-                compile_notes.update(_report_compile(f"train_step/{stage}", compiled.seconds, compile_dir))
-            pending = (step, metrics)
-            step += 1
-            save_now = (step % max(t.checkpoint_every_steps, 1) == 0) or step == plan.total_steps
-            eval_now = validate_fn is not None and t.eval_every_steps > 0 and (
-                step % t.eval_every_steps == 0 or step == plan.total_steps)
-            if save_now or eval_now:
-                flush_pending()
-            score = None
-            if eval_now:
-                with compile_timer.measure() as compiled:
-                    if from_cache and default_validation:
-                        # Ranker stage, body frozen: the validation scenes' candidates are drawn and
-                        # scored once; each validation only re-ranks them (same numbers as validate).
-                        if val_cache is None:
-                            val_cache = build_validation_cache(config, variables_of(state), state.prnorm, data,
-                                                               model)
-                        last_val = validate_from_cache(config, variables_of(state), val_cache, model)
-                    else:
-                        last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
-                val_rec = {"step": step, "stage": stage,
-                           **{f"val_{k}": v for k, v in last_val.items() if isinstance(v, (int, float))}}
-                if compiled.seconds > 0.5:
-                    val_rec.update(_report_compile("validation", compiled.seconds, compile_dir))
-                score = last_val.get("score")
-                _write_jsonl(metrics_path, val_rec)
-            stop = stop_at_step is not None and step >= stop_at_step
-            if save_now or eval_now or stop:
-                flush_pending()
-                # Only the final stage's validations compete for "best": a score taken before the ranker
-                # stage would otherwise let a model with an untrained ranker be exported.
-                best_score = score if stage == plan.final_stage else None
-                ckpt.save(step, state, it.get_state(), meta_for(step), score=best_score)
-            if stop:
-                break
-        flush_pending()
-    except KeyboardInterrupt:
-        pending = None
-        done = int(state.step)
-        if done > 0 and done not in (ckpt._latest.all_steps() or []):
-            ckpt.save(done, state, it.get_state(), meta_for(done))
-            print(f"\n[train] interrupted; saved step {step} in {workdir}/checkpoints (rerun to resume)",
-                  file=sys.stderr)
-        raise
-    finally:
-        bar.close()
-        ckpt.close()
-    return {"step": step, "workdir": str(workdir), "train": dict(last_vals), "validation": last_val,
-            "plan": dataclasses.asdict(plan)}
+def __getattr__(name):
+    """The moved names, from their new modules with a DeprecationWarning (PEP 562)."""
+    if name in _MOVED:
+        warnings.warn(f"{__name__}.{name} moved to {_MOVED[name]}.{name}; this alias goes away in the next release",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(_MOVED[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -17,6 +17,7 @@ sys.path.insert(0, "tests")
 from train_helpers import FakeData, FakeModel, tiny_config  # noqa: E402
 
 from resad_jax import training as T  # noqa: E402
+from resad_jax import state as S  # noqa: E402
 
 config = tiny_config()
 mesh = T.make_mesh(1)
@@ -27,7 +28,7 @@ for b in data.batches:
 local_bs = T.local_batch_size(config, mesh)
 it = data.train_iterator(local_bs, 0, jax.process_index(), jax.process_count())
 prnorm, _ = T.fit_prnorm_stats(data.fit_batches(), config)
-state, tx = T.create_train_state(config, prnorm, T.make_step_plan(config, 1), model)
+state, tx = S.create_train_state(config, prnorm, S.make_step_plan(config, 1), model)
 shard = T.state_sharding(state, mesh)
 state = jax.device_put(state, shard)
 step = T.make_train_step(config, tx, mesh, shard, "diffusion", model)

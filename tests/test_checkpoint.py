@@ -66,9 +66,7 @@ def test_export_refuses_overwrite_and_loads_strictly(tmp_path):
     ck.export(tmp_path / "e", config, v["params"], v["batch_stats"], prn, step=9, overwrite=True)
     info = json.loads((out / "export.json").read_text())
     assert info["step"] == 9 and info["config_hash"] == C.config_hash(config) and "resad_jax" in info["code_version"]
-    from resad_jax import evaluation
-
-    cfg2, var2, prn2, info2 = evaluation.load_for_inference(out, model_factory=FakeModel)
+    cfg2, var2, prn2, info2 = ck.load_for_inference(out, model_factory=FakeModel)
     assert cfg2 == config and info2["source"] == "export"
     for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(var2)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -77,21 +75,20 @@ def test_export_refuses_overwrite_and_loads_strictly(tmp_path):
     bigger = dataclasses.replace(config, model=dataclasses.replace(config.model, d_model=32))
     (out / "config.json").write_text(C.to_json(bigger))
     with pytest.raises(ck.CheckpointMismatchError, match="params/enc/w: \\(12, 16\\) float32 vs \\(12, 32\\)"):
-        evaluation.load_for_inference(out, model_factory=FakeModel)
+        ck.load_for_inference(out, model_factory=FakeModel)
 
 
 def test_export_from_training_workdir(tmp_path):
-    from resad_jax import training as T
+    from resad_jax import experiment
 
     config = tiny_config(max_steps=2, checkpoint_every_steps=2)
-    T.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=FakeData(config, 1), progress=False)
+    experiment.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=FakeData(config, 1),
+                                  progress=False)
     path = ck.export_from_workdir(tmp_path / "w", tmp_path / "e", model_factory=FakeModel)
     with pytest.raises(FileExistsError):
         ck.export_from_workdir(tmp_path / "w", tmp_path / "e", model_factory=FakeModel)
-    from resad_jax import evaluation
-
-    _, var_e, _, info = evaluation.load_for_inference(path, model_factory=FakeModel)
-    _, var_w, _, _ = evaluation.load_for_inference(tmp_path / "w", model_factory=FakeModel)
+    _, var_e, _, info = ck.load_for_inference(path, model_factory=FakeModel)
+    _, var_w, _, _ = ck.load_for_inference(tmp_path / "w", model_factory=FakeModel)
     assert info["step"] == 2
     for a, b in zip(jax.tree.leaves(var_e), jax.tree.leaves(var_w)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from resad_jax import config as C
-from resad_jax import training as T
+from resad_jax import experiment
+from resad_jax.pdm import score as pdm_score
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import FakeModel, tiny_config, fake_references  # noqa: E402
@@ -44,7 +45,7 @@ def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
     from resad_jax import checkpoint, evaluation
     from resad_jax.data.source import NavsimSource
 
-    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     config = tiny_config(max_steps=2, checkpoint_every_steps=2, eval_every_steps=2)
     config = dataclasses.replace(config, data=dataclasses.replace(
@@ -53,8 +54,9 @@ def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
     data = NavsimSource(config)
     n_test = data.num_scenes("test")
     assert data.num_train_samples > 0 and n_test > 0
-    res = T.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False,
-                               validate_fn=lambda c, v, p, d: evaluation.validate(c, v, p, d, model=FakeModel(c)))
+    res = experiment.train_and_evaluate(
+        config, tmp_path / "run", model=FakeModel(config), data=data, progress=False,
+        validate_fn=lambda c, v, p, d: evaluation.validate(c, v, p, d, model=FakeModel(c)))
     assert res["validation"]["scenes"] == n_test and 0.0 <= res["validation"]["score"] <= 1.0
     meta = checkpoint.CheckpointManager(tmp_path / "run").read_meta(best=True)
     assert meta["score"] == pytest.approx(res["validation"]["score"])

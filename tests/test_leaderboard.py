@@ -17,7 +17,7 @@ def setup(tmp_path, monkeypatch):
 
     from resad_jax import baselines as B
     from resad_jax import config as C
-    from resad_jax import training as T
+    from resad_jax.pdm import score as pdm_score
     from resad_jax.data import toy
     from test_evaluate import fake_scores
     from train_helpers import tiny_config, fake_references
@@ -25,7 +25,7 @@ def setup(tmp_path, monkeypatch):
     root = tmp_path / "toy"
     for i, split in enumerate(("train", "val", "test")):
         toy.write_toy_dataset(root, split=split, full_size_log=None, overwrite=i > 0)
-    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
 
     def fake_batch(scenes, version):  # baselines: the ego speed as every score (checkable, no compile)
@@ -43,7 +43,7 @@ def setup(tmp_path, monkeypatch):
 
 
 def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
-    from resad_jax import evaluation, training
+    from resad_jax import evaluation, experiment
     from resad_jax.benchmarks import leaderboard as L
     from train_helpers import FakeModel
 
@@ -55,8 +55,8 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     assert info["done"] is False and info["step"] == 1 and res["rows"] == []
     # 2. resumed to the end, evaluated
     calls = []
-    real = training.train_and_evaluate
-    monkeypatch.setattr(training, "train_and_evaluate", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = experiment.train_and_evaluate
+    monkeypatch.setattr(experiment, "train_and_evaluate", lambda *a, **k: calls.append(1) or real(*a, **k))
     res = L.run_leaderboard(root, [str(cfg)], [0], out, **kw)
     info = json.loads((out / "runs" / "toy_fake_s0" / "train.json").read_text())
     assert calls == [1] and info["done"] and info["step"] == 3 and info["sessions"] == 2
@@ -78,7 +78,7 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     assert "](worst/" in wmd and "_bev.png" in wmd  # the pictures are linked
     assert all(p.stat().st_size > 1000 for p in (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst").glob("*_bev.png"))
     # 3. finished: neither trained nor evaluated again
-    monkeypatch.setattr(training, "train_and_evaluate", lambda *a, **k: pytest.fail("retrained a finished run"))
+    monkeypatch.setattr(experiment, "train_and_evaluate", lambda *a, **k: pytest.fail("retrained a finished run"))
     monkeypatch.setattr(evaluation, "evaluate", lambda *a, **k: pytest.fail("re-evaluated a finished run"))
     res2 = L.run_leaderboard(root, [str(cfg)], [0], out, **kw)
     assert "skipping training" in capsys.readouterr().out

@@ -18,6 +18,8 @@ from resad_jax import diffusion as diffusion_lib  # noqa: E402
 from resad_jax import losses as L  # noqa: E402
 from resad_jax import residual as residual_lib  # noqa: E402
 from resad_jax import training as T  # noqa: E402
+from resad_jax import experiment  # noqa: E402
+from resad_jax.pdm import score as pdm_score  # noqa: E402
 from resad_jax.model import ranker as rk  # noqa: E402
 from resad_jax.model import resad  # noqa: E402
 
@@ -271,7 +273,7 @@ def test_heading_from_positions_hand_values():
 def test_ranker_without_steps_is_refused(tiny, tmp_path):
     cfg = dataclasses.replace(tiny, training=dataclasses.replace(tiny.training, ranker_steps=0))
     with pytest.raises(ValueError, match="training.ranker_steps"):
-        T.train_and_evaluate(cfg, tmp_path / "w", model=object(), data=object())
+        experiment.train_and_evaluate(cfg, tmp_path / "w", model=object(), data=object())
     T.check_stages(dataclasses.replace(cfg, ranker=dataclasses.replace(cfg.ranker, enabled=False)))
 
 
@@ -283,7 +285,7 @@ def test_best_checkpoint_comes_from_the_ranker_stage(tmp_path, monkeypatch):
 
     config = tiny_config(max_steps=4, ranker_steps=4, eval_every_steps=2, checkpoint_every_steps=2)
     config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
-    monkeypatch.setattr(T, "score_candidates", lambda s, c, v: {m: jnp.ones(c.shape[:2]) for m in
+    monkeypatch.setattr(pdm_score, "score_candidates", lambda s, c, v: {m: jnp.ones(c.shape[:2]) for m in
                                                                 ("nc", "dac", "ep", "ttc", "c")})
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
@@ -297,8 +299,8 @@ def test_best_checkpoint_comes_from_the_ranker_stage(tmp_path, monkeypatch):
 
     scores = {2: 0.9, 4: 0.8, 6: 0.3, 8: 0.4}  # the diffusion-stage validations score higher
     steps = iter(sorted(scores))
-    T.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=Data(config), progress=False,
-                         validate_fn=lambda *a: {"score": scores[next(steps)]})
+    experiment.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=Data(config), progress=False,
+                                  validate_fn=lambda *a: {"score": scores[next(steps)]})
     mgr = CheckpointManager(tmp_path / "w")
     assert mgr.best_step() == 8
     mgr.close()

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from configs import resad_tiny
-from resad_jax import training as T
+from resad_jax import experiment
+from resad_jax.pdm import score as pdm_score
 from resad_jax.data import navsim, toy
 from resad_jax.data import scoring as S
 from resad_jax.data.navsim import SceneFilter, SceneLoader
@@ -160,7 +161,7 @@ def test_diffusion_stage_reads_no_scoring_scene(root, tmp_path, monkeypatch):
     from resad_jax.data import source as _src
     from resad_jax.data.source import NavsimSource
 
-    monkeypatch.setattr(T, "score_candidates", _fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", _fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     base = tiny_config(max_steps=2, checkpoint_every_steps=10, eval_every_steps=0, ranker_steps=ranker_steps)
     config = dataclasses.replace(
@@ -178,7 +179,7 @@ def test_diffusion_stage_reads_no_scoring_scene(root, tmp_path, monkeypatch):
         set_stage(self, stage)
 
     monkeypatch.setattr(_src._TrainIterator, "set_stage", spy)
-    res = T.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False)
+    res = experiment.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False)
     assert res["step"] == 2 + ranker_steps
     assert at_switch == [("diffusion", 0), ("ranker", 0)]  # nothing read while the diffusion stage ran
     assert len(reads) >= 2  # the ranker step read its batch's scenes (+ maybe the look-ahead's)

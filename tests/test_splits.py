@@ -85,8 +85,8 @@ def test_training_never_opens_the_test_split(tmp_path, monkeypatch):
     with the loader factory patched to raise on the test split."""
     import dataclasses
 
-    from resad_jax import evaluation
-    from resad_jax import training as T
+    from resad_jax import evaluation, experiment
+    from resad_jax.pdm import score as pdm_score
     from resad_jax.config import RankerConfig
     from resad_jax.data import navsim, toy
     from resad_jax.data_source import NavsimSource
@@ -106,16 +106,16 @@ def test_training_never_opens_the_test_split(tmp_path, monkeypatch):
         real_init(self, data_root, split, *a, **k)
 
     monkeypatch.setattr(navsim.SceneLoader, "__init__", guarded)
-    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     config = tiny_config(max_steps=2, checkpoint_every_steps=2, eval_every_steps=1, ranker_steps=1)
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, data_root=str(root), batch_size=2),
                                  ranker=RankerConfig(enabled=True),
                                  evaluation=dataclasses.replace(config.evaluation, batch_size=2))
     assert config.data.val_split == "val"  # the default
-    res = T.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=NavsimSource(config),
-                               progress=False,
-                               validate_fn=lambda c, v, p, d: evaluation.validate(c, v, p, d, model=FakeModel(c)))
+    res = experiment.train_and_evaluate(
+        config, tmp_path / "run", model=FakeModel(config), data=NavsimSource(config), progress=False,
+        validate_fn=lambda c, v, p, d: evaluation.validate(c, v, p, d, model=FakeModel(c)))
     assert res["step"] == 3 and res["validation"]["scenes"] > 0
     assert set(opened) == {"train", "val"}
     # the guard itself works: evaluating on test is refused here

@@ -29,21 +29,22 @@ def synthetic_root(tmp_path_factory):
 @pytest.mark.slow  # ~3 min on 2 free cores (XLA compile of the real train step and of the PDM scorer);
 # the same path runs fast with the stand-in model in test_evaluate.py.
 def test_train_export_evaluate(synthetic_root, tmp_path):
-    from resad_jax import checkpoint, evaluation, training
+    import evaluate  # the repository's evaluate.py (the command line)
+    from resad_jax import checkpoint, experiment
 
     config = C.load_config(REPO / "configs" / "resad_tiny.py", [
         f"data.data_root={synthetic_root}", "training.max_steps=3", "training.ranker_steps=0",
         "ranker.enabled=false", "training.eval_every_steps=0", "training.checkpoint_every_steps=3",
         "training.log_every_steps=1", "data.batch_size=2", "evaluation.batch_size=2", "training.num_modes=4"])
-    result = training.train_and_evaluate(config, tmp_path / "run", progress=False)
+    result = experiment.train_and_evaluate(config, tmp_path / "run", progress=False)
     assert result["step"] == 3 and all(v == v for v in result["train"].values())
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines] == [1, 2, 3]
     assert json.loads((tmp_path / "run" / "prnorm.json").read_text())["info"]["num_samples"] > 0
     export = checkpoint.export_from_workdir(tmp_path / "run", tmp_path / "export")
     out = tmp_path / "eval"
-    rc = evaluation.main(["--checkpoint", str(export), "--out", str(out), "--k-infer", "2", "--k-sweep", "1,2",
-                          "--render", "1", "--batch-size", "2"])
+    rc = evaluate.main(["--checkpoint", str(export), "--out", str(out), "--k-infer", "2", "--k-sweep", "1,2",
+                        "--render", "1", "--batch-size", "2"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     from resad_jax.data.source import NavsimSource
@@ -57,6 +58,6 @@ def test_train_export_evaluate(synthetic_root, tmp_path):
     assert [r["k"] for r in summary["k_sweep"]] == [1, 2]
     assert any(p.endswith("_bev.png") for p in summary["renders"])
     # Existing outputs are not overwritten without --overwrite; an incomplete split is refused.
-    assert evaluation.main(["--checkpoint", str(export), "--out", str(out), "--k-infer", "2"]) == 2
-    assert evaluation.main(["--checkpoint", str(export), "--out", str(tmp_path / "e2"), "--k-infer", "2",
-                            "--max-scenes", "1"]) == 2
+    assert evaluate.main(["--checkpoint", str(export), "--out", str(out), "--k-infer", "2"]) == 2
+    assert evaluate.main(["--checkpoint", str(export), "--out", str(tmp_path / "e2"), "--k-infer", "2",
+                          "--max-scenes", "1"]) == 2

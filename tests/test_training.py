@@ -16,6 +16,9 @@ import optax
 import pytest
 
 from resad_jax import training as T
+from resad_jax import experiment
+from resad_jax import state as S
+from resad_jax.pdm import score as pdm_score
 from resad_jax.residual import PRNormStats
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -29,8 +32,8 @@ def _setup(config, batch_seed=0):
     mesh = T.make_mesh(1, jax.devices()[:1])
     batch = random_batch(config, config.data.batch_size, batch_seed)
     prnorm, _ = T.fit_prnorm_stats([batch], config)
-    plan = T.make_step_plan(config, 1)
-    state, tx = T.create_train_state(config, prnorm, plan, model)
+    plan = S.make_step_plan(config, 1)
+    state, tx = S.create_train_state(config, prnorm, plan, model)
     shard = T.state_sharding(state, mesh)
     state = jax.device_put(state, shard)
     return model, mesh, batch, state, tx, shard, plan
@@ -93,23 +96,23 @@ def test_train_and_evaluate_stops_on_non_finite(tmp_path):
     data.batches[1]["trajectory"] = data.batches[1]["trajectory"] * np.nan
     data.fit_batches = lambda: iter(data.batches[:1])
     with pytest.raises(T.NonFiniteError, match="step 1:.*trajectory"):
-        T.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=data, progress=False)
+        experiment.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=data, progress=False)
 
 
 def test_resume_equals_straight_run(tmp_path):
     config = dataclasses.replace(tiny_config(), training=dataclasses.replace(
         tiny_config().training, max_steps=12, checkpoint_every_steps=4, log_every_steps=4))
     data = FakeData(config, num_batches=3)
-    straight = T.train_and_evaluate(config, tmp_path / "a", model=FakeModel(config), data=data, progress=False)
-    first = T.train_and_evaluate(config, tmp_path / "b", model=FakeModel(config), data=data, progress=False,
-                                 stop_at_step=6)
+    straight = experiment.train_and_evaluate(config, tmp_path / "a", model=FakeModel(config), data=data, progress=False)
+    first = experiment.train_and_evaluate(config, tmp_path / "b", model=FakeModel(config), data=data, progress=False,
+                                          stop_at_step=6)
     assert first["step"] == 6
-    resumed = T.train_and_evaluate(config, tmp_path / "b", model=FakeModel(config), data=data, progress=False)
+    resumed = experiment.train_and_evaluate(config, tmp_path / "b", model=FakeModel(config), data=data, progress=False)
     assert resumed["step"] == 12
     from resad_jax.checkpoint import CheckpointManager
 
-    plan = T.make_step_plan(config, 1)
-    target, _ = T.create_train_state(config, PRNormStats.identity(), plan, FakeModel(config))
+    plan = S.make_step_plan(config, 1)
+    target, _ = S.create_train_state(config, PRNormStats.identity(), plan, FakeModel(config))
     sa, da, _ = CheckpointManager(tmp_path / "a").restore(target)
     sb, db, _ = CheckpointManager(tmp_path / "b").restore(target)
     assert da == db == {"index": 12}
@@ -122,10 +125,11 @@ def test_resume_equals_straight_run(tmp_path):
 def test_resume_refuses_a_different_config(tmp_path):
     config = tiny_config(seed=0)
     data = FakeData(config, num_batches=1)
-    T.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=data, progress=False, stop_at_step=1)
+    experiment.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=data, progress=False,
+                                  stop_at_step=1)
     other = dataclasses.replace(config, model=dataclasses.replace(config.model, d_model=32))
     with pytest.raises(ValueError, match="model.d_model: 16 -> 32"):
-        T.train_and_evaluate(other, tmp_path / "w", model=FakeModel(other), data=data, progress=False)
+        experiment.train_and_evaluate(other, tmp_path / "w", model=FakeModel(other), data=data, progress=False)
 
 
 def test_two_stages_update_the_right_parameters(monkeypatch):
@@ -137,7 +141,7 @@ def test_two_stages_update_the_right_parameters(monkeypatch):
         prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
         return {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
 
-    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     model, mesh, batch, state, tx, shard, plan = _setup(config)
@@ -175,24 +179,24 @@ def test_cached_ranker_stage_scores_once_trains_the_ranker_and_resumes_from_the_
         prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
         return {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
 
-    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     data = FakeData(config, num_batches=2)  # 16 train scenes
     w = tmp_path / "w"
     from resad_jax.checkpoint import CheckpointManager
 
-    plan = T.make_step_plan(config, 1)
-    target, _ = T.create_train_state(config, PRNormStats.identity(), plan, FakeModel(config))
-    T.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False, stop_at_step=2)
+    plan = S.make_step_plan(config, 1)
+    target, _ = S.create_train_state(config, PRNormStats.identity(), plan, FakeModel(config))
+    experiment.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False, stop_at_step=2)
     body, _, _ = CheckpointManager(w).restore(target)  # the end of the diffusion stage
-    T.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False, stop_at_step=33)
+    experiment.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False, stop_at_step=33)
     assert len(scored) == 1  # traced once: one compiled program builds the whole cache, none in the step
     with np.load(w / T.RANKER_CACHE_FILE) as z:
         assert z["candidates"].shape == (2 * 16, 4, 8, 3)  # draws x scenes, K_train 4
         np.testing.assert_allclose(z["targets/ep"], np.clip(z["candidates"][..., -1, 0] / 40.0, 0, 1), rtol=1e-6)
         np.testing.assert_allclose(z["imitation"].sum(-1), 1.0, rtol=1e-5)
-    out = T.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False)
+    out = experiment.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False)
     assert out["step"] == 62 and len(scored) == 1  # resumed: the cache was read, nothing scored again
     recs = [json.loads(x) for x in (w / "metrics.jsonl").read_text().splitlines()]
     ranker = [r for r in recs if r.get("stage") == "ranker" and "ranker_metric" in r]
@@ -219,7 +223,7 @@ def test_validation_from_the_cache_equals_validate(monkeypatch):
         prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
         return {"nc": prog, "dac": prog, "ep": prog, "ttc": prog, "c": prog, "pdms": prog ** 2}
 
-    monkeypatch.setattr(T, "score_candidates", fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
     monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     model, _, _, state, *_ = _setup(config)
@@ -248,6 +252,7 @@ _SHARD_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, "tests")
     from train_helpers import FakeModel, random_batch, tiny_config
     from resad_jax import training as T
+    from resad_jax import state as S
 
     def run(model_axis, devices=None):
         config = tiny_config(mesh_model_axis=model_axis)
@@ -258,7 +263,7 @@ _SHARD_SCRIPT = textwrap.dedent("""
         # is a near-tie that float reassociation can flip; no GT agents keeps the check exact.
         batch["agent_labels"][:] = False
         prnorm, _ = T.fit_prnorm_stats([batch], config)
-        state, tx = T.create_train_state(config, prnorm, T.make_step_plan(config, 1), model)
+        state, tx = S.create_train_state(config, prnorm, S.make_step_plan(config, 1), model)
         shard = T.state_sharding(state, mesh)
         state = jax.device_put(state, shard)
         step = T.make_train_step(config, tx, mesh, shard, "diffusion", model)
@@ -340,27 +345,27 @@ def test_ranker_gradients_are_clipped_by_their_own_norm_only():
     (ranker_grad_clip_norm, default off). Clipping the ranker with the body's 1.0 cost val pick on the
     tiny recipe (TRAINING.md); before, one global-norm clip covered both."""
     params = {"encoder": {"w": jnp.zeros(4)}, "ranker": {"w": jnp.zeros(4)}}
-    labels = T.param_labels(params)
+    labels = S.param_labels(params)
     g = {"encoder": {"w": jnp.full(4, 3.0)}, "ranker": {"w": jnp.full(4, 5.0)}}  # norms 6 and 10
-    out, _ = T.clip_by_group_norm({"main": 1.0, "ranker": 0.0}, labels).update(g, optax.EmptyState())
+    out, _ = S.clip_by_group_norm({"main": 1.0, "ranker": 0.0}, labels).update(g, optax.EmptyState())
     np.testing.assert_allclose(np.linalg.norm(out["encoder"]["w"]), 1.0, rtol=1e-6)
     np.testing.assert_array_equal(out["ranker"]["w"], g["ranker"]["w"])
-    out, _ = T.clip_by_group_norm({"main": 100.0, "ranker": 2.0}, labels).update(g, optax.EmptyState())
+    out, _ = S.clip_by_group_norm({"main": 100.0, "ranker": 2.0}, labels).update(g, optax.EmptyState())
     np.testing.assert_array_equal(out["encoder"]["w"], g["encoder"]["w"])  # under its max: untouched
     np.testing.assert_allclose(np.linalg.norm(out["ranker"]["w"]), 2.0, rtol=1e-6)
     # One group: the same as optax's global-norm clip.
     one = {"encoder": {"w": jnp.arange(4.0)}}
     ref, _ = optax.clip_by_global_norm(1.5).update(one, optax.clip_by_global_norm(1.5).init(one))
-    got, _ = T.clip_by_group_norm({"main": 1.5}, T.param_labels(one)).update(one, optax.EmptyState())
+    got, _ = S.clip_by_group_norm({"main": 1.5}, S.param_labels(one)).update(one, optax.EmptyState())
     np.testing.assert_allclose(got["encoder"]["w"], ref["encoder"]["w"], rtol=1e-6)
 
     # Through make_optimizer: in the ranker stage, large gradients of changing scale move the ranker as
     # if nothing were clipped (grad_clip_norm 1.0 vs effectively off), while the body is clipped.
-    plan = T.StepPlan(diffusion_steps=3, ranker_steps=3, warmup_steps=0)
+    plan = S.StepPlan(diffusion_steps=3, ranker_steps=3, warmup_steps=0)
 
     def run(clip):
         config = tiny_config(grad_clip_norm=clip)
-        tx = T.make_optimizer(config, params, plan)
+        tx = S.make_optimizer(config, params, plan)
         state, p, ups = tx.init(params), params, []
         for scale in (1.0, 50.0, 5.0, 50.0, 5.0, 20.0):  # 3 diffusion steps, then 3 ranker steps
             grads = {"encoder": {"w": jnp.full(4, scale)}, "ranker": {"w": jnp.full(4, scale) * jnp.arange(1.0, 5.0)}}
@@ -375,5 +380,5 @@ def test_ranker_gradients_are_clipped_by_their_own_norm_only():
     assert np.abs(np.asarray(clipped[4]["ranker"]["w"])).max() > 0  # the ranker did move
     # The body's gradients are still clipped: its [1, 50, 5]-scaled steps differ from unclipped Adam's.
     assert not np.allclose(clipped[2]["encoder"]["w"], free[2]["encoder"]["w"], rtol=1e-3)
-    state_c = T.make_optimizer(tiny_config(grad_clip_norm=1.0), params, plan).init(params)
+    state_c = S.make_optimizer(tiny_config(grad_clip_norm=1.0), params, plan).init(params)
     assert isinstance(state_c[0], optax.EmptyState)  # the state layout of optax.clip_by_global_norm

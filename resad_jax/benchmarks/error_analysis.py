@@ -118,13 +118,15 @@ def render_scenes(checkpoint, tokens, folder, split: str, *, data_root=None, k_i
                   overwrite: bool = True) -> dict:
     """Re-plans `tokens` with the checkpoint and writes BEV + front pictures; {token: bev path}."""
     from resad_jax import config as config_lib
-    from resad_jax import evaluation, training
-    from resad_jax.data_source import NavsimSource
+    from resad_jax import evaluation
+    from resad_jax.checkpoint import load_for_inference
+    from resad_jax.data.source import NavsimSource
+    from resad_jax.model_adapter import default_model
 
-    config, variables, prnorm, _ = evaluation.load_for_inference(checkpoint, model_factory)
+    config, variables, prnorm, _ = load_for_inference(checkpoint, model_factory)
     if data_root:
         config = config_lib.override(config, "data.data_root", str(data_root))
-    model = (model_factory or training.default_model)(config)
+    model = (model_factory or default_model)(config)
     data = _TokenSubset(NavsimSource(config), tokens)
     k = int(k_infer or config.evaluation.k_infer)
     if config.model.trajectory_head in ("mlp", "ego_mlp"):
@@ -140,13 +142,13 @@ def analyse(eval_dir, *, checkpoint=None, worst: int = 10, render: bool = False,
     """Writes worst.csv / worst.md (and worst/*.png with render) for an evaluation folder."""
     from resad_jax import baselines as B
     from resad_jax import config as config_lib
-    from resad_jax import evaluation
+    from resad_jax.checkpoint import load_for_inference
 
     eval_dir = Path(eval_dir)
     s = json.loads((eval_dir / "summary.json").read_text())
     if checkpoint is None:
         checkpoint = s["checkpoint"]
-    config, _, _, _ = evaluation.load_for_inference(checkpoint, model_factory)
+    config, _, _, _ = load_for_inference(checkpoint, model_factory)
     config = config_lib.override(config, "data.data_root", s["data_root"])
     base = B.split_baselines(s["data_root"], s["split"], config, s["version"])
     rows = worst_scenes(eval_dir, base, behaviour_labels(s["data_root"]), worst)

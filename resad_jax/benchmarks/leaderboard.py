@@ -6,7 +6,7 @@
 
 Per run (config x seed) in `<out>/runs/<config name>_s<seed>/`:
   train/      the training workdir (train.py's: checkpoints, best, metrics.jsonl); the run is
-              trained by `training.train_and_evaluate` (a rerun resumes an interrupted one)
+              trained by `experiment.train_and_evaluate` (a rerun resumes an interrupted one)
   train.json  {done, step, seconds (wall, summed over the sessions that trained it)}
   eval_v1/, eval_v2/   evaluate.py's outputs on the test split (best checkpoint by val score): v1
               with the K_infer sweep (pick, P_m, oracle best-of-K) and the worst scenes (worst.md)
@@ -60,7 +60,7 @@ def run_config(path, seed, data_root, overrides):
 
 def train_run(config, run_dir: Path, *, model_factory=None, stop_at_step=None) -> dict:
     """Trains (or resumes) one run; train.json records done / step / summed wall seconds."""
-    from resad_jax import training
+    from resad_jax import experiment
 
     info_path = run_dir / "train.json"
     info = json.loads(info_path.read_text()) if info_path.is_file() else {"done": False, "seconds": 0.0, "sessions": 0}
@@ -75,8 +75,8 @@ def train_run(config, run_dir: Path, *, model_factory=None, stop_at_step=None) -
 
         validate_fn = lambda c, v, p, d: evaluation.validate(c, v, p, d, model=model_factory(c))  # noqa: E731
     try:
-        res = training.train_and_evaluate(config, run_dir / "train", model=model, progress=False,
-                                          stop_at_step=stop_at_step, validate_fn=validate_fn)
+        res = experiment.train_and_evaluate(config, run_dir / "train", model=model, progress=False,
+                                            stop_at_step=stop_at_step, validate_fn=validate_fn)
     finally:
         info["seconds"] = round(info.get("seconds", 0.0) + time.perf_counter() - t0, 1)
         info["sessions"] = info.get("sessions", 0) + 1

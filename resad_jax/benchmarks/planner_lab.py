@@ -7,7 +7,7 @@ planner learn").
     python -m resad_jax.benchmarks.planner_lab analyze --workdir runs/lab/x --data runs/lab/data.pkl [--k 8]
 
 `build` featurises the train and val splits once (the pipeline's features and the ScoringScenes the
-ranker and the validation need) and pickles them; `train` runs the real `training.train_and_evaluate`
+ranker and the validation need) and pickles them; `train` runs the real `experiment.train_and_evaluate`
 with a `MemorySource` over that file (the same batches the grain pipeline would give, without reading
 logs or building scoring scenes again), so a sweep pays the data side once. `analyze` plans every val
 scene of a workdir's best (or latest) checkpoint and prints the pick's PDMS, P_m, the oracle, the decoder
@@ -87,7 +87,7 @@ class _Iter:
 
 
 class MemorySource:
-    """The data-source interface of `training.train_and_evaluate` over a `build` pickle."""
+    """The data-source interface of `experiment.train_and_evaluate` over a `build` pickle."""
 
     def __init__(self, config, data):
         import jax
@@ -160,16 +160,17 @@ def collect(config, variables, prnorm, src, split, k, seed=0, num_steps=None):
     import jax
     import jax.numpy as jnp
 
-    from resad_jax import training
+    from resad_jax.model_adapter import default_model
+    from resad_jax.pdm import score as pdm_score
 
-    model = training.default_model(config)
+    model = default_model(config)
     steps = num_steps or config.evaluation.num_steps
 
     @jax.jit
     def fn(variables, features, scoring, key):
         ctx, _ = model.encode(variables, features, train=False, key=None)
         out = model.plan_from_context(variables, ctx, key, num_modes=k, num_steps=steps, prnorm=prnorm)
-        scores = training.score_candidates(scoring, out["candidates"], config.scoring.version)
+        scores = pdm_score.score_candidates(scoring, out["candidates"], config.scoring.version)
         return {"logits": out["logits"], "mode_logits": out["mode_logits"], "scores": out["scores"],
                 "candidates": out["candidates"]}, scores
 
@@ -224,13 +225,14 @@ def weight_search(r, metrics=("nc", "dac", "ep", "ttc", "c")):
 def analyze(workdir, data, k, split="val", seed=0, num_steps=None, latest=False, weights=None, overrides=()):
     """Inference-time `overrides` (e.g. diffusion.spacing=trailing) change the sampler, not the weights."""
     from resad_jax import checkpoint as ckpt_lib
-    from resad_jax import evaluation, training
+    from resad_jax.model_adapter import default_model
+    from resad_jax.state import abstract_train_state
 
     config = config_lib.from_json((Path(workdir) / "config.json").read_text())
     trained = config
     config = config_lib.apply_overrides(config, overrides)
-    model = training.default_model(config)
-    target = evaluation._abstract_train_state(trained, training.default_model(trained))
+    model = default_model(config)
+    target = abstract_train_state(trained, default_model(trained))
     mgr = ckpt_lib.CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
     best = (mgr.best_step() is not None) and not latest
     state, _, meta = mgr.restore(target, best=best)
@@ -264,12 +266,14 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     import optax
 
     from resad_jax import checkpoint as ckpt_lib
-    from resad_jax import evaluation, training
+    from resad_jax import training
     from resad_jax.model.ranker import Ranker, selection_score
+    from resad_jax.model_adapter import default_model
+    from resad_jax.state import abstract_train_state
 
     workdir = Path(workdir)
     config = config_lib.from_json((workdir / "config.json").read_text())
-    target = evaluation._abstract_train_state(config, training.default_model(config))
+    target = abstract_train_state(config, default_model(config))
     mgr = ckpt_lib.CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
     state, _, meta = mgr.restore(target)
     mgr.close()
@@ -278,7 +282,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     src = MemorySource(config, data)
     body = {"params": state.params, "batch_stats": state.batch_stats}
     t0 = time.perf_counter()
-    val = training.build_validation_cache(config, body, state.prnorm, src, training.default_model(config))
+    val = training.build_validation_cache(config, body, state.prnorm, src, default_model(config))
     print(f"[lab] val cache: {len(val['candidates'])} scenes in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     n = len(cache["candidates"])
     bs = batch_size or config.data.batch_size
@@ -292,7 +296,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         if unknown:
             raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip)")
         cfg = config_lib.apply_overrides(config, [o for o in overrides if not o.startswith("lab.")])
-        model = training.default_model(cfg)
+        model = default_model(cfg)
         ctx = cache["context"]
         args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
                              c.get("agent_states"), c.get("agent_logits"))
@@ -383,12 +387,12 @@ def main(argv=None) -> int:
         build(cfg, args.splits.split(","), Path(args.out))
         return 0
     if args.cmd == "train":
-        from resad_jax import training
+        from resad_jax import experiment
 
         cfg = config_lib.load_config(args.config, args.set)
         t0 = time.perf_counter()
-        res = training.train_and_evaluate(cfg, args.workdir, data=MemorySource(cfg, load_data(args.data)),
-                                          progress=False)
+        res = experiment.train_and_evaluate(cfg, args.workdir, data=MemorySource(cfg, load_data(args.data)),
+                                            progress=False)
         res["wall_s"] = round(time.perf_counter() - t0, 1)
         res["config_hash"] = config_lib.config_hash(cfg)
         print(json.dumps({k: v for k, v in res.items() if k != "train"}, default=str))

@@ -47,16 +47,18 @@ def _batch(config, batch_size, seed=0):
 
 
 def time_train_step(config, batch_size: int, steps: int):
+    from resad_jax import state as S
     from resad_jax import training as T
+    from resad_jax.model_adapter import default_model
     from resad_jax.model.resad import default_prnorm
 
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=batch_size),
                                  ranker=dataclasses.replace(config.ranker, enabled=False))
-    model = T.default_model(config)
+    model = default_model(config)
     mesh = T.make_mesh(1, jax.devices()[:1])
-    plan = T.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(config.training, max_steps=1000)), 1)
+    plan = S.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(config.training, max_steps=1000)), 1)
     t0 = time.perf_counter()
-    state, tx = T.create_train_state(config, default_prnorm(config), plan, model)
+    state, tx = S.create_train_state(config, default_prnorm(config), plan, model)
     t_init = time.perf_counter() - t0
     shard = T.state_sharding(state, mesh)
     state = jax.device_put(state, shard)
@@ -115,14 +117,16 @@ def time_scoring_build(config, scenes: int, root) -> dict:
 def time_stage(config, src, stage: str, steps: int) -> dict:
     """Step alone and full loop (from the source's current caches) for one stage; the source decides cold/warm."""
     from resad_jax import compile_cache
+    from resad_jax import state as S
     from resad_jax import training as T
+    from resad_jax.model_adapter import default_model
     from resad_jax.model.resad import default_prnorm
 
-    model = T.default_model(config)
+    model = default_model(config)
     mesh = T.make_mesh(1, jax.devices()[:1])
-    plan = T.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(
+    plan = S.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(
         config.training, max_steps=1000, ranker_steps=1000)), 1)
-    state, tx = T.create_train_state(config, default_prnorm(config), plan, model)
+    state, tx = S.create_train_state(config, default_prnorm(config), plan, model)
     shard = T.state_sharding(state, mesh)
     state = jax.device_put(state, shard)
     if stage == "ranker":  # the ranker stage's optimizer gate opens at step S1

@@ -1,0 +1,313 @@
+"""The experiment: train a config in a workdir, validating and checkpointing as it goes.
+
+:func:`train_and_evaluate(config, workdir)` is what `train.py` (and the leaderboard, the planner lab)
+call. It is the top of the house (model -> state -> training -> checkpoint -> evaluation ->
+experiment): the loop needs the train step and the ranker caches (`resad_jax.training`), the
+checkpoint manager (`resad_jax.checkpoint`) and the periodic validation
+(`resad_jax.evaluation.validate`), so it lives above all three and none of them imports it.
+
+The stages, the optimizer, the randomness and the sharding are described in `resad_jax.training`.
+Each step's metrics are checked one step late (the device stays busy) and logged to
+W/metrics.jsonl (and W/tensorboard when tensorboardX is installed); see `resad_jax/TRAINING.md`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from resad_jax import checkpoint as checkpoint_lib
+from resad_jax import compile_cache
+from resad_jax import config as config_lib
+from resad_jax import evaluation
+from resad_jax import model_adapter
+from resad_jax import state as state_lib
+from resad_jax import training as T
+from resad_jax.data import source as source_lib
+
+
+class _Progress:
+    """One-line progress bar on stderr: step, stage, loss, steps/s, ETA."""
+
+    def __init__(self, total: int, start: int, enabled: bool):
+        self.total, self.start, self.enabled = total, start, enabled and jax.process_index() == 0
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def update(self, step: int, stage: str, loss: float):
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self.last < 0.5 and step != self.total:
+            return
+        self.last = now
+        done = step - self.start
+        dt = max(time.perf_counter() - self.t0, 1e-9)
+        rate = done / dt
+        eta = (self.total - step) / rate if rate > 0 else float("inf")
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) else "?"
+        width = 24
+        fill = int(width * step / max(self.total, 1))
+        sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {step}/{self.total} {stage:9s} "
+                         f"loss {loss:8.4f} | {rate:6.2f} steps/s | ETA {eta_s}  ")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def _mean_metrics(window: list[dict]) -> dict[str, float]:
+    keys = list(dict.fromkeys(k for w in window for k in w))
+    return {k: float(np.mean([w[k] for w in window if k in w])) for k in keys}
+
+
+_TB: dict = {}
+
+
+def _tensorboard(workdir: Path):
+    """A tensorboardX SummaryWriter on W/tensorboard when that optional package is installed."""
+    if "w" not in _TB or _TB.get("dir") != str(workdir):
+        try:
+            from tensorboardX import SummaryWriter  # optional
+
+            _TB.update(w=SummaryWriter(str(workdir / "tensorboard")), dir=str(workdir))
+        except ImportError:
+            _TB.update(w=None, dir=str(workdir))
+    return _TB["w"]
+
+
+def _write_jsonl(path: Path, record: dict):
+    if jax.process_index() == 0:
+        with open(path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        tb = _tensorboard(path.parent)
+        if tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k != "step":
+                    tb.add_scalar(k, v, record["step"])
+            tb.flush()
+
+
+def _check_workdir_config(workdir: Path, config) -> None:
+    """Writes W/config.json, or checks that a resumed workdir was trained with the same config."""
+    path = workdir / "config.json"
+    text = config_lib.to_json(config)
+    if path.exists():
+        old = config_lib.from_json(path.read_text())
+        if config_lib.config_hash(old) != config_lib.config_hash(config):
+            diffs = []
+            for k, v in _flat_config(config).items():
+                if _flat_config(old).get(k) != v:
+                    diffs.append(f"{k}: {_flat_config(old).get(k)!r} -> {v!r}")
+            allowed = {"training.max_steps", "training.ranker_steps", "training.ranker_source",
+                       "training.ranker_draws", "training.eval_every_steps",
+                       "training.log_every_steps", "training.checkpoint_every_steps", "data.data_root",
+                       "data.num_workers", "evaluation.batch_size"}
+            blocking = [d for d in diffs if d.split(":")[0] not in allowed]
+            if blocking:
+                raise ValueError(f"workdir {workdir} holds a run with a different config; use a new --workdir "
+                                 f"or the same settings. Differences:\n  " + "\n  ".join(blocking))
+    if jax.process_index() == 0:
+        path.write_text(text)
+
+
+def _flat_config(config) -> dict:
+    out = {}
+
+    def walk(d, prefix):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, prefix + k + ".")
+            else:
+                out[prefix + k] = v
+
+    walk(config_lib.to_dict(config), "")
+    return out
+
+
+def _report_compile(program: str, seconds: float, cache) -> dict:
+    """A stderr line per compiled program (trace + lower + compile, or load from the persistent
+    cache, as jax.monitoring reports them) and the `compile_s/<program>` entry that the next
+    metrics.jsonl record carries."""
+    if jax.process_index() == 0:
+        print(f"\n[train] compiled {program} in {seconds:.1f} s (persistent cache: {cache or 'off'})",
+              file=sys.stderr, flush=True)
+    return {f"compile_s/{program}": round(seconds, 3)}
+
+
+def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool = True,
+                       validate_fn: Callable | None = None, stop_at_step: int | None = None) -> dict:
+    """Trains `config` in `workdir` (resuming when it holds checkpoints) and validates periodically.
+
+    Args:
+      config: resolved Config (train.py applies --data-root / --max-steps / --set before).
+      workdir: folder for config.json, prnorm.json, metrics.jsonl, checkpoints/, best/.
+      model: the model adapter (default: the real ResAD, `model_adapter.default_model(config)`).
+      data: a data source (default: `resad_jax.data.source.NavsimSource(config)`) with
+        `num_train_samples`, `fit_batches()`, `train_iterator(local_batch_size, seed, process_index,
+        process_count)` (an iterator of numpy batches with get_state/set_state) and what the
+        validation needs.
+      validate_fn: `(config, variables, prnorm, data) -> dict(score=..., ...)`; default:
+        `resad_jax.evaluation.validate` (mean PDMS on data.val_split); skipped when
+        training.eval_every_steps == 0.
+      stop_at_step: stop (after saving a checkpoint) once this step is reached, as if interrupted;
+        a later call in the same workdir resumes. Ctrl-C does the same at the current step.
+    Returns:
+      dict(step, stage, final training metrics, last validation summary, workdir).
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    T.check_stages(config)
+    _check_workdir_config(workdir, config)
+    model = model_adapter.default_model(config) if model is None else model
+    compile_dir = compile_cache.enable(config)
+    compile_timer = compile_cache.CompileTimer()
+    if data is None:
+        data = source_lib.NavsimSource(config)
+    default_validation = validate_fn is None
+    if validate_fn is None and config.training.eval_every_steps > 0:
+        validate_fn = evaluation.validate
+    t = config.training
+    mesh = T.make_mesh(t.mesh_model_axis)
+    local_bs = T.local_batch_size(config, mesh)
+    steps_per_epoch = max(data.num_train_samples // config.data.batch_size, 1)
+    plan = state_lib.make_step_plan(config, steps_per_epoch)
+    prnorm = T.load_or_fit_prnorm(workdir, config, data.fit_batches)
+    state, tx = state_lib.create_train_state(config, prnorm, plan, model)
+    shard = T.state_sharding(state, mesh)
+    ckpt = checkpoint_lib.CheckpointManager(workdir, t.keep_checkpoints)
+    it = data.train_iterator(local_bs, t.seed, jax.process_index(), jax.process_count())
+    metrics_path = workdir / "metrics.jsonl"
+    if ckpt.latest_step() is not None:
+        state, data_state, meta = ckpt.restore(state)
+        if data_state:
+            it.set_state(data_state)
+        print(f"[train] resumed from {workdir}/checkpoints/{int(state.step)} ({meta.get('stage')})", file=sys.stderr)
+    state = jax.device_put(state, shard)
+    steps = {}
+    step = int(state.step)
+    bar = _Progress(plan.total_steps, step, progress)
+    window: list[dict] = []
+    last_vals: dict = {}
+    last_val: dict = {}
+    t_window = time.perf_counter()
+    compile_notes: dict = {}  # compile_s/<program> entries for the next metrics record
+    pending = None  # (step, metrics) of the previous step: checked one step late to keep the device busy
+    val_cache = None  # validation candidates of the (frozen-body) cached ranker stage
+
+    def meta_for(s):
+        return {"stage": plan.stage(s - 1 if s > 0 else 0), "config_hash": config_lib.config_hash(config),
+                "total_steps": plan.total_steps}
+
+    def flush_pending():
+        nonlocal pending, t_window
+        if pending is None:
+            return
+        s, mtr = pending
+        pending = None
+        vals = T.check_finite(s, mtr)
+        last_vals.clear()
+        last_vals.update(vals)
+        window.append(vals)
+        bar.update(s + 1, plan.stage(s), vals["loss"])
+        stage_ends = plan.stage(s) != plan.stage(s + 1)
+        if (s + 1) % max(t.log_every_steps, 1) == 0 or s + 1 == plan.total_steps or stage_ends:
+            rec = {"step": s + 1, "stage": plan.stage(s), **_mean_metrics(window)}
+            dt = time.perf_counter() - t_window
+            rec["steps_per_s"] = len(window) / max(dt, 1e-9)
+            rec["samples_per_s"] = rec["steps_per_s"] * config.data.batch_size
+            rec.update(compile_notes)
+            compile_notes.clear()
+            _write_jsonl(metrics_path, rec)
+            window.clear()
+            t_window = time.perf_counter()
+
+    def variables_of(st):
+        return {"params": st.params, "batch_stats": st.batch_stats}
+
+    try:
+        while step < plan.total_steps:
+            stage = plan.stage(step)
+            first = stage not in steps
+            from_cache = stage == "ranker" and t.ranker_source == "cached"
+            if first:
+                if from_cache:
+                    flush_pending()
+                    with compile_timer.measure() as compiled:
+                        ranker_cache, build_s = T.load_or_build_ranker_cache(
+                            workdir, config, variables_of(state), state.prnorm, data, model, plan, progress)
+                    if build_s:
+                        compile_notes.update(_report_compile("ranker_cache", compiled.seconds, compile_dir))
+                        compile_notes["ranker_cache_build_s"] = round(build_s, 3)
+                    steps[stage] = T.make_cached_ranker_step(config, tx, mesh, shard, model)
+                else:
+                    steps[stage] = T.make_train_step(config, tx, mesh, shard, stage, model)
+                    if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
+                        it.set_stage(stage)
+            if from_cache:
+                batch = T.shard_batch(T.cached_ranker_batch(ranker_cache, step - plan.diffusion_steps, local_bs,
+                                                        t.seed + jax.process_index()), mesh)
+            else:
+                batch = T.shard_batch(next(it), mesh)
+            with compile_timer.measure() as compiled:
+                state, metrics = steps[stage](state, batch)
+            flush_pending()  # the previous step's record first: the compile note belongs to this stage
+            if first:
+                compile_notes.update(_report_compile(f"train_step/{stage}", compiled.seconds, compile_dir))
+            pending = (step, metrics)
+            step += 1
+            save_now = (step % max(t.checkpoint_every_steps, 1) == 0) or step == plan.total_steps
+            eval_now = validate_fn is not None and t.eval_every_steps > 0 and (
+                step % t.eval_every_steps == 0 or step == plan.total_steps)
+            if save_now or eval_now:
+                flush_pending()
+            score = None
+            if eval_now:
+                with compile_timer.measure() as compiled:
+                    if from_cache and default_validation:
+                        # Ranker stage, body frozen: the validation scenes' candidates are drawn and
+                        # scored once; each validation only re-ranks them (same numbers as validate).
+                        if val_cache is None:
+                            val_cache = T.build_validation_cache(config, variables_of(state), state.prnorm, data,
+                                                               model)
+                        last_val = T.validate_from_cache(config, variables_of(state), val_cache, model)
+                    else:
+                        last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
+                val_rec = {"step": step, "stage": stage,
+                           **{f"val_{k}": v for k, v in last_val.items() if isinstance(v, (int, float))}}
+                if compiled.seconds > 0.5:
+                    val_rec.update(_report_compile("validation", compiled.seconds, compile_dir))
+                score = last_val.get("score")
+                _write_jsonl(metrics_path, val_rec)
+            stop = stop_at_step is not None and step >= stop_at_step
+            if save_now or eval_now or stop:
+                flush_pending()
+                # Only the final stage's validations compete for "best": a score taken before the ranker
+                # stage would otherwise let a model with an untrained ranker be exported.
+                best_score = score if stage == plan.final_stage else None
+                ckpt.save(step, state, it.get_state(), meta_for(step), score=best_score)
+            if stop:
+                break
+        flush_pending()
+    except KeyboardInterrupt:
+        pending = None
+        done = int(state.step)
+        if done > 0 and done not in (ckpt._latest.all_steps() or []):
+            ckpt.save(done, state, it.get_state(), meta_for(done))
+            print(f"\n[train] interrupted; saved step {step} in {workdir}/checkpoints (rerun to resume)",
+                  file=sys.stderr)
+        raise
+    finally:
+        bar.close()
+        ckpt.close()
+    return {"step": step, "workdir": str(workdir), "train": dict(last_vals), "validation": last_val,
+            "plan": dataclasses.asdict(plan)}
