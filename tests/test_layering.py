@@ -1,10 +1,14 @@
-"""The one-way house (#15): no import cycle and no function-level project import in `resad_jax.pdm`
-and `resad_jax.data`, and `resad_jax.pdm` standalone (geometry, numpy and jax only).
+"""The one-way house (#15): no import cycle and no function-level project import in any module of
+`resad_jax` (the benchmark scripts under `resad_jax/benchmarks/` excepted: command lines that import
+lazily for start-up speed), `resad_jax.pdm` standalone (geometry, numpy and jax only), and the top
+layers in one direction: model -> state -> training -> checkpoint -> evaluation -> experiment.
 
 The scan reads the source (ast), so it sees imports that never run in a test. Two kinds of
 function-level import stay allowed: a module-level `__getattr__` (PEP 562: the lazy public names of
 `pdm/__init__.py` and the deprecated old names a module forwards to where they moved, which may lie
-downstream), and the entries of `ALLOWED` below, each with its reason.
+downstream), and the entries of `ALLOWED` below, each with its reason. A module-level
+`if __name__ == "__main__":` block counts as a function named `__main__` (it runs only when the file
+is run as a program, but an import there is still hidden from a reader of the module's top).
 """
 
 from __future__ import annotations
@@ -20,13 +24,21 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "resad_jax"
-SCANNED = ("pdm", "data")  # subpackages held to the rule
+SCANNED = ("pdm", "data")  # subpackages held to the pdm / data rules below
+EXEMPT = ("benchmarks",)  # command-line benchmark scripts: lazy imports keep their --help fast
 
 # (file relative to resad_jax/, function) -> why its project import must stay lazy
 ALLOWED = {
     ("data/synthetic.py", "main"): "CLI: the statistics load jax, which must not be loaded before `generate` "
                                    "forks its workers (a fork after jax started its threads can deadlock)",
+    ("checkpoint.py", "__main__"): "the old command `python -m resad_jax.checkpoint export ...`, kept for one "
+                                   "release: runs the export CLI (resad_jax.export, which imports checkpoint) "
+                                   "only when checkpoint.py is run as a program, never on import",
 }
+
+# The top layers, lowest first: each may import only those before it (and everything below them).
+TOP_LAYERS = ("resad_jax.model_adapter", "resad_jax.state", "resad_jax.training", "resad_jax.checkpoint",
+              "resad_jax.export", "resad_jax.evaluation", "resad_jax.experiment")
 
 
 def _module_name(path: Path) -> str:
@@ -58,6 +70,14 @@ def _resolve(node, module: str, is_package: bool) -> list[str]:
     return out
 
 
+def _is_main_block(node) -> bool:
+    """`if __name__ == "__main__":`"""
+    t = node.test if isinstance(node, ast.If) else None
+    return (isinstance(t, ast.Compare) and isinstance(t.left, ast.Name) and t.left.id == "__name__"
+            and len(t.comparators) == 1 and isinstance(t.comparators[0], ast.Constant)
+            and t.comparators[0].value == "__main__")
+
+
 def _is_dynamic_import(node) -> bool:
     f = node.func if isinstance(node, ast.Call) else None
     return (isinstance(f, ast.Attribute) and f.attr == "import_module") or (isinstance(f, ast.Name) and f.id == "__import__")
@@ -79,6 +99,8 @@ def _scan(path: Path):
                 if func is None and node is tree and getattr(ch, "name", "") == "__getattr__":
                     visit(ch, f, True)
                     continue
+            elif func is None and node is tree and _is_main_block(ch):
+                f = "__main__"
             if isinstance(ch, (ast.Import, ast.ImportFrom)):
                 mods = _resolve(ch, module, is_package)
                 if mods and f is None:
@@ -99,9 +121,16 @@ def _files(subpackages=SCANNED):
         yield from sorted((PACKAGE / sub).rglob("*.py"))
 
 
+def _all_files():
+    """Every module of resad_jax but the EXEMPT subpackages."""
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if path.relative_to(PACKAGE).parts[0] not in EXEMPT:
+            yield path
+
+
 def test_no_function_level_project_import():
     bad = []
-    for path in _files():
+    for path in _all_files():
         rel = path.relative_to(PACKAGE).as_posix()
         for func, line, what in _scan(path)[1]:
             if (rel, func) not in ALLOWED:
@@ -140,6 +169,9 @@ def test_scan_sees_function_level_and_relative_imports(tmp_path, monkeypatch):
     top, inner, _ = _scan(pkg / "m.py")
     assert "resad_jax.pdm.scene" in top
     assert [(f, line) for f, line, _ in inner] == [("f", 6), ("g", 10), ("h", 13)]
+    (pkg / "cli.py").write_text('import sys\nif __name__ == "__main__":\n    from resad_jax.pdm import scene\n')
+    top, inner, _ = _scan(pkg / "cli.py")
+    assert not top and [(f, line) for f, line, _ in inner] == [("__main__", 3)]
 
 
 def _graph():
@@ -196,6 +228,36 @@ def _cycles(graph, nodes):
         if v not in index:
             strong(v)
     return out
+
+
+def test_no_import_cycle():
+    """None in the whole package (benchmarks included, with their lazy imports as edges)."""
+    graph = _graph()
+    cycles = _cycles(graph, set(graph))
+    assert not cycles, f"import cycles: {cycles}"
+
+
+def test_top_layers_import_downward():
+    """model_adapter -> state -> training -> checkpoint -> export -> evaluation -> experiment: no
+    module of these imports one after it (training imports neither checkpoint nor evaluation,
+    checkpoint no training, evaluation no training)."""
+    graph = _graph()
+    bad = []
+    for i, mod in enumerate(TOP_LAYERS):
+        above = set(TOP_LAYERS[i + 1:])
+        bad += [f"{mod} imports {d}" for d in sorted(graph[mod] & above)]
+    assert not bad, "imports against the layer direction:\n" + "\n".join(bad)
+    assert "resad_jax.training" not in graph["resad_jax.evaluation"]
+    assert "resad_jax.training" not in graph["resad_jax.checkpoint"]
+
+
+def test_library_parses_no_arguments():
+    """The argument parsing lives in train.py, evaluate.py and resad_jax.export (#15)."""
+    for mod in ("training", "state", "checkpoint", "evaluation", "experiment", "model_adapter"):
+        tree = ast.parse((PACKAGE / f"{mod}.py").read_text())
+        names = {a.name for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names}
+        names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        assert "argparse" not in names, f"resad_jax/{mod}.py imports argparse"
 
 
 def test_no_import_cycle_in_pdm_and_data():
@@ -271,3 +333,42 @@ def test_moved_names_warn_and_forward():
         assert navsim.read_log is read_log
     with pytest.raises(AttributeError):
         metrics_v2.no_such_name
+
+
+def test_top_layer_moved_names_warn_and_forward():
+    """The names the top layers moved (#15) still import from their old modules for one release."""
+    from resad_jax import checkpoint, evaluation, experiment, export, model_adapter, state, training
+    from resad_jax.pdm import score
+
+    moved = [(training, state, n) for n in ("TrainState", "StepPlan", "make_step_plan", "make_optimizer",
+                                            "clip_by_group_norm", "param_labels", "create_train_state")]
+    moved += [(training, model_adapter, "default_model"), (training, score, "score_candidates"),
+              (training, experiment, "train_and_evaluate"), (training, experiment, "_check_workdir_config"),
+              (evaluation, checkpoint, "load_for_inference"), (checkpoint, export, "main")]
+    for old, new, name in moved:
+        with pytest.warns(DeprecationWarning, match=f"{old.__name__}.{name} moved to {new.__name__}.{name}"):
+            assert getattr(old, name) is getattr(new, name)
+    with pytest.warns(DeprecationWarning, match="resad_jax.evaluation._abstract_train_state moved to "
+                                                "resad_jax.state.abstract_train_state"):
+        assert evaluation._abstract_train_state is state.abstract_train_state
+    with pytest.warns(DeprecationWarning, match="resad_jax.checkpoint._default_model moved to "
+                                                "resad_jax.model_adapter.default_model"):
+        assert checkpoint._default_model is model_adapter.default_model
+    with pytest.warns(DeprecationWarning, match="resad_jax.evaluation.main moved to evaluate.py"):
+        main = evaluation.main
+    with pytest.warns(DeprecationWarning, match="resad_jax.evaluation.build_parser moved to evaluate.py"):
+        args = evaluation.build_parser().parse_args(["--checkpoint", "c", "--out", "o", "--k-sweep", "1,2"])
+    assert callable(main) and args.checkpoint == "c" and args.k_sweep == "1,2"
+    for mod in (training, evaluation, checkpoint):
+        with pytest.raises(AttributeError):
+            mod.no_such_name
+
+
+def test_old_export_command_still_works(tmp_path):
+    """`python -m resad_jax.checkpoint export` (README before #15) and `python -m resad_jax.export`
+    parse the same flags (a missing workdir: exit status 2 with the message, no traceback)."""
+    for cmd in (["-m", "resad_jax.export"], ["-m", "resad_jax.checkpoint", "export"]):
+        res = subprocess.run([sys.executable, *cmd, "--workdir", str(tmp_path / "none"), "--out", str(tmp_path / "e")],
+                             capture_output=True, text=True, cwd=ROOT, timeout=300)
+        assert res.returncode == 2, (cmd, res.stderr)
+        assert "export: " in res.stderr and "Traceback" not in res.stderr, res.stderr
