@@ -1,7 +1,7 @@
 """The data side of training and evaluation: the grain pipeline (resad_jax.data.pipeline) plus the
 PDM scoring scenes (resad_jax.data.scoring) the ranker targets and the validation need.
 
-`NavsimSource(config)` offers what `training.train_and_evaluate` and `evaluation` use:
+`NavsimSource(config)` offers what `experiment.train_and_evaluate` and `evaluation` use:
 
   num_train_samples            scenes in the train split (after the scene filter)
   fit_batches()                one ordered pass over the train split: {"ego_status", "trajectory"}
