@@ -1,6 +1,5 @@
 """The one-way house (#15): no import cycle and no function-level project import in any module of
-`resad_jax` (the benchmark scripts under `resad_jax/benchmarks/` excepted: command lines that import
-lazily for start-up speed), `resad_jax.pdm` standalone (geometry, numpy and jax only), and the top
+`resad_jax` (the benchmark scripts under `resad_jax/benchmarks/` included), `resad_jax.pdm` standalone (geometry, numpy and jax only), and the top
 layers in one direction: model -> state -> training -> checkpoint -> evaluation -> experiment.
 
 The scan reads the source (ast), so it sees imports that never run in a test. Two kinds of
@@ -25,7 +24,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "resad_jax"
 SCANNED = ("pdm", "data")  # subpackages held to the pdm / data rules below
-EXEMPT = ("benchmarks",)  # command-line benchmark scripts: lazy imports keep their --help fast
+EXEMPT = ()  # subpackages left out of the function-level rule (none)
 
 # (file relative to resad_jax/, function) -> why its project import must stay lazy
 ALLOWED = {
@@ -34,6 +33,10 @@ ALLOWED = {
     ("checkpoint.py", "__main__"): "the old command `python -m resad_jax.checkpoint export ...`, kept for one "
                                    "release: runs the export CLI (resad_jax.export, which imports checkpoint) "
                                    "only when checkpoint.py is run as a program, never on import",
+    ("benchmarks/pipeline.py", "main"): "resad_jax.data.pipeline loads jax, and main sets JAX_PLATFORMS=cpu (the "
+                                        "benchmark measures the CPU pipeline) before jax reads it at import",
+    ("benchmarks/pipeline.py", "_throughput"): "the same import as main's (data.pipeline loads jax; after main "
+                                               "has set JAX_PLATFORMS)",
 }
 
 # The top layers, lowest first: each may import only those before it (and everything below them).

@@ -21,14 +21,22 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax import baselines as B
+from resad_jax import config as config_lib
+from resad_jax import evaluation
+from resad_jax.checkpoint import load_for_inference
+from resad_jax.data import pipeline
+from resad_jax.data.source import NavsimSource
+from resad_jax.data.synthetic_stats import scene_behaviour
+from resad_jax.model_adapter import default_model
+from resad_jax.pdm import tables
+
 MULTIPLIERS = ("nc", "dac")
 WEIGHTED = {"v1": ("ep", "ttc", "c"), "v2": ("tlc", "ddc", "ep", "ttc", "lk", "hc")}
 
 
 def behaviour_labels(data_root) -> dict:
     """{token: (log name, scenario, behaviour)} from `<data_root>/synthetic_meta` (empty on real data)."""
-    from resad_jax.data.synthetic_stats import scene_behaviour
-
     out = {}
     for mp in sorted(Path(data_root).glob("synthetic_meta/*/*.json")):
         m = json.loads(mp.read_text())
@@ -52,8 +60,6 @@ def failing_metric(model: dict, expert: dict, version: str = "v1") -> str:
 
 def worst_scenes(eval_dir, baselines: dict, labels: dict, n: int = 10) -> list[dict]:
     """The `n` scenes of `eval_dir/scenes.csv` with the largest expert - model score gap."""
-    from resad_jax.pdm import tables
-
     t = tables.read_csv(Path(eval_dir) / "scenes.csv")
     version = t["version"]
     exp = baselines["scores"]["expert"]
@@ -100,8 +106,6 @@ class _TokenSubset:
         return getattr(self.data, k)
 
     def eval_batches(self, split, batch_size, max_scenes=0, process_index=None, process_count=None):
-        from resad_jax.data import pipeline
-
         loader = self.data.loader(split, train=False)
         pipe = pipeline.make_pipeline(self.data.config, split, train=False, loader=loader, tokens=self.tokens,
                                       batch_size=batch_size)
@@ -117,12 +121,6 @@ class _TokenSubset:
 def render_scenes(checkpoint, tokens, folder, split: str, *, data_root=None, k_infer=None, model_factory=None,
                   overwrite: bool = True) -> dict:
     """Re-plans `tokens` with the checkpoint and writes BEV + front pictures; {token: bev path}."""
-    from resad_jax import config as config_lib
-    from resad_jax import evaluation
-    from resad_jax.checkpoint import load_for_inference
-    from resad_jax.data.source import NavsimSource
-    from resad_jax.model_adapter import default_model
-
     config, variables, prnorm, _ = load_for_inference(checkpoint, model_factory)
     if data_root:
         config = config_lib.override(config, "data.data_root", str(data_root))
@@ -140,10 +138,6 @@ def render_scenes(checkpoint, tokens, folder, split: str, *, data_root=None, k_i
 
 def analyse(eval_dir, *, checkpoint=None, worst: int = 10, render: bool = False, model_factory=None) -> list[dict]:
     """Writes worst.csv / worst.md (and worst/*.png with render) for an evaluation folder."""
-    from resad_jax import baselines as B
-    from resad_jax import config as config_lib
-    from resad_jax.checkpoint import load_for_inference
-
     eval_dir = Path(eval_dir)
     s = json.loads((eval_dir / "summary.json").read_text())
     if checkpoint is None:

@@ -32,6 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax import baselines as B
+from resad_jax import config as config_lib
+from resad_jax import evaluation
+from resad_jax import experiment
+from resad_jax.benchmarks import error_analysis
+from resad_jax.viz import _plt
+
 V1 = ("nc", "dac", "ep", "ttc", "c")
 V2 = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
@@ -53,15 +60,11 @@ def _log(msg):
 
 
 def run_config(path, seed, data_root, overrides):
-    from resad_jax import config as config_lib
-
     return config_lib.load_config(path, list(overrides) + [f"data.data_root={data_root}", f"training.seed={seed}"])
 
 
 def train_run(config, run_dir: Path, *, model_factory=None, stop_at_step=None) -> dict:
     """Trains (or resumes) one run; train.json records done / step / summed wall seconds."""
-    from resad_jax import experiment
-
     info_path = run_dir / "train.json"
     info = json.loads(info_path.read_text()) if info_path.is_file() else {"done": False, "seconds": 0.0, "sessions": 0}
     if info.get("done"):
@@ -71,8 +74,6 @@ def train_run(config, run_dir: Path, *, model_factory=None, stop_at_step=None) -
     model = model_factory(config) if model_factory else None
     validate_fn = None
     if model_factory is not None and config.training.eval_every_steps > 0:
-        from resad_jax import evaluation
-
         validate_fn = lambda c, v, p, d: evaluation.validate(c, v, p, d, model=model_factory(c))  # noqa: E731
     try:
         res = experiment.train_and_evaluate(config, run_dir / "train", model=model, progress=False,
@@ -89,8 +90,6 @@ def train_run(config, run_dir: Path, *, model_factory=None, stop_at_step=None) -
 
 
 def eval_run(run_dir: Path, version: str, split: str, k_sweep, *, model_factory=None, worst=10, render=False) -> dict:
-    from resad_jax import evaluation
-
     out = run_dir / f"eval_{version}"
     if (out / "summary.json").is_file():
         return json.loads((out / "summary.json").read_text())
@@ -101,8 +100,6 @@ def eval_run(run_dir: Path, version: str, split: str, k_sweep, *, model_factory=
     s = evaluation.evaluate(ck, out, split=split, version=version, k_sweep=sweep, model_factory=model_factory,
                             progress=False, overwrite=True, baselines=True)
     if version == "v1" and worst:
-        from resad_jax.benchmarks import error_analysis
-
         try:
             error_analysis.analyse(out, checkpoint=ck, worst=worst, render=render, model_factory=model_factory)
         except Exception as err:  # noqa: BLE001 - the table does not depend on the pictures
@@ -153,8 +150,6 @@ def _fmt(mc, digits=3):
 
 
 def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, split: str) -> tuple[Path, Path]:
-    from resad_jax import baselines as B
-
     cols = ["pdms"] + list(V1) + ["p_m", "gain", "epdms", "train_s", "steps"]
     names = {"p_m": "P_m", "gain": "pick - P_m", "train_s": "train s", "steps": "steps"}
     head = ["config", "seeds"] + [names.get(c, c.upper()) for c in cols]
@@ -198,7 +193,6 @@ def plot_k_sweep(path: Path, rows: list[dict]) -> Path | None:
     rows = [r for r in rows if "k_sweep" in r]
     if not rows:
         return None
-    from resad_jax.viz import _plt
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4), dpi=100)
@@ -234,8 +228,6 @@ def run_leaderboard(data_root, configs, seeds, out, *, overrides=(), k_sweep=(1,
                     versions=("v1", "v2"), worst: int = 10, render: bool = False, model_factory=None,
                     stop_at_step=None) -> dict:
     """Everything `main` does; returns dict(rows, runs, baselines, md, csv)."""
-    from resad_jax import baselines as B
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs, total = [], len(configs) * len(seeds)

@@ -14,6 +14,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from resad_jax.data.gpkg import NuPlanMap
+from resad_jax.data.navsim import SceneFilter, SceneLoader
+from resad_jax.data.toy import write_toy_dataset
+
 
 def _median_ms(fn, repeats: int) -> float:
     ts = []
@@ -25,9 +29,6 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def main(argv=None) -> None:
-    from resad_jax.data.gpkg import NuPlanMap
-    from resad_jax.data.navsim import SceneFilter, SceneLoader
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data-root", default=None)
     ap.add_argument("--split", default="test")
@@ -40,8 +41,6 @@ def main(argv=None) -> None:
                 root = c / "fixtures/navsim_mini/dataset"
                 break
     if root is None:
-        from resad_jax.data.toy import write_toy_dataset
-
         root = Path(tempfile.mkdtemp()) / "toy"
         write_toy_dataset(root)
     sf = SceneFilter(frame_interval=1)

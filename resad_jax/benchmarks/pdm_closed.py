@@ -29,6 +29,9 @@ from pathlib import Path
 
 import jax
 
+from resad_jax.pdm import pdm_closed as pc
+from resad_jax.pdm.scene import scene_from_json, stack_scenes
+
 
 def _scenario_files(directory: Path):
     d = directory / "scenarios" if (directory / "scenarios").is_dir() else directory
@@ -62,9 +65,6 @@ def _time(fn, args_list, repeats):
 
 
 def run(version: str, files, num_scenes: int, repeats: int, modes):
-    from resad_jax.pdm import pdm_closed as pc
-    from resad_jax.pdm.scene import scene_from_json, stack_scenes
-
     scenes = [scene_from_json(files[i % len(files)], version=version) for i in range(num_scenes)]
     rows = []
     if "single" in modes:
@@ -97,7 +97,6 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.scenes < 1 or args.repeats < 1:
         raise SystemExit("--scenes and --repeats must be >= 1")
-    from resad_jax.pdm import pdm_closed as pc
 
     pc.BATCH_MODE = args.batch_mode
     files = _scenario_files(args.scenarios if args.scenarios else _find_default_dir())

@@ -34,6 +34,9 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from resad_jax.pdm.scene import candidate_arrays, scene_from_json, stack_scenes
+from resad_jax.pdm.score import score_trajectories
+
 OFFICIAL = {  # (t_traj range s, t_scene range s)
     "v1": ((0.020, 0.040), (0.14, 0.17)),
     "v2": ((0.075, 0.085), (0.23, 0.37)),
@@ -57,8 +60,6 @@ def _fixture_dir() -> Path:
 
 def build_inputs(scenario_dir: Path, num_scenes: int, k: int, version: str, seed: int = 0):
     """Stacked scenes [S], candidates [S, K, 8, 3], previous [S, K, 8, 3], mask [S, K]."""
-    from resad_jax.pdm.scene import candidate_arrays, scene_from_json, stack_scenes
-
     files = sorted(scenario_dir.glob("*.json"))
     if not files:
         raise SystemExit(f"{scenario_dir}: no scenario *.json files")
@@ -82,8 +83,6 @@ def build_inputs(scenario_dir: Path, num_scenes: int, k: int, version: str, seed
 
 
 def make_fn(version: str, chunk: int):
-    from resad_jax.pdm.score import score_trajectories
-
     def one(args):
         sc, t, p, m = args
         if version == "v1":

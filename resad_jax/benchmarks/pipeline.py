@@ -23,18 +23,19 @@ import tempfile
 import time
 from pathlib import Path
 
+# Not resad_jax.data.pipeline: it loads jax, and main sets JAX_PLATFORMS first (see the lazy imports)
+from resad_jax.data import features as F
+from resad_jax.data import toy
+from resad_jax.data.navsim import SceneFilter, SceneLoader
+
 
 def _dataset(args):
-    from resad_jax.data.navsim import SceneFilter, SceneLoader
-
     if args.data_root:
         return SceneLoader(args.data_root, args.split, SceneFilter(frame_interval=1)), args.data_root
     for c in (os.environ.get("RESAD_SHARED", ""), str(Path(__file__).resolve().parents[3] / "shared"), "/work/shared"):
         root = Path(c) / "fixtures" / "navsim_mini" / "dataset" if c else None
         if root is not None and (root / "navsim_logs" / "test").is_dir():
             return SceneLoader(root, "test", SceneFilter(frame_interval=1)), str(root)
-    from resad_jax.data import toy
-
     root = Path(tempfile.mkdtemp(prefix="resad_bench_"))
     logs = [(f"2021.06.0{i}.10.00.00_veh-3{i}_00001_00100", 20, {"seed": i}) for i in range(1, 3)]
     toy.write_toy_dataset(root, logs=logs, full_size_log=0)
@@ -45,8 +46,6 @@ def _dataset(args):
 def _stages(loader, data_cfg):
     """ms per stage for one sample (in-process, median of the first scenes)."""
     import numpy as np
-
-    from resad_jax.data import features as F
 
     out = {"load scene": [], "decode 3 JPEGs": [], "camera resize": [], "lidar read+hist": [], "targets": []}
     for tok in loader.tokens[:5]:

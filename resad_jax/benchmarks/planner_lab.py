@@ -25,7 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax import checkpoint as ckpt_lib
 from resad_jax import config as config_lib
+from resad_jax import experiment
+from resad_jax import training
+from resad_jax.data import features as F
+from resad_jax.data import pipeline
+from resad_jax.data.source import NavsimSource
+from resad_jax.model.ranker import Ranker, selection_score
+from resad_jax.model_adapter import default_model
+from resad_jax.pdm import score as pdm_score
+from resad_jax.state import abstract_train_state
 
 BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states", "agent_labels", "bev_semantic")
 
@@ -33,10 +43,6 @@ BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states",
 def build(config, splits, out: Path) -> dict:
     """{split: {"tokens": [...], "arrays": {key: [N, ...]}, "scoring": ScoringScene stacked [N, ...]}}."""
     import jax
-
-    from resad_jax.data import features as F
-    from resad_jax.data import pipeline
-    from resad_jax.data_source import NavsimSource
 
     src = NavsimSource(config)
     data = {}
@@ -160,9 +166,6 @@ def collect(config, variables, prnorm, src, split, k, seed=0, num_steps=None):
     import jax
     import jax.numpy as jnp
 
-    from resad_jax.model_adapter import default_model
-    from resad_jax.pdm import score as pdm_score
-
     model = default_model(config)
     steps = num_steps or config.evaluation.num_steps
 
@@ -224,10 +227,6 @@ def weight_search(r, metrics=("nc", "dac", "ep", "ttc", "c")):
 
 def analyze(workdir, data, k, split="val", seed=0, num_steps=None, latest=False, weights=None, overrides=()):
     """Inference-time `overrides` (e.g. diffusion.spacing=trailing) change the sampler, not the weights."""
-    from resad_jax import checkpoint as ckpt_lib
-    from resad_jax.model_adapter import default_model
-    from resad_jax.state import abstract_train_state
-
     config = config_lib.from_json((Path(workdir) / "config.json").read_text())
     trained = config
     config = config_lib.apply_overrides(config, overrides)
@@ -264,12 +263,6 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     import jax
     import jax.numpy as jnp
     import optax
-
-    from resad_jax import checkpoint as ckpt_lib
-    from resad_jax import training
-    from resad_jax.model.ranker import Ranker, selection_score
-    from resad_jax.model_adapter import default_model
-    from resad_jax.state import abstract_train_state
 
     workdir = Path(workdir)
     config = config_lib.from_json((workdir / "config.json").read_text())
@@ -387,8 +380,6 @@ def main(argv=None) -> int:
         build(cfg, args.splits.split(","), Path(args.out))
         return 0
     if args.cmd == "train":
-        from resad_jax import experiment
-
         cfg = config_lib.load_config(args.config, args.set)
         t0 = time.perf_counter()
         res = experiment.train_and_evaluate(cfg, args.workdir, data=MemorySource(cfg, load_data(args.data)),

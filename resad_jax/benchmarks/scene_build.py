@@ -17,6 +17,11 @@ from __future__ import annotations
 import argparse
 import time
 
+from resad_jax import config as C
+from resad_jax.data import features as F
+from resad_jax.data import pipeline
+from resad_jax.pdm.scene import scene_from_json
+
 NAVTRAIN_SCENES = 103_288
 
 
@@ -27,11 +32,6 @@ def main(argv=None):
     ap.add_argument("--scenes", type=int, default=30)
     ap.add_argument("--workers", type=int, default=16, help="for the navtrain projection only")
     args = ap.parse_args(argv)
-
-    from resad_jax import config as C
-    from resad_jax.data import features as F
-    from resad_jax.data import pipeline
-    from resad_jax.pdm.scene import scene_from_json
 
     cfg = C.load_config(args.config)
     split = args.split or cfg.data.train_split

@@ -19,6 +19,9 @@ import json
 import tempfile
 import time
 
+from resad_jax.data import synthetic as syn
+from resad_jax.data import synthetic_stats
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
@@ -32,8 +35,6 @@ def main(argv=None):
     ap.add_argument("--reuse", action="store_true", help="score an existing --out without generating")
     ap.add_argument("--rows", default=None, help="write the per-scene scores to this JSON file")
     a = ap.parse_args(argv)
-    from resad_jax.data import synthetic as syn
-    from resad_jax.data import synthetic_stats
 
     tmp = None
     out = a.out

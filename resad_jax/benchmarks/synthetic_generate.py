@@ -16,6 +16,10 @@ import time
 
 import numpy as np
 
+from resad_jax.data.synthetic import generate
+from resad_jax.data.synthetic_sim import SCENARIOS, simulate
+from resad_jax.data.synthetic_world import WorldMap
+
 
 def _cpu():
     t = os.times()
@@ -29,9 +33,6 @@ def main(argv=None):
     ap.add_argument("--image-size", type=int, nargs=2, default=(480, 270))
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
-    from resad_jax.data.synthetic import generate
-    from resad_jax.data.synthetic_sim import SCENARIOS, simulate
-    from resad_jax.data.synthetic_world import WorldMap
 
     rows = []
     w = WorldMap(0)

@@ -30,10 +30,18 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from resad_jax import compile_cache
+from resad_jax import config as C
+from resad_jax import state as S
+from resad_jax import training as T
+from resad_jax.data import navsim, pipeline, scoring
+from resad_jax.data.source import NavsimSource
+from resad_jax.model.resad import default_prnorm
+from resad_jax.model.resad import example_features
+from resad_jax.model_adapter import default_model
+
 
 def _batch(config, batch_size, seed=0):
-    from resad_jax.model.resad import example_features
-
     d = config.data
     rng = np.random.default_rng(seed)
     f = example_features(config, batch_size, seed)
@@ -47,11 +55,6 @@ def _batch(config, batch_size, seed=0):
 
 
 def time_train_step(config, batch_size: int, steps: int):
-    from resad_jax import state as S
-    from resad_jax import training as T
-    from resad_jax.model_adapter import default_model
-    from resad_jax.model.resad import default_prnorm
-
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=batch_size),
                                  ranker=dataclasses.replace(config.ranker, enabled=False))
     model = default_model(config)
@@ -85,8 +88,6 @@ def _sub_config(config, batch_size, cache_dir, ranker=True):
 
 
 def _source(config, scenes):
-    from resad_jax.data.source import NavsimSource
-
     src = NavsimSource(config, progress=False)
     ld = src.train_loader
     ld.tokens = ld.tokens[:scenes]  # the benchmark's subset of the train split
@@ -96,8 +97,6 @@ def _source(config, scenes):
 
 def time_scoring_build(config, scenes: int, root) -> dict:
     """ms per scene building ScoringScenes into an empty cache: in-process and with one worker per core."""
-    from resad_jax.data import navsim, scoring
-
     loader = navsim.loader_from_config(config, config.data.train_split)
     toks = loader.tokens[:scenes]
     c0, t0 = time.process_time(), time.perf_counter()
@@ -116,12 +115,6 @@ def time_scoring_build(config, scenes: int, root) -> dict:
 
 def time_stage(config, src, stage: str, steps: int) -> dict:
     """Step alone and full loop (from the source's current caches) for one stage; the source decides cold/warm."""
-    from resad_jax import compile_cache
-    from resad_jax import state as S
-    from resad_jax import training as T
-    from resad_jax.model_adapter import default_model
-    from resad_jax.model.resad import default_prnorm
-
     model = default_model(config)
     mesh = T.make_mesh(1, jax.devices()[:1])
     plan = S.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(
@@ -166,10 +159,6 @@ def time_stage(config, src, stage: str, steps: int) -> dict:
 
 def main(argv=None):
     import tempfile
-
-    from resad_jax import compile_cache
-    from resad_jax import config as C
-    from resad_jax.data import pipeline, scoring
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--configs", default="tiny,paper")
