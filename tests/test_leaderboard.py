@@ -83,6 +83,12 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     res2 = L.run_leaderboard(root, [str(cfg)], [0], out, **kw)
     assert "skipping training" in capsys.readouterr().out
     assert res2["rows"][0]["pdms"][0] == row["pdms"][0]
+    # 4. --report-only: the finished run is tabulated, a seed never trained is listed, nothing runs
+    res3 = L.run_leaderboard(root, [str(cfg)], [0, 1], out, report_only=True, **kw)
+    assert res3["missing"] == [{"config": "toy_fake", "seed": 1, "why": "not trained to the end"}]
+    assert [r["config"] for r in res3["rows"]] == ["toy_fake"] and res3["rows"][0]["pdms"][0] == row["pdms"][0]
+    assert not (out / "runs" / "toy_fake_s1").exists()
+    assert "left out (--report-only)" in capsys.readouterr().out
 
 
 def test_mean_ci():

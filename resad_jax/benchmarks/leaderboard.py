@@ -11,7 +11,9 @@ Per run (config x seed) in `<out>/runs/<config name>_s<seed>/`:
   eval_v1/, eval_v2/   evaluate.py's outputs on the test split (best checkpoint by val score): v1
               with the K_infer sweep (pick, P_m, oracle best-of-K) and the worst scenes (worst.md)
 A run whose train.json says done and whose eval folders hold a summary is skipped, so the table
-can be built across several sessions. Then, in `<out>`:
+can be built across several sessions; `--report-only` trains and evaluates nothing and tabulates the
+runs that are finished (trained and evaluated in every version), listing the others as missing.
+Then, in `<out>`:
   leaderboard.md / .csv   per config: mean and 95 % interval over seeds (t interval; one seed: no
               interval) of PDMS, every v1 sub-metric, P_m, pick - P_m (the selection's gain over a
               random candidate, paired per seed), EPDMS, train time and steps; the
@@ -226,11 +228,14 @@ def device_string() -> str:
 
 def run_leaderboard(data_root, configs, seeds, out, *, overrides=(), k_sweep=(1, 2, 4, 8, 16, 32, 64),
                     versions=("v1", "v2"), worst: int = 10, render: bool = False, model_factory=None,
-                    stop_at_step=None) -> dict:
-    """Everything `main` does; returns dict(rows, runs, baselines, md, csv)."""
+                    stop_at_step=None, report_only: bool = False) -> dict:
+    """Everything `main` does; returns dict(rows, runs, baselines, md, csv, missing).
+
+    report_only: train and evaluate nothing; tabulate the finished runs (train.json done and an eval
+    summary per version), report the rest in `missing` (and on stdout)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    runs, total = [], len(configs) * len(seeds)
+    runs, total, missing = [], len(configs) * len(seeds), []
     split = None
     first_cfg = None
     for ci, path in enumerate(configs):
@@ -243,6 +248,14 @@ def run_leaderboard(data_root, configs, seeds, out, *, overrides=(), k_sweep=(1,
             k = ci * len(seeds) + si + 1
             info_path = run_dir / "train.json"
             done = info_path.is_file() and json.loads(info_path.read_text()).get("done")
+            if report_only:
+                summaries = [run_dir / f"eval_{v}" / "summary.json" for v in versions]
+                if not (done and all(p.is_file() for p in summaries)):
+                    why = "not trained to the end" if not done else "not evaluated in " + ", ".join(
+                        v for v, p in zip(versions, summaries) if not p.is_file())
+                    _log(f"[{k}/{total}] {name} seed {seed}: {why}; left out (--report-only)")
+                    missing.append({"config": name, "seed": seed, "why": why})
+                    continue
             _log(f"[{k}/{total}] {name} seed {seed}: " + ("trained, skipping training" if done else
                                                           "training" + (" (resuming)" if (run_dir / "train").is_dir() else "")))
             info = train_run(cfg, run_dir, model_factory=model_factory, stop_at_step=stop_at_step)
@@ -269,8 +282,10 @@ def run_leaderboard(data_root, configs, seeds, out, *, overrides=(), k_sweep=(1,
     md, csv = write_tables(out, rows, baselines, device_string(), split)
     plot_k_sweep(out / "k_sweep.png", rows)
     (out / "runs.json").write_text(json.dumps(runs, indent=1, default=str))
-    _log(f"wrote {md}, {csv}" + (", k_sweep.png" if any("k_sweep" in r for r in rows) else ""))
-    return {"rows": rows, "runs": runs, "baselines": baselines, "md": md, "csv": csv}
+    _log(f"wrote {md}, {csv}" + (", k_sweep.png" if any("k_sweep" in r for r in rows) else "")
+         + (f"; {len(missing)} run(s) left out: " + ", ".join(f"{m['config']} s{m['seed']}" for m in missing)
+            if missing else ""))
+    return {"rows": rows, "runs": runs, "baselines": baselines, "md": md, "csv": csv, "missing": missing}
 
 
 def main(argv=None) -> int:
@@ -285,13 +300,15 @@ def main(argv=None) -> int:
     p.add_argument("--worst", type=int, default=10, help="worst scenes per run against the expert (0 = none)")
     p.add_argument("--render", action="store_true", help="pictures of the worst scenes")
     p.add_argument("--stop-at-step", type=int, default=None, help="stop each run at this step (resume later)")
+    p.add_argument("--report-only", action="store_true",
+                   help="train and evaluate nothing: tabulate the finished runs, list the missing ones")
     a = p.parse_args(argv)
     configs = [c.strip() for c in a.configs.split(",") if c.strip()]
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
     run_leaderboard(a.data_root, configs, seeds, a.out, overrides=a.set,
                     k_sweep=[int(k) for k in a.k_sweep.split(",") if k.strip()],
                     versions=tuple(v.strip() for v in a.versions.split(",") if v.strip()), worst=a.worst,
-                    render=a.render, stop_at_step=a.stop_at_step)
+                    render=a.render, stop_at_step=a.stop_at_step, report_only=a.report_only)
     return 0
 
 
