@@ -73,3 +73,11 @@ def transfuser(base: Config, variant: str) -> Config:
                                      warmup_epochs=0.0, ranker_steps=0),
         evaluation=dataclasses.replace(c.evaluation, k_infer=1, k_sweep=(1,)),
     )
+
+
+def transfuser_on_recipe(base: Config, variant: str) -> Config:
+    """`transfuser(base, variant)` trained with `base`'s learning rate and warm-up instead of NAVSIM's
+    (Adam 1e-4 is a 100-epoch schedule): the benchmark rows all share one step budget and schedule."""
+    c = transfuser(base, variant)
+    return dataclasses.replace(c, training=dataclasses.replace(
+        c.training, learning_rate=base.training.learning_rate, warmup_epochs=base.training.warmup_epochs))
