@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -32,37 +31,17 @@ from resad_jax import model_adapter
 from resad_jax import state as state_lib
 from resad_jax import training as T
 from resad_jax.data import source as source_lib
+from resad_jax.progress import ProgressLine
 
 
-class _Progress:
-    """One-line progress bar on stderr: step, stage, loss, steps/s, ETA."""
+class _Progress(ProgressLine):
+    """The training bar (`resad_jax.progress`): step, stage, loss, steps/s, ETA; process 0 only."""
 
     def __init__(self, total: int, start: int, enabled: bool):
-        self.total, self.start, self.enabled = total, start, enabled and jax.process_index() == 0
-        self.t0 = time.perf_counter()
-        self.last = 0.0
+        super().__init__(total, "steps", enabled and jax.process_index() == 0, start=start, show_first=True)
 
     def update(self, step: int, stage: str, loss: float):
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if now - self.last < 0.5 and step != self.total:
-            return
-        self.last = now
-        done = step - self.start
-        dt = max(time.perf_counter() - self.t0, 1e-9)
-        rate = done / dt
-        eta = (self.total - step) / rate if rate > 0 else float("inf")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) else "?"
-        width = 24
-        fill = int(width * step / max(self.total, 1))
-        sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {step}/{self.total} {stage:9s} "
-                         f"loss {loss:8.4f} | {rate:6.2f} steps/s | ETA {eta_s}  ")
-        sys.stderr.flush()
-
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
+        self.show(step, text=f"{stage:9s} loss {loss:8.4f} ")
 
 
 def _mean_metrics(window: list[dict]) -> dict[str, float]:

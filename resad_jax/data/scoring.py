@@ -62,6 +62,7 @@ import jax
 import numpy as np
 
 from resad_jax import geometry as geo
+from resad_jax.progress import ProgressLine
 from resad_jax.data.features import FeatureError, relative_poses
 from resad_jax.data.navsim import loader_from_config
 from resad_jax.pdm import constants as pdm_constants
@@ -510,30 +511,16 @@ class ScoringCacheReport(CacheReport):
         return s + self._failure_lines()
 
 
-class _Bar:
+class _Bar(ProgressLine):
+    """Scenes done of a cache build (`resad_jax.progress`)."""
+
     def __init__(self, total: int, label: str, enabled: bool):
-        self.total, self.label, self.enabled = total, label, enabled and total > 0
-        self.t0 = self.last = time.perf_counter()
-        self.done = 0
+        super().__init__(total, "scenes", enabled)
+        self.label, self.done = label, 0
 
     def add(self, n: int):
         self.done += n
-        now = time.perf_counter()
-        if not self.enabled or (now - self.last < 0.5 and self.done < self.total):
-            return
-        self.last = now
-        rate = self.done / max(now - self.t0, 1e-9)
-        eta = (self.total - self.done) / rate if rate > 0 else float("inf")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) else "?"
-        fill = int(24 * self.done / self.total)
-        sys.stderr.write(f"\r{self.label} [{'#' * fill}{'.' * (24 - fill)}] {self.done}/{self.total} scenes "
-                         f"| {rate:6.2f} scenes/s | ETA {eta_s}  ")
-        sys.stderr.flush()
-
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        self.show(self.done, prefix=f"{self.label} ", text="scenes ")
 
 
 _WORKER: dict = {}
