@@ -212,7 +212,7 @@ def points_in_polygon(points, polygon, vertex_mask=None, xp=None):
     if vertex_mask is None:
         vertex_mask = xp.ones(polygon.shape[:-1], dtype=bool)
     # Edge i goes from vertex i to the next valid vertex (wrapping to vertex 0 after the last valid).
-    p1, p2 = _edges(polygon, vertex_mask, xp)
+    p1, p2 = polygon_edges(polygon, vertex_mask, xp=xp)
     x1, y1 = p1[..., None, :, 0], p1[..., None, :, 1]  # [..., 1, V]
     x2, y2 = p2[..., None, :, 0], p2[..., None, :, 1]
     px, py = points[..., :, None, 0], points[..., :, None, 1]  # [..., N, 1]
@@ -223,8 +223,50 @@ def points_in_polygon(points, polygon, vertex_mask=None, xp=None):
     return (xp.sum(hit.astype(np.int32), axis=-1) % 2) == 1
 
 
+def point_segment_d2(p, a, ab, ab2=None, xp=None):
+    """Squared distance of points to segments (the nearest point of each segment; a zero-length
+    segment is its start point).
+
+    Args:
+      p: `[..., 2]` points; a: `[..., 2]` segment starts; ab: `[..., 2]` segment vectors (end - start);
+        ab2: `|ab|^2` `[...]` if already at hand. All broadcast.
+    Returns:
+      `[...]`.
+    """
+    xp = _ns(xp, p, a, ab)
+    if ab2 is None:
+        ab2 = xp.sum(ab * ab, axis=-1)
+    t = xp.clip(xp.sum((p - a) * ab, axis=-1) / xp.where(ab2 > 0, ab2, 1.0), 0.0, 1.0)
+    return xp.sum((p - (a + t[..., None] * ab)) ** 2, axis=-1)
+
+
 def _orient(ax, ay, bx, by, cx, cy):
     return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+
+def _orientations(p1, p2, q1, q2):
+    """Signed areas (q1, q2, p1), (q1, q2, p2), (p1, p2, q1), (p1, p2, q2)."""
+    d1 = _orient(q1[..., 0], q1[..., 1], q2[..., 0], q2[..., 1], p1[..., 0], p1[..., 1])
+    d2 = _orient(q1[..., 0], q1[..., 1], q2[..., 0], q2[..., 1], p2[..., 0], p2[..., 1])
+    d3 = _orient(p1[..., 0], p1[..., 1], p2[..., 0], p2[..., 1], q1[..., 0], q1[..., 1])
+    d4 = _orient(p1[..., 0], p1[..., 1], p2[..., 0], p2[..., 1], q2[..., 0], q2[..., 1])
+    return d1, d2, d3, d4
+
+
+def _proper_crossing(d1, d2, d3, d4):
+    return (((d1 > 0) & (d2 < 0)) | ((d1 < 0) & (d2 > 0))) & (((d3 > 0) & (d4 < 0)) | ((d3 < 0) & (d4 > 0)))
+
+
+def segments_cross(p1, p2, q1, q2, xp=None):
+    """Whether segments p1-p2 and q1-q2 cross properly (each strictly separates the other's end
+    points; touching and collinear overlap excluded, unlike :func:`segments_intersect`).
+
+    Args:
+      p1, p2, q1, q2: `[..., 2]` (broadcast).
+    Returns:
+      `[...]` bool.
+    """
+    return _proper_crossing(*_orientations(p1, p2, q1, q2))
 
 
 def segments_intersect(p1, p2, q1, q2, xp=None):
@@ -236,11 +278,8 @@ def segments_intersect(p1, p2, q1, q2, xp=None):
       `[...]` bool.
     """
     xp = _ns(xp, p1, p2, q1, q2)
-    d1 = _orient(q1[..., 0], q1[..., 1], q2[..., 0], q2[..., 1], p1[..., 0], p1[..., 1])
-    d2 = _orient(q1[..., 0], q1[..., 1], q2[..., 0], q2[..., 1], p2[..., 0], p2[..., 1])
-    d3 = _orient(p1[..., 0], p1[..., 1], p2[..., 0], p2[..., 1], q1[..., 0], q1[..., 1])
-    d4 = _orient(p1[..., 0], p1[..., 1], p2[..., 0], p2[..., 1], q2[..., 0], q2[..., 1])
-    proper = (((d1 > 0) & (d2 < 0)) | ((d1 < 0) & (d2 > 0))) & (((d3 > 0) & (d4 < 0)) | ((d3 < 0) & (d4 > 0)))
+    d1, d2, d3, d4 = _orientations(p1, p2, q1, q2)
+    proper = _proper_crossing(d1, d2, d3, d4)
 
     def on_segment(a, b, c):  # c collinear with a-b and within its bounding box
         return (
@@ -259,7 +298,11 @@ def segments_intersect(p1, p2, q1, q2, xp=None):
     return proper | touch
 
 
-def _edges(polygon, vertex_mask, xp):
+def polygon_edges(polygon, vertex_mask, xp=None):
+    """Edges of padded closed polygons: `(start, end)`, each `[..., V, 2]`; edge i goes from vertex i
+    to the next valid vertex (the last valid one wraps to vertex 0). The valid vertices must come
+    first; edges starting at a padded vertex are meaningless (mask them with `vertex_mask`)."""
+    xp = _ns(xp, polygon, vertex_mask)
     V = polygon.shape[-2]
     count = xp.sum(vertex_mask.astype(np.int32), axis=-1)
     idx = xp.arange(V)
@@ -280,8 +323,8 @@ def polygons_overlap(a, mask_a, b, mask_b, xp=None):
       `[...]` bool.
     """
     xp = _ns(xp, a, b, mask_a, mask_b)
-    a1, a2 = _edges(a, mask_a, xp)
-    b1, b2 = _edges(b, mask_b, xp)
+    a1, a2 = polygon_edges(a, mask_a, xp=xp)
+    b1, b2 = polygon_edges(b, mask_b, xp=xp)
     hit = segments_intersect(a1[..., :, None, :], a2[..., :, None, :], b1[..., None, :, :], b2[..., None, :, :], xp=xp)
     hit = hit & mask_a[..., :, None] & mask_b[..., None, :]
     edges = xp.any(hit, axis=(-2, -1))

@@ -248,3 +248,23 @@ def test_rotate_to_ego_frame_and_nuplan_order_variants(seed):
     np.testing.assert_allclose(np.cos(rel[:, 2]), np.cos(poses[:, 2] - ego[2]), atol=1e-12)
     assert np.all(np.abs(rel[:, 2]) <= np.pi)
     np.testing.assert_allclose(g.absolute_to_relative_poses(ego, poses[0]), rel[0], atol=0)  # one pose [3]
+
+
+def test_segments_cross_point_segment_d2_and_polygon_edges():
+    p1, p2 = np.array([0.0, 0.0]), np.array([2.0, 0.0])
+    assert g.segments_cross(p1, p2, np.array([1.0, -1.0]), np.array([1.0, 1.0]))
+    assert not g.segments_cross(p1, p2, np.array([1.0, 0.0]), np.array([1.0, 1.0]))  # touching: no crossing
+    assert g.segments_intersect(p1, p2, np.array([1.0, 0.0]), np.array([1.0, 1.0]))
+    rng = np.random.default_rng(0)
+    p, a, b = (rng.uniform(-3, 3, (200, 2)) for _ in range(3))
+    want = []
+    for pi, ai, bi in zip(p, a, b):
+        t = min(max(np.dot(pi - ai, bi - ai) / np.dot(bi - ai, bi - ai), 0.0), 1.0)
+        want.append(np.sum((pi - (ai + t * (bi - ai))) ** 2))
+    np.testing.assert_allclose(g.point_segment_d2(p, a, b - a), want, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g.point_segment_d2(jnp.asarray(p), jnp.asarray(a), jnp.asarray(b - a))), want,
+                               rtol=1e-4, atol=1e-5)
+    assert g.point_segment_d2(np.array([1.0, 1.0]), np.zeros(2), np.zeros(2)) == 2.0  # zero-length segment
+    poly = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [9.0, 9.0]])
+    start, end = g.polygon_edges(poly, np.array([True, True, True, False]))
+    np.testing.assert_array_equal(end[:3], [[1.0, 0.0], [1.0, 1.0], [0.0, 0.0]])

@@ -171,6 +171,25 @@ def test_lane_keeping_zero_one_and_intersection(hand):
     assert float(M2.lane_keeping(sc, coords[1:2], jnp.ones((1, 41), bool))[0]) == 1.0
 
 
+def test_lane_keeping_closed_form_equals_the_counter_rule():
+    """LK's closed form against NAVSIM's counter, stated step by step (random far / intersection steps)."""
+    rng = np.random.default_rng(0)
+    far = rng.random((64, 41)) < rng.uniform(0.5, 1.0, (64, 1))
+    isec = rng.random((64, 41)) < rng.uniform(0.0, 0.4, (64, 1))
+    dist = np.where(far, 1.0, 0.0)
+    coords = jnp.zeros((64, 41, 5, 2))
+    got = np.asarray(M2.lane_keeping(None, coords, jnp.asarray(isec), distance=lambda scene, pts: jnp.asarray(dist)))
+    want = []
+    for f, i in zip(far, isec):
+        count, fail = 0, False
+        for f_t, i_t in zip(f, i):
+            count = count if i_t else (count + 1 if f_t else 0)
+            fail |= count >= M2.LK_STEPS
+        want.append(0.0 if fail else 1.0)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < np.sum(got) < len(got)
+
+
 def test_centre_acceleration_and_history_comfort(hand):
     sc = hand["plain"]
     st = np.zeros((1, 41, 11), np.float32)

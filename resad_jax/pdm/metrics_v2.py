@@ -95,7 +95,7 @@ def _box_touches_polygon(corners, poly, vmask):
     cross = e[..., None, :, 0] * d[..., 1] - e[..., None, :, 1] * d[..., 0]
     vert_in = jnp.all(cross >= 0, axis=-1) & vmask
     # edge crossings
-    p2 = geo._edges(poly, vmask, jnp)[1]
+    p2 = geo.polygon_edges(poly, vmask, xp=jnp)[1]
     hit = geo.segments_intersect(a[..., :, None, :], b[..., :, None, :], poly, p2) & vmask
     return jnp.any(corners_in, -1) | jnp.any(vert_in, -1) | jnp.any(hit, axis=(-2, -1))
 
@@ -164,18 +164,13 @@ def _tlc_pair(e, g):
 CL_CHUNK = 16  # centerline segments per loop iteration
 
 
-def _segment_d2(p, a, ab, L2):
-    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-    return jnp.sum((p - (a + t[..., None] * ab)) ** 2, -1)
-
-
 def centerline_distance_dense(scene, points):
     """Reference of :func:`centerline_distance` (every padded segment; tests)."""
     cl = scene.centerline[:, :2]
     a, b = cl[:-1], cl[1:]
     ab = b - a
     L2 = jnp.sum(ab * ab, axis=-1)
-    d2 = _segment_d2(points[..., None, :], a, ab, L2)
+    d2 = geo.point_segment_d2(points[..., None, :], a, ab, L2, xp=jnp)
     d2 = jnp.where(scene.centerline_mask[1:], d2, jnp.inf)
     return jnp.sqrt(jnp.min(d2, axis=-1))
 
@@ -199,26 +194,31 @@ def centerline_distance(scene, points):
         start = jnp.minimum(c * chunk, n_seg - chunk)
         keep = jax.lax.dynamic_slice_in_dim(valid, start, chunk) & (start + jnp.arange(chunk) >= c * chunk)
         sl = lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk)
-        d2 = _segment_d2(p, sl(a), sl(ab), sl(L2))
+        d2 = geo.point_segment_d2(p, sl(a), sl(ab), sl(L2), xp=jnp)
         return jnp.minimum(best, jnp.min(jnp.where(keep, d2, jnp.inf), axis=-1))
 
     best = jax.lax.fori_loop(0, (used + chunk - 1) // chunk, body, jnp.full(p.shape[:1], jnp.inf, p.dtype))
     return jnp.sqrt(best).reshape(lead)
 
 
-def lane_keeping(scene, coords, in_intersection):
+def lane_keeping(scene, coords, in_intersection, distance=None):
     """LK `[K]`: 0 once the centre is > 0.5 m off the centerline for 20 consecutive
-    non-intersection steps (intersection steps neither count nor reset)."""
-    far = centerline_distance(scene, coords[..., M.CENTER, :]) > LK_DEVIATION_LIMIT  # [K, T]
+    non-intersection steps (intersection steps neither count nor reset). `distance(scene, points)`
+    is the centerline distance (default :func:`centerline_distance`; PDM-Closed passes its
+    batch-aware loop, same values).
 
-    def body(count, x):
-        far_t, isec_t = x
-        count = jnp.where(isec_t, count, jnp.where(far_t, count + 1, 0))
-        return count, count >= LK_STEPS
-
-    K = coords.shape[0]
-    _, fail = jax.lax.scan(body, jnp.zeros((K,), jnp.int32), (far.T, in_intersection.T))
-    return jnp.where(jnp.any(fail, axis=0), 0.0, 1.0)
+    In closed form (no scan): the run of far steps since the last near, non-intersection step is
+    the cumulative count of far, non-intersection steps minus its value at that reset step.
+    """
+    far = (distance or centerline_distance)(scene, coords[..., M.CENTER, :]) > LK_DEVIATION_LIMIT  # [K, T]
+    inc = far & ~in_intersection
+    reset = ~far & ~in_intersection
+    T = far.shape[-1]
+    cf = jnp.cumsum(inc.astype(jnp.int32), axis=-1)
+    last = jax.lax.cummax(jnp.where(reset, jnp.arange(T), -1), axis=far.ndim - 1)
+    base = jnp.where(last >= 0, jnp.take_along_axis(cf, jnp.maximum(last, 0), axis=-1), 0)
+    fail = jnp.any(cf - base >= LK_STEPS, axis=-1)
+    return jnp.where(fail, 0.0, 1.0)
 
 
 def ego_progress_v2(progress, multiplier, ref_progress, ref_multiplier):

@@ -122,11 +122,6 @@ class Obstacles(NamedTuple):
 # =====================================================================================================
 
 
-def _wrap(a):
-    """[-pi, pi] as atan2(sin, cos), NAVSIM's `normalize_angle` (`geometry.normalize_angle`)."""
-    return geo.normalize_angle(a, xp=jnp)
-
-
 def box_corners(boxes):
     """`[..., 5]` (x, y, heading, length, width) -> `[..., 4, 2]` FL, RL, RR, FR (`geometry.box_corners`)."""
     return geo.box_corners(boxes, xp=jnp)
@@ -134,40 +129,17 @@ def box_corners(boxes):
 
 def ego_corners(rear_pose):
     """Ego footprint corners `[..., 4, 2]` from rear-axle poses `[..., 3]`."""
-    c, s = jnp.cos(rear_pose[..., 2]), jnp.sin(rear_pose[..., 2])
-    centre = jnp.stack(
-        [rear_pose[..., 0] + REAR_TO_CENTER * c, rear_pose[..., 1] + REAR_TO_CENTER * s, rear_pose[..., 2]], -1
-    )
-    dims = jnp.broadcast_to(jnp.array([EGO_LENGTH, EGO_WIDTH], rear_pose.dtype), rear_pose.shape[:-1] + (2,))
-    return box_corners(jnp.concatenate([centre, dims], -1))
+    return box_corners(ego_rects(rear_pose))
 
 
 def _edges(poly, mask):
-    """Edges (start, end, valid) of a padded closed polygon/polyline `[..., V, 2]`, valid first."""
-    V = poly.shape[-2]
-    count = jnp.sum(mask, axis=-1)
-    idx = jnp.arange(V)
-    nxt = jnp.where(idx + 1 < count[..., None], idx + 1, 0)
-    end = jnp.take_along_axis(poly, jnp.broadcast_to(nxt[..., None], poly.shape), axis=-2)
-    return poly, end, mask
+    """Edges (start, end, valid) of a padded closed polygon/polyline `[..., V, 2]`, valid first
+    (`geometry.polygon_edges`)."""
+    return (*geo.polygon_edges(poly, mask, xp=jnp), mask)
 
 
 def _point_segment_dist2(p, a, b):
-    ab = b - a
-    denom = jnp.sum(ab * ab, -1)
-    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(denom > 0, denom, 1.0), 0.0, 1.0)
-    d = p - (a + t[..., None] * ab)
-    return jnp.sum(d * d, -1)
-
-
-def _cross(o, a, b):
-    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
-
-
-def _segments_cross(p1, p2, q1, q2):
-    d1, d2 = _cross(q1, q2, p1), _cross(q1, q2, p2)
-    d3, d4 = _cross(p1, p2, q1), _cross(p1, p2, q2)
-    return (((d1 > 0) & (d2 < 0)) | ((d1 < 0) & (d2 > 0))) & (((d3 > 0) & (d4 < 0)) | ((d3 < 0) & (d4 > 0)))
+    return geo.point_segment_d2(p, a, b - a, xp=jnp)
 
 
 def segment_distance(p1, p2, q1, q2):
@@ -176,20 +148,13 @@ def segment_distance(p1, p2, q1, q2):
         jnp.minimum(_point_segment_dist2(p1, q1, q2), _point_segment_dist2(p2, q1, q2)),
         jnp.minimum(_point_segment_dist2(q1, p1, p2), _point_segment_dist2(q2, p1, p2)),
     )
-    return jnp.where(_segments_cross(p1, p2, q1, q2), 0.0, jnp.sqrt(d2))
+    return jnp.where(geo.segments_cross(p1, p2, q1, q2, xp=jnp), 0.0, jnp.sqrt(d2))
 
 
 def points_in_polygon(points, poly, mask):
-    """Even-odd test, points `[..., N, 2]`, polygon `[..., V, 2]` + mask -> `[..., N]`."""
-    a, b, m = _edges(poly, mask)
-    x1, y1 = a[..., None, :, 0], a[..., None, :, 1]
-    x2, y2 = b[..., None, :, 0], b[..., None, :, 1]
-    px, py = points[..., :, None, 0], points[..., :, None, 1]
-    crosses = (y1 > py) != (y2 > py)
-    dy = jnp.where(y2 - y1 == 0, 1.0, y2 - y1)
-    x_at = x1 + (py - y1) * (x2 - x1) / dy
-    hit = crosses & (px < x_at) & m[..., None, :]
-    return (jnp.sum(hit, axis=-1) % 2) == 1
+    """Even-odd test, points `[..., N, 2]`, polygon `[..., V, 2]` + mask -> `[..., N]`
+    (`geometry.points_in_polygon`)."""
+    return geo.points_in_polygon(points, poly, mask, xp=jnp)
 
 
 def polygon_distance(a, mask_a, b, mask_b):
@@ -260,7 +225,7 @@ def path_interpolate(path: Path, distances):
     p_lo, p_hi = path.progress[lo], path.progress[hi]
     w = (d - p_lo) / jnp.where(p_hi > p_lo, p_hi - p_lo, 1.0)
     v = path.xyh[lo] + w[..., None] * (path.xyh[hi] - path.xyh[lo])
-    return v.at[..., 2].set(_wrap(v[..., 2]))
+    return v.at[..., 2].set(geo.normalize_angle(v[..., 2], xp=jnp))
 
 
 def _pad_rows(x, n, value=0):
@@ -376,31 +341,22 @@ def corridor_rectangles(points, mask, half_width):
     return rect, seg_valid, points, joint_valid, rect_box
 
 
-def _boxes_overlap(a, b):
-    """SAT overlap (touching counts) of oriented boxes `[..., 5]` (broadcast)."""
-    ca, cb = box_corners(a), box_corners(b)
-    ca, cb = jnp.broadcast_arrays(ca, cb)
-    sep = jnp.zeros(ca.shape[:-2], bool)
-    for h in (a[..., 2], b[..., 2]):
-        for ang in (h, h + np.pi / 2):
-            ax = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)[..., None, :]
-            pa, pb = jnp.sum(ca * ax, -1), jnp.sum(cb * ax, -1)
-            sep = sep | (jnp.max(pa, -1) < jnp.min(pb, -1)) | (jnp.max(pb, -1) < jnp.min(pa, -1))
-    return ~sep
+def _joints_hit(joints, centre, c, s, boxes, jvalid):
+    """Whether the corridor's joint discs (radius EGO_WIDTH / 2, centres `joints [..., J, 2]`,
+    `jvalid`) touch boxes of centre `centre [..., 1, 2]`, heading cos / sin `c, s [..., 1]` and
+    size `boxes[:, None, 3:5]`: `[...]`."""
+    lx, ly = _to_local(joints, centre, c, s)
+    d2 = _point_rect_d2(lx, ly, boxes[:, None, 3] / 2, boxes[:, None, 4] / 2)
+    return jnp.any((d2 <= (EGO_WIDTH / 2.0) ** 2) & jvalid, -1)
 
 
 def box_intersects_corridor(boxes, corridor):
     """Whether oriented boxes `[N, 5]` intersect the buffered corridor (rectangles by SAT, joint
     discs by point-to-box distance)."""
     _, rvalid, joints, jvalid, rect_box = corridor
-    hit_r = jnp.any(_boxes_overlap(boxes[:, None, :], rect_box[None]) & rvalid[None], -1)
+    hit_r = jnp.any(geo.boxes_overlap(boxes[:, None, :], rect_box[None], xp=jnp) & rvalid[None], -1)
     c, s = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
-    d = joints[None] - boxes[:, None, :2]  # [N, J, 2]
-    lx = c[:, None] * d[..., 0] + s[:, None] * d[..., 1]
-    ly = -s[:, None] * d[..., 0] + c[:, None] * d[..., 1]
-    ex = jnp.maximum(jnp.abs(lx) - boxes[:, None, 3] / 2, 0.0)
-    ey = jnp.maximum(jnp.abs(ly) - boxes[:, None, 4] / 2, 0.0)
-    hit_j = jnp.any((ex * ex + ey * ey <= (EGO_WIDTH / 2.0) ** 2) & jvalid[None], -1)
+    hit_j = _joints_hit(joints[None], boxes[:, None, :2], c[:, None], s[:, None], boxes, jvalid[None])  # [N]
     return hit_r | hit_j
 
 
@@ -433,12 +389,8 @@ def _moving_boxes_vs_corridor(boxes, dxy, corridor):
         sh = vel * delta
         sep = jnp.any((amax + sh < bmin) | (bmax < amin + sh), -1)  # [N, S]
         hit_r = jnp.any(~sep & rvalid[None], -1)
-        d = joints[None] - (boxes[:, None, :2] + dxy[:, None, :] * delta)  # [N, J, 2]
-        lx = c[:, None] * d[..., 0] + s_[:, None] * d[..., 1]
-        ly = -s_[:, None] * d[..., 0] + c[:, None] * d[..., 1]
-        ex = jnp.maximum(jnp.abs(lx) - boxes[:, None, 3] / 2, 0.0)
-        ey = jnp.maximum(jnp.abs(ly) - boxes[:, None, 4] / 2, 0.0)
-        hit_j = jnp.any((ex * ex + ey * ey <= (EGO_WIDTH / 2.0) ** 2) & jvalid[None], -1)
+        centre = boxes[:, None, :2] + dxy[:, None, :] * delta  # [N, 1, 2]
+        hit_j = _joints_hit(joints[None], centre, c[:, None], s_[:, None], boxes, jvalid[None])
         return hit_r | hit_j
 
     return hits
@@ -535,12 +487,8 @@ def corridor_hits(boxes, dxy, corridor, deltas, chunk=None):
         sh = vel[None] * deltas[:, None, None, None]  # [D, N, C, 4]
         sep = jnp.any((amax + sh < bmin) | (bmax < amin + sh), -1)  # [D, N, C]
         hit_r = jnp.any(~sep & rv, -1)
-        d = jt[None, None] - (boxes[None, :, None, :2] + dxy[None, :, None, :] * dl[..., None])  # [D, N, C, 2]
-        lx = c[:, None] * d[..., 0] + s_[:, None] * d[..., 1]
-        ly = -s_[:, None] * d[..., 0] + c[:, None] * d[..., 1]
-        ex = jnp.maximum(jnp.abs(lx) - boxes[:, None, 3] / 2, 0.0)
-        ey = jnp.maximum(jnp.abs(ly) - boxes[:, None, 4] / 2, 0.0)
-        hit_j = jnp.any((ex * ex + ey * ey <= (EGO_WIDTH / 2.0) ** 2) & jv, -1)
+        centre = boxes[None, :, None, :2] + dxy[None, :, None, :] * dl[..., None]  # [D, N, 1, 2]
+        hit_j = _joints_hit(jt[None, None], centre, c[:, None], s_[:, None], boxes, jv)  # [D, N]
         return hit | hit_r | hit_j
 
     init = jnp.zeros((deltas.shape[0], boxes.shape[0]), bool)
@@ -800,7 +748,7 @@ def unroll_path(path: Path, ego_pose, ego_speed, target_velocities, max_target_v
         kb = jnp.clip(k, 0, max(N - 1, 0))
         if N > 0:
             rel = obstacles.boxes[kb, 2] - states_prev[:, 2]
-            v_proj = jnp.where(obstacles.is_agent[kb], obstacles.speed[kb] * jnp.cos(_wrap(rel)), 0.0)
+            v_proj = jnp.where(obstacles.is_agent[kb], obstacles.speed[kb] * jnp.cos(geo.normalize_angle(rel, xp=jnp)), 0.0)
         else:
             v_proj = jnp.zeros((L,), d_b.dtype)
         nearest_d = jnp.take_along_axis(dist, k[:, None], -1)[:, 0]
@@ -910,8 +858,8 @@ def obstacles_from_scene(scene) -> Obstacles:
     vel = scene.agent_velocity[0]
     speed = jnp.hypot(vel[:, 0], vel[:, 1])
     vel_angle = jnp.arctan2(vel[:, 1], vel[:, 0])
-    forward = jnp.abs(_wrap(boxes[:, 2] - vel_angle)) < np.pi / 2
-    th = jnp.where(forward, boxes[:, 2], _wrap(boxes[:, 2] + np.pi))
+    forward = jnp.abs(geo.normalize_angle(boxes[:, 2] - vel_angle, xp=jnp)) < np.pi / 2
+    th = jnp.where(forward, boxes[:, 2], geo.normalize_angle(boxes[:, 2] + np.pi, xp=jnp))
     is_agent = scene.agent_is_agent
     red = _red_connectors_t0(scene)
     R = min(MAX_RED_AREAS, red.shape[0])
@@ -1037,7 +985,9 @@ def traffic_light_compliance_fast(scene, states):
 
 def centerline_distance_chunked(scene, points, chunk=None):
     """`metrics_v2.centerline_distance` (distance of `points [..., 2]` to the centerline polyline),
-    visiting the valid centerline segments `chunk` at a time (padding-independent cost)."""
+    visiting the valid centerline segments `chunk` at a time (padding-independent cost), its trip
+    count the batch maximum under vmap (`_trips`; metrics_v2's loop has a batched trip count there).
+    PDM-Closed's distance for :func:`metrics_v2.lane_keeping`."""
     cl = scene.centerline[:, :2]
     a_all, b_all = cl[:-1], cl[1:]
     S = a_all.shape[0]
@@ -1050,28 +1000,11 @@ def centerline_distance_chunked(scene, points, chunk=None):
     def body(c, best):
         sl = lambda x: jax.lax.dynamic_slice_in_dim(x, c * chunk, chunk, 0)
         a, b, valid = sl(a_all), sl(b_all), sl(valid_all)
-        ab = b - a
-        L2 = jnp.sum(ab * ab, -1)
-        t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-        d2 = jnp.sum((p - (a + t[..., None] * ab)) ** 2, -1)
+        d2 = geo.point_segment_d2(p, a, b - a, xp=jnp)
         return jnp.minimum(best, jnp.min(jnp.where(valid, d2, jnp.inf), -1))
 
     init = jnp.full(points.shape[:-1], jnp.inf, points.dtype)
     return jnp.sqrt(jax.lax.fori_loop(0, _trips(jnp.sum(scene.centerline_mask[1:]), chunk), body, init))
-
-
-def lane_keeping_fast(scene, coords, in_intersection):
-    """`metrics_v2.lane_keeping` in closed form (no scan): the run of far-from-centerline steps since
-    the last near, non-intersection step (intersection steps neither count nor reset) reaches 20."""
-    far = centerline_distance_chunked(scene, coords[..., M.CENTER, :]) > M2.LK_DEVIATION_LIMIT  # [K, T]
-    inc = far & ~in_intersection
-    reset = ~far & ~in_intersection
-    T = far.shape[-1]
-    cf = jnp.cumsum(inc.astype(jnp.int32), axis=-1)
-    last = jax.lax.cummax(jnp.where(reset, jnp.arange(T), -1), axis=far.ndim - 1)
-    base = jnp.where(last >= 0, jnp.take_along_axis(cf, jnp.maximum(last, 0), axis=-1), 0)
-    fail = jnp.any(cf - base >= M2.LK_STEPS, axis=-1)
-    return jnp.where(fail, 0.0, 1.0)
 
 
 def score_proposals(scene, poses, version="v1"):
@@ -1080,7 +1013,7 @@ def score_proposals(scene, poses, version="v1"):
     Same values as :func:`score_proposals_reference` (the plain `metrics` / `metrics_v2` calls), with
     PDM-Closed-specific shortcuts: NC and TTC are evaluated over the observed agents only (agent
     chunks, see :func:`agent_chunked_min`), TLC over the compacted red-light edges (the forecast's
-    lights are constant), LK in closed form, and both intersection tests (rear axle, box
+    lights are constant), LK's centerline distance in batch-maximum chunks, and both intersection tests (rear axle, box
     centre) in the same point-in-polygon pass as the ego areas (`metrics.ego_areas(rear_axle=)`).
 
     Args:
@@ -1115,7 +1048,7 @@ def score_proposals(scene, poses, version="v1"):
         ttc = agent_chunked_min(
             scene, present,
             lambda s: M.time_to_collision(s, states, areas, rear_in_isec, num_start_steps=M2.TTC_START_STEPS), (K,))
-        lk = lane_keeping_fast(scene, coords, centre_in_isec)
+        lk = M2.lane_keeping(scene, coords, centre_in_isec, distance=centerline_distance_chunked)
         out.update(ddc=ddc, tlc=tlc, ttc=ttc, lk=lk, hc=jnp.ones_like(nc))
     return _aggregate(out, multiplier, version)
 
