@@ -370,3 +370,26 @@ def test_index_cache(mini, tmp_path, monkeypatch):
     # different window parameters -> rebuilt (the monkeypatched reader returns empty logs)
     d = SceneLoader(mini / "dataset", "test", SceneFilter(frame_interval=2), index_cache=cache, load_map=False)
     assert len(calls) == 2 and d.tokens == []
+
+
+def test_lane_dijkstra_cheapest_chain_and_unreachable_fallback():
+    """NAVSIM's search (pdm.lane_graph, shared by data.route and pdm.scene) on a hand graph."""
+    from types import SimpleNamespace
+
+    from resad_jax.data.route import dijkstra_lanes
+    from resad_jax.pdm.lane_graph import lane_dijkstra
+
+    #   s -> a (10 m) -> t ;  s -> b (2 m) -> c (2 m) -> t ;  d is outside the allowed set
+    succ = {"s": ["a", "b", "d"], "a": ["t"], "b": ["c"], "c": ["t"], "t": [], "d": ["t"]}
+    cost = {"s": 5.0, "a": 10.0, "b": 2.0, "c": 2.0, "t": 1.0, "d": 0.0}
+    allowed = {"s", "a", "b", "c", "t"}
+    path, found = lane_dijkstra("s", lambda n: n == "t", succ.__getitem__, cost.__getitem__, allowed)
+    assert found and path == ["s", "b", "c", "t"]
+    # unreachable target: the cheapest of the deepest lanes expanded (depth 3: c, via b)
+    path, found = lane_dijkstra("s", lambda n: False, succ.__getitem__, cost.__getitem__, allowed - {"t"})
+    assert not found and path == ["s", "b", "c"]
+    # the same search on map-object lanes
+    lanes = {k: SimpleNamespace(id=k, roadblock_id="rb_" + k, outgoing_edge_ids=succ[k],
+                                baseline_path=np.array([[0.0, 0.0], [cost[k], 0.0]])) for k in allowed}
+    chain, found = dijkstra_lanes(lanes["s"], lanes, "rb_t", None)
+    assert found and [lane.id for lane in chain] == ["s", "b", "c", "t"]

@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from resad_jax import geometry as geo
 from resad_jax.data.gpkg import Geometry, geometry_contains_point
+from resad_jax.pdm.lane_graph import lane_dijkstra
 
 
 def _point_polygon_distance(pt, ring) -> float:
-    a, b = ring[:-1], ring[1:]
-    ab = b - a
-    t = np.clip(np.sum((pt - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-300), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + t[:, None] * ab - pt, axis=1)))
+    """Distance of a point to a closed ring `[P, 2]` (first vertex repeated last)."""
+    return float(np.sqrt(np.min(geo.point_segment_d2(pt, ring[:-1], ring[1:] - ring[:-1], xp=np))))
 
 
 def route_lanes(map_api, roadblock_ids) -> tuple[list, dict]:
@@ -63,37 +63,14 @@ def _length(path) -> float:
 
 
 def dijkstra_lanes(start, lanes: dict, target_roadblock_id: str, map_api) -> tuple[list, bool]:
-    """NAVSIM's lane Dijkstra: cheapest chain of route lanes from `start` to a lane of the target
-    roadblock (cost = baseline length); if unreachable, the chain to the deepest lane reached."""
-    dist = {start.id: _length(start.baseline_path)}
-    depth = {start.id: 1}
-    parent = {start.id: None}
-    queue = [start]
-    end, end_depth, found = start, 1, False
-    while queue:
-        k = int(np.argmin([dist[e.id] for e in queue]))
-        cur = queue.pop(k)
-        if cur.roadblock_id == target_roadblock_id:
-            end, found = cur, True
-            break
-        for nid in cur.outgoing_edge_ids:
-            if nid not in lanes:
-                continue
-            nxt = lanes[nid]
-            alt = dist[cur.id] + _length(nxt.baseline_path)
-            if nid not in dist or alt < dist[nid]:
-                dist[nid] = alt
-                parent[nid] = cur
-                depth[nid] = depth[cur.id] + 1
-                queue.append(nxt)
-                if depth[nid] > end_depth:
-                    end, end_depth = nxt, depth[nid]
-    chain = []
-    e = end
-    while e is not None:
-        chain.append(e)
-        e = parent[e.id]
-    return chain[::-1], found
+    """NAVSIM's lane Dijkstra (`pdm.lane_graph.lane_dijkstra`, the search OpenScene's command uses):
+    cheapest chain of route lanes from `start` to a lane of the target roadblock (cost = baseline
+    length); if unreachable, the chain to the cheapest of the deepest lanes reached."""
+    by_id = {start.id: start, **lanes}
+    ids, found = lane_dijkstra(start.id, lambda lid: by_id[lid].roadblock_id == target_roadblock_id,
+                               lambda lid: by_id[lid].outgoing_edge_ids, lambda lid: _length(by_id[lid].baseline_path),
+                               lanes)
+    return [by_id[lid] for lid in ids], found
 
 
 def path_headings(path: np.ndarray) -> np.ndarray:
@@ -158,9 +135,7 @@ def driving_command_from_path(path, ego_pose, distance: float = 20.0, lateral_of
     s1 = min(s0 + distance, cum[-1])
     origin = np.array([np.interp(s0, cum, xy[:, 0]), np.interp(s0, cum, xy[:, 1]), np.interp(s0, cum, head)])
     target = np.array([np.interp(s1, cum, xy[:, 0]), np.interp(s1, cum, xy[:, 1])])
-    c, sn = np.cos(origin[2]), np.sin(origin[2])
-    d = target - origin[:2]
-    y = -sn * d[0] + c * d[1]
+    y = geo.rotate_to_ego_frame(target - origin[:2], origin[2], xp=np)[1]
     cmd[0 if y >= lateral_offset else 2 if y <= -lateral_offset else 1] = 1
     return cmd
 

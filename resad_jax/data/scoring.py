@@ -65,6 +65,7 @@ from resad_jax import geometry as geo
 from resad_jax.data.features import FeatureError, relative_poses
 from resad_jax.data.navsim import loader_from_config
 from resad_jax.pdm import constants as pdm_constants
+from resad_jax.pdm import lane_graph as pdm_lane_graph
 from resad_jax.pdm import pdm_closed as pdm_closed_lib
 from resad_jax.pdm import scene as pdm_scene
 from resad_jax.pdm.scene import (ARRAY_FIELDS, NUM_REFERENCE_POSES, ScoringScene, align_pdm_closed, scene_from_json,
@@ -267,10 +268,10 @@ def _hash_files(files, with_names: bool = False) -> str:
 
 def _code_hash() -> str:
     """Hash of the bytes of the code that computes a ScoringScene (this module, pdm/scene.py, the
-    constants it reads and resad_jax/geometry.py)."""
+    constants and lane search it uses and resad_jax/geometry.py)."""
     if not _CODE_HASH:
         _CODE_HASH.append(_hash_files((Path(__file__), Path(pdm_scene.__file__), Path(pdm_constants.__file__),
-                                       Path(geo.__file__))))
+                                       Path(pdm_lane_graph.__file__), Path(geo.__file__))))
     return _CODE_HASH[0]
 
 

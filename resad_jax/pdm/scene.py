@@ -20,7 +20,6 @@ acceleration (velocities / accelerations at the rear axle, in the ego's own fram
 from __future__ import annotations
 
 import dataclasses
-import heapq
 import json
 import math
 from collections import deque
@@ -33,6 +32,7 @@ import numpy as np
 
 from resad_jax import geometry as geo
 from resad_jax.pdm.config import ScoringConfig
+from resad_jax.pdm.lane_graph import lane_dijkstra
 from resad_jax.pdm.constants import (  # noqa: F401  (re-exported: the names callers import from here)
     AGENT_TYPES,
     ALL_TYPES,
@@ -745,49 +745,9 @@ def _dijkstra_centerline(m: _Map, start_lane: str, route: list[str], route_lanes
     rb = m.lanes[start_lane]["roadblock"]
     start_idx = route.index(rb) if rb in route else 0
     target = route[start_idx:start_idx + depth][-1]
-    allowed = set(route_lanes)
-    queue, frontier, dist, dep = [start_lane], [start_lane], [1.0], [1]
-    parent = {start_lane: None}
-    expanded, expanded_dist, expanded_depth = [], [], []
-    expanded_set = set()
-    end, found = start_lane, False
-    while queue:
-        d, idx = min((v, i) for i, v in enumerate(dist))
-        cur, cur_depth = queue[idx], dep[idx]
-        del dist[idx], queue[idx], frontier[idx], dep[idx]
-        if m.lanes[cur]["roadblock"] == target:
-            end, found = cur, True
-            break
-        expanded.append(cur)
-        expanded_set.add(cur)
-        expanded_dist.append(d)
-        expanded_depth.append(cur_depth)
-        for nxt in m.lanes[cur]["successors"]:
-            if nxt not in allowed:
-                continue
-            alt = d + m.length(nxt)
-            if nxt not in expanded_set and nxt not in frontier:
-                parent[nxt] = cur
-                queue.append(nxt)
-                frontier.append(nxt)
-                dist.append(alt)
-                dep.append(cur_depth + 1)
-                end = nxt
-            elif nxt in frontier:
-                j = frontier.index(nxt)
-                if alt < dist[j]:
-                    parent[nxt] = cur
-                    dist[j] = alt
-                    dep[j] = cur_depth + 1
-    if not found:
-        max_depth = max(expanded_depth)
-        idxs = [i for i, v in enumerate(expanded_depth) if v == max_depth]
-        _, k = min((expanded_dist[i], j) for j, i in enumerate(idxs))
-        end = expanded[idxs[k]]
-    path = [end]
-    while parent[path[-1]] is not None:
-        path.append(parent[path[-1]])
-    return path[::-1]
+    path, _ = lane_dijkstra(start_lane, lambda lid: m.lanes[lid]["roadblock"] == target,
+                            lambda lid: m.lanes[lid]["successors"], m.length, set(route_lanes))
+    return path
 
 
 # --------------------------------------------------------------------------
