@@ -25,11 +25,8 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 
+from resad_jax import geometry as geo
 from resad_jax.assignment import linear_sum_assignment
-
-
-def _wrap(a):
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def diffusion_loss(
@@ -73,7 +70,7 @@ def diffusion_loss(
         raise ValueError(f"diffusion_loss: assignment must be 'all' or 'winner', got {assignment!r}")
     out = {"trajectory": jnp.mean(jnp.sum(per_mode * weights, -1))}
     if pred_heading is not None and target_heading is not None:
-        err = jnp.abs(_wrap(pred_heading - jax.lax.stop_gradient(target_heading)[:, None]))  # [B, K, T]
+        err = jnp.abs(geo.wrap_angle(pred_heading - jax.lax.stop_gradient(target_heading)[:, None], xp=jnp))  # [B, K, T]
         out["heading"] = jnp.mean(jnp.sum(jnp.mean(err, -1) * weights, -1))
     return out
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from resad_jax import geometry as geo
+from resad_jax.pdm.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
 
 
 def _plt():
@@ -20,11 +21,6 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def _box_corners(b):
-    """`[4, 2]` corners (FL, RL, RR, FR) of a box (x, y, heading, length, width, ...): `geometry.box_corners`."""
-    return geo.box_corners(np.asarray(b[:5]), xp=np)
 
 
 def render_bev(path, scoring, candidates, scores, index, references=None, ground_truth=None, title: str = "",
@@ -58,9 +54,9 @@ def render_bev(path, scoring, candidates, scores, index, references=None, ground
     valid = np.asarray(scoring.agent_valid)[agent_step]
     for b, v in zip(boxes, valid):
         if v:
-            c = _box_corners(b)
+            c = geo.box_corners(np.asarray(b[:5]), xp=np)
             ax.fill(-c[:, 1], c[:, 0], color="#5577cc", alpha=0.7, zorder=3)
-    ego = _box_corners(np.array([1.5, 0.0, 0.0, 4.6, 2.0]))
+    ego = geo.box_corners(np.array([EGO_REAR_AXLE_TO_CENTER, 0.0, 0.0, EGO_LENGTH, EGO_WIDTH]), xp=np)  # rear-axle frame
     ax.fill(-ego[:, 1], ego[:, 0], color="#222222", zorder=4)
     cands = np.asarray(candidates)
     s = np.asarray(scores, np.float64)

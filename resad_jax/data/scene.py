@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from resad_jax import geometry as geo
+from resad_jax.geometry import absolute_to_relative_poses, normalize_angle  # noqa: F401  (re-exported: old home)
 from resad_jax.data.format import read_jpeg, read_pcd
 
 CAMERA_NAMES = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
@@ -38,17 +38,6 @@ def quaternion_yaw(q) -> float:
     q = np.asarray(q, dtype=np.float64)
     q = q / np.sqrt(np.sum(q * q))
     return float(np.arctan2(2.0 * (q[0] * q[3] - q[1] * q[2]), 1.0 - 2.0 * (q[2] ** 2 + q[3] ** 2)))
-
-
-def normalize_angle(a):
-    """Wrap to [-pi, pi] with arctan2(sin, cos) (nuPlan's `normalize_angle`; `geometry.normalize_angle`)."""
-    return geo.normalize_angle(a, xp=np)
-
-
-def absolute_to_relative_poses(origin, poses) -> np.ndarray:
-    """Global poses [..., 3] -> poses relative to `origin` [3] (NAVSIM `convert_absolute_to_relative_se2_array`,
-    in its operation order: `geometry.absolute_to_relative_poses`)."""
-    return geo.absolute_to_relative_poses(origin, poses)
 
 
 @dataclasses.dataclass

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax import geometry as geo
 from resad_jax.data import writer as W
 from resad_jax.data.navsim import driving_command_from_centerline
 from resad_jax.data.scene import CAMERA_NAMES
@@ -113,11 +114,8 @@ def _log_name(rng, split_id: int, idx: int) -> str:
 
 def _ego_frame_boxes(snap, world, ego_xy, ego_h):
     """Render/LiDAR box dicts (ego frame) for agents, buildings and traffic lights."""
-    c, s = math.cos(ego_h), math.sin(ego_h)
-
     def to_ego(xy):
-        d = np.asarray(xy, float) - ego_xy
-        return np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c])
+        return geo.rotate_to_ego_frame(np.asarray(xy, float) - ego_xy, ego_h, xp=np)
 
     boxes = []
     for o in snap["objects"]:
@@ -219,17 +217,16 @@ def generate_log(args) -> dict:
         v, a = sn["ego_v"], sn["ego_a"]
         dyn = (v, 0.0, a, v * v * sn["ego_curv"])
         # annotations
-        c, s = math.cos(eh), math.sin(eh)
         gt_boxes, names, vels, tracks = [], [], [], []
         for o in sn["objects"]:
             b = o["box"]
             d = b[:2] - ex
             if np.hypot(*d) > ANN_RADIUS:
                 continue
-            x, y = d[0] * c + d[1] * s, -d[0] * s + d[1] * c
+            x, y = geo.rotate_to_ego_frame(d, eh, xp=np)
             vv = o["velocity"]
             gt_boxes.append([x, y, o["height"] / 2, b[3], b[4], o["height"], math.remainder(b[2] - eh, 2 * math.pi)])
-            vels.append([vv[0] * c + vv[1] * s, -vv[0] * s + vv[1] * c, 0.0])
+            vels.append([*geo.rotate_to_ego_frame(np.asarray(vv[:2], float), eh, xp=np), 0.0])
             names.append(o["kind"])
             tracks.append(o["track"])
         anns = dict(gt_boxes=np.asarray(gt_boxes, float).reshape(-1, 7), gt_names=np.asarray(names, dtype=str),

@@ -27,6 +27,7 @@ import math
 import numpy as np
 from PIL import Image, ImageDraw
 
+from resad_jax import geometry as geo
 from resad_jax.data.synthetic_world import LANES_PER_DIR, WorldMap
 
 CAMERA_LAYOUT = {
@@ -152,14 +153,11 @@ class GroundPainter:
         W = int(round((TEX_Y[1] - TEX_Y[0]) / TEX_RES))
         img = Image.new("RGB", (W, H), COLORS["grass"])
         dr = ImageDraw.Draw(img)
-        c, s = math.cos(ego_heading), math.sin(ego_heading)
         reach = math.hypot(max(abs(TEX_X[0]), TEX_X[1]), TEX_Y[1])
         near = np.nonzero(np.linalg.norm(self.centres - ego_xy[None], axis=1) < reach + self.radii)[0]
         for i in near:
             kind, xy, col, wm = self.items[i]
-            rel = xy - ego_xy[None]
-            x = rel[:, 0] * c + rel[:, 1] * s
-            y = -rel[:, 0] * s + rel[:, 1] * c
+            x, y = geo.rotate_to_ego_frame(xy - ego_xy[None], ego_heading, xp=np).T
             px = list(zip(((TEX_Y[1] - y) / TEX_RES).tolist(), ((TEX_X[1] - x) / TEX_RES).tolist()))
             if kind == "poly":
                 dr.polygon(px, fill=col)
@@ -260,8 +258,7 @@ def _cuboid(b):
     cx, cy, cz = b["center"]
     l, w, h, yaw = b["l"], b["w"], b["h"], b["yaw"]
     c, s = math.cos(yaw), math.sin(yaw)
-    loc = np.array([[l / 2, w / 2], [-l / 2, w / 2], [-l / 2, -w / 2], [l / 2, -w / 2]])
-    xy = np.stack([cx + loc[:, 0] * c - loc[:, 1] * s, cy + loc[:, 0] * s + loc[:, 1] * c], 1)
+    xy = geo.box_corners(np.array([cx, cy, yaw, l, w], dtype=np.float64), xp=np)  # FL, RL, RR, FR
     corners = np.concatenate([np.c_[xy, np.full(4, cz)], np.c_[xy, np.full(4, cz + h)]])
     # faces (counter-clockwise seen from outside): bottom 0-3, top 4-7
     faces = [[0, 3, 7, 4], [1, 0, 4, 5], [2, 1, 5, 6], [3, 2, 6, 7], [4, 7, 6, 5]]
@@ -363,9 +360,7 @@ class Lidar:
         t = t_best[valid] + rng.normal(0.0, self.noise_m, int(valid.sum()))
         pts = o[None] + t[:, None] * D[valid]
         if ego_box is not None:  # the ego's own body: no returns inside its footprint
-            c, s = math.cos(ego_box["yaw"]), math.sin(ego_box["yaw"])
-            lx = (pts[:, 0] - ego_box["center"][0]) * c + (pts[:, 1] - ego_box["center"][1]) * s
-            ly = -(pts[:, 0] - ego_box["center"][0]) * s + (pts[:, 1] - ego_box["center"][1]) * c
+            lx, ly = geo.rotate_to_ego_frame(pts[:, :2] - np.asarray(ego_box["center"][:2]), ego_box["yaw"], xp=np).T
             mine = (np.abs(lx) <= ego_box["l"] / 2) & (np.abs(ly) <= ego_box["w"] / 2)
             keep = ~mine
             valid_idx = np.nonzero(valid)[0][keep]

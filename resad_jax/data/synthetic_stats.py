@@ -17,8 +17,9 @@ import numpy as np
 from resad_jax.config import Config
 from resad_jax.data.scoring import build_scoring_scene
 from resad_jax.data.navsim import SceneFilter, SceneLoader, read_log
-from resad_jax.data.scene import absolute_to_relative_poses, quaternion_yaw
+from resad_jax.data.scene import quaternion_yaw
 from resad_jax.data.synthetic_world import TURN_LEFT, TURN_RIGHT
+from resad_jax.geometry import absolute_to_relative_poses
 from resad_jax.pdm.score import score_trajectories_jit
 from resad_jax.residual import default_times, inertial_reference
 

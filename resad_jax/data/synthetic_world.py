@@ -40,6 +40,8 @@ from typing import Optional
 
 import numpy as np
 
+from resad_jax import geometry as geo
+
 LANE_W = 3.7
 LANES_PER_DIR = 2
 INT_H = 18.0  # intersection half size
@@ -236,10 +238,8 @@ def side_polygon(right: np.ndarray, left: np.ndarray) -> np.ndarray:
 
 
 def rect_polygon(cx, cy, heading, length, width) -> np.ndarray:
-    c, s = math.cos(heading), math.sin(heading)
-    hl, hw = length / 2, width / 2
-    loc = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-    return np.stack([cx + loc[:, 0] * c - loc[:, 1] * s, cy + loc[:, 0] * s + loc[:, 1] * c], 1)
+    """`[4, 2]` corners FL, RL, RR, FR of an oriented rectangle (`geometry.box_corners`)."""
+    return geo.box_corners(np.array([cx, cy, heading, length, width], dtype=np.float64), xp=np)
 
 
 # ---------------------------------------------------------------------------------------------
