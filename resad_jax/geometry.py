@@ -142,6 +142,22 @@ def to_global_frame(x_ego, ego_pose, xp=None):
 # ---------------------------------------------------------------------------
 
 
+def rear_axle_box(pose, rear_to_centre, length, width, xp=None):
+    """The footprint box of a vehicle from its rear-axle pose.
+
+    Args:
+      pose: `[..., 3]` rear-axle poses (a longer state vector is fine: its first three entries are used).
+      rear_to_centre: distance rear axle -> box centre along the heading; length, width: box size.
+    Returns:
+      `[..., 5]` = (centre x, y, heading, length, width).
+    """
+    xp = _ns(xp, pose)
+    h = pose[..., 2]
+    c, s = xp.cos(h), xp.sin(h)
+    return xp.stack([pose[..., 0] + rear_to_centre * c, pose[..., 1] + rear_to_centre * s, h,
+                     xp.full_like(h, length), xp.full_like(h, width)], axis=-1)
+
+
 def box_corners(boxes, xp=None):
     """Corners of oriented boxes.
 

@@ -268,3 +268,12 @@ def test_segments_cross_point_segment_d2_and_polygon_edges():
     poly = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [9.0, 9.0]])
     start, end = g.polygon_edges(poly, np.array([True, True, True, False]))
     np.testing.assert_array_equal(end[:3], [[1.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+
+
+def test_rear_axle_box():
+    pose = np.array([[1.0, 2.0, 0.0], [0.0, 0.0, np.pi / 2]])
+    box = g.rear_axle_box(pose, 1.5, 5.0, 2.0)
+    np.testing.assert_allclose(box, [[2.5, 2.0, 0.0, 5.0, 2.0], [0.0, 1.5, np.pi / 2, 5.0, 2.0]], atol=1e-12)
+    assert g.rear_axle_box(np.zeros(11), 1.5, 5.0, 2.0).shape == (5,)  # a state vector: x, y, heading first
+    jbox = g.rear_axle_box(jnp.asarray(pose, jnp.float32), 1.5, 5.0, 2.0)
+    assert isinstance(jbox, jax.Array) and jbox.dtype == jnp.float32

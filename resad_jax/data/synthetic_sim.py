@@ -134,8 +134,8 @@ class Agent:
 
     def box(self) -> np.ndarray:
         """[5] = x, y, heading, length, width of the box centre."""
-        c = self.xy + self.rear_to_center * np.array([math.cos(self.heading), math.sin(self.heading)])
-        return np.array([c[0], c[1], self.heading, self.length, self.width])
+        pose = np.array([self.xy[0], self.xy[1], self.heading], dtype=np.float64)
+        return geo.rear_axle_box(pose, self.rear_to_center, self.length, self.width, xp=np)
 
     def velocity(self) -> np.ndarray:
         return self.v * np.array([math.cos(self.heading), math.sin(self.heading)])

@@ -40,8 +40,6 @@ from resad_jax.pdm.constants import (
     HEADING,
     VX,
     VY,
-    X,
-    Y,
 )
 STOPPED_SPEED_COLLISION = 5e-2  # nuPlan get_collision_type
 STOPPED_SPEED_TTC = 5e-3  # PDMScorerConfig.stopped_speed_threshold
@@ -71,23 +69,13 @@ CENTER = 4
 
 def ego_coords(states):
     """`[..., T, 11]` -> `[..., T, 5, 2]`: FL, RL, RR, FR corners and the box centre."""
-    h = states[..., HEADING]
-    c, s = jnp.cos(h), jnp.sin(h)
-    cx = states[..., X] + EGO_REAR_AXLE_TO_CENTER * c
-    cy = states[..., Y] + EGO_REAR_AXLE_TO_CENTER * s
-    hl, hw = EGO_LENGTH / 2.0, EGO_WIDTH / 2.0
-    pts = []
-    for lon, lat in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw), (0.0, 0.0)):
-        pts.append(jnp.stack([cx + lon * c - lat * s, cy + lon * s + lat * c], axis=-1))
-    return jnp.stack(pts, axis=-2)
+    boxes = ego_boxes(states)
+    return jnp.concatenate([geo.box_corners(boxes, xp=jnp), boxes[..., None, :2]], axis=-2)
 
 
 def ego_boxes(states):
     """`[..., T, 11]` -> `[..., T, 5]` boxes (centre x, y, heading, length, width)."""
-    h = states[..., HEADING]
-    cx = states[..., X] + EGO_REAR_AXLE_TO_CENTER * jnp.cos(h)
-    cy = states[..., Y] + EGO_REAR_AXLE_TO_CENTER * jnp.sin(h)
-    return jnp.stack([cx, cy, h, jnp.full_like(h, EGO_LENGTH), jnp.full_like(h, EGO_WIDTH)], axis=-1)
+    return geo.rear_axle_box(states, EGO_REAR_AXLE_TO_CENTER, EGO_LENGTH, EGO_WIDTH, xp=jnp)
 
 
 def points_in_polygons(points, polygons, vertex_mask, valid):

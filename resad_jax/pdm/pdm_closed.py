@@ -625,9 +625,7 @@ def rect_polygon_distance(rects, first_corner, edges: Edges, num_owners, chunk=R
 
 def ego_rects(rear_pose):
     """Ego footprint boxes `[..., 5]` (centre x, y, heading, length, width) from rear-axle poses."""
-    c, s = jnp.cos(rear_pose[..., 2]), jnp.sin(rear_pose[..., 2])
-    return jnp.stack([rear_pose[..., 0] + REAR_TO_CENTER * c, rear_pose[..., 1] + REAR_TO_CENTER * s,
-                      rear_pose[..., 2], jnp.full_like(c, EGO_LENGTH), jnp.full_like(c, EGO_WIDTH)], -1)
+    return M.ego_boxes(rear_pose)
 
 
 def _shared_leading_buffer(any_ahead, is_red, progress, v_proj, length):

@@ -474,12 +474,14 @@ def _rotate_to_local(vectors, origin):
     return geo.rotate_to_ego_frame(np.asarray(vectors, dtype=np.float64), origin[2], xp=np)
 
 
+def _ego_box_np(pose):
+    """Pacifica footprint box [5] (centre x, y, heading, length, width) of a rear-axle pose [3] (float64)."""
+    return geo.rear_axle_box(np.asarray(pose, dtype=np.float64), EGO_REAR_AXLE_TO_CENTER, EGO_LENGTH, EGO_WIDTH, xp=np)
+
+
 def ego_corners_np(pose):
     """Pacifica footprint corners (FL, RL, RR, FR) of a rear-axle pose [3] (float64 numpy)."""
-    x, y, h = pose
-    c, s = math.cos(h), math.sin(h)
-    box = np.array([x + EGO_REAR_AXLE_TO_CENTER * c, y + EGO_REAR_AXLE_TO_CENTER * s, h, EGO_LENGTH, EGO_WIDTH],
-                   dtype=np.float64)
+    box = _ego_box_np(pose)
     return geo.box_corners(box, xp=np)
 
 
@@ -730,7 +732,7 @@ def _starting_lane(m: _Map, pose, route_lanes: list[str]) -> str:
         return cands[int(np.argmin(herrs))]
     if not route_lanes:
         raise SceneError("route_roadblock_ids: the corrected route has no lanes")
-    centre = np.array([x + EGO_REAR_AXLE_TO_CENTER * math.cos(h), y + EGO_REAR_AXLE_TO_CENTER * math.sin(h)])
+    centre = _ego_box_np(pose)[:2]
     lanes = m.lane_set.take([m.lane_index[lid] for lid in route_lanes])
     inside = np.nonzero(_point_in_set(centre, lanes))[0]
     if len(inside):
@@ -1199,8 +1201,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     cl_head = np.concatenate([m.heading(l) for l in cl_lanes], axis=0)
 
     # --- drivable-area map: objects touching the 200 m square around the ego box centre ---
-    cx = pose_g[0] + EGO_REAR_AXLE_TO_CENTER * math.cos(pose_g[2])
-    cy = pose_g[1] + EGO_REAR_AXLE_TO_CENTER * math.sin(pose_g[2])
+    cx, cy = (float(v) for v in _ego_box_np(pose_g)[:2])
     square = np.array([[cx - MAP_RADIUS, cy - MAP_RADIUS], [cx + MAP_RADIUS, cy - MAP_RADIUS],
                        [cx + MAP_RADIUS, cy + MAP_RADIUS], [cx - MAP_RADIUS, cy + MAP_RADIUS]])
 
