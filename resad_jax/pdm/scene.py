@@ -20,7 +20,6 @@ acceleration (velocities / accelerations at the rear axle, in the ego's own fram
 from __future__ import annotations
 
 import dataclasses
-import heapq
 import json
 import math
 from collections import deque
@@ -33,6 +32,7 @@ import numpy as np
 
 from resad_jax import geometry as geo
 from resad_jax.pdm.config import ScoringConfig
+from resad_jax.pdm.lane_graph import lane_dijkstra
 from resad_jax.pdm.constants import (  # noqa: F401  (re-exported: the names callers import from here)
     AGENT_TYPES,
     ALL_TYPES,
@@ -474,12 +474,14 @@ def _rotate_to_local(vectors, origin):
     return geo.rotate_to_ego_frame(np.asarray(vectors, dtype=np.float64), origin[2], xp=np)
 
 
+def _ego_box_np(pose):
+    """Pacifica footprint box [5] (centre x, y, heading, length, width) of a rear-axle pose [3] (float64)."""
+    return geo.rear_axle_box(np.asarray(pose, dtype=np.float64), EGO_REAR_AXLE_TO_CENTER, EGO_LENGTH, EGO_WIDTH, xp=np)
+
+
 def ego_corners_np(pose):
     """Pacifica footprint corners (FL, RL, RR, FR) of a rear-axle pose [3] (float64 numpy)."""
-    x, y, h = pose
-    c, s = math.cos(h), math.sin(h)
-    box = np.array([x + EGO_REAR_AXLE_TO_CENTER * c, y + EGO_REAR_AXLE_TO_CENTER * s, h, EGO_LENGTH, EGO_WIDTH],
-                   dtype=np.float64)
+    box = _ego_box_np(pose)
     return geo.box_corners(box, xp=np)
 
 
@@ -730,7 +732,7 @@ def _starting_lane(m: _Map, pose, route_lanes: list[str]) -> str:
         return cands[int(np.argmin(herrs))]
     if not route_lanes:
         raise SceneError("route_roadblock_ids: the corrected route has no lanes")
-    centre = np.array([x + EGO_REAR_AXLE_TO_CENTER * math.cos(h), y + EGO_REAR_AXLE_TO_CENTER * math.sin(h)])
+    centre = _ego_box_np(pose)[:2]
     lanes = m.lane_set.take([m.lane_index[lid] for lid in route_lanes])
     inside = np.nonzero(_point_in_set(centre, lanes))[0]
     if len(inside):
@@ -745,49 +747,9 @@ def _dijkstra_centerline(m: _Map, start_lane: str, route: list[str], route_lanes
     rb = m.lanes[start_lane]["roadblock"]
     start_idx = route.index(rb) if rb in route else 0
     target = route[start_idx:start_idx + depth][-1]
-    allowed = set(route_lanes)
-    queue, frontier, dist, dep = [start_lane], [start_lane], [1.0], [1]
-    parent = {start_lane: None}
-    expanded, expanded_dist, expanded_depth = [], [], []
-    expanded_set = set()
-    end, found = start_lane, False
-    while queue:
-        d, idx = min((v, i) for i, v in enumerate(dist))
-        cur, cur_depth = queue[idx], dep[idx]
-        del dist[idx], queue[idx], frontier[idx], dep[idx]
-        if m.lanes[cur]["roadblock"] == target:
-            end, found = cur, True
-            break
-        expanded.append(cur)
-        expanded_set.add(cur)
-        expanded_dist.append(d)
-        expanded_depth.append(cur_depth)
-        for nxt in m.lanes[cur]["successors"]:
-            if nxt not in allowed:
-                continue
-            alt = d + m.length(nxt)
-            if nxt not in expanded_set and nxt not in frontier:
-                parent[nxt] = cur
-                queue.append(nxt)
-                frontier.append(nxt)
-                dist.append(alt)
-                dep.append(cur_depth + 1)
-                end = nxt
-            elif nxt in frontier:
-                j = frontier.index(nxt)
-                if alt < dist[j]:
-                    parent[nxt] = cur
-                    dist[j] = alt
-                    dep[j] = cur_depth + 1
-    if not found:
-        max_depth = max(expanded_depth)
-        idxs = [i for i, v in enumerate(expanded_depth) if v == max_depth]
-        _, k = min((expanded_dist[i], j) for j, i in enumerate(idxs))
-        end = expanded[idxs[k]]
-    path = [end]
-    while parent[path[-1]] is not None:
-        path.append(parent[path[-1]])
-    return path[::-1]
+    path, _ = lane_dijkstra(start_lane, lambda lid: m.lanes[lid]["roadblock"] == target,
+                            lambda lid: m.lanes[lid]["successors"], m.length, set(route_lanes))
+    return path
 
 
 # --------------------------------------------------------------------------
@@ -1239,8 +1201,7 @@ def scene_from_json(path_or_dict, config: Optional[ScoringConfig] = None, versio
     cl_head = np.concatenate([m.heading(l) for l in cl_lanes], axis=0)
 
     # --- drivable-area map: objects touching the 200 m square around the ego box centre ---
-    cx = pose_g[0] + EGO_REAR_AXLE_TO_CENTER * math.cos(pose_g[2])
-    cy = pose_g[1] + EGO_REAR_AXLE_TO_CENTER * math.sin(pose_g[2])
+    cx, cy = (float(v) for v in _ego_box_np(pose_g)[:2])
     square = np.array([[cx - MAP_RADIUS, cy - MAP_RADIUS], [cx + MAP_RADIUS, cy - MAP_RADIUS],
                        [cx + MAP_RADIUS, cy + MAP_RADIUS], [cx - MAP_RADIUS, cy + MAP_RADIUS]])
 
