@@ -22,7 +22,7 @@ An export (`export(...)`) is a self-contained inference checkpoint folder:
 reads an export or a training workdir back (what evaluation and the benchmarks plan with).
 
 Layering: this module imports only downward (config, residual, the train state `resad_jax.state`,
-the model factory `resad_jax.model_adapter.default_model`); training and evaluation import it. The
+the model factory `resad_jax.model.factory.default_model`); training and evaluation import it. The
 command line is `resad_jax.export` (`python -m resad_jax.export --workdir W --out E`; the old
 `python -m resad_jax.checkpoint export ...` still works for one release).
 """
@@ -45,7 +45,7 @@ import orbax.checkpoint as ocp
 
 import resad_jax
 from resad_jax import config as config_lib
-from resad_jax import model_adapter
+from resad_jax.model.factory import default_model
 from resad_jax import state as state_lib
 from resad_jax.residual import PRNormStats
 
@@ -313,7 +313,7 @@ def load_for_inference(path, model_factory=None):
     path = Path(path)
     if is_export(path):
         config = config_lib.from_json((path / "config.json").read_text())
-        model = (model_factory or model_adapter.default_model)(config)
+        model = (model_factory or default_model)(config)
         abstract = _abstract_variables(config, model)
         target = {"params": abstract["params"], "batch_stats": abstract.get("batch_stats") or {},
                   "prnorm": _prnorm_target(config)}
@@ -322,7 +322,7 @@ def load_for_inference(path, model_factory=None):
         return config, {"params": tree["params"], "batch_stats": tree["batch_stats"]}, tree["prnorm"], info
     if (path / "config.json").is_file() and ((path / "checkpoints").is_dir() or (path / "best").is_dir()):
         config = config_lib.from_json((path / "config.json").read_text())
-        model = (model_factory or model_adapter.default_model)(config)
+        model = (model_factory or default_model)(config)
         target = state_lib.abstract_train_state(config, model)
         mgr = CheckpointManager(path, max(config.training.keep_checkpoints, 1))
         try:
@@ -346,7 +346,7 @@ def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bo
     if best is False:
         mgr = CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
         try:
-            target = state_lib.abstract_train_state(config, (model_factory or model_adapter.default_model)(config))
+            target = state_lib.abstract_train_state(config, (model_factory or default_model)(config))
             state, _, info = mgr.restore(target)
         finally:
             mgr.close()
@@ -359,7 +359,7 @@ def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bo
 # Names that moved (importable from here for one release)
 # --------------------------------------------------------------------------
 
-_MOVED = {"main": "resad_jax.export", "_default_model": "resad_jax.model_adapter"}
+_MOVED = {"main": "resad_jax.export", "_default_model": "resad_jax.model.factory"}
 
 
 def __getattr__(name):

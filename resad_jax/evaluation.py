@@ -2,7 +2,7 @@
 
 `evaluate.py` (the command line) calls :func:`evaluate`; the training loop's periodic validation
 (`resad_jax.experiment`) calls :func:`validate`. Checkpoints are read by
-`resad_jax.checkpoint.load_for_inference`; the model comes from `resad_jax.model_adapter.default_model`
+`resad_jax.checkpoint.load_for_inference`; the model comes from `resad_jax.model.factory.default_model`
 and the candidates are scored by `resad_jax.pdm.score.score_candidates`. This module imports neither
 `training` nor `experiment` and parses no arguments; old names that moved are still importable from
 here for one release, with a DeprecationWarning (`__getattr__` at the end).
@@ -45,7 +45,7 @@ from resad_jax import baselines as B
 from resad_jax import checkpoint as ckpt_lib
 from resad_jax import compile_cache
 from resad_jax import config as config_lib
-from resad_jax import model_adapter
+from resad_jax.model.factory import default_model
 from resad_jax import viz
 from resad_jax.data import source as source_lib
 from resad_jax.pdm import score as pdm_score
@@ -149,7 +149,7 @@ def k_sweep_table(cand_score: np.ndarray, sel_score: np.ndarray, ks) -> list[dic
 
 def validate(config, variables, prnorm, data, model=None) -> dict:
     """Mean validation score on data.val_split (training.eval_max_scenes scenes, 0 = all), all processes."""
-    model = model or model_adapter.default_model(config)
+    model = model or default_model(config)
     e = config.evaluation
     res = run_split(config, variables, prnorm, data, config.data.val_split, model=model, num_modes=e.k_infer,
                     num_steps=e.num_steps, version=e.version, batch_size=e.batch_size,
@@ -197,7 +197,7 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     batch_size = int(batch_size or e.batch_size)
     if version != config.scoring.version:
         config = config_lib.override(config, "scoring.version", version)
-    model = (model_factory or model_adapter.default_model)(config)
+    model = (model_factory or default_model)(config)
     compile_cache.enable(config)
     if data is None:
         data = source_lib.NavsimSource(config, reference_versions=(version,))  # only this version's PDM-Closed

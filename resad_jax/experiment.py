@@ -27,7 +27,7 @@ from resad_jax import checkpoint as checkpoint_lib
 from resad_jax import compile_cache
 from resad_jax import config as config_lib
 from resad_jax import evaluation
-from resad_jax import model_adapter
+from resad_jax.model.factory import default_model
 from resad_jax import state as state_lib
 from resad_jax import training as T
 from resad_jax.data import source as source_lib
@@ -130,7 +130,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     Args:
       config: resolved Config (train.py applies --data-root / --max-steps / --set before).
       workdir: folder for config.json, prnorm.json, metrics.jsonl, checkpoints/, best/.
-      model: the model adapter (default: the real ResAD, `model_adapter.default_model(config)`).
+      model: a `resad_jax.model.interface.PlannerModel` (default: `resad_jax.model.factory.default_model(config)`).
       data: a data source (default: `resad_jax.data.source.NavsimSource(config)`) with
         `num_train_samples`, `fit_batches()`, `train_iterator(local_batch_size, seed, process_index,
         process_count)` (an iterator of numpy batches with get_state/set_state) and what the
@@ -147,7 +147,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     workdir.mkdir(parents=True, exist_ok=True)
     T.check_stages(config)
     _check_workdir_config(workdir, config)
-    model = model_adapter.default_model(config) if model is None else model
+    model = default_model(config) if model is None else model
     compile_dir = compile_cache.enable(config)
     compile_timer = compile_cache.CompileTimer()
     if data is None:

@@ -9,7 +9,7 @@ compares with).
 Why a module of its own: training writes these states, checkpoint restores into them, and
 evaluation loads them; with the state here, `checkpoint` and `evaluation` import it at module top
 without importing `training` (the direction is model -> state -> training -> checkpoint ->
-evaluation -> experiment). The model factory they share is `resad_jax.model_adapter.default_model`
+evaluation -> experiment). The model factory they share is `resad_jax.model.factory.default_model`
 and the batched candidate scorer `resad_jax.pdm.score.score_candidates`.
 """
 

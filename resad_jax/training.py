@@ -2,7 +2,7 @@
 
 The loop that trains and validates is `resad_jax.experiment.train_and_evaluate(config, workdir)`
 (what `train.py` calls); the TrainState, the step plan and the optimizer are in `resad_jax.state`;
-the model factory is `resad_jax.model_adapter.default_model`. This module imports neither the
+the model factory is `resad_jax.model.factory.default_model`. This module imports neither the
 checkpoints nor the evaluation (the layers above it). Old names that moved are still importable from
 here for one release, with a DeprecationWarning (`__getattr__` at the end).
 
@@ -77,7 +77,7 @@ class NonFiniteError(FloatingPointError):
 
 
 # --------------------------------------------------------------------------
-# Model access (the model adapter API: resad_jax/model_adapter.py)
+# Model access (the model interface: resad_jax/model/interface.py)
 # --------------------------------------------------------------------------
 
 
@@ -613,7 +613,7 @@ _MOVED = {
     **{n: "resad_jax.state" for n in ("TrainState", "StepPlan", "make_step_plan", "make_optimizer",
                                       "clip_by_group_norm", "param_labels", "create_train_state", "_gated",
                                       "_schedule")},
-    "default_model": "resad_jax.model_adapter",
+    "default_model": "resad_jax.model.factory",
     "score_candidates": "resad_jax.pdm.score",
     **{n: "resad_jax.experiment" for n in ("train_and_evaluate", "_Progress", "_mean_metrics", "_tensorboard",
                                            "_write_jsonl", "_check_workdir_config", "_flat_config",

@@ -40,7 +40,7 @@ ALLOWED = {
 }
 
 # The top layers, lowest first: each may import only those before it (and everything below them).
-TOP_LAYERS = ("resad_jax.model_adapter", "resad_jax.state", "resad_jax.training", "resad_jax.checkpoint",
+TOP_LAYERS = ("resad_jax.state", "resad_jax.training", "resad_jax.checkpoint",
               "resad_jax.export", "resad_jax.evaluation", "resad_jax.experiment")
 
 
@@ -241,7 +241,7 @@ def test_no_import_cycle():
 
 
 def test_top_layers_import_downward():
-    """model_adapter -> state -> training -> checkpoint -> export -> evaluation -> experiment: no
+    """state -> training -> checkpoint -> export -> evaluation -> experiment: no
     module of these imports one after it (training imports neither checkpoint nor evaluation,
     checkpoint no training, evaluation no training)."""
     graph = _graph()
@@ -341,11 +341,13 @@ def test_moved_names_warn_and_forward():
 def test_top_layer_moved_names_warn_and_forward():
     """The names the top layers moved (#15) still import from their old modules for one release."""
     from resad_jax import checkpoint, evaluation, experiment, export, model_adapter, state, training
+    from resad_jax.model import factory, resad
     from resad_jax.pdm import score
 
     moved = [(training, state, n) for n in ("TrainState", "StepPlan", "make_step_plan", "make_optimizer",
                                             "clip_by_group_norm", "param_labels", "create_train_state")]
-    moved += [(training, model_adapter, "default_model"), (training, score, "score_candidates"),
+    moved += [(training, factory, "default_model"), (model_adapter, factory, "default_model"),
+              (model_adapter, resad, "ResADModel"), (training, score, "score_candidates"),
               (training, experiment, "train_and_evaluate"), (training, experiment, "_check_workdir_config"),
               (evaluation, checkpoint, "load_for_inference"), (checkpoint, export, "main")]
     for old, new, name in moved:
@@ -355,14 +357,14 @@ def test_top_layer_moved_names_warn_and_forward():
                                                 "resad_jax.state.abstract_train_state"):
         assert evaluation._abstract_train_state is state.abstract_train_state
     with pytest.warns(DeprecationWarning, match="resad_jax.checkpoint._default_model moved to "
-                                                "resad_jax.model_adapter.default_model"):
-        assert checkpoint._default_model is model_adapter.default_model
+                                                "resad_jax.model.factory.default_model"):
+        assert checkpoint._default_model is factory.default_model
     with pytest.warns(DeprecationWarning, match="resad_jax.evaluation.main moved to evaluate.py"):
         main = evaluation.main
     with pytest.warns(DeprecationWarning, match="resad_jax.evaluation.build_parser moved to evaluate.py"):
         args = evaluation.build_parser().parse_args(["--checkpoint", "c", "--out", "o", "--k-sweep", "1,2"])
     assert callable(main) and args.checkpoint == "c" and args.k_sweep == "1,2"
-    for mod in (training, evaluation, checkpoint):
+    for mod in (training, evaluation, checkpoint, model_adapter):
         with pytest.raises(AttributeError):
             mod.no_such_name
 

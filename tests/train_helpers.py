@@ -138,9 +138,9 @@ class FakeModel:
         ctx, _ = self.encode(variables, features, train=False, key=None)
         return self.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
 
-    def plan_from_context(self, variables, ctx, key, *, num_modes, num_steps, prnorm, noise=None):
-        s = self.sample(variables, ctx, ctx["ego_status"], key, num_modes, num_steps, prnorm)
-        logits = self.rank(variables, s["candidates"], ctx, train=False, key=None)
+    def plan_from_context(self, variables, context, key, *, num_modes, num_steps, prnorm, noise=None):
+        s = self.sample(variables, context, context["ego_status"], key, num_modes, num_steps, prnorm)
+        logits = self.rank(variables, s["candidates"], context, train=False, key=None)
         scores = logits["imi"]
         idx = jnp.argmax(scores, -1)
         traj = jnp.take_along_axis(s["candidates"], idx[:, None, None, None], 1)[:, 0]

@@ -28,7 +28,7 @@ from resad_jax.checkpoint import load_for_inference
 from resad_jax.data import pipeline
 from resad_jax.data.source import NavsimSource
 from resad_jax.data.synthetic_stats import scene_behaviour
-from resad_jax.model_adapter import default_model
+from resad_jax.model.factory import default_model
 from resad_jax.pdm import tables
 
 MULTIPLIERS = ("nc", "dac")

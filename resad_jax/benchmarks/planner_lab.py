@@ -33,7 +33,7 @@ from resad_jax.data import features as F
 from resad_jax.data import pipeline
 from resad_jax.data.source import NavsimSource
 from resad_jax.model.ranker import Ranker, selection_score
-from resad_jax.model_adapter import default_model
+from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
 from resad_jax.state import abstract_train_state
 
@@ -282,12 +282,14 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     names = training.ranker_metric_names(config)
     rows = []
     for overrides in variants:
-        # "lab.warmup=N" (warm-up steps; default steps // 10) and "lab.clip=X" (global-norm clip; default
-        # none) set the lab's own optimizer, to compare it with the training's ranker stage.
+        # "lab.warmup=N" (warm-up steps; default steps // 10), "lab.clip=X" (global-norm clip; default
+        # none) and "lab.steps=N" (default --steps) set the lab's own optimizer, to compare it with the
+        # training's ranker stage.
         lab = {o.split("=", 1)[0][4:]: float(o.split("=", 1)[1]) for o in overrides if o.startswith("lab.")}
-        unknown = set(lab) - {"warmup", "clip"}
+        unknown = set(lab) - {"warmup", "clip", "steps"}
         if unknown:
-            raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip)")
+            raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip, lab.steps)")
+        n_steps = int(lab.get("steps", steps))
         cfg = config_lib.apply_overrides(config, [o for o in overrides if not o.startswith("lab.")])
         model = default_model(cfg)
         ctx = cache["context"]
@@ -295,8 +297,8 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                              c.get("agent_states"), c.get("agent_logits"))
         small = jax.tree.map(lambda x: jnp.asarray(x[:2]), ctx)
         rparams = Ranker(cfg).init(jax.random.PRNGKey(seed), *args(small, jnp.asarray(cache["candidates"][:2])))["params"]
-        warm = int(lab.get("warmup", max(steps // 10, 1)))
-        sched = optax.warmup_cosine_decay_schedule(lr / 3 if warm else lr, lr, warm, steps, 1e-6)
+        warm = int(lab.get("warmup", max(n_steps // 10, 1)))
+        sched = optax.warmup_cosine_decay_schedule(lr / 3 if warm else lr, lr, warm, n_steps, 1e-6)
         tx = optax.adamw(sched, weight_decay=cfg.training.weight_decay)
         if lab.get("clip", 0) > 0:
             tx = optax.chain(optax.clip_by_global_norm(lab["clip"]), tx)
@@ -314,10 +316,10 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
 
         t0 = time.perf_counter()
         losses = []
-        for i in range(steps):
+        for i in range(n_steps):
             b = jax.tree.map(jnp.asarray, training.cached_ranker_batch(cache, i, bs, seed))
             rparams, opt, loss = step(rparams, opt, b, jax.random.fold_in(jax.random.PRNGKey(seed + 1), i), body)
-            if i % 100 == 0 or i == steps - 1:
+            if i % 100 == 0 or i == n_steps - 1:
                 losses.append(float(loss))
         variables = {"params": dict(body["params"], ranker=rparams), "batch_stats": body["batch_stats"]}
         logits = jax.device_get(model.rank(variables, jnp.asarray(val["candidates"]),
@@ -326,7 +328,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         score = np.asarray(val["score"], np.float64)
         sel = np.asarray(selection_score(logits, cfg))
         r = {"pdms": score, "logits": logits}
-        row = {"overrides": overrides, "steps": steps, "train_s": round(time.perf_counter() - t0, 1),
+        row = {"overrides": overrides, "steps": n_steps, "train_s": round(time.perf_counter() - t0, 1),
                "loss_first_last": [round(losses[0], 3), round(losses[-1], 3)],
                "pick": float(np.mean(pick(score, sel))), "p_m": float(np.mean(score)),
                "oracle": float(np.mean(score.max(1))),

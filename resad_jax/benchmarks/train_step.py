@@ -38,7 +38,7 @@ from resad_jax.data import navsim, pipeline, scoring
 from resad_jax.data.source import NavsimSource
 from resad_jax.model.resad import default_prnorm
 from resad_jax.model.resad import example_features
-from resad_jax.model_adapter import default_model
+from resad_jax.model.factory import default_model
 
 
 def _batch(config, batch_size, seed=0):

@@ -6,7 +6,7 @@ agent: 4 linear layers of 512 with ReLU, L1 loss on the poses, Adam lr 1e-4. Her
 `model.d_model` (the config sets 512) and the loss is the project's trajectory + heading loss
 (`training.compute_losses`, MLP branch: metres without PRNorm, the raw trajectory without TRM).
 
-`EgoStatusMLPModel` follows the model adapter API of `resad_jax.model_adapter` (like `ResADModel`), so
+`EgoStatusMLPModel` implements `resad_jax.model.interface.PlannerModel` (like `resad.ResADModel`), so
 train.py, checkpoints, evaluate.py and the leaderboard treat it like any config
 (`configs/ego_status_mlp.py`, `model.trajectory_head="ego_mlp"`). Its context has no perception: the
 auxiliary agent / BEV outputs are zeros of the target shapes and their loss weights are 0 in the
@@ -39,7 +39,7 @@ class EgoStatusMLP(nn.Module):
 
 
 class EgoStatusMLPModel:
-    """Adapter (init / train_forward / encode / sample / rank / plan / plan_from_context)."""
+    """The ego-status MLP as a `resad_jax.model.interface.PlannerModel` (no ranker: K = 1)."""
 
     def __init__(self, config):
         self.config = config

@@ -623,3 +623,47 @@ def param_table(variables) -> dict:
     out = {k: count_params(v) for k, v in p.items()}
     out["total"] = count_params(p)
     return out
+
+
+class ResADModel:
+    """ResAD (and its ablations) as a `resad_jax.model.interface.PlannerModel`: the entry points above
+    with the config bound once, on plain {"params", "batch_stats"} variables (what the optimizer and the
+    checkpoints hold)."""
+
+    def __init__(self, config: Config):
+        self.config = config
+
+    def _bound(self, variables) -> dict:
+        return bind(self.config, variables["params"], variables.get("batch_stats") or {})
+
+    def init(self, config, key) -> dict:
+        v = init(config, key)
+        return {"params": v["params"], "batch_stats": v.get("batch_stats") or {}}
+
+    def train_forward(self, variables, features, z_t, t, references, prnorm, key):
+        out, updates = train_forward(self._bound(variables), features, z_t, t, references, prnorm, key)
+        return out, updates.get("batch_stats", variables.get("batch_stats") or {})
+
+    def encode(self, variables, features, *, train=False, key=None):
+        if train:
+            ctx, updates = encode(self._bound(variables), features, train=True, key=key)
+            return ctx, updates.get("batch_stats", variables.get("batch_stats") or {})
+        return encode(self._bound(variables), features), variables.get("batch_stats") or {}
+
+    def sample(self, variables, context, ego_status, key, num_modes, num_steps, prnorm):
+        # ego_status is in the context (the encoder passes it through); the argument is the interface's.
+        return sample_from_context(self._bound(variables), context, key, num_modes, num_steps, prnorm=prnorm)
+
+    def rank(self, variables, candidates, context, *, train=False, key=None):
+        return rank(self._bound(variables), candidates, context, train=train, key=key)
+
+    def selection(self, logits):
+        """The ranker's selection score [B, K] from its logits (what `plan` picks the argmax of)."""
+        return selection_score(logits, self.config)
+
+    def plan(self, variables, features, key, *, num_modes, num_steps, prnorm, noise=None):
+        return plan(self._bound(variables), features, key, num_modes, num_steps, noise=noise, prnorm=prnorm)
+
+    def plan_from_context(self, variables, context, key, *, num_modes, num_steps, prnorm, noise=None):
+        return plan_from_context(self._bound(variables), context, key, num_modes, num_steps, noise=noise,
+                                 prnorm=prnorm)
