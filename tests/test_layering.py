@@ -28,8 +28,9 @@ EXEMPT = ()  # subpackages left out of the function-level rule (none)
 
 # (file relative to resad_jax/, function) -> why its project import must stay lazy
 ALLOWED = {
-    ("data/synthetic.py", "main"): "CLI: the statistics load jax, which must not be loaded before `generate` "
-                                   "forks its workers (a fork after jax started its threads can deadlock)",
+    ("data/synthetic/__main__.py", "main"): "CLI: the statistics load jax, which must not be loaded before "
+                                            "`generate` forks its workers (a fork after jax started its threads "
+                                            "can deadlock)",
     ("checkpoint.py", "__main__"): "the old command `python -m resad_jax.checkpoint export ...`, kept for one "
                                    "release: runs the export CLI (resad_jax.export, which imports checkpoint) "
                                    "only when checkpoint.py is run as a program, never on import",
@@ -316,7 +317,8 @@ def test_config_and_synthetic_world_stay_jax_free():
 def test_moved_names_warn_and_forward():
     import warnings
 
-    from resad_jax.data import synthetic, synthetic_stats
+    from resad_jax.data import synthetic
+    from resad_jax.data.synthetic import stats as synthetic_stats
     from resad_jax.pdm import metrics_v2, score
 
     for mod, new, names in ((metrics_v2, score, ("score_v2", "epdms", "human_penalty_filter")),

@@ -8,10 +8,10 @@ import pytest
 
 from resad_jax import geometry as geo
 from resad_jax.data import synthetic as syn
-from resad_jax.data import synthetic_stats
-from resad_jax.data.synthetic_render import CameraRenderer, CameraRig, Lidar, GroundPainter
-from resad_jax.data.synthetic_sim import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
-from resad_jax.data.synthetic_world import WorldMap
+from resad_jax.data.synthetic import stats as synthetic_stats
+from resad_jax.data.synthetic.render import CameraRenderer, CameraRig, Lidar, GroundPainter
+from resad_jax.data.synthetic.sim import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
+from resad_jax.data.synthetic.world import WorldMap
 
 FRAMES = 16  # 3 scenes per log
 SIZE = (96, 54)
@@ -167,7 +167,7 @@ def test_box_in_front_shows_in_cam_f0():
     assert px[0] > 100 and px[2] > 100 and px[1] < 40, px
     # the silhouette matches the projected corners' bounding box
     ys, xs = np.nonzero((img[..., 0] > 100) & (img[..., 2] > 100) & (img[..., 1] < 40))
-    from resad_jax.data.synthetic_render import _cuboid
+    from resad_jax.data.synthetic.render import _cuboid
 
     corners, _, _ = _cuboid(box)
     uvc, _ = rig.project("CAM_F0", corners)
@@ -240,7 +240,7 @@ def test_expert_pdm_share(pdm_sample):
     """Issue target: the logged expert scores PDMS >= 0.9 (project scorer, v1, PDM-Closed as the EP
     reference) on >= 95 % of scenes. On this 12-scene sample every scene must pass NC and DAC and at
     least 11 of 12 reach 0.9 (now 12/12; the expert before the PDM-Closed-like retune reached 7/12
-    here, ~70 % of the default train split); the dataset-size numbers are in SYNTHETIC.md."""
+    here, ~70 % of the default train split); the dataset-size numbers are in resad_jax/data/synthetic/README.md."""
     pytest.importorskip("jax")
     st = synthetic_stats.expert_pdm_scores(pdm_sample, "train", max_scenes=100, rows_out=True)
     assert st["scenes"] == PDM_LOGS * (FRAMES - 13), st  # none skipped for the scorer's padded sizes

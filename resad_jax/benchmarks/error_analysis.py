@@ -5,7 +5,7 @@
 Reads the evaluation's `scenes.csv` (the pick's per-scene sub-scores) and the baselines' per-scene
 scores of the same split (`resad_jax.baselines`, cached), ranks scenes by expert score minus model
 score, and writes `worst.csv` / `worst.md` in the eval folder: token, log, behaviour label
-(`data.synthetic_stats.scene_behaviour` from `synthetic_meta`, "unknown" on real NAVSIM data), the model's
+(`data.synthetic.stats.scene_behaviour` from `synthetic_meta`, "unknown" on real NAVSIM data), the model's
 and the expert's score and the failing sub-metric (the first multiplier below 1 -- NC, DAC -- else
 the weighted sub-metric the model loses most on against the expert). `--render` plans those scenes
 again with the checkpoint and writes `worst/<token>_bev.png` (candidates, pick, ground truth) and
@@ -27,7 +27,7 @@ from resad_jax import evaluation
 from resad_jax.checkpoint import load_for_inference
 from resad_jax.data import pipeline
 from resad_jax.data.source import NavsimSource
-from resad_jax.data.synthetic_stats import scene_behaviour
+from resad_jax.data.synthetic.stats import scene_behaviour
 from resad_jax.model.factory import default_model
 from resad_jax.pdm import tables
 

@@ -20,7 +20,7 @@ import tempfile
 import time
 
 from resad_jax.data import synthetic as syn
-from resad_jax.data import synthetic_stats
+from resad_jax.data.synthetic import stats as synthetic_stats
 
 
 def main(argv=None):

@@ -17,8 +17,8 @@ import time
 import numpy as np
 
 from resad_jax.data.synthetic import generate
-from resad_jax.data.synthetic_sim import SCENARIOS, simulate
-from resad_jax.data.synthetic_world import WorldMap
+from resad_jax.data.synthetic.sim import SCENARIOS, simulate
+from resad_jax.data.synthetic.world import WorldMap
 
 
 def _cpu():

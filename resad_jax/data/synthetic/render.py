@@ -28,7 +28,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from resad_jax import geometry as geo
-from resad_jax.data.synthetic_world import LANES_PER_DIR, WorldMap
+from resad_jax.data.synthetic.world import LANES_PER_DIR, WorldMap
 
 CAMERA_LAYOUT = {
     # name: (yaw deg, translation in the lidar frame)

@@ -2,7 +2,7 @@
 
 Apart from the generator because they need jax (the constant-velocity reference of
 `resad_jax.residual`, the jnp PDM scorer), while the generator stays numpy-only so that it can fork
-its workers (`synthetic.generate`). `python -m resad_jax.data.synthetic --stats` prints them.
+its workers (`generator.generate`). `python -m resad_jax.data.synthetic --stats` prints them.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from resad_jax.config import Config
 from resad_jax.data.scoring import build_scoring_scene
 from resad_jax.data.navsim import SceneFilter, SceneLoader, read_log
 from resad_jax.data.scene import quaternion_yaw
-from resad_jax.data.synthetic_world import TURN_LEFT, TURN_RIGHT
+from resad_jax.data.synthetic.world import TURN_LEFT, TURN_RIGHT
 from resad_jax.geometry import absolute_to_relative_poses
 from resad_jax.pdm.score import score_trajectories_jit
 from resad_jax.residual import default_times, inertial_reference

@@ -1,39 +1,19 @@
-"""Synthetic NAVSIM-format datasets: a procedural driving world written through the NAVSIM writer.
+"""The synthetic dataset generator: world -> simulated logs -> rendered sensors -> NAVSIM files.
 
-    python -m resad_jax.data.synthetic --out data/synthetic --train-logs 20 --test-logs 5 --seed 0 \\
-        [--image-size 480 270] [--frames-per-log 30] [--workers 2] [--stats] [--overwrite]
-
-Writes ``<out>/maps`` (one nuPlan GeoPackage for ``us-nv-las-vegas-strip`` + stubs),
-``<out>/navsim_logs/{train,test}/<log>.pkl`` (OpenScene frame dicts, 2 Hz),
-``<out>/sensor_blobs/{train,test}/<log>/{CAM_*,MergedPointCloud}/<token>.{jpg,pcd}``,
-``<out>/scene_filters/{navtrain,navtest}.yaml`` (NAVSIM scene filters: 4 history + 10 future
-frames, frame_interval 1, tokens of every window whose current frame has a route) and
-``<out>/synthetic_meta/<split>/<log>.json`` (per-frame behaviour tags, used by ``--stats``).
-
-Pieces: `synthetic_world.WorldMap` (road network -> GeoPackage layers), `synthetic_sim` (traffic +
-the ego expert, 10 Hz), `synthetic_render` (cameras, LiDAR). Deterministic: the map depends on
-``--seed`` only, log ``i`` of split ``k`` on (seed, k, i); the same arguments give byte-identical
-files (also with a different ``--workers``). Image size only changes the images and intrinsics.
-
-Deviations from real NAVSIM data (on purpose): one map location; 8 cameras of which CAM_L0, CAM_F0,
-CAM_R0 are rendered and the other five are plain sky/ground images (``--all-cameras`` renders them
-too); camera distortion is zero (images are rendered undistorted); one spinning LiDAR instead of
-five merged ones; ``anns`` cover objects within 70 m; annotated classes: vehicle, pedestrian,
-bicycle, traffic_cone, barrier.
+`generate` writes a whole dataset (the layout: the package docstring, `resad_jax.data.synthetic`),
+`generate_log` one log (run in the worker processes); `stratified_scenarios` picks the scenario
+types of a stratified split and `PRESETS` names the fixed datasets (`--preset`). numpy and PIL only:
+the workers are forked while jax is not loaded.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
-import importlib
 import json
 import math
 import multiprocessing as mp
-import os
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -42,11 +22,11 @@ from resad_jax import geometry as geo
 from resad_jax.data import writer as W
 from resad_jax.data.navsim import driving_command_from_centerline
 from resad_jax.data.scene import CAMERA_NAMES
-from resad_jax.data.synthetic_render import (
+from resad_jax.data.synthetic.render import (
     COLORS, RENDERED_CAMERAS, CameraRenderer, CameraRig, GroundPainter, Lidar)
-from resad_jax.data.synthetic_sim import (
+from resad_jax.data.synthetic.sim import (
     EGO_HEIGHT, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH, SCENARIO_WEIGHTS, SCENARIOS, simulate)
-from resad_jax.data.synthetic_world import WorldMap
+from resad_jax.data.synthetic.world import WorldMap
 
 LOCATION = "us-nv-las-vegas-strip"
 ANN_RADIUS = 70.0
@@ -342,7 +322,8 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
              overwrite: bool = False, jpeg_quality: int = 90, train_split: str = "train",
              test_split: str = "test", progress: bool = True, stream=sys.stderr, val_logs: int = 0,
              val_split: str = "val", stratify: tuple = (), resume: bool = False) -> dict:
-    """Write a synthetic dataset to `out` (see module docstring). Returns {split: [log metadata]}.
+    """Write a synthetic dataset to `out` (the layout: the docstring of `resad_jax.data.synthetic`). Returns
+    {split: [log metadata]}.
 
     `stratify`: split names whose log scenarios come from `stratified_scenarios` (every scenario type
     in the split) instead of the per-log random draw; the default () keeps the README default's logs
@@ -416,91 +397,3 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
     print(f"synthetic: wrote {len(metas)} logs in {time.time() - t0:.1f}s ({size:.0f} MB; "
           f"{sum(m['tries'] - 1 for m in metas)} rejected episodes regenerated)", file=stream)
     return dict(by_split)
-
-
-# --------------------------------------------------------------------------------------------------
-# CLI (the statistics: resad_jax.data.synthetic_stats)
-# --------------------------------------------------------------------------------------------------
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m resad_jax.data.synthetic", description=__doc__.split("\n")[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                    help="a named dataset (sets logs, seed, image size, stratification; see PRESETS)")
-    ap.add_argument("--train-logs", type=int, default=None, help="default 20")
-    ap.add_argument("--test-logs", type=int, default=None, help="default 5")
-    ap.add_argument("--val-logs", type=int, default=None,
-                    help="logs of the validation split (disjoint from train/test; default 0)")
-    ap.add_argument("--stratify", default=None,
-                    help="comma-separated splits whose logs cover every scenario type (default: none)")
-    ap.add_argument("--seed", type=int, default=None, help="default 0")
-    ap.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"), help="default 480 270")
-    ap.add_argument("--full-size", action="store_true", help="1920x1080 images (NAVSIM size)")
-    ap.add_argument("--frames-per-log", type=int, default=None, help="default 30")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--all-cameras", action="store_true", help="render all 8 cameras (default: L0, F0, R0)")
-    ap.add_argument("--lidar-beams", type=int, default=32)
-    ap.add_argument("--lidar-azimuth-steps", type=int, default=360)
-    ap.add_argument("--jpeg-quality", type=int, default=90)
-    ap.add_argument("--train-split", default="train")
-    ap.add_argument("--test-split", default="test")
-    ap.add_argument("--val-split", default="val")
-    ap.add_argument("--stats", action="store_true", help="print dataset statistics after writing")
-    ap.add_argument("--stats-only", action="store_true", help="only print statistics of an existing dataset")
-    ap.add_argument("--pdm-scenes", type=int, default=0,
-                    help="with --stats: score the expert on this many scenes per split with resad_jax.pdm")
-    ap.add_argument("--overwrite", action="store_true")
-    ap.add_argument("--resume", action="store_true", help="finish an interrupted generation (keeps finished logs)")
-    a = ap.parse_args(argv)
-    base = dict(train_logs=20, val_logs=0, test_logs=5, seed=0, image_size=(480, 270), num_frames=30, stratify=())
-    preset = PRESETS[a.preset] if a.preset else {}
-    given = dict(train_logs=a.train_logs, val_logs=a.val_logs, test_logs=a.test_logs, seed=a.seed,
-                 image_size=tuple(a.image_size) if a.image_size else None, num_frames=a.frames_per_log,
-                 stratify=tuple(x.strip() for x in a.stratify.split(",") if x.strip()) if a.stratify is not None
-                 else None)
-    clash = [k for k, v in given.items() if v is not None and k in preset and v != preset[k]]
-    if clash:
-        ap.error(f"--preset {a.preset} fixes {', '.join(clash)}; drop those flags (or the preset)")
-    opt = {k: (given[k] if given[k] is not None else preset.get(k, base[k])) for k in base}
-    if not a.stats_only:
-        size = (1920, 1080) if a.full_size else tuple(opt["image_size"])
-        if min(size) < 16:
-            ap.error(f"--image-size {size}: both sides must be >= 16 px")
-        t0, c0 = time.time(), time.process_time()
-        generate(a.out, opt["train_logs"], opt["test_logs"], opt["seed"], size, opt["num_frames"], a.workers,
-                 a.all_cameras, dict(beams=a.lidar_beams, azimuth_steps=a.lidar_azimuth_steps), a.overwrite,
-                 a.jpeg_quality, a.train_split, a.test_split, val_logs=opt["val_logs"], val_split=a.val_split,
-                 stratify=opt["stratify"], resume=a.resume)
-        if a.preset:
-            info = dict(preset=a.preset, **{k: list(v) if isinstance(v, tuple) else v for k, v in opt.items()},
-                        workers=a.workers, wall_s=round(time.time() - t0, 1), cpu_count=os.cpu_count())
-            (Path(a.out) / "preset.json").write_text(json.dumps(info, indent=1) + "\n")
-    if a.stats or a.stats_only:
-        # imported here, after `generate` forked its workers: the statistics load jax
-        from resad_jax.data.synthetic_stats import dataset_stats, expert_pdm_scores, format_stats
-
-        st = dataset_stats(a.out, (a.train_split, a.val_split, a.test_split))  # a split without logs is skipped
-        if a.pdm_scenes > 0:
-            for split in st:
-                st[split]["pdm"] = expert_pdm_scores(a.out, split, a.pdm_scenes)
-        print(format_stats(st))
-
-
-_MOVED_TO_STATS = ("BEHAVIOURS", "EP_FAIL", "PDMS_OK", "dataset_stats", "expert_pdm_scores", "format_stats",
-                   "scene_behaviour")
-
-
-def __getattr__(name):
-    """The statistics (`dataset_stats`, `expert_pdm_scores`, `format_stats`, `scene_behaviour`,
-    `BEHAVIOURS`, `PDMS_OK`, `EP_FAIL`) live in `resad_jax.data.synthetic_stats` now (they need jax;
-    the generator does not); the old names go away in the next release."""
-    if name in _MOVED_TO_STATS:
-        warnings.warn(f"resad_jax.data.synthetic.{name} moved to resad_jax.data.synthetic_stats.{name}; the old "
-                      f"name goes away in the next release", DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module("resad_jax.data.synthetic_stats"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-if __name__ == "__main__":
-    main()

@@ -39,7 +39,7 @@ from typing import Optional
 import numpy as np
 
 from resad_jax import geometry as geo
-from resad_jax.data.synthetic_world import (
+from resad_jax.data.synthetic.world import (
     ALL_RED_S, CROSSWALK_D, LANE_W, STOP_D, TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, OPPOSITE, Path, WorldMap,
     polyline_tangents)
 from resad_jax.pdm.constants import DT, EGO_LENGTH, EGO_WIDTH
