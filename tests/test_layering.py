@@ -340,6 +340,33 @@ def test_moved_names_warn_and_forward():
         metrics_v2.no_such_name
 
 
+def test_old_synthetic_modules_warn_and_forward():
+    """The modules of the synthetic world moved into `resad_jax.data.synthetic` (#15); the old module
+    paths forward every name of the new modules for one release, and so does the package for the
+    command line's `main` (now in its `__main__`)."""
+    import importlib
+
+    from resad_jax.data import synthetic
+    from resad_jax.data.synthetic import __main__ as cli
+
+    for old, names in (("world", ("WorldMap", "TURN_LEFT", "LANES_PER_DIR")),
+                       ("sim", ("simulate", "SCENARIOS", "EGO_HEIGHT")),
+                       ("render", ("CameraRig", "Lidar", "_cuboid")),
+                       ("stats", ("dataset_stats", "scene_behaviour", "BEHAVIOURS"))):
+        shim = importlib.import_module(f"resad_jax.data.synthetic_{old}")
+        new = importlib.import_module(f"resad_jax.data.synthetic.{old}")
+        for name in names:
+            with pytest.warns(DeprecationWarning, match=f"{shim.__name__}.{name} moved to {new.__name__}.{name}"):
+                assert getattr(shim, name) is getattr(new, name)
+        with pytest.raises(AttributeError):
+            shim.no_such_name
+    with pytest.warns(DeprecationWarning, match="resad_jax.data.synthetic.main moved to "
+                                                "resad_jax.data.synthetic.__main__.main"):
+        assert synthetic.main is cli.main
+    with pytest.raises(AttributeError):
+        synthetic.no_such_name
+
+
 def test_top_layer_moved_names_warn_and_forward():
     """The names the top layers moved (#15) still import from their old modules for one release."""
     from resad_jax import checkpoint, evaluation, experiment, export, model_adapter, state, training
