@@ -134,26 +134,46 @@ def verify_split(
     maps_root=None,
     map_version: str = "nuplan-maps-v1.0",
 ) -> VerifyReport:
-    """Run all checks; returns a `VerifyReport` (`.ok`, `.summary()`). Never raises for bad data."""
+    """Run all checks on `split` under `data_root`, in order: the logs (`_check_logs`), the scenes
+    (`_check_scenes`), the sensor files of the chosen frames (`_sensor_targets`, `_check_sensors`) and
+    the maps (`_check_maps`).
+
+    Args: `scene_filter` (default NAVSIM's with frame_interval 1), `sample_frames` (frames per log whose
+    keys are checked), `decode_frames` (frames per readable log whose sensor files are decoded),
+    `sensor_frames` ('current', 'history' or 'all', see the module docstring), `maps_root` (default
+    <data_root>/maps), `map_version`. Returns a `VerifyReport` (`.ok`, `.summary()`). Never raises for bad
+    data (only for a bad `sensor_frames`)."""
     data_root = Path(data_root)
     report = VerifyReport(str(data_root), split)
     if sensor_frames not in ("current", "history", "all"):
         raise ValueError(f"sensor_frames={sensor_frames!r} (expected 'current', 'history' or 'all')")
     scene_filter = scene_filter or SceneFilter(frame_interval=1)
     logs_dir = data_root / "navsim_logs" / split
-    sensor_root = data_root / "sensor_blobs" / split
     maps_root = Path(maps_root) if maps_root else data_root / "maps"
+    logs = _check_logs(logs_dir, split, sample_frames, report)
+    if logs is None:
+        return report
+    loader = _check_scenes(data_root, split, scene_filter, list(logs), maps_root, map_version, report)
+    targets = _sensor_targets(logs, loader, sensor_frames)
+    _check_sensors(logs, targets, logs_dir, data_root / "sensor_blobs" / split, decode_frames, report)
+    _check_maps(_map_locations(logs), maps_root, map_version, report)
+    return report
+
+
+def _check_logs(logs_dir: Path, split: str, sample_frames: int, report: VerifyReport) -> dict | None:
+    """The log pickles of `logs_dir` (navsim_logs/`split`): counts logs and frames, checks the keys of
+    `sample_frames` frames per log (`_check_keys`). Returns {log name: [frame dict]} of the readable logs
+    (sorted by name), or None when there is nothing to check further (no folder or no pickle; `report`
+    says which)."""
     if not logs_dir.is_dir():
         report.missing_files.append(f"{logs_dir} (expected navsim_logs/{split}/*.pkl)")
-        return report
+        return None
     log_paths = sorted(logs_dir.glob("*.pkl"))
     report.num_logs = len(log_paths)
     report.log_names = [p.stem for p in log_paths]
     if not log_paths:
         report.errors.append(f"{logs_dir}: no log pickles (*.pkl)")
-        return report
-    good_logs = []
-    locations = set()
+        return None
     logs = {}
     for p in log_paths:
         try:
@@ -164,14 +184,17 @@ def verify_split(
         report.num_frames += len(frames)
         for i in _sample(len(frames), sample_frames):
             _check_keys(frames[i], f"{p} frame {i}", report)
-        for f in frames:
-            if "map_location" in f:
-                locations.add(str(f["map_location"]))
-        good_logs.append(p.stem)
         logs[p.stem] = frames
-    # scenes
-    sf = dataclasses.replace(scene_filter, log_names=good_logs if scene_filter.log_names is None
-                             else [n for n in scene_filter.log_names if n in good_logs])
+    return logs
+
+
+def _check_scenes(data_root: Path, split: str, scene_filter: SceneFilter, log_names: list, maps_root: Path,
+                  map_version: str, report: VerifyReport) -> SceneLoader | None:
+    """The scenes `scene_filter` finds in the readable logs `log_names` (its own `log_names`, if set,
+    restricted to those): counts them per log. Returns the `SceneLoader` (its `scene_filter` is the one
+    used), or None when it cannot be built; any error goes to `report.errors`."""
+    sf = dataclasses.replace(scene_filter, log_names=log_names if scene_filter.log_names is None
+                             else [n for n in scene_filter.log_names if n in log_names])
     loader = None
     try:
         loader = SceneLoader(data_root, split, sf, maps_root=maps_root, map_version=map_version, load_map=False)
@@ -181,36 +204,58 @@ def verify_split(
             report.scenes_per_log[log] = report.scenes_per_log.get(log, 0) + 1
     except Exception as e:  # noqa: BLE001
         report.errors.append(f"building scenes: {e}")
-    # sensors: which frames
-    targets = []  # (log, frame index)
+    return loader
+
+
+def _sensor_targets(logs: dict, loader: SceneLoader | None, sensor_frames: str) -> list:
+    """The frames whose sensor files are checked, [(log name, frame index)] without repeats: every frame
+    of `logs` for `sensor_frames` 'all'; else, per scene of `loader`, its current frame ('current') or
+    its history frames ('history'); none when `loader` is None."""
     if sensor_frames == "all":
-        targets = [(log, i) for log, fr in logs.items() for i in range(len(fr))]
-    elif loader is not None:
-        seen = set()
-        for t in loader.tokens:
-            path, start = loader._index[t]
-            rng = range(start, start + sf.num_history_frames) if sensor_frames == "history" else [
-                start + sf.num_history_frames - 1]
-            for i in rng:
-                if (path.stem, i) not in seen:
-                    seen.add((path.stem, i))
-                    targets.append((path.stem, i))
+        return [(log, i) for log, fr in logs.items() for i in range(len(fr))]
+    if loader is None:
+        return []
+    num_history = loader.scene_filter.num_history_frames
+    targets, seen = [], set()
+    for t in loader.tokens:
+        path, start = loader._index[t]
+        rng = range(start, start + num_history) if sensor_frames == "history" else [start + num_history - 1]
+        for i in rng:
+            if (path.stem, i) not in seen:
+                seen.add((path.stem, i))
+                targets.append((path.stem, i))
+    return targets
+
+
+def _frame_sensor_files(frame: dict, sensor_root: Path, where: str, report: VerifyReport) -> list:
+    """The sensor files `frame` names, [(kind 'jpg' or 'pcd', path under `sensor_root`)]: the cameras of
+    `CAMERA_NAMES`, then the lidar. A camera without a data_path, or an empty lidar_path, goes to
+    `report.missing_keys` (`where`: the log file and frame index)."""
+    files = []
+    cams = frame.get("cams")
+    if isinstance(cams, dict):
+        for name in CAMERA_NAMES:
+            dp = cams.get(name, {}).get("data_path") if isinstance(cams.get(name), dict) else None
+            if dp:
+                files.append(("jpg", sensor_root / dp))
+            elif name in cams:
+                report.missing_keys.append(f"{where}: cams[{name!r}] has no data_path")
+    if frame.get("lidar_path"):
+        files.append(("pcd", sensor_root / frame["lidar_path"]))
+    elif "lidar_path" in frame:
+        report.missing_keys.append(f"{where}: lidar_path is empty")
+    return files
+
+
+def _check_sensors(logs: dict, targets: list, logs_dir: Path, sensor_root: Path, decode_frames: int,
+                   report: VerifyReport) -> None:
+    """Every sensor file of the `targets` frames ([(log name, frame index)] into `logs`) must exist under
+    `sensor_root`; those of `decode_frames` x (number of readable logs) evenly spaced targets are decoded
+    too. Records what is missing or unreadable in `report`; returns None."""
     decode_idx = set(_sample(len(targets), decode_frames * max(1, len(logs))))
     for k, (log, i) in enumerate(targets):
         f = logs[log][i]
-        files = []
-        if isinstance(f.get("cams"), dict):
-            for name in CAMERA_NAMES:
-                dp = f["cams"].get(name, {}).get("data_path") if isinstance(f["cams"].get(name), dict) else None
-                if dp:
-                    files.append(("jpg", sensor_root / dp))
-                elif name in f["cams"]:
-                    report.missing_keys.append(f"{logs_dir / (log + '.pkl')} frame {i}: cams[{name!r}] has no data_path")
-        if f.get("lidar_path"):
-            files.append(("pcd", sensor_root / f["lidar_path"]))
-        elif "lidar_path" in f:
-            report.missing_keys.append(f"{logs_dir / (log + '.pkl')} frame {i}: lidar_path is empty")
-        for kind, fp in files:
+        for kind, fp in _frame_sensor_files(f, sensor_root, f"{logs_dir / (log + '.pkl')} frame {i}", report):
             report.sensor_files_checked += 1
             if not fp.is_file():
                 report.missing_files.append(f"{fp} (expected a {'JPEG' if kind == 'jpg' else 'binary PCD'}; "
@@ -222,8 +267,18 @@ def verify_split(
                     report.sensor_files_decoded += 1
                 except Exception as e:  # noqa: BLE001
                     report.unreadable_files.append(str(e))
-    # maps
-    for loc in sorted(locations):
+
+
+def _map_locations(logs: dict) -> list:
+    """The sorted `map_location`s of every frame of `logs` (frames without one are skipped)."""
+    return sorted({str(f["map_location"]) for frames in logs.values() for f in frames if "map_location" in f})
+
+
+def _check_maps(locations: list, maps_root: Path, map_version: str, report: VerifyReport) -> None:
+    """The GeoPackage of each of `locations` under `maps_root` must resolve (maps/nuplan-maps-v1.0.json)
+    and hold the layers NAVSIM reads (`REQUIRED_TABLES`), each decoded once, and its CRS. Records the
+    maps checked and the problems in `report`; returns None."""
+    for loc in locations:
         try:
             path = resolve_map_path(maps_root, loc, map_version)
         except Exception as e:  # noqa: BLE001
@@ -240,7 +295,6 @@ def verify_split(
             _ = m.crs
         except Exception as e:  # noqa: BLE001
             report.unreadable_files.append(str(e))
-    return report
 
 
 def main(argv=None) -> int:
