@@ -41,8 +41,8 @@ import numpy as np
 from resad_jax import config as config_lib
 from resad_jax.data import scoring as scoring_lib
 from resad_jax.data.navsim import loader_from_config, read_log
+from resad_jax.pdm.batch import stack_scenes
 from resad_jax.pdm.pdm_closed import pdm_closed_poses
-from resad_jax.pdm.scene import stack_scenes
 from resad_jax.pdm.score import cached_reference_poses, score_trajectories
 from resad_jax.residual import inertial_reference
 

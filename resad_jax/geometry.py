@@ -3,7 +3,9 @@
 Every function takes arrays of either kind and an optional `xp=` array namespace.
 By default the namespace is inferred: if any argument is a jax array (or tracer)
 the result is jnp, otherwise numpy. The data pipeline (numpy, in grain workers)
-and the jnp scorer / model therefore share one implementation.
+and the jnp scorer / model therefore share one implementation. Numpy only (float64,
+no `xp=`): the polygon sets (`PolygonSet` and shapely's predicates on them, for the
+host-side scene build of `resad_jax.pdm.build`) and `absolute_to_relative_poses`.
 
 Conventions:
   * A pose is `[..., 3] = (x, y, heading)`, heading in radians, counter-clockwise
@@ -232,11 +234,17 @@ def points_in_polygon(points, polygon, vertex_mask=None, xp=None):
     x1, y1 = p1[..., None, :, 0], p1[..., None, :, 1]  # [..., 1, V]
     x2, y2 = p2[..., None, :, 0], p2[..., None, :, 1]
     px, py = points[..., :, None, 0], points[..., :, None, 1]  # [..., N, 1]
+    hit = _ray_hits(px, py, x1, y1, x2, y2, xp) & vertex_mask[..., None, :]
+    return (xp.sum(hit.astype(np.int32), axis=-1) % 2) == 1
+
+
+def _ray_hits(px, py, x1, y1, x2, y2, xp):
+    """Whether the +x ray from (px, py) crosses the edge (x1, y1)-(x2, y2) (the even-odd rule's
+    count; a point on the edge may fall on either side). All arguments broadcast."""
     crosses = (y1 > py) != (y2 > py)
     dy = xp.where(y2 - y1 == 0, 1.0, y2 - y1)
     x_at = x1 + (py - y1) * (x2 - x1) / dy
-    hit = crosses & (px < x_at) & vertex_mask[..., None, :]
-    return (xp.sum(hit.astype(np.int32), axis=-1) % 2) == 1
+    return crosses & (px < x_at)
 
 
 def point_segment_d2(p, a, ab, ab2=None, xp=None):
@@ -347,6 +355,159 @@ def polygons_overlap(a, mask_a, b, mask_b, xp=None):
     a_in_b = points_in_polygon(a[..., :1, :], b, mask_b, xp=xp)[..., 0]
     b_in_a = points_in_polygon(b[..., :1, :], a, mask_a, xp=xp)[..., 0]
     return edges | a_in_b | b_in_a
+
+
+# ---------------------------------------------------------------------------
+# Polygon sets (host side, float64 numpy): shapely's point / polygon predicates, vectorized
+# ---------------------------------------------------------------------------
+
+TOUCH_EPS = 1e-9  # [m] shapely `intersects` of two polygons / a point and a polygon: distance <= this
+BOX_MARGIN = 1e-6  # [m] bounding boxes further apart than this cannot touch (>> TOUCH_EPS + rounding)
+
+
+class PolygonSet:
+    """Simple polygons (open rings `[n_i, 2]`, float64) concatenated for vectorized tests.
+
+    `v [N, 2]` are the vertices, `w [N, 2]` each vertex's successor on its ring (edge k runs from
+    v[k] to w[k]), `owner [N]` the polygon of each vertex, `start [n]` / `count [n]` each polygon's
+    first vertex and vertex count. Every per-polygon quantity is a segmented reduction
+    (`np.*.reduceat` over `start`), so no test loops over polygons in Python."""
+
+    def __init__(self, v, count):
+        self.v = np.asarray(v, dtype=np.float64).reshape(-1, 2)
+        self.count = np.asarray(count, dtype=np.int64)
+        self.n = len(self.count)
+        self.start = np.cumsum(self.count) - self.count
+        nxt = np.arange(len(self.v)) + 1
+        if self.n:
+            nxt[self.start + self.count - 1] = self.start
+        self.w = self.v[nxt]
+        self.owner = np.repeat(np.arange(self.n), self.count)
+
+    @classmethod
+    def of(cls, polys) -> "PolygonSet":
+        """The set of the rings `polys` (each `[n_i, 2]`), in that order."""
+        polys = list(polys)
+        count = np.fromiter(map(len, polys), np.int64, len(polys))
+        return cls(np.concatenate(polys, axis=0) if polys else np.zeros((0, 2)), count)
+
+    def take(self, idx) -> "PolygonSet":
+        """The polygons `idx` (in that order)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        cnt = self.count[idx]
+        new_start = np.cumsum(cnt) - cnt
+        vi = np.arange(int(cnt.sum())) + np.repeat(self.start[idx] - new_start, cnt)
+        return PolygonSet(self.v[vi], cnt)
+
+    def with_vertices(self, v) -> "PolygonSet":
+        """Same rings, vertices replaced (e.g. moved to another frame)."""
+        return PolygonSet(v, self.count)
+
+    def bounds(self):
+        """Per-polygon axis-aligned boxes lo, hi `[n, 2]`."""
+        return np.minimum.reduceat(self.v, self.start, axis=0), np.maximum.reduceat(self.v, self.start, axis=0)
+
+    def split(self):
+        """The polygons as a list of `[n_i, 2]` arrays (views)."""
+        return np.split(self.v, self.start[1:]) if self.n else []
+
+
+def _segment_distance(px, py, ax, ay, bx, by):
+    """Distance of points (px, py) to segments (ax, ay)-(bx, by) (arguments broadcast; float64).
+
+    Not :func:`point_segment_d2` (another operation order): the scene build's distances and their
+    ties are fixed by this one."""
+    abx, aby = bx - ax, by - ay
+    denom = abx * abx + aby * aby
+    degenerate = denom == 0
+    t = np.clip(((px - ax) * abx + (py - ay) * aby) / np.where(degenerate, 1.0, denom), 0.0, 1.0)
+    t = np.where(degenerate, 0.0, t)
+    return np.hypot(ax + t * abx - px, ay + t * aby - py)
+
+
+def point_in_polygon_set(pt, ps: PolygonSet):
+    """Even-odd test of one point `[2]` against every polygon of `ps` -> `[n]` bool."""
+    if ps.n == 0:
+        return np.zeros(0, bool)
+    hits = _ray_hits(pt[0], pt[1], ps.v[:, 0], ps.v[:, 1], ps.w[:, 0], ps.w[:, 1], np)
+    return np.add.reduceat(hits.astype(np.int64), ps.start) % 2 == 1
+
+
+def point_polygon_set_distance(pt, ps: PolygonSet):
+    """shapely `distance` [m] of one point `[2]` to every polygon of `ps` (0 inside or on the
+    boundary) -> `[n]`."""
+    pt = np.asarray(pt, dtype=np.float64)
+    if ps.n == 0:
+        return np.zeros(0)
+    d = _segment_distance(pt[0], pt[1], ps.v[:, 0], ps.v[:, 1], ps.w[:, 0], ps.w[:, 1])
+    return np.where(point_in_polygon_set(pt, ps), 0.0, np.minimum.reduceat(d, ps.start))
+
+
+def polygon_set_distance(ps: PolygonSet, poly):
+    """shapely `distance` [m] between every polygon of `ps` and the simple polygon `poly [Q, 2]` (0
+    when they touch or overlap) -> `[n]`: 0 when the first vertex of either lies inside the other
+    or an edge pair crosses (the orientation test below, which also counts some touching pairs;
+    those have distance 0 anyway), else the smallest vertex-to-edge distance; all edge pairs at once."""
+    if ps.n == 0:
+        return np.zeros(0)
+    q = np.asarray(poly, dtype=np.float64)
+    qn = np.roll(q, -1, axis=0)
+    first_in_q = points_in_polygon(ps.v[ps.start], q, xp=np)  # [n]
+    q_in = point_in_polygon_set(q[0], ps)  # [n]
+    v, w = ps.v[:, None, :], ps.w[:, None, :]  # [N, 1, 2]
+    a, b = q[None], qn[None]  # [1, Q, 2]
+    d1, d2, d3, d4 = _orientations(v, w, a, b)
+    cross = ((d1 > 0) != (d2 > 0)) & ((d3 > 0) != (d4 > 0)) & (d1 * d2 <= 0) & (d3 * d4 <= 0)
+    d = np.minimum(_segment_distance(v[..., 0], v[..., 1], a[..., 0], a[..., 1], b[..., 0], b[..., 1]),
+                   _segment_distance(a[..., 0], a[..., 1], v[..., 0], v[..., 1], w[..., 0], w[..., 1]))  # [N, Q]
+    any_cross = np.add.reduceat(np.any(cross, axis=1).astype(np.int64), ps.start) > 0
+    best = np.minimum.reduceat(np.min(d, axis=1), ps.start)
+    return np.where(first_in_q | q_in | any_cross, 0.0, best)
+
+
+def polygon_set_touches(ps: PolygonSet, poly):
+    """`[n]` bool: `polygon_set_distance(ps, poly) <= TOUCH_EPS` (shapely `intersects`), computed
+    exactly only for the polygons whose bounding box comes within BOX_MARGIN of `poly`'s (the others
+    are > BOX_MARGIN away, so cannot touch)."""
+    out = np.zeros(ps.n, dtype=bool)
+    if ps.n == 0:
+        return out
+    q = np.asarray(poly, dtype=np.float64)
+    lo, hi = ps.bounds()
+    cand = np.nonzero(np.all(hi >= q.min(0) - BOX_MARGIN, axis=1) & np.all(lo <= q.max(0) + BOX_MARGIN, axis=1))[0]
+    if len(cand):
+        out[cand] = polygon_set_distance(ps.take(cand), q) <= TOUCH_EPS
+    return out
+
+
+def polygon_intersection_area(a, b, resolution: float = 0.1) -> float:
+    """Approximate intersection area [m^2] of two simple polygons `[n, 2]` / `[m, 2]` (float64), by
+    counting the centres of a `resolution` [m] grid that lie in both."""
+    lo = np.maximum(a.min(0), b.min(0))
+    hi = np.minimum(a.max(0), b.max(0))
+    if np.any(hi <= lo):
+        return 0.0
+    xs = np.arange(lo[0] + resolution / 2, hi[0], resolution)
+    ys = np.arange(lo[1] + resolution / 2, hi[1], resolution)
+    if len(xs) == 0 or len(ys) == 0:
+        return 0.0
+    gx, gy = np.meshgrid(xs, ys)
+    pts = np.stack([gx.ravel(), gy.ravel()], -1)
+    inside = points_in_polygon(pts, a, xp=np) & points_in_polygon(pts, b, xp=np)
+    return float(np.sum(inside) * resolution**2)
+
+
+def polyline_headings(points):
+    """nuPlan discrete-path headings of a polyline `[n, 2]` -> `[n]` (rad): the direction to the next
+    point; the last point repeats the last segment's."""
+    d = np.diff(points, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return np.concatenate([h, h[-1:]])
+
+
+def polyline_length(points) -> float:
+    """Length [m] of a polyline `[n, 2]`."""
+    return float(np.sum(np.hypot(*np.diff(points, axis=0).T)))
 
 
 # ---------------------------------------------------------------------------

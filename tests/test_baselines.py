@@ -11,7 +11,8 @@ import pytest
 
 from resad_jax import baselines as B
 from resad_jax.pdm.__main__ import _pad
-from resad_jax.pdm.scene import scene_from_json, stack_scenes
+from resad_jax.pdm.batch import stack_scenes
+from resad_jax.pdm.build import scene_from_json
 from resad_jax.pdm.score import score_trajectories_jit
 from test_pdm_v1 import _agent, _road
 

@@ -369,6 +369,43 @@ def test_top_layer_moved_names_warn_and_forward():
             mod.no_such_name
 
 
+def test_pdm_scene_moved_names_warn_and_forward():
+    """pdm/scene.py is the ScoringScene pytree only (#15); the names it held before still import from
+    it for one release: the build from pdm.build, padding / stacking from pdm.batch, the host polygon
+    geometry from resad_jax.geometry (renamed), the constants it re-exported from pdm.constants."""
+    import re
+    import warnings
+
+    from resad_jax import geometry
+    from resad_jax.pdm import batch, build, constants, scene
+
+    moved = [(build, n, n) for n in ("BASE_SIZES", "bucket_size", "scene_from_json", "candidate_arrays",
+                                     "correct_route", "synthesize_history", "ego_corners_np", "edge_grid",
+                                     "GRID_MARGIN", "GRID_PAD")]
+    moved += [(batch, n, n) for n in ("pad_scene", "common_sizes", "stack_scenes", "with_pdm_closed",
+                                      "align_pdm_closed")]
+    moved += [(geometry, "TOUCH_EPS", "TOUCH_EPS"), (geometry, "BOX_MARGIN", "BOX_MARGIN"),
+              (geometry, "_PolySet", "PolygonSet"), (geometry, "_point_in_set", "point_in_polygon_set"),
+              (geometry, "_point_set_distance", "point_polygon_set_distance"),
+              (geometry, "_set_polygon_distance", "polygon_set_distance"),
+              (geometry, "_set_touches_polygon", "polygon_set_touches")]
+    moved += [(constants, n, n) for n in ("AGENT_TYPES", "ALL_TYPES", "AREA_CARPARK", "AREA_INTERSECTION",
+                                          "AREA_ROADBLOCK", "DEFAULT_SPEED_LIMIT", "EGO_FRONT_LENGTH", "EGO_LENGTH",
+                                          "EGO_REAR_AXLE_TO_CENTER", "EGO_REAR_LENGTH", "EGO_WHEEL_BASE",
+                                          "EGO_WIDTH", "MAP_RADIUS", "STATIC_TYPES")]
+    for new_mod, old, new in moved:
+        with pytest.warns(DeprecationWarning,
+                          match=re.escape(f"resad_jax.pdm.scene.{old} moved to {new_mod.__name__}.{new}")):
+            assert getattr(scene, old) is getattr(new_mod, new)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in ("ScoringScene", "SceneError", "ARRAY_FIELDS", "SIZE_FIELDS", "scene_sizes",
+                     "NUM_REFERENCE_POSES", "grid_index_dtype"):
+            getattr(scene, name)
+    with pytest.raises(AttributeError):
+        scene.no_such_name
+
+
 def test_old_export_command_still_works(tmp_path):
     """`python -m resad_jax.checkpoint export` (README before #15) and `python -m resad_jax.export`
     parse the same flags (a missing workdir: exit status 2 with the message, no traceback)."""

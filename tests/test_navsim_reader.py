@@ -373,7 +373,7 @@ def test_index_cache(mini, tmp_path, monkeypatch):
 
 
 def test_lane_dijkstra_cheapest_chain_and_unreachable_fallback():
-    """NAVSIM's search (pdm.lane_graph, shared by data.route and pdm.scene) on a hand graph."""
+    """NAVSIM's search (pdm.lane_graph, shared by data.route and pdm.build) on a hand graph."""
     from types import SimpleNamespace
 
     from resad_jax.data.route import dijkstra_lanes

@@ -161,7 +161,8 @@ def test_generator_red_light_stop():
 
 @pytest.fixture(scope="module")
 def scenes(fixtures_dir):
-    from resad_jax.pdm.scene import scene_from_json, stack_scenes
+    from resad_jax.pdm.batch import stack_scenes
+    from resad_jax.pdm.build import scene_from_json
 
     d = fixtures_dir / "pdm_reference"
     out = {}
@@ -333,7 +334,7 @@ def test_score_proposals_matches_reference_scorer(scenes, fixtures_dir, version)
     plain metrics' values, on the fixture candidates (and perturbed copies) of the scenes with agents
     and red lights, against PDM-Closed's forecast observation. (v1 differs from v2 only in TTC's
     start steps and C; the fixture-reference test covers v1's chosen proposals.)"""
-    from resad_jax.pdm.scene import candidate_arrays
+    from resad_jax.pdm.build import candidate_arrays
     from resad_jax.pdm.simulate import interpolate_trajectory
 
     names, sc, _ = scenes[version]

@@ -36,7 +36,8 @@ from scipy.signal import savgol_filter
 
 from resad_jax.pdm import metrics_v2 as M2
 from resad_jax.pdm import simulate as SIM
-from resad_jax.pdm.scene import EGO_REAR_AXLE_TO_CENTER, scene_from_json
+from resad_jax.pdm.build import scene_from_json
+from resad_jax.pdm.constants import EGO_REAR_AXLE_TO_CENTER
 
 AX, AY, HEADING, ANG_VEL, ANG_ACC = 5, 6, 2, 9, 10
 

@@ -2,7 +2,7 @@
 
 * Same scene, bit for bit in every field, and the same corrected route / starting lane / centerline
   lanes as the pre-vectorization build (tests/pdm_scene_reference.py, at the former fixed sizes, which
-  are now the first buckets `scene.BASE_SIZES`) on every pdm_reference scenario (v1 and v2), on the
+  are now the first buckets `build.BASE_SIZES`) on every pdm_reference scenario (v1 and v2), on the
   navsim_mini scenes and on a generated synthetic dataset.
 * The vectorized polygon-set geometry == the reference's per-pair loops on random polygons (with
   touching, nested and far-apart cases), and the edge grid == the reference's per-cell loop.
@@ -24,22 +24,25 @@ import numpy as np
 import pytest
 
 import pdm_scene_reference as REF
+from resad_jax import geometry as G
 from resad_jax.config import ScoringConfig
 from resad_jax.pdm.__main__ import _pad
+from resad_jax.pdm import batch as BT
+from resad_jax.pdm import build as B
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import scene as S
 from resad_jax.pdm.score import score_trajectories_jit, score_v2
 
 FIELDS = list(S.ARRAY_FIELDS)  # the built arrays (not the optional cached PDM-Closed reference)
 INFO_KEYS = ("route", "route_lanes", "starting_lane", "centerline_lanes", "lane_ids", "agent_tokens")
-OLD_SIZES = ScoringConfig(**S.BASE_SIZES)  # the former fixed defaults (the reference pads to these)
+OLD_SIZES = ScoringConfig(**B.BASE_SIZES)  # the former fixed defaults (the reference pads to these)
 
 
 def _assert_same_build(d, version, config=None, base_sizes=True):
     """The package's build (measured sizes, default caps) == the reference build padded to the same
     sizes; with `base_sizes`, those are the former fixed defaults (the first buckets)."""
     config = config or ScoringConfig()
-    new, new_info = S.scene_from_json(copy.deepcopy(d), config, version=version, return_info=True)
+    new, new_info = B.scene_from_json(copy.deepcopy(d), config, version=version, return_info=True)
     old, old_info = REF.scene_from_json(copy.deepcopy(d), dataclasses.replace(config, **new_info["sizes"]),
                                         version=version, return_info=True)
     for name in FIELDS:
@@ -49,7 +52,7 @@ def _assert_same_build(d, version, config=None, base_sizes=True):
     for k in INFO_KEYS:
         assert old_info[k] == new_info[k], k
     if base_sizes:
-        assert new_info["sizes"] == dict(S.BASE_SIZES, grid_cells=config.grid_cells)
+        assert new_info["sizes"] == dict(B.BASE_SIZES, grid_cells=config.grid_cells)
     assert all(new_info["needs"][k] <= new_info["sizes"][k] for k in S.SIZE_FIELDS)
     return new_info
 
@@ -82,7 +85,7 @@ def test_navsim_mini_scenes_match_reference(fixtures_dir):
     larger = 0
     for tok in loader.tokens:
         info = _assert_same_build(F.scene_to_json_dict(loader.load(tok)), "v2", base_sizes=False)
-        larger += info["sizes"] != dict(S.BASE_SIZES, grid_cells=1024)
+        larger += info["sizes"] != dict(B.BASE_SIZES, grid_cells=1024)
     assert larger > 0  # some of these scenes did not fit the former fixed sizes (a cell with > 256 slots)
 
 
@@ -123,19 +126,19 @@ def test_polygon_set_geometry_matches_reference():
     polys += [np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]),  # shares an edge with the query
               np.array([[2.0, 2.0], [3.0, 2.0], [3.0, 3.0]]),  # touches a corner
               np.array([[0.5, 0.5], [1.0, 0.5], [1.0, 1.0]])]  # inside it
-    ps = S._PolySet.of(polys)
+    ps = G.PolygonSet.of(polys)
     queries = [np.array([[2.0, 0.0], [4.0, 0.0], [4.0, 2.0], [2.0, 2.0]]), np.array([[0.0, 0.0], [1.5, 0.0], [1.5, 1.5], [0.0, 1.5]])]
     queries += [_random_polygon(rng, rng.uniform(-10, 10, 2), rng.uniform(1, 6), int(rng.integers(3, 9))) for _ in range(5)]
     for q in queries:
         want = np.array([REF._polygon_polygon_distance(p, q) for p in polys])
-        got = S._set_polygon_distance(ps, q)
+        got = G.polygon_set_distance(ps, q)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(got <= S.TOUCH_EPS, want <= REF.TOUCH_EPS if hasattr(REF, "TOUCH_EPS") else want <= 1e-9)
-        np.testing.assert_array_equal(S._set_touches_polygon(ps, q), [REF._polygons_touch(p, q) for p in polys])
+        np.testing.assert_array_equal(got <= G.TOUCH_EPS, want <= REF.TOUCH_EPS if hasattr(REF, "TOUCH_EPS") else want <= 1e-9)
+        np.testing.assert_array_equal(G.polygon_set_touches(ps, q), [REF._polygons_touch(p, q) for p in polys])
     for pt in [np.array([1.0, 1.0]), np.array([2.0, 1.0]), np.array([2.0, 2.0])] + list(rng.uniform(-25, 25, (15, 2))):
         want = np.array([REF._point_polygon_distance(pt, p) for p in polys])
-        np.testing.assert_allclose(S._point_set_distance(pt, ps), want, rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(S._point_in_set(pt, ps), [REF._point_in_polygon(pt, p) for p in polys])
+        np.testing.assert_allclose(G.point_polygon_set_distance(pt, ps), want, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(G.point_in_polygon_set(pt, ps), [REF._point_in_polygon(pt, p) for p in polys])
     # the subset / bounds helpers
     sub = ps.take([5, 2, 31])
     for got, want in zip(sub.split(), [polys[5], polys[2], polys[31]]):
@@ -147,10 +150,10 @@ def test_polygon_set_geometry_matches_reference():
 
 @pytest.mark.parametrize("num_cells, capacity, words", [(1024, 256, 2), (64, 1024, 4), (16, 2048, 2), (1, 4096, 4)])
 def test_edge_grid_matches_reference(fixtures_dir, num_cells, capacity, words):
-    scene = S.scene_from_json(_scenario(fixtures_dir, "pub_006_intersection"), version="v2", as_numpy=True)
+    scene = B.scene_from_json(_scenario(fixtures_dir, "pub_006_intersection"), version="v2", as_numpy=True)
     args = (scene.area_edge_blocks, scene.lane_edge_blocks, scene.area_block_owner, scene.lane_block_owner,
             scene.area_polygons.shape[0], num_cells, capacity, words)
-    want, got = REF.edge_grid(*args), S.edge_grid(*args)
+    want, got = REF.edge_grid(*args), B.edge_grid(*args)
     for k in want:
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
         assert got[k].dtype == want[k].dtype, k
@@ -159,7 +162,7 @@ def test_edge_grid_matches_reference(fixtures_dir, num_cells, capacity, words):
     perm_a, perm_l = rng.permutation(scene.area_edge_blocks.shape[0]), rng.permutation(scene.lane_edge_blocks.shape[0])
     args = (scene.area_edge_blocks[perm_a], scene.lane_edge_blocks[perm_l], scene.area_block_owner[perm_a],
             scene.lane_block_owner[perm_l]) + args[4:]
-    want, got = REF.edge_grid(*args), S.edge_grid(*args)
+    want, got = REF.edge_grid(*args), B.edge_grid(*args)
     for k in want:
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
 
@@ -170,14 +173,14 @@ def test_edge_grid_matches_reference(fixtures_dir, num_cells, capacity, words):
 
 
 def test_bucket_sizes():
-    ladder = [S.bucket_size(n, "max_lanes", 10_000) for n in (1, 64, 65, 96, 97, 128, 129, 300, 1000)]
+    ladder = [B.bucket_size(n, "max_lanes", 10_000) for n in (1, 64, 65, 96, 97, 128, 129, 300, 1000)]
     assert ladder == [64, 64, 96, 96, 128, 128, 192, 384, 1024]
-    assert [S.bucket_size(n, "grid_local_words", 64) for n in (1, 2, 3, 5, 9)] == [2, 2, 4, 8, 16]
-    assert S.bucket_size(300, "grid_cell_capacity", 16384) == 384
-    assert S.bucket_size(70, "max_agents", 80) == 80  # clipped to the cap
-    assert S.bucket_size(3, "max_agents", 4) == 4  # a cap below the base is the size
+    assert [B.bucket_size(n, "grid_local_words", 64) for n in (1, 2, 3, 5, 9)] == [2, 2, 4, 8, 16]
+    assert B.bucket_size(300, "grid_cell_capacity", 16384) == 384
+    assert B.bucket_size(70, "max_agents", 80) == 80  # clipped to the cap
+    assert B.bucket_size(3, "max_agents", 4) == 4  # a cap below the base is the size
     with pytest.raises(S.SceneError, match=r"max_agents: the scene needs 81; raise scoring.max_agents to at least 81"):
-        S.bucket_size(81, "max_agents", 80)
+        B.bucket_size(81, "max_agents", 80)
 
 
 def _comb(x0, y0, teeth, width=0.2, gap=0.2, height=3.0):
@@ -214,7 +217,7 @@ def test_dense_scene_builds_without_config_change(dense_scenario):
     plain, dense = dense_scenario
     with pytest.raises(REF.SceneError, match="grid_cell_capacity"):  # what the former fixed sizes gave
         REF.scene_from_json(copy.deepcopy(dense), OLD_SIZES)
-    scene, info = S.scene_from_json(dense, return_info=True)
+    scene, info = B.scene_from_json(dense, return_info=True)
     assert info["needs"]["grid_cell_capacity"] > 300
     assert info["sizes"]["grid_cell_capacity"] > 256 and S.scene_sizes(scene) == info["sizes"]
     assert info["sizes"]["grid_cell_capacity"] % info["sizes"]["grid_local_words"] == 0
@@ -261,10 +264,10 @@ def test_dense_scene_scores_as_without_the_far_polygons(fixtures_dir, dense_scen
     plain, dense = dense_scenario
     ref = json.loads((fixtures_dir / "pdm_reference" / "reference_v1.json").read_text())["scenarios"]
     pdm = np.asarray(ref["pub_001_curved"]["pdm_closed"]["poses_10hz"], np.float32)
-    _, poses, _, _ = S.candidate_arrays(plain)
-    dense_scene = S.scene_from_json(dense, min_sizes=BIG)
+    _, poses, _, _ = B.candidate_arrays(plain)
+    dense_scene = B.scene_from_json(dense, min_sizes=BIG)
     assert S.scene_sizes(dense_scene) == dict(BIG, grid_cells=1024)
-    _assert_scores_equal(_score_v1(S.scene_from_json(plain), poses, pdm), _score_v1(dense_scene, poses, pdm))
+    _assert_scores_equal(_score_v1(B.scene_from_json(plain), poses, pdm), _score_v1(dense_scene, poses, pdm))
 
 
 def test_padded_scene_scores_identically_v1(fixtures_dir):
@@ -272,14 +275,14 @@ def test_padded_scene_scores_identically_v1(fixtures_dir):
     d = _scenario(fixtures_dir, name)
     ref = json.loads((fixtures_dir / "pdm_reference" / "reference_v1.json").read_text())["scenarios"]
     pdm = np.asarray(ref[name]["pdm_closed"]["poses_10hz"], np.float32)
-    _, poses, _, _ = S.candidate_arrays(d)
-    scene = S.scene_from_json(d)
-    padded = S.pad_scene(scene, BIG)
+    _, poses, _, _ = B.candidate_arrays(d)
+    scene = B.scene_from_json(d)
+    padded = BT.pad_scene(scene, BIG)
     assert S.scene_sizes(padded) == dict(BIG, grid_cells=1024)
     padded.validate()
     _assert_scores_equal(_score_v1(scene, poses, pdm), _score_v1(padded, poses, pdm))
     # building with min_sizes gives the same arrays as padding afterwards
-    built = S.scene_from_json(d, min_sizes=BIG)
+    built = B.scene_from_json(d, min_sizes=BIG)
     for f in FIELDS:
         np.testing.assert_array_equal(np.asarray(getattr(built, f)), np.asarray(getattr(padded, f)), err_msg=f)
 
@@ -292,10 +295,10 @@ def test_padded_scene_scores_identically_v2_and_mixed_stack(fixtures_dir):
     fx = v2_fixture_batch(fixtures_dir)
     rows = [fx["names"].index(n) for n in ("pub_003_carpark", "pub_006_intersection")]
     scenes = [fx["scenes"][i] for i in rows]
-    assert all(S.scene_sizes(s) == dict(S.BASE_SIZES, grid_cells=1024) for s in scenes)
+    assert all(S.scene_sizes(s) == dict(B.BASE_SIZES, grid_cells=1024) for s in scenes)
     # one scene padded to a larger bucket, then both stacked (the other is padded to match)
-    mixed = [S.pad_scene(scenes[0], BIG), scenes[1]]
-    batch = S.stack_scenes(mixed)
+    mixed = [BT.pad_scene(scenes[0], BIG), scenes[1]]
+    batch = BT.stack_scenes(mixed)
     assert S.scene_sizes(batch) == dict(BIG, grid_cells=1024)
     out = score_v2_batch(batch, *[jnp.asarray(x[np.asarray(rows)]) for x in fx["inputs"]])
     for i, r in enumerate(rows):
@@ -303,7 +306,7 @@ def test_padded_scene_scores_identically_v2_and_mixed_stack(fixtures_dir):
             np.testing.assert_allclose(np.asarray(out[k][i]), fx["out"][k][r], rtol=0, atol=1e-6, equal_nan=True,
                                        err_msg=k)
     # numpy scenes stack to a numpy batch
-    npb = S.stack_scenes([jax.tree.map(np.asarray, s) for s in mixed])
+    npb = BT.stack_scenes([jax.tree.map(np.asarray, s) for s in mixed])
     assert isinstance(npb.grid_cells, np.ndarray)
     for f in FIELDS:
         np.testing.assert_array_equal(np.asarray(getattr(npb, f)), np.asarray(getattr(batch, f)), err_msg=f)
@@ -312,4 +315,4 @@ def test_padded_scene_scores_identically_v2_and_mixed_stack(fixtures_dir):
 def test_pad_scene_errors():
     d = {"name": "x"}
     with pytest.raises(S.SceneError, match="min_sizes: unknown"):
-        S.scene_from_json(dict(d, map={}, route_roadblock_ids=[], ego={}), min_sizes={"max_widgets": 3})
+        B.scene_from_json(dict(d, map={}, route_roadblock_ids=[], ego={}), min_sizes={"max_widgets": 3})

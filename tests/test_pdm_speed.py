@@ -1,6 +1,6 @@
 """The exact acceleration structures of the PDM scorer against brute force.
 
-* `scene.edge_grid` + `metrics.polygon_bits` (per-cell edge lists, XOR bit sets) == the dense even-odd
+* `build.edge_grid` + `metrics.polygon_bits` (per-cell edge lists, XOR bit sets) == the dense even-odd
   count on every polygon (numpy float64 brute force and the jnp edge-block reference), on random
   points, on polygon vertices and on points along edges; jit == eager; batched == looped.
 * NC / TTC / TLC with the circumcircle / bounding-box pair prefilter and the compacted loop == their
@@ -20,7 +20,9 @@ from resad_jax.config import ScoringConfig
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import metrics_v2 as M2
 from resad_jax.pdm import simulate as S
-from resad_jax.pdm.scene import SceneError, candidate_arrays, edge_grid, scene_from_json, stack_scenes
+from resad_jax.pdm.batch import stack_scenes
+from resad_jax.pdm.build import candidate_arrays, edge_grid, scene_from_json
+from resad_jax.pdm.scene import SceneError
 
 SCENES = ("pub_002_intersection", "pub_006_intersection", "pub_009_curved")
 

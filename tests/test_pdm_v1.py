@@ -13,7 +13,9 @@ import pdm_np_reference as R
 from resad_jax.config import ScoringConfig
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm import simulate as S
-from resad_jax.pdm.scene import SceneError, candidate_arrays, scene_from_json, stack_scenes
+from resad_jax.pdm.batch import stack_scenes
+from resad_jax.pdm.build import candidate_arrays, scene_from_json
+from resad_jax.pdm.scene import SceneError
 from resad_jax.pdm.__main__ import PAD_CANDIDATES, _pad
 from resad_jax.pdm.score import score_trajectories, score_trajectories_jit
 

@@ -70,7 +70,7 @@ def _straight(v=8.0, y_end=0.0, t_lc=(1.0, 3.0)):
 
 @pytest.fixture(scope="module")
 def hand():
-    from resad_jax.pdm.scene import scene_from_json
+    from resad_jax.pdm.build import scene_from_json
 
     return dict(
         plain=scene_from_json(_scene_dict(), version="v2"),
@@ -269,7 +269,7 @@ def test_ep_v2_unmasked_numerator():
 
 
 def test_human_filter(hand):
-    from resad_jax.pdm.scene import scene_from_json
+    from resad_jax.pdm.build import scene_from_json
 
     # the human changes lane (LK 0 for the human) -> LK := 1 for every candidate
     human = _straight(8.0, 4.0, (0.0, 1.0))
@@ -306,7 +306,8 @@ def v2_fixture_batch(fixtures_dir):
     dict(names, cands, scenes (one per scenario), inputs (poses, previous poses, previous mask,
     PDM-Closed poses; each [S, ...], candidates padded to V2_FIXTURE_K), ref, out {metric: [S, K]}).
     test_pdm_scene_build's padding test reuses it as the unpadded scores."""
-    from resad_jax.pdm.scene import candidate_arrays, scene_from_json, stack_scenes
+    from resad_jax.pdm.batch import stack_scenes
+    from resad_jax.pdm.build import candidate_arrays, scene_from_json
 
     d = Path(fixtures_dir) / "pdm_reference"
     ref = json.loads((d / "reference_v2.json").read_text())["scenarios"]

@@ -25,7 +25,7 @@ from resad_jax.data import toy
 from resad_jax.data.navsim import SceneFilter, SceneLoader
 from resad_jax.pdm import pdm_closed
 from resad_jax.pdm import score as score_lib
-from resad_jax.pdm.scene import stack_scenes, with_pdm_closed
+from resad_jax.pdm.batch import stack_scenes, with_pdm_closed
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_helpers import fake_references  # noqa: E402

@@ -30,7 +30,8 @@ from pathlib import Path
 import jax
 
 from resad_jax.pdm import pdm_closed as pc
-from resad_jax.pdm.scene import scene_from_json, stack_scenes
+from resad_jax.pdm.batch import stack_scenes
+from resad_jax.pdm.build import scene_from_json
 
 
 def _scenario_files(directory: Path):

@@ -34,7 +34,8 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from resad_jax.pdm.scene import candidate_arrays, scene_from_json, stack_scenes
+from resad_jax.pdm.batch import stack_scenes
+from resad_jax.pdm.build import candidate_arrays, scene_from_json
 from resad_jax.pdm.score import score_trajectories
 
 OFFICIAL = {  # (t_traj range s, t_scene range s)

@@ -5,7 +5,7 @@
 
 The scenes are spread evenly over the split (every n-th token). Printed: CPU milliseconds per scene
 (`time.process_time`, so a busy machine inflates it less than wall time) for
-`scene_to_json_dict` (the map / agent export, `data/features.py`) and for `pdm.scene.scene_from_json`
+`scene_to_json_dict` (the map / agent export, `data/features.py`) and for `pdm.build.scene_from_json`
 returning jnp (device) arrays or numpy (`as_numpy=True`, what a host-side cache stores), their sum,
 and the projection to NAVSIM navtrain (103,288 scenes) on one core and on `--workers` processes.
 Pin it to one core (`taskset -c N`) to measure one core. Also printed: the measured padding sizes
@@ -20,7 +20,7 @@ import time
 from resad_jax import config as C
 from resad_jax.data import features as F
 from resad_jax.data import pipeline
-from resad_jax.pdm.scene import scene_from_json
+from resad_jax.pdm.build import scene_from_json
 
 NAVTRAIN_SCENES = 103_288
 

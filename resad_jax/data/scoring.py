@@ -2,20 +2,20 @@
 
 Building (`build_scoring_scene(scene, config)`): the NAVSIM `Scene` is written in the PDM
 scenario-JSON schema (`scene_to_json_dict`, ../shared/fixtures/pdm_reference/README.md sec. 1) and
-fed to `resad_jax.pdm.scene.scene_from_json`. This is NAVSIM's "metric caching" step: model
+fed to `resad_jax.pdm.build.scene_from_json`. This is NAVSIM's "metric caching" step: model
 independent, paid once per scene.
 
 Cache (`ScoringCache`): one uncompressed `.npz` per scene under
 `<cache root>/scoring/<scoring key>/<token>.npz`, next to the feature cache (data.cache_dir). The key
 hashes every ScoringConfig field (padding caps, version), the data window (history / future
-frames), the map radius of the JSON export, SCORING_CACHE_VERSION and the bytes of the two files
-that compute a scene (this module and resad_jax/pdm/scene.py), so a change of any of them selects a
-new folder. Each entry records its source files (log pickle and map GeoPackage) with a hash of
+frames), the map radius of the JSON export, SCORING_CACHE_VERSION and the bytes of the files
+that compute a scene (this module, resad_jax/pdm/build.py, scene.py, constants.py, lane_graph.py and
+resad_jax/geometry.py), so a change of any of them selects a new folder. Each entry records its source files (log pickle and map GeoPackage) with a hash of
 their (path, size, mtime) and is rebuilt when one changed; an entry that cannot be read (truncated,
 foreign, missing fields) is rebuilt too, with a `ScoringCacheWarning` naming the file: a stale
 entry is never used. Entries are written atomically (temporary file + rename), so a killed build
 leaves no half-written entry behind. Each entry also stores the scene's padded sizes (`sizes`), which
-`resad_jax.pdm.scene` may choose per scene; `pdm.scene.stack_scenes` pads scenes of different sizes.
+`resad_jax.pdm.build` may choose per scene; `pdm.batch.stack_scenes` pads scenes of different sizes.
 
 PDM-Closed references (`build_references`, `ScoringStore`): PDM-Closed's trajectory does not
 depend on the model, so, like NAVSIM's metric cache, the store computes its 41 poses once per scene
@@ -65,12 +65,14 @@ from resad_jax import geometry as geo
 from resad_jax.progress import ProgressLine
 from resad_jax.data.features import FeatureError, relative_poses
 from resad_jax.data.navsim import loader_from_config
+from resad_jax.pdm import build as pdm_build
 from resad_jax.pdm import constants as pdm_constants
 from resad_jax.pdm import lane_graph as pdm_lane_graph
 from resad_jax.pdm import pdm_closed as pdm_closed_lib
 from resad_jax.pdm import scene as pdm_scene
-from resad_jax.pdm.scene import (ARRAY_FIELDS, NUM_REFERENCE_POSES, ScoringScene, align_pdm_closed, scene_from_json,
-                                 stack_scenes, with_pdm_closed)
+from resad_jax.pdm.batch import align_pdm_closed, stack_scenes, with_pdm_closed
+from resad_jax.pdm.build import scene_from_json
+from resad_jax.pdm.scene import ARRAY_FIELDS, NUM_REFERENCE_POSES, ScoringScene
 
 SCORING_CACHE_VERSION = "scoring-v1"  # bump when the entry layout changes
 
@@ -268,11 +270,12 @@ def _hash_files(files, with_names: bool = False) -> str:
 
 
 def _code_hash() -> str:
-    """Hash of the bytes of the code that computes a ScoringScene (this module, pdm/scene.py, the
-    constants and lane search it uses and resad_jax/geometry.py)."""
+    """Hash of the bytes of the code that computes a ScoringScene (this module, pdm/build.py, the
+    pytree in pdm/scene.py, the constants and lane search they use and resad_jax/geometry.py)."""
     if not _CODE_HASH:
-        _CODE_HASH.append(_hash_files((Path(__file__), Path(pdm_scene.__file__), Path(pdm_constants.__file__),
-                                       Path(pdm_lane_graph.__file__), Path(geo.__file__))))
+        _CODE_HASH.append(_hash_files((Path(__file__), Path(pdm_build.__file__), Path(pdm_scene.__file__),
+                                       Path(pdm_constants.__file__), Path(pdm_lane_graph.__file__),
+                                       Path(geo.__file__))))
     return _CODE_HASH[0]
 
 
@@ -805,7 +808,7 @@ class ScoringStore:
         scenes = [first if s is None else s for s in scenes]
         shapes = {k: np.shape(getattr(first, k)) for k in _FIELDS}
         if all(np.shape(getattr(s, k)) == shapes[k] for s in scenes for k in _FIELDS):
-            # Same sizes: a host-side numpy stack (what pdm.scene.stack_scenes gives, without the
+            # Same sizes: a host-side numpy stack (what pdm.batch.stack_scenes gives, without the
             # round trip through device arrays); different sizes: stack_scenes pads them.
             return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *align_pdm_closed(scenes))
         return stack_scenes(scenes)

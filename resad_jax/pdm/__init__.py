@@ -1,8 +1,9 @@
-"""jnp NAVSIM PDM score: v1 PDMS (scene, simulate, metrics, score) and v2 EPDMS (metrics_v2, score),
-with PDM-Closed (pdm_closed) as the EP reference. See resad_jax/pdm/README.md.
+"""jnp NAVSIM PDM score: v1 PDMS (scene, build, simulate, metrics, score) and v2 EPDMS (metrics_v2,
+score), with PDM-Closed (pdm_closed) as the EP reference. See resad_jax/pdm/README.md.
 
 Layering (each module imports only those above it, plus `resad_jax.geometry`, numpy and jax):
-constants, config -> scene -> simulate -> metrics -> metrics_v2 -> pdm_closed -> score.
+constants, config, lane_graph -> scene (the ScoringScene pytree) -> build (scenario dict -> scene),
+batch (pad / stack scenes) -> simulate -> metrics -> metrics_v2 -> pdm_closed -> score.
 
 The public names below (`score_trajectories`, `scene_from_json`, ...) are loaded on first use
 (PEP 562), so `resad_jax.pdm.constants` and `resad_jax.pdm.config` (which `resad_jax.config` and
@@ -19,12 +20,12 @@ _EXPORTS = {
     "ScoringConfig": "config",
     "ScoringScene": "scene",
     "SceneError": "scene",
-    "candidate_arrays": "scene",
-    "common_sizes": "scene",
-    "pad_scene": "scene",
-    "scene_from_json": "scene",
+    "candidate_arrays": "build",
+    "common_sizes": "batch",
+    "pad_scene": "batch",
+    "scene_from_json": "build",
     "scene_sizes": "scene",
-    "stack_scenes": "scene",
+    "stack_scenes": "batch",
     "reference_states": "score",
     "score_trajectories": "score",
     "score_trajectories_jit": "score",

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from resad_jax.pdm.scene import SceneError, candidate_arrays, scene_from_json
+from resad_jax.pdm.build import candidate_arrays, scene_from_json
+from resad_jax.pdm.scene import SceneError
 from resad_jax.pdm.score import score_trajectories_jit
 
 PAD_CANDIDATES = 16  # candidates are padded to a multiple of this so one compiled function serves all scenes

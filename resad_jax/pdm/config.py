@@ -16,7 +16,7 @@ class ScoringConfig:
     """PDM scorer metric version and the caps of the padding sizes.
 
     `scene_from_json` measures what each scene needs and pads every size to a bucket
-    (`resad_jax.pdm.scene.bucket_size`: the former fixed defaults 64 / 128 / 64 / 64 / 256 / 256 /
+    (`resad_jax.pdm.build.bucket_size`: the former fixed defaults 64 / 128 / 64 / 64 / 256 / 256 /
     128 / 256 / 2, then 1.5x, 2x, 3x, 4x, ... steps); the values here only cap them (a scene that
     needs more raises a SceneError naming the field). The caps are set well above what we expect of
     real NAVSIM maps within the 100 m scoring radius (an estimate, not measured on nuPlan maps here:
@@ -31,10 +31,10 @@ class ScoringConfig:
     max_lanes: int = 2048  # lanes + lane connectors
     max_agents: int = 1024
     max_centerline_points: int = 8192
-    # Polygon edges in blocks of 8 (scene.EDGE_BLOCK) for the fast point-in-polygon tests.
+    # Polygon edges in blocks of 8 (constants.EDGE_BLOCK) for the fast point-in-polygon tests.
     max_lane_edge_blocks: int = 32768
     max_area_edge_blocks: int = 16384
-    # Uniform grid over the polygon edges (exact point-in-polygon acceleration, scene.edge_grid).
+    # Uniform grid over the polygon edges (exact point-in-polygon acceleration, build.edge_grid).
     grid_cells: int = 1024  # the grid's cell count (fixed: it sets the layout, not a cap)
     grid_cell_capacity: int = 16384  # edge slots per cell (all local words together)
     grid_local_words: int = 32  # uint32 words of a cell's polygon bit set (32 polygons per cell each)

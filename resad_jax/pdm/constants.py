@@ -2,7 +2,7 @@
 
 One definition of each: the ego vehicle (nuPlan's Chrysler Pacifica, `get_pacifica_parameters`),
 the 10 Hz simulation step, NAVSIM's `StateIndex` layout of an ego state vector, and the sizes and
-enumerations of a `ScoringScene`. `pdm.scene`, `pdm.simulate`, `pdm.metrics`, `pdm.metrics_v2`,
+enumerations of a `ScoringScene`. `pdm.scene`, `pdm.build`, `pdm.simulate`, `pdm.metrics`, `pdm.metrics_v2`,
 `pdm.pdm_closed`, the data readers and the synthetic world import them from here.
 """
 

@@ -1,6 +1,6 @@
 """NAVSIM's lane-graph Dijkstra, once, for every map representation (pure Python, no jax).
 
-`pdm.scene` runs it on the scenario JSON's lane dicts (PDM-Closed's centerline), `data.route` on
+`pdm.build` runs it on the scenario JSON's lane dicts (PDM-Closed's centerline), `data.route` on
 `NuPlanMap` lane objects (OpenScene's driving command, which calls the same NAVSIM search).
 """
 

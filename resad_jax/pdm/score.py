@@ -211,7 +211,7 @@ score_trajectories_jit = jax.jit(score_trajectories, static_argnames=("version",
 
 def score_candidates(scoring, candidates, version: str):
     """:func:`score_trajectories` over a batch of scenes: candidates `[B, K, 8, 3]` against a batched
-    `ScoringScene` (`scene.stack_scenes`) -> dict of `[B, K]`. What the ranker targets, validation and
+    `ScoringScene` (`batch.stack_scenes`) -> dict of `[B, K]`. What the ranker targets, validation and
     evaluation call (training, evaluation and tests reach it as `resad_jax.pdm.score.score_candidates`,
     so a stand-in patched here replaces it everywhere)."""
     return jax.vmap(lambda s, c: score_trajectories(s, c, version=version))(scoring, candidates)
