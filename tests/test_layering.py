@@ -443,3 +443,47 @@ def test_old_export_command_still_works(tmp_path):
                              capture_output=True, text=True, cwd=ROOT, timeout=300)
         assert res.returncode == 2, (cmd, res.stderr)
         assert "export: " in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+# The README's Layout picture, bottom first: a module may import only modules of its own level or below.
+# (Shims that only forward moved names, `model_adapter` and `data_source`, import nothing at module top.)
+README_LEVELS = (
+    ("resad_jax.geometry", "resad_jax.residual", "resad_jax.diffusion", "resad_jax.assignment", "resad_jax.progress"),
+    ("resad_jax.pdm",),
+    ("resad_jax.config",),
+    ("resad_jax.data", "resad_jax.compile_cache"),  # compile_cache finds its folder through data.scoring's cache root
+    ("resad_jax.model",),
+    ("resad_jax.state",),
+    ("resad_jax.losses", "resad_jax.training"),
+    ("resad_jax.checkpoint",),
+    ("resad_jax.export", "resad_jax.viz", "resad_jax.baselines"),
+    ("resad_jax.evaluation",),
+    ("resad_jax.experiment",),
+    ("resad_jax.benchmarks", "resad_jax.model_adapter", "resad_jax.data_source"),  # shims: top, lazy forwarding only
+)
+
+
+def _readme_level(module: str) -> int:
+    best = None
+    for i, group in enumerate(README_LEVELS):
+        for prefix in group:
+            if module == prefix or module.startswith(prefix + "."):
+                if best is None or len(prefix) > best[1]:
+                    best = (i, len(prefix))
+    return -1 if best is None else best[0]
+
+
+def test_imports_follow_the_readme_layout_picture():
+    """Every project import goes down (or sideways within a level of) the README's Layout picture,
+    so the picture is the code's shape, not a wish."""
+    graph = _graph()
+    unplaced = sorted(m for m in graph if m != "resad_jax" and _readme_level(m) < 0)
+    assert not unplaced, f"modules missing from README_LEVELS (place them in the README picture too): {unplaced}"
+    up = [f"{m} (level {_readme_level(m)}) imports {d} (level {_readme_level(d)})"
+          for m in sorted(graph) if m != "resad_jax" for d in sorted(graph[m])
+          if d != "resad_jax" and _readme_level(d) > _readme_level(m)]
+    assert not up, "imports against the README's Layout picture:\n" + "\n".join(up)
+    readme = (ROOT / "README.md").read_text()
+    for name in ("experiment.py", "evaluation.py", "checkpoint.py", "training.py", "state.py", "model/", "data/",
+                 "config.py", "pdm/", "geometry.py"):
+        assert f" {name} " in readme.split("## Layout", 1)[1].split("```")[1], name
