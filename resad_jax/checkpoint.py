@@ -29,7 +29,6 @@ command line is `resad_jax.export` (`python -m resad_jax.export --workdir W --ou
 
 from __future__ import annotations
 
-import importlib
 import json
 import shutil
 import subprocess
@@ -45,6 +44,7 @@ import orbax.checkpoint as ocp
 
 import resad_jax
 from resad_jax import config as config_lib
+from resad_jax import deprecation
 from resad_jax.model.factory import default_model
 from resad_jax import state as state_lib
 from resad_jax.residual import PRNormStats
@@ -359,17 +359,10 @@ def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bo
 # Names that moved (importable from here for one release)
 # --------------------------------------------------------------------------
 
-_MOVED = {"main": "resad_jax.export", "_default_model": "resad_jax.model.factory"}
+_MOVED = {"main": "resad_jax.export", "_default_model": ("resad_jax.model.factory", "default_model")}
 
 
-def __getattr__(name):
-    """The moved names, from their new modules with a DeprecationWarning (PEP 562)."""
-    if name in _MOVED:
-        new = "default_model" if name == "_default_model" else name
-        warnings.warn(f"{__name__}.{name} moved to {_MOVED[name]}.{new}; this alias goes away in the next release",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(_MOVED[name]), new)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deprecation.forwarder(__name__, _MOVED)
 
 
 if __name__ == "__main__":

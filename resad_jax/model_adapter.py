@@ -6,16 +6,9 @@ for one release.
 
 from __future__ import annotations
 
-import importlib
-import warnings
+from resad_jax import deprecation
 
 _MOVED = {"default_model": "resad_jax.model.factory", "ResADModel": "resad_jax.model.resad"}
 
 
-def __getattr__(name):
-    """The moved names, from their new modules with a DeprecationWarning (PEP 562)."""
-    if name in _MOVED:
-        warnings.warn(f"{__name__}.{name} moved to {_MOVED[name]}.{name}; this alias goes away in the next release",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deprecation.forwarder(__name__, _MOVED)

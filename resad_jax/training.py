@@ -35,13 +35,11 @@ count; each process builds its share (batch_size / process_count) from its own d
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import math
 import os
 import sys
 import time
-import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -51,6 +49,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from resad_jax import deprecation
 from resad_jax import config as config_lib
 from resad_jax import diffusion as diffusion_lib
 from resad_jax import losses as losses_lib
@@ -621,10 +620,4 @@ _MOVED = {
 }
 
 
-def __getattr__(name):
-    """The moved names, from their new modules with a DeprecationWarning (PEP 562)."""
-    if name in _MOVED:
-        warnings.warn(f"{__name__}.{name} moved to {_MOVED[name]}.{name}; this alias goes away in the next release",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deprecation.forwarder(__name__, _MOVED)

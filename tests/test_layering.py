@@ -34,6 +34,9 @@ ALLOWED = {
     ("checkpoint.py", "__main__"): "the old command `python -m resad_jax.checkpoint export ...`, kept for one "
                                    "release: runs the export CLI (resad_jax.export, which imports checkpoint) "
                                    "only when checkpoint.py is run as a program, never on import",
+    ("deprecation.py", "forwarder"): "the one PEP 562 forwarder of moved names (the `__getattr__` it returns): "
+                                     "imports a moved name's new home only when the old name is asked for, "
+                                     "as every module-level `__getattr__` shim",
     ("benchmarks/pipeline.py", "main"): "resad_jax.data.pipeline loads jax, and main sets JAX_PLATFORMS=cpu (the "
                                         "benchmark measures the CPU pipeline) before jax reads it at import",
     ("benchmarks/pipeline.py", "_throughput"): "the same import as main's (data.pipeline loads jax; after main "
@@ -448,7 +451,8 @@ def test_old_export_command_still_works(tmp_path):
 # The README's Layout picture, bottom first: a module may import only modules of its own level or below.
 # (Shims that only forward moved names, `model_adapter` and `data_source`, import nothing at module top.)
 README_LEVELS = (
-    ("resad_jax.geometry", "resad_jax.residual", "resad_jax.diffusion", "resad_jax.assignment", "resad_jax.progress"),
+    ("resad_jax.geometry", "resad_jax.residual", "resad_jax.diffusion", "resad_jax.assignment", "resad_jax.progress",
+     "resad_jax.deprecation"),
     ("resad_jax.pdm",),
     ("resad_jax.config",),
     ("resad_jax.data", "resad_jax.compile_cache"),  # compile_cache finds its folder through data.scoring's cache root

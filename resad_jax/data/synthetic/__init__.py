@@ -27,9 +27,7 @@ bicycle, traffic_cone, barrier.
 
 from __future__ import annotations
 
-import importlib
-import warnings
-
+from resad_jax import deprecation
 from resad_jax.data.synthetic.generator import (
     ANN_RADIUS, LOCATION, PRESETS, SPLIT_IDS, estimate_size_mb, generate, generate_log, map_layers,
     route_elements, stratified_scenarios)
@@ -47,10 +45,4 @@ _MOVED = {
 }
 
 
-def __getattr__(name):
-    """The moved names, from their new modules with a DeprecationWarning (PEP 562)."""
-    if name in _MOVED:
-        warnings.warn(f"{__name__}.{name} moved to {_MOVED[name]}.{name}; this alias goes away in the next release",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deprecation.forwarder(__name__, _MOVED)
