@@ -1,6 +1,6 @@
 """Exact linear assignment in jnp, jit- and vmap-able: optax's Hungarian algorithm
-(`optax.assignment.hungarian_algorithm`; pyproject pins optax >= 0.2.5, which has it) behind the column-per-row interface the agent
-loss uses.
+(`optax.assignment.hungarian_algorithm`; pyproject pins optax >= 0.2.5, which has it) behind the
+column-per-row interface the agent loss uses.
 
 Used by the agent loss to match the 30 predicted boxes to the 30 ground-truth boxes inside the
 jitted train step (NAVSIM's Transfuser loss calls scipy's `linear_sum_assignment` on the host). The
