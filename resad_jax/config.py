@@ -241,6 +241,12 @@ class TrainingConfig:
     # config ~100 KB; the paper config's BEV map is ~4 MB per scene, so use "online" at navtrain size).
     ranker_source: Literal["online", "cached"] = "online"
     ranker_draws: int = 4
+    # Fraction of the train split's logs kept out of the diffusion stage and the PRNorm fit; the cached
+    # ranker stage draws its candidates on them alone (ranker_source="cached"). 0: on the whole train
+    # split, i.e. on scenes the frozen body was fit to, where its candidates almost never fail, so the
+    # ranker learns little about what fails on new scenes (TRAINING.md, "A ranker that trains on scenes
+    # the body has not seen").
+    ranker_holdout: float = 0.0
     eval_max_scenes: int = 0  # validation uses the first N scenes of data.val_split (0 = all)
     mesh_model_axis: int = 1  # >1 shards params over a 'model' axis
 

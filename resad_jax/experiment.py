@@ -159,6 +159,10 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     mesh = T.make_mesh(t.mesh_model_axis)
     local_bs = T.local_batch_size(config, mesh)
     steps_per_epoch = max(data.num_train_samples // config.data.batch_size, 1)
+    if t.ranker_holdout > 0 and jax.process_index() == 0:
+        print(f"[train] ranker holdout: {getattr(data, 'num_ranker_scenes', '?')} train scenes of "
+              f"{t.ranker_holdout:.0%} of the train logs are kept out of the diffusion stage for the ranker's "
+              f"candidates; the body trains on {data.num_train_samples}", file=sys.stderr, flush=True)
     plan = state_lib.make_step_plan(config, steps_per_epoch)
     prnorm = T.load_or_fit_prnorm(workdir, config, data.fit_batches)
     state, tx = state_lib.create_train_state(config, prnorm, plan, model)

@@ -169,6 +169,15 @@ def check_stages(config) -> None:
         raise ValueError("ranker.enabled=true with ranker.stage='second' needs training.ranker_steps > 0 (it is "
                          f"{config.training.ranker_steps}): the ranker would never be trained and would pick at "
                          "random; set training.ranker_steps, ranker.stage=joint, or ranker.enabled=false")
+    t = config.training
+    if not 0.0 <= t.ranker_holdout < 1.0:
+        raise ValueError(f"training.ranker_holdout must be in [0, 1), got {t.ranker_holdout}")
+    if t.ranker_holdout > 0 and not (config.ranker.enabled and config.ranker.stage == "second"
+                                     and t.ranker_source == "cached"):
+        raise ValueError(f"training.ranker_holdout={t.ranker_holdout} holds train logs out for the cached ranker "
+                         "stage; it needs ranker.enabled=true, ranker.stage='second' and "
+                         f"training.ranker_source='cached' (got {config.ranker.enabled}, {config.ranker.stage!r}, "
+                         f"{t.ranker_source!r}), else those logs would train nothing")
 
 
 
@@ -473,21 +482,37 @@ def _unflatten_cache(flat: Mapping[str, np.ndarray]) -> dict:
     return out
 
 
+def ranker_scene_batches(config, data, batch_size: int):
+    """(eval-style batches, number of scenes, what they are) the cached ranker stage draws candidates on:
+    the held-out train logs (training.ranker_holdout > 0, the source's `ranker_batches`) or the whole
+    train split."""
+    split = config.data.train_split
+    if config.training.ranker_holdout > 0:
+        if not hasattr(data, "ranker_batches"):
+            raise ValueError(f"training.ranker_holdout={config.training.ranker_holdout} needs a data source that "
+                             f"holds train logs out (resad_jax.data.source.NavsimSource); {type(data).__name__} "
+                             "has no ranker_batches")
+        return (data.ranker_batches(batch_size), data.num_ranker_scenes,
+                f"the train logs held out for the ranker (split {split!r})")
+    return data.eval_batches(split, batch_size), data.num_scenes(split), f"the train split {split!r}"
+
+
 def build_ranker_cache(config, variables, prnorm, data, model, *, seed: int = 0, progress: bool = True) -> dict:
-    """Scored candidates of every train scene (this process's share), `training.ranker_draws` draws of
+    """Scored candidates of every train scene (this process's share; with training.ranker_holdout > 0
+    only the held-out logs' scenes, `ranker_scene_batches`), `training.ranker_draws` draws of
     K_train candidates each (fresh noise and IRP draws per draw), as host arrays [N * draws, ...]:
     {"context": {...}, "candidates", "imitation", "targets": {metric: ...}}."""
     t, e = config.training, config.evaluation
     if t.ranker_draws < 1:
         raise ValueError(f"training.ranker_draws must be >= 1 with ranker_source='cached', got {t.ranker_draws}")
-    split = config.data.train_split
+    batches, num_scenes, where = ranker_scene_batches(config, data, e.batch_size)
     fn = make_candidate_program(config, model, t.num_modes, e.num_steps)
     base = jax.random.fold_in(jax.random.PRNGKey(seed), 0x52414E4B)  # "RANK"
     parts, t0, done = [], time.perf_counter(), 0
-    total = t.ranker_draws * data.num_scenes(split)
+    total = t.ranker_draws * num_scenes
     # Each batch is read (sensors decoded, features built, scoring scenes stacked) once and sampled
     # `ranker_draws` times: the host work does not grow with the draws.
-    for bi, (batch, _toks, mask) in enumerate(data.eval_batches(split, e.batch_size)):
+    for bi, (batch, _toks, mask) in enumerate(batches):
         feats = {k: jnp.asarray(batch[k]) for k in FEATURE_KEYS}
         traj = jnp.asarray(batch["trajectory"])
         keep = np.asarray(mask, bool)
@@ -503,7 +528,7 @@ def build_ranker_cache(config, variables, prnorm, data, model, *, seed: int = 0,
     if progress and jax.process_index() == 0:
         sys.stderr.write("\n")
     if not parts:
-        raise ValueError(f"ranker cache: the train split {split!r} gave no scenes")
+        raise ValueError(f"ranker cache: {where} gave no scenes")
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
 

@@ -3,7 +3,8 @@ PDM scoring scenes (resad_jax.data.scoring) the ranker targets and the validatio
 
 `NavsimSource(config)` offers what `experiment.train_and_evaluate` and `evaluation` use:
 
-  num_train_samples            scenes in the train split (after the scene filter)
+  num_train_samples            scenes the diffusion stage trains on: the train split (after the scene
+                               filter) less the logs held out for the ranker (training.ranker_holdout)
   fit_batches()                one ordered pass over the train split: {"ego_status", "trajectory"}
                                (no sensors are read; for the PRNorm fit)
   train_iterator(local_bs, seed, process_index, process_count)
@@ -12,6 +13,9 @@ PDM scoring scenes (resad_jax.data.scoring) the ranker targets and the validatio
                                only a stage that scores candidates (the ranker stage, or any stage
                                with ranker.stage == "joint") gets `scoring`, the stacked
                                ScoringScene of its rows; the diffusion stage reads none
+  ranker_batches(batch_size)   eval-style batches over the held-out train logs the cached ranker stage
+                               draws its candidates on (`num_ranker_scenes` of them); only when
+                               training.ranker_holdout > 0
   eval_batches(split, batch_size, max_scenes=0)
                                (batch with `scoring`, tokens [B] (None on padding), mask [B]) in token
                                order over this process's share of the split
@@ -25,6 +29,7 @@ scenes is kept.
 from __future__ import annotations
 
 import concurrent.futures
+import hashlib
 from pathlib import Path
 from typing import Iterator
 
@@ -38,6 +43,23 @@ from resad_jax.data.scoring import ScoringStore
 def stage_needs_scoring(config, stage: str) -> bool:
     """Whether the training stage `stage` scores candidates (reads ScoringScenes)."""
     return bool(config.ranker.enabled) and (stage == "ranker" or config.ranker.stage == "joint")
+
+
+def holdout_logs(loader, fraction: float) -> tuple[list, list]:
+    """(train tokens, held-out tokens) of `loader`: the `fraction` of its logs (at least one, never all)
+    first in the order of the SHA-256 of the log name, so the choice is fixed by the names alone and
+    does not move when logs are added. Tokens keep the loader's order."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"training.ranker_holdout must be in [0, 1), got {fraction}")
+    tokens = list(loader.tokens)
+    if fraction == 0.0:
+        return tokens, []
+    logs = sorted({loader.log_of(t) for t in tokens}, key=lambda n: hashlib.sha256(n.encode()).hexdigest())
+    if len(logs) < 2:
+        raise ValueError(f"training.ranker_holdout={fraction}: the train split has {len(logs)} log(s); holding "
+                         "logs out for the ranker needs at least 2 (one for the body, one for the ranker)")
+    held = set(logs[:min(max(round(fraction * len(logs)), 1), len(logs) - 1)])
+    return [t for t in tokens if loader.log_of(t) not in held], [t for t in tokens if loader.log_of(t) in held]
 
 
 class NavsimSource:
@@ -55,9 +77,14 @@ class NavsimSource:
         self.scoring = ScoringStore(config, workers=scoring_workers, progress=progress,
                                     references=reference_versions)
         self.train_loader = self.loader(config.data.train_split, train=True)
-        self.num_train_samples = len(self.train_loader.tokens)
-        if self.num_train_samples == 0:
+        if not self.train_loader.tokens:
             raise pipeline.EmptyDatasetError(f"train split {config.data.train_split!r} under {root} has no scenes")
+        # The logs held out of the diffusion stage (and the PRNorm fit): the cached ranker stage draws its
+        # candidates there, on scenes the frozen body was never fit to (TRAINING.md, "A ranker that
+        # trains on scenes the body has not seen").
+        self.train_tokens, self.ranker_tokens = holdout_logs(self.train_loader, config.training.ranker_holdout)
+        self.num_train_samples = len(self.train_tokens)
+        self.num_ranker_scenes = len(self.ranker_tokens)
 
     def loader(self, split: str, train: bool = False):
         key = (split, train)
@@ -69,7 +96,7 @@ class NavsimSource:
     def fit_batches(self, batch_size: int = 256) -> Iterator[dict]:
         loader = self.train_loader
         statuses, trajs = [], []
-        for token in loader.tokens:
+        for token in self.train_tokens:
             scene = loader.load(token)
             cur = scene.current_frame
             statuses.append(F.ego_status_feature(cur.driving_command, cur.ego_velocity, cur.ego_acceleration))
@@ -99,9 +126,18 @@ class NavsimSource:
     # ---------------------------------------------------------------- iterators
     def train_iterator(self, local_bs: int, seed: int, process_index: int, process_count: int):
         pipe = pipeline.make_pipeline(self.config, self.config.data.train_split, train=True,
-                                      loader=self.train_loader, batch_size=local_bs * process_count, seed=seed,
+                                      loader=self.train_loader, tokens=self.train_tokens,
+                                      batch_size=local_bs * process_count, seed=seed,
                                       process_index=process_index, process_count=process_count)
         return _TrainIterator(self, pipe, with_scoring=self.config.ranker.enabled)
+
+    def ranker_batches(self, batch_size: int, process_index: int | None = None, process_count: int | None = None):
+        """`eval_batches` over the held-out train logs (training.ranker_holdout > 0), read with the train
+        split's scene filter."""
+        if not self.ranker_tokens:
+            raise ValueError("ranker_batches: no train logs are held out (training.ranker_holdout is 0)")
+        return self._batches(self.config.data.train_split, self.train_loader, self.ranker_tokens, batch_size,
+                             process_index, process_count)
 
     def eval_batches(self, split: str, batch_size: int, max_scenes: int = 0, process_index: int | None = None,
                      process_count: int | None = None):
@@ -110,6 +146,9 @@ class NavsimSource:
         tokens = list(loader.tokens)
         if max_scenes:
             tokens = tokens[:max_scenes]
+        return self._batches(split, loader, tokens, batch_size, process_index, process_count)
+
+    def _batches(self, split, loader, tokens, batch_size, process_index, process_count):
         pipe = pipeline.make_pipeline(self.config, split, train=False, loader=loader, tokens=tokens,
                                       batch_size=batch_size, process_index=process_index,
                                       process_count=process_count)
