@@ -180,6 +180,13 @@ class RankerConfig:
     context: Literal["scene", "perception"] = "scene"
     bev_tokens_side: int = 8
     metrics_version: Literal["v1", "v2"] = "v1"  # v1 heads: nc dac ep ttc c; v2 adds ddc tlc lk
+    # The soft target of the "imi" head (a softmax over the K candidates): "expert" = the paper's
+    # softmax_K(-||tau_i - tau_gt||^2), imitation of the logged trajectory; "pdms" = softmax_K(S_i / T)
+    # with S_i the candidate's own PDMS (EPDMS under scoring.version v2) from the scorer and T =
+    # imitation_temperature, i.e. a listwise target that ranks the K candidates of one scene against
+    # each other by the metric the pick is judged on (TRAINING.md, "A listwise PDMS target").
+    imitation_target: Literal["expert", "pdms"] = "expert"
+    imitation_temperature: float = 0.1
     # Selection: sum_m w_m log sigmoid(s_m) + w_imi log softmax(imi).
     weight_imitation: float = 1.0
     weight_nc: float = 1.0

@@ -178,6 +178,30 @@ def imitation_targets(candidates_xy: jax.Array, gt_xy: jax.Array) -> jax.Array:
     return jax.nn.softmax(-d2, axis=-1)
 
 
+def pdms_imitation_targets(scores: jax.Array, temperature: float) -> jax.Array:
+    """Listwise soft targets y_i = softmax_i(S_i / T) of the candidates' PDMS (or EPDMS) `scores`
+    [B, K] -> [B, K] (rows sum to 1): the better a candidate scores against the others of its scene,
+    the more of the mass it gets (`ranker.imitation_target="pdms"`)."""
+    if not temperature > 0:
+        raise ValueError(f"ranker.imitation_temperature must be > 0, got {temperature}")
+    return jax.nn.softmax(scores.astype(jnp.float32) / temperature, axis=-1)
+
+
+def ranker_imitation_targets(config, candidates_xy: jax.Array, gt_xy: jax.Array, scores: Mapping[str, jax.Array],
+                             score_key: str) -> jax.Array:
+    """The "imi" head's target under `config.ranker.imitation_target`: the expert's
+    (:func:`imitation_targets`) or the candidates' own score's (:func:`pdms_imitation_targets` of
+    `scores[score_key]` [B, K], the scorer's PDMS / EPDMS; read only then)."""
+    r = config.ranker
+    if r.imitation_target == "expert":
+        return imitation_targets(candidates_xy, gt_xy)
+    if r.imitation_target == "pdms":
+        if score_key not in scores:
+            raise KeyError(f"ranker.imitation_target='pdms' needs the scorer's {score_key!r}; it gave {sorted(scores)}")
+        return pdms_imitation_targets(scores[score_key], r.imitation_temperature)
+    raise ValueError(f"ranker.imitation_target must be 'expert' or 'pdms', got {r.imitation_target!r}")
+
+
 def ranker_loss(
     logits: Mapping[str, jax.Array],
     imitation_target: jax.Array,

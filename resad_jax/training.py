@@ -55,7 +55,8 @@ from resad_jax import diffusion as diffusion_lib
 from resad_jax import losses as losses_lib
 from resad_jax import residual as residual_lib
 from resad_jax import state as state_lib
-from resad_jax.losses import agent_loss, bev_semantic_loss, diffusion_loss, imitation_targets, ranker_loss  # noqa: F401
+from resad_jax.losses import (agent_loss, bev_semantic_loss, diffusion_loss, imitation_targets,  # noqa: F401
+                              ranker_imitation_targets, ranker_loss)
 from resad_jax.model import resad as model_resad
 from resad_jax.model.ranker import ranker_metrics, selection_score
 from resad_jax.pdm import score as pdm_score
@@ -277,8 +278,8 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
         scores = pdm_score.score_candidates(batch["scoring"], cands, config.scoring.version)
         names = ranker_metric_names(config)
         logits = m.rank(variables, cands, context, train=True, key=k_rank)
-        terms.update(ranker_loss(logits, imitation_targets(cands[..., :2], gt[..., :2]),
-                                 {n: jax.lax.stop_gradient(scores[n]) for n in names}))
+        imi = ranker_imitation_targets(config, cands[..., :2], gt[..., :2], scores, SCORE_KEY[config.scoring.version])
+        terms.update(ranker_loss(logits, imi, {n: jax.lax.stop_gradient(scores[n]) for n in names}))
     w = loss_weights(config)
     total = sum(w[k] * v for k, v in terms.items())
     return total, (terms, new_stats)
@@ -407,7 +408,8 @@ def make_candidate_program(config, model, num_modes: int, num_steps: int, versio
         scores = pdm_score.score_candidates(scoring, cands, train_version)
         final = scores if version == train_version else pdm_score.score_candidates(scoring, cands, version)
         return {"context": {k: ctx[k] for k in keys}, "candidates": cands,
-                "imitation": imitation_targets(cands[..., :2], trajectory[..., :2]),
+                "imitation": ranker_imitation_targets(config, cands[..., :2], trajectory[..., :2], scores,
+                                                      SCORE_KEY[train_version]),
                 "targets": {n: scores[n] for n in names}, "score": final.get(SCORE_KEY[version])}
 
     if len(_CANDIDATE_PROGRAMS) > 4:

@@ -132,9 +132,10 @@ def _ranker_args(c, x):
             x["agent_logits"])
 
 
-def _train_ranker(config, steps, batch=None, seed=0):
+def _train_ranker(config, steps, batch=None, seed=0, imitation="first"):
     """Adam (3e-3) on the ranker's metric + imitation loss (NC label from `_collision_batch`, the other
-    metrics 1, candidate 0 the imitation target) for `steps` steps on fresh 16-scene x 8-candidate
+    metrics 1; imitation target candidate 0, or with imitation="pdms" the listwise softmax of the
+    candidates' PDMS, which here is the NC label) for `steps` steps on fresh 16-scene x 8-candidate
     batches, or on the fixed `batch` every step. Returns (ranker, params, losses, NC-head BCE per step,
     loss on the first batch after training)."""
     ranker = rk.Ranker(config)
@@ -146,7 +147,10 @@ def _train_ranker(config, steps, batch=None, seed=0):
     def loss_fn(p, c, x, y):
         out = ranker.apply(p, *_ranker_args(c, x))
         metric = {m: (y if m == "nc" else jnp.ones_like(y)) for m in rk.METRICS_V1}
-        imi = jax.nn.one_hot(jnp.zeros(c.shape[0], jnp.int32), c.shape[1])
+        if imitation == "pdms":
+            imi = L.pdms_imitation_targets(y, 0.1)
+        else:
+            imi = jax.nn.one_hot(jnp.zeros(c.shape[0], jnp.int32), c.shape[1])
         lo = L.ranker_loss(out, imi, metric)
         nc_bce = L.ranker_loss(out, imi, {"nc": y})["ranker_metric"]  # the head that needs the agents
         return lo["ranker_metric"] + lo["ranker_imitation"], nc_bce
@@ -184,19 +188,7 @@ def test_ranker_ranks_the_clean_candidate_first(tiny, context):
     tokens only (no agents, no BEV at the waypoints) it cannot, which is what the old ranker saw."""
     cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context=context))
     ranker, params, losses, _, _ = _train_ranker(cfg, 300)
-    # Unseen scenes: a car at (x in [10, 20], y = +-5); candidate 0 swerves into it, candidate 1 drives
-    # straight past it (5 m clear). Neither candidate's shape alone says which is safe.
-    cand, ctx, _ = _collision_batch(cfg, 64, 2, 999)
-    t = np.arange(1, 9) * 0.5
-    states = np.asarray(ctx["agent_states"]).copy()
-    rng = np.random.default_rng(5)
-    ax, ay = rng.uniform(10, 20, 64), rng.choice([-5.0, 5.0], 64)
-    states[:, 0, :2] = np.stack([ax, ay], -1)
-    ctx = dict(ctx, agent_states=jnp.asarray(states))
-    xs = np.broadcast_to(8.0 * t, (64, 8))
-    through = np.stack([xs, ay[:, None] * np.minimum(t / 2, 1.0), np.zeros((64, 8))], -1)
-    clear = np.stack([xs, np.zeros((64, 8)), np.zeros((64, 8))], -1)
-    two = jnp.asarray(np.stack([through, clear], 1), jnp.float32)
+    two, ctx = _through_and_clear(cfg)
     out = jax.jit(ranker.apply)(params, *_ranker_args(two, ctx))  # one compile (eager: ~4x the CPU time)
     nc_logit = np.asarray(out["nc"])
     frac = float(np.mean(nc_logit[:, 1] > nc_logit[:, 0]))
@@ -205,6 +197,58 @@ def test_ranker_ranks_the_clean_candidate_first(tiny, context):
         assert np.mean(losses[-10:]) < np.mean(losses[:10])
     else:
         assert frac < 0.75, frac  # blind to where the car is
+
+
+def _through_and_clear(cfg, n=64):
+    """Unseen scenes: a car at (x in [10, 20], y = +-5); candidate 0 swerves into it, candidate 1 drives
+    straight past it (5 m clear). Neither candidate's shape alone says which is safe."""
+    cand, ctx, _ = _collision_batch(cfg, n, 2, 999)
+    t = np.arange(1, 9) * 0.5
+    states = np.asarray(ctx["agent_states"]).copy()
+    rng = np.random.default_rng(5)
+    ax, ay = rng.uniform(10, 20, n), rng.choice([-5.0, 5.0], n)
+    states[:, 0, :2] = np.stack([ax, ay], -1)
+    ctx = dict(ctx, agent_states=jnp.asarray(states))
+    xs = np.broadcast_to(8.0 * t, (n, 8))
+    through = np.stack([xs, ay[:, None] * np.minimum(t / 2, 1.0), np.zeros((n, 8))], -1)
+    clear = np.stack([xs, np.zeros((n, 8)), np.zeros((n, 8))], -1)
+    return jnp.asarray(np.stack([through, clear], 1), jnp.float32), ctx
+
+
+def test_pdms_target_teaches_the_imitation_head_to_rank_the_clean_candidate_first(tiny):
+    """ranker.imitation_target="pdms": the "imi" head, trained on the listwise softmax of the candidates'
+    scores instead of candidate 0 (the expert stand-in), ranks the candidate that clears the car first
+    on unseen scenes; trained on the fixed candidate-0 target it cannot (the pick would follow it)."""
+    cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context="perception"))
+    two, ctx = _through_and_clear(cfg)
+    frac = {}
+    for target in ("pdms", "first"):
+        ranker, params, _, _, _ = _train_ranker(cfg, 300, imitation=target)
+        imi = np.asarray(jax.jit(ranker.apply)(params, *_ranker_args(two, ctx))["imi"])
+        frac[target] = float(np.mean(imi[:, 1] > imi[:, 0]))
+    assert frac["pdms"] > 0.9 and frac["first"] < 0.75, frac
+
+
+def test_pdms_imitation_targets_hand_values_and_dispatch(tiny):
+    s = np.array([[0.9, 0.5, 0.0, 0.9], [1.0, 1.0, 1.0, 1.0]])
+    want = np.exp(s / 0.1) / np.exp(s / 0.1).sum(-1, keepdims=True)  # float64 reference
+    got = L.pdms_imitation_targets(jnp.asarray(s, jnp.float32), 0.1)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(jax.jit(L.pdms_imitation_targets, static_argnums=1)(
+        jnp.asarray(s, jnp.float32), 0.1)), np.asarray(got), rtol=1e-6)
+    assert got[0, 0] == got[0, 3] > got[0, 1] > got[0, 2] and np.allclose(got[1], 0.25)
+    with pytest.raises(ValueError, match="imitation_temperature must be > 0"):
+        L.pdms_imitation_targets(jnp.asarray(s), 0.0)
+    xy = jnp.asarray(np.random.default_rng(0).normal(size=(2, 4, 8, 2)), jnp.float32)
+    gt = jnp.zeros((2, 8, 2), jnp.float32)
+    scores = {"pdms": jnp.asarray(s, jnp.float32)}
+    np.testing.assert_array_equal(np.asarray(L.ranker_imitation_targets(tiny, xy, gt, {}, "pdms")),
+                                  np.asarray(L.imitation_targets(xy, gt)))  # the paper's default
+    cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, imitation_target="pdms"))
+    np.testing.assert_array_equal(np.asarray(L.ranker_imitation_targets(cfg, xy, gt, scores, "pdms")),
+                                  np.asarray(got))
+    with pytest.raises(KeyError, match="needs the scorer's 'epdms'"):
+        L.ranker_imitation_targets(cfg, xy, gt, scores, "epdms")
 
 
 def test_selection_prefers_the_clean_candidate():

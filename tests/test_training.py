@@ -382,3 +382,31 @@ def test_ranker_gradients_are_clipped_by_their_own_norm_only():
     assert not np.allclose(clipped[2]["encoder"]["w"], free[2]["encoder"]["w"], rtol=1e-3)
     state_c = S.make_optimizer(tiny_config(grad_clip_norm=1.0), params, plan).init(params)
     assert isinstance(state_c[0], optax.EmptyState)  # the state layout of optax.clip_by_global_norm
+
+
+def test_ranker_cache_stores_the_pdms_imitation_target(monkeypatch):
+    """ranker.imitation_target="pdms": the cached "imitation" rows are softmax_K(PDMS / T) of the cached
+    candidates' scores (the default "expert" keeps the distance-to-GT softmax)."""
+    def fake_scores(scoring, cands, version):
+        prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
+        out = {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
+        out["pdms"] = prog * 0.5 + 0.25
+        return out
+
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
+    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    caches = {}
+    for target in ("expert", "pdms"):
+        config = tiny_config(max_steps=2, ranker_steps=2, ranker_source="cached", ranker_draws=1)
+        config = dataclasses.replace(config, ranker=dataclasses.replace(
+            config.ranker, enabled=True, imitation_target=target, imitation_temperature=0.05))
+        model, data = FakeModel(config), FakeData(config, num_batches=1)
+        variables = model.init(config, jax.random.PRNGKey(0))
+        caches[target] = T.build_ranker_cache(config, variables, PRNormStats.identity(), data, model, progress=False)
+    pdms = np.clip(caches["pdms"]["candidates"][..., -1, 0] / 40.0, 0, 1) * 0.5 + 0.25
+    want = np.exp(pdms / 0.05) / np.exp(pdms / 0.05).sum(-1, keepdims=True)
+    np.testing.assert_allclose(caches["pdms"]["imitation"], want, rtol=1e-4, atol=1e-6)
+    rows = np.concatenate([b["trajectory"] for b in data.batches])
+    d2 = ((caches["expert"]["candidates"][..., :2] - rows[:, None, :, :2]) ** 2).sum((-1, -2))
+    want = np.exp(-(d2 - d2.min(-1, keepdims=True)))
+    np.testing.assert_allclose(caches["expert"]["imitation"], want / want.sum(-1, keepdims=True), rtol=1e-4, atol=1e-6)

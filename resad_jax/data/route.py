@@ -73,13 +73,6 @@ def dijkstra_lanes(start, lanes: dict, target_roadblock_id: str, map_api) -> tup
     return [by_id[lid] for lid in ids], found
 
 
-def path_headings(path: np.ndarray) -> np.ndarray:
-    """Heading of each vertex from the segment that leaves it (last vertex: the last segment)."""
-    d = np.diff(path, axis=0)
-    h = np.arctan2(d[:, 1], d[:, 0])
-    return np.concatenate([h, h[-1:]])
-
-
 def route_centerline(map_api, roadblock_ids, ego_pose, search_depth: int = 30) -> np.ndarray | None:
     """float64 [P, 3] (x, y, heading) global route centreline, or None without a usable route."""
     if len(roadblock_ids) == 0:
@@ -102,7 +95,7 @@ def route_centerline(map_api, roadblock_ids, ego_pose, search_depth: int = 30) -
     xy = xy[keep]
     if len(xy) < 2:
         return None
-    return np.concatenate([xy, path_headings(xy)[:, None]], axis=1)
+    return np.concatenate([xy, geo.polyline_headings(xy)[:, None]], axis=1)
 
 
 def driving_command_from_path(path, ego_pose, distance: float = 20.0, lateral_offset: float = 2.0) -> np.ndarray:
@@ -122,7 +115,7 @@ def driving_command_from_path(path, ego_pose, distance: float = 20.0, lateral_of
     if len(xy) < 2:
         cmd[3] = 1
         return cmd
-    head = path[:, 2] if path.shape[1] > 2 else path_headings(xy)
+    head = path[:, 2] if path.shape[1] > 2 else geo.polyline_headings(xy)
     head = np.unwrap(head)
     seg = np.diff(xy, axis=0)
     seglen = np.linalg.norm(seg, axis=1)
