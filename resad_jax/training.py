@@ -142,6 +142,8 @@ def load_or_fit_prnorm(workdir: Path, config, batches_fn: Callable[[], Any]) -> 
            "eps": r.eps, "sigma_v": list(r.sigma_v), "perturb": r.use_perturbation and r.fit_with_perturbation,
            "draws": r.fit_draws_per_scene, "lateral": r.lateral_velocity, "residual": config.model.residual_modelling,
            "seed": config.training.seed}
+    if config.training.ranker_holdout:  # the fit skips the held-out logs (absent at 0: older keys stay valid)
+        key["ranker_holdout"] = config.training.ranker_holdout
     path = Path(workdir) / "prnorm.json"
     if path.exists():
         cached = json.loads(path.read_text())

@@ -74,6 +74,9 @@ def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
         for k in ("data.data_root", "training.max_steps", "training.learning_rate", "training.warmup_epochs",
                   "data.batch_size", "model.d_model"):
             assert f[k] == recipe[k], (name, k)
+    pdms = _flat(C.load_config(CONFIGS / "resad_bench_pdms.py"))  # the listwise-ranker recipe
+    assert {k for k in pdms if pdms[k] != recipe[k]} == {"name", "ranker.imitation_target", "ranker.weight_imitation"}
+    assert pdms["ranker.imitation_target"] == "pdms" and recipe["ranker.imitation_target"] == "expert"
     mlp = _flat(C.load_config(CONFIGS / "bench_ego_status_mlp.py"))
     assert mlp["model.trajectory_head"] == "ego_mlp" and mlp["data.data_root"] == recipe["data.data_root"]
     assert mlp["training.max_steps"] == recipe["training.max_steps"] and mlp["data.val_split"] == "val"

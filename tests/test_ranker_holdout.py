@@ -2,6 +2,7 @@
 stage draws its candidates (so the ranker learns from candidates of scenes the body was not fit to)."""
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -91,6 +92,9 @@ def test_cached_ranker_stage_draws_its_candidates_on_the_held_out_logs_only(tmp_
         with np.load(w / T.RANKER_CACHE_FILE) as z:
             rows[holdout] = len(z["candidates"])
         expected = src.ranker_tokens if holdout else everything
+        fit = json.loads((w / "prnorm.json").read_text())
+        assert fit["info"]["num_samples"] == len(src.train_tokens)  # PRNorm is fit on the body's scenes
+        assert fit["key"].get("ranker_holdout") == (holdout or None)
         assert rows[holdout] == 3 * len(expected), holdout  # ranker_draws x the scenes it draws on
 
 
