@@ -179,6 +179,11 @@ class RankerConfig:
     # road edges along the candidate are visible to the ranker.
     context: Literal["scene", "perception"] = "scene"
     bev_tokens_side: int = 8
+    # With context="perception": also give each pose of a candidate the BEV semantic head's class
+    # probabilities at that point (road, walkway, centreline, static object, vehicle, pedestrian), so
+    # the hazards that are not among the vehicle-only agent queries (pedestrians) are explicit
+    # (TRAINING.md, "Where M4 loses on test").
+    semantic_at_waypoints: bool = False
     metrics_version: Literal["v1", "v2"] = "v1"  # v1 heads: nc dac ep ttc c; v2 adds ddc tlc lk
     # The soft target of the "imi" head (a softmax over the K candidates): "expert" = the paper's
     # softmax_K(-||tau_i - tau_gt||^2), imitation of the logged trajectory; "pdms" = softmax_K(S_i / T)

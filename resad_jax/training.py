@@ -382,7 +382,9 @@ RANKER_CACHE_FILE = "ranker_cache.npz"
 
 def ranker_context_keys(config) -> tuple[str, ...]:
     """The encoder outputs the ranker reads (`ranker.context`)."""
-    return RANKER_CONTEXT_KEYS if config.ranker.context == "perception" else ("scene_tokens", "ego_status")
+    if config.ranker.context != "perception":
+        return ("scene_tokens", "ego_status")
+    return RANKER_CONTEXT_KEYS + (("bev_semantic_logits",) if config.ranker.semantic_at_waypoints else ())
 
 
 _CANDIDATE_PROGRAMS: dict = {}

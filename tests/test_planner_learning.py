@@ -129,17 +129,39 @@ def _collision_batch(config, n, k, seed):
 
 def _ranker_args(c, x):
     return (c, x["scene_tokens"], x["ego_status"], x["agent_tokens"], x["bev_feature"], x["agent_states"],
-            x["agent_logits"])
+            x["agent_logits"], x.get("bev_semantic_logits"))
 
 
-def _train_ranker(config, steps, batch=None, seed=0, imitation="first"):
+def _pedestrian_map(config, xy):
+    """BEV semantic logits [B, H, W, 7] (the target's layout: rows x in [0, H px), columns y) with road
+    everywhere and a pedestrian on the 3x3 pixels around each of the points xy [B, 2] (metres)."""
+    h, w = config.data.bev_height, config.data.bev_width
+    px = 2 * config.data.lidar_range_m / w
+    m = np.full((len(xy), h, w, 7), -6.0, np.float32)
+    m[..., 1] = 6.0
+    for i, (x, y) in enumerate(np.asarray(xy)):
+        r, c = int(x // px), int(y // px + w / 2)
+        m[i, max(r - 1, 0):r + 2, max(c - 1, 0):c + 2, 6] = 12.0
+    return jnp.asarray(m)
+
+
+def _pedestrian_batch(config, n, k, seed):
+    """`_collision_batch` with the obstacle a pedestrian: only in the BEV semantic map, no detection."""
+    cand, ctx, nc = _collision_batch(config, n, k, seed)
+    xy = np.asarray(ctx["agent_states"])[:, 0, :2]
+    ctx = dict(ctx, agent_logits=jnp.full_like(ctx["agent_logits"], -8.0), bev_semantic_logits=_pedestrian_map(config, xy))
+    return cand, ctx, nc
+
+
+def _train_ranker(config, steps, batch=None, seed=0, imitation="first", make_batch=None):
     """Adam (3e-3) on the ranker's metric + imitation loss (NC label from `_collision_batch`, the other
     metrics 1; imitation target candidate 0, or with imitation="pdms" the listwise softmax of the
     candidates' PDMS, which here is the NC label) for `steps` steps on fresh 16-scene x 8-candidate
     batches, or on the fixed `batch` every step. Returns (ranker, params, losses, NC-head BCE per step,
     loss on the first batch after training)."""
     ranker = rk.Ranker(config)
-    first = batch if batch is not None else _collision_batch(config, 16, 8, 100)
+    make_batch = make_batch or _collision_batch
+    first = batch if batch is not None else make_batch(config, 16, 8, 100)
     params = jax.jit(ranker.init)(jax.random.key(seed), *_ranker_args(*first[:2]))
     tx = optax.adam(3e-3)
     opt = tx.init(params)
@@ -163,7 +185,7 @@ def _train_ranker(config, steps, batch=None, seed=0, imitation="first"):
 
     losses, nc_losses = [], []
     for i in range(steps):
-        c, x, y = batch if batch is not None else _collision_batch(config, 16, 8, i)
+        c, x, y = batch if batch is not None else make_batch(config, 16, 8, i)
         params, opt, v, nc_bce = step(params, opt, c, x, y)
         losses.append(float(v))
         nc_losses.append(float(nc_bce))
@@ -249,6 +271,49 @@ def test_pdms_imitation_targets_hand_values_and_dispatch(tiny):
                                   np.asarray(got))
     with pytest.raises(KeyError, match="needs the scorer's 'epdms'"):
         L.ranker_imitation_targets(cfg, xy, gt, scores, "epdms")
+
+
+def test_semantic_at_points_hand_values_jit_and_batched(tiny):
+    m = np.full((2, 32, 64, 7), -10.0, np.float32)
+    m[0, 5, 40, 6] = 10.0  # row 5: x in [5, 6) m; column 40: y in [8, 9) m (1 m pixels)
+    m[1, 20, 10, 3] = 10.0  # x in [20, 21), y in [-22, -21)
+    pts = jnp.asarray([[[[5.5, 8.5], [5.5, 9.0], [50.0, 0.0]]], [[[20.5, -21.5], [20.5, -21.5], [-1.0, 0.0]]]],
+                      jnp.float32)  # [B=2, K=1, T=3, 2]
+    out = np.asarray(rk.semantic_at_points(pts, jnp.asarray(m), 32.0, substeps=1))  # at the poses only
+    np.testing.assert_allclose(out[0, 0, 0, 6], 1.0, atol=1e-6)  # the pixel centre
+    np.testing.assert_allclose(out[0, 0, 1, 6], 0.5 + 0.5 / 7, atol=1e-6)  # half way to a uniform pixel
+    np.testing.assert_allclose(out[1, 0, 0, 3], 1.0, atol=1e-6)
+    assert out[0, 0, 2].sum() == 0 and out[1, 0, 2].sum() == 0  # beyond the map / behind the ego
+    # with sub-steps, a pose's value is the maximum along the segment that leads to it: the segment
+    # (0, 8.5) -> (11, 8.5) crosses the pedestrian pixel at x = 5.5 (sub-step 2 of 4), its end does not
+    seg = jnp.asarray([[[[0.0, 8.5], [11.0, 8.5]]]], jnp.float32)
+    dense = np.asarray(rk.semantic_at_points(seg, jnp.asarray(m[:1]), 32.0, substeps=4))
+    sparse = np.asarray(rk.semantic_at_points(seg, jnp.asarray(m[:1]), 32.0, substeps=1))
+    np.testing.assert_allclose(dense[0, 0, 1, 6], 1.0, atol=1e-6)
+    assert sparse[0, 0, 1, 6] < 0.2 and dense[0, 0, 0, 6] < 0.2
+    full = np.asarray(rk.semantic_at_points(pts, jnp.asarray(m), 32.0))
+    np.testing.assert_allclose(np.asarray(jax.jit(rk.semantic_at_points, static_argnums=(2, 3))(
+        pts, jnp.asarray(m), 32.0, 4)), full, atol=1e-6)
+    for b in range(2):  # batched = one map at a time
+        np.testing.assert_allclose(np.asarray(rk.semantic_at_points(pts[b:b + 1], jnp.asarray(m[b:b + 1]), 32.0)),
+                                   full[b:b + 1], atol=1e-6)
+
+
+def test_ranker_sees_a_pedestrian_only_with_the_semantic_map(tiny):
+    """A pedestrian is not among the (vehicle-only) agent detections; with ranker.semantic_at_waypoints
+    the ranker learns from the BEV semantic probabilities at its poses that the candidate crossing it
+    collides, and ranks the clear one first on unseen scenes; without them it cannot."""
+    frac = {}
+    for on in (True, False):
+        cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context="perception",
+                                                                   semantic_at_waypoints=on))
+        ranker, params, _, _, _ = _train_ranker(cfg, 200, make_batch=_pedestrian_batch)
+        two, ctx = _through_and_clear(cfg)
+        ctx = dict(ctx, agent_logits=jnp.full_like(ctx["agent_logits"], -8.0),
+                   bev_semantic_logits=_pedestrian_map(cfg, np.asarray(ctx["agent_states"])[:, 0, :2]))
+        nc = np.asarray(jax.jit(ranker.apply)(params, *_ranker_args(two, ctx))["nc"])
+        frac[on] = float(np.mean(nc[:, 1] > nc[:, 0]))
+    assert frac[True] > 0.9 and frac[False] < 0.75, frac
 
 
 def test_selection_prefers_the_clean_candidate():

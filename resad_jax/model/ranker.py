@@ -62,7 +62,7 @@ class Ranker(nn.Module):
 
     @nn.compact
     def __call__(self, candidates, scene_tokens, ego_status, agent_tokens=None, bev_feature=None,
-                 agent_states=None, agent_logits=None):
+                 agent_states=None, agent_logits=None, bev_semantic_logits=None):
         c = self.config
         d, ffn, dt = c.model.d_model, c.ranker.d_ffn, _dtype(c)
         pe = c.model.decoder.pos_embed_dim
@@ -81,6 +81,10 @@ class Ranker(nn.Module):
                 jnp.stack([candidates[..., 1], candidates[..., 0]], -1) / c.data.lidar_range_m)  # [B, K, T, D]
             parts.append(nn.Dense(pe, dtype=dt, name="point_bev_proj")(sampled.astype(dt)).astype(jnp.float32))
             parts.append(agent_distance_features(candidates[..., :2], agent_states, agent_logits))
+            if c.ranker.semantic_at_waypoints:
+                if bev_semantic_logits is None:
+                    raise ValueError("ranker.semantic_at_waypoints needs bev_semantic_logits from the encoder context")
+                parts.append(semantic_at_points(candidates[..., :2], bev_semantic_logits, c.data.lidar_range_m))
             pooled = pool_tokens(bev_feature, c.ranker.bev_tokens_side)
             kv = jnp.concatenate([kv, agent_tokens.astype(dt), pooled.astype(dt)], axis=1)
         e = jnp.concatenate(parts, axis=-1)
@@ -104,6 +108,25 @@ class Ranker(nn.Module):
         h = nn.relu(nn.Dense(ffn, dtype=dt, name="head_imi_fc2")(h))
         out["imi"] = nn.Dense(1, dtype=dt, name="head_imi_fc3")(h)[..., 0].astype(jnp.float32)
         return out
+
+
+def semantic_at_points(points: jax.Array, bev_semantic_logits: jax.Array, lidar_range_m: float,
+                       substeps: int = 4) -> jax.Array:
+    """The BEV semantic head's class probabilities along a candidate, per pose: for each pose of
+    `points` [B, K, T, 2] (ego-frame metres), the maximum over `substeps` points evenly spaced on the
+    segment from the previous pose (the ego origin before the first) up to it, so that an obstacle
+    between two poses 0.5 s apart is not skipped -> [B, K, T, C]; bilinear, zero outside the map. The
+    map [B, H, W, C] follows the target's layout (`data/features.bev_semantic_map`): rows are x in
+    [0, H * px), columns y in [-W * px / 2, W * px / 2), px = 2 * lidar_range_m / W."""
+    _, h, w, _ = bev_semantic_logits.shape
+    px = 2.0 * lidar_range_m / w
+    prev = jnp.concatenate([jnp.zeros_like(points[..., :1, :]), points[..., :-1, :]], axis=-2)
+    frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps  # [S]
+    dense = prev[..., None, :] + (points - prev)[..., None, :] * frac[:, None]  # [B, K, T, S, 2]
+    u = dense[..., 1] / (w * px / 2.0)  # columns: y
+    v = dense[..., 0] / (h * px) * 2.0 - 1.0  # rows: x
+    probs = jax.nn.softmax(bev_semantic_logits.astype(jnp.float32), axis=-1)
+    return jnp.max(jax.vmap(grid_sample)(probs, jnp.stack([u, v], -1)), axis=-2)
 
 
 def pool_tokens(bev_feature: jax.Array, side: int) -> jax.Array:

@@ -146,7 +146,8 @@ class ResAD(nn.Module):
     def rank(self, candidates, context):
         if self.config.ranker.context == "perception":
             return self.ranker(candidates, context["scene_tokens"], context["ego_status"], context["agent_tokens"],
-                               context["bev_feature"], context["agent_states"], context["agent_logits"])
+                               context["bev_feature"], context["agent_states"], context["agent_logits"],
+                               context.get("bev_semantic_logits"))
         return self.ranker(candidates, context["scene_tokens"], context["ego_status"])
 
     def init_all(self, features, prnorm):
