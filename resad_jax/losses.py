@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from resad_jax import geometry as geo
 from resad_jax.assignment import linear_sum_assignment
+from resad_jax.pdm.tables import SCORE_KEY
 
 
 def diffusion_loss(
@@ -187,18 +188,19 @@ def pdms_imitation_targets(scores: jax.Array, temperature: float) -> jax.Array:
     return jax.nn.softmax(scores.astype(jnp.float32) / temperature, axis=-1)
 
 
-def ranker_imitation_targets(config, candidates_xy: jax.Array, gt_xy: jax.Array, scores: Mapping[str, jax.Array],
-                             score_key: str) -> jax.Array:
+def ranker_imitation_targets(config, candidates_xy: jax.Array, gt_xy: jax.Array,
+                             scores: Mapping[str, jax.Array]) -> jax.Array:
     """The "imi" head's target under `config.ranker.imitation_target`: the expert's
-    (:func:`imitation_targets`) or the candidates' own score's (:func:`pdms_imitation_targets` of
-    `scores[score_key]` [B, K], the scorer's PDMS / EPDMS; read only then)."""
+    (:func:`imitation_targets`) or the candidates' own score's (:func:`pdms_imitation_targets` of the
+    scorer's PDMS / EPDMS [B, K] in `scores`, that of `config.scoring.version`; read only then)."""
     r = config.ranker
     if r.imitation_target == "expert":
         return imitation_targets(candidates_xy, gt_xy)
     if r.imitation_target == "pdms":
-        if score_key not in scores:
-            raise KeyError(f"ranker.imitation_target='pdms' needs the scorer's {score_key!r}; it gave {sorted(scores)}")
-        return pdms_imitation_targets(scores[score_key], r.imitation_temperature)
+        key = SCORE_KEY[config.scoring.version]
+        if key not in scores:
+            raise KeyError(f"ranker.imitation_target='pdms' needs the scorer's {key!r}; it gave {sorted(scores)}")
+        return pdms_imitation_targets(scores[key], r.imitation_temperature)
     raise ValueError(f"ranker.imitation_target must be 'expert' or 'pdms', got {r.imitation_target!r}")
 
 

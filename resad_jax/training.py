@@ -173,8 +173,6 @@ def check_stages(config) -> None:
                          f"{config.training.ranker_steps}): the ranker would never be trained and would pick at "
                          "random; set training.ranker_steps, ranker.stage=joint, or ranker.enabled=false")
     t = config.training
-    if not 0.0 <= t.ranker_holdout < 1.0:
-        raise ValueError(f"training.ranker_holdout must be in [0, 1), got {t.ranker_holdout}")
     if t.ranker_holdout > 0 and not (config.ranker.enabled and config.ranker.stage == "second"
                                      and t.ranker_source == "cached"):
         raise ValueError(f"training.ranker_holdout={t.ranker_holdout} holds train logs out for the cached ranker "
@@ -280,7 +278,7 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
         scores = pdm_score.score_candidates(batch["scoring"], cands, config.scoring.version)
         names = ranker_metric_names(config)
         logits = m.rank(variables, cands, context, train=True, key=k_rank)
-        imi = ranker_imitation_targets(config, cands[..., :2], gt[..., :2], scores, SCORE_KEY[config.scoring.version])
+        imi = ranker_imitation_targets(config, cands[..., :2], gt[..., :2], scores)
         terms.update(ranker_loss(logits, imi, {n: jax.lax.stop_gradient(scores[n]) for n in names}))
     w = loss_weights(config)
     total = sum(w[k] * v for k, v in terms.items())
@@ -412,8 +410,7 @@ def make_candidate_program(config, model, num_modes: int, num_steps: int, versio
         scores = pdm_score.score_candidates(scoring, cands, train_version)
         final = scores if version == train_version else pdm_score.score_candidates(scoring, cands, version)
         return {"context": {k: ctx[k] for k in keys}, "candidates": cands,
-                "imitation": ranker_imitation_targets(config, cands[..., :2], trajectory[..., :2], scores,
-                                                      SCORE_KEY[train_version]),
+                "imitation": ranker_imitation_targets(config, cands[..., :2], trajectory[..., :2], scores),
                 "targets": {n: scores[n] for n in names}, "score": final.get(SCORE_KEY[version])}
 
     if len(_CANDIDATE_PROGRAMS) > 4:

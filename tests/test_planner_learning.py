@@ -264,13 +264,14 @@ def test_pdms_imitation_targets_hand_values_and_dispatch(tiny):
     xy = jnp.asarray(np.random.default_rng(0).normal(size=(2, 4, 8, 2)), jnp.float32)
     gt = jnp.zeros((2, 8, 2), jnp.float32)
     scores = {"pdms": jnp.asarray(s, jnp.float32)}
-    np.testing.assert_array_equal(np.asarray(L.ranker_imitation_targets(tiny, xy, gt, {}, "pdms")),
+    np.testing.assert_array_equal(np.asarray(L.ranker_imitation_targets(tiny, xy, gt, {})),
                                   np.asarray(L.imitation_targets(xy, gt)))  # the paper's default
     cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, imitation_target="pdms"))
-    np.testing.assert_array_equal(np.asarray(L.ranker_imitation_targets(cfg, xy, gt, scores, "pdms")),
+    np.testing.assert_array_equal(np.asarray(L.ranker_imitation_targets(cfg, xy, gt, scores)),
                                   np.asarray(got))
     with pytest.raises(KeyError, match="needs the scorer's 'epdms'"):
-        L.ranker_imitation_targets(cfg, xy, gt, scores, "epdms")
+        L.ranker_imitation_targets(dataclasses.replace(cfg, scoring=dataclasses.replace(cfg.scoring, version="v2")),
+                                   xy, gt, scores)
 
 
 def test_semantic_at_points_hand_values_jit_and_batched(tiny):

@@ -54,12 +54,13 @@ def holdout_logs(loader, fraction: float) -> tuple[list, list]:
     tokens = list(loader.tokens)
     if fraction == 0.0:
         return tokens, []
-    logs = sorted({loader.log_of(t) for t in tokens}, key=lambda n: hashlib.sha256(n.encode()).hexdigest())
+    log = {t: loader.log_of(t) for t in tokens}
+    logs = sorted(set(log.values()), key=lambda n: hashlib.sha256(n.encode()).hexdigest())
     if len(logs) < 2:
         raise ValueError(f"training.ranker_holdout={fraction}: the train split has {len(logs)} log(s); holding "
                          "logs out for the ranker needs at least 2 (one for the body, one for the ranker)")
     held = set(logs[:min(max(round(fraction * len(logs)), 1), len(logs) - 1)])
-    return [t for t in tokens if loader.log_of(t) not in held], [t for t in tokens if loader.log_of(t) in held]
+    return [t for t in tokens if log[t] not in held], [t for t in tokens if log[t] in held]
 
 
 class NavsimSource:

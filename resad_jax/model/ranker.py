@@ -118,12 +118,12 @@ def semantic_at_points(points: jax.Array, bev_semantic_logits: jax.Array, lidar_
     between two poses 0.5 s apart is not skipped -> [B, K, T, C]; bilinear, zero outside the map. The
     map [B, H, W, C] follows the target's layout (`data/features.bev_semantic_map`): rows are x in
     [0, H * px), columns y in [-W * px / 2, W * px / 2), px = 2 * lidar_range_m / W."""
-    _, h, w, _ = bev_semantic_logits.shape
+    h, w = bev_semantic_logits.shape[1:3]
     px = 2.0 * lidar_range_m / w
     prev = jnp.concatenate([jnp.zeros_like(points[..., :1, :]), points[..., :-1, :]], axis=-2)
     frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps  # [S]
     dense = prev[..., None, :] + (points - prev)[..., None, :] * frac[:, None]  # [B, K, T, S, 2]
-    u = dense[..., 1] / (w * px / 2.0)  # columns: y
+    u = dense[..., 1] / lidar_range_m  # columns: y (the map is W * px = 2 * lidar_range_m wide)
     v = dense[..., 0] / (h * px) * 2.0 - 1.0  # rows: x
     probs = jax.nn.softmax(bev_semantic_logits.astype(jnp.float32), axis=-1)
     return jnp.max(jax.vmap(grid_sample)(probs, jnp.stack([u, v], -1)), axis=-2)
