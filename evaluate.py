@@ -28,6 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-incomplete", action="store_true")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pick", choices=("ranker", "decoder", "val"), default=None,
+                   help="what picks the plan among the candidates: the ranker or the decoder's per-mode score; "
+                        "'val' scores both on the val split first and uses the better (default: the "
+                        "checkpoint's ranker.pick, set on val by training.choose_pick_on_val)")
     p.add_argument("--no-baselines", action="store_true",
                    help="do not score the baselines (stand still, constant velocity, expert, PDM-Closed) beside it")
     return p
@@ -41,13 +45,14 @@ def main(argv=None) -> int:
                                       k_infer=args.k_infer, num_steps=args.steps, version=args.version,
                                       k_sweep=sweep, render=args.render, batch_size=args.batch_size,
                                       max_scenes=args.max_scenes, allow_incomplete=args.allow_incomplete,
-                                      overwrite=args.overwrite, seed=args.seed, baselines=not args.no_baselines)
-    except (evaluation.IncompleteSplitError, FileExistsError, FileNotFoundError) as err:
+                                      overwrite=args.overwrite, seed=args.seed, baselines=not args.no_baselines,
+                                      pick=args.pick)
+    except (evaluation.IncompleteSplitError, FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"evaluate: {err}", file=sys.stderr)
         return 2
     s = summary
     print(f"{s['score_name']} {s['score']:.4f} on {s['split']} ({s['scenes']} scenes, K_infer {s['k_infer']}, "
-          f"{s['num_steps']} steps, P_m {s['p_m']:.4f}){'' if s['complete'] else '  [INCOMPLETE]'}")
+          f"{s['num_steps']} steps, {s['pick']} pick, P_m {s['p_m']:.4f}){'' if s['complete'] else '  [INCOMPLETE]'}")
     for k, v in s["metrics"].items():
         print(f"  {k:6s} {v:.4f}")
     if "k_sweep" in s:

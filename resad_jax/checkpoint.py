@@ -303,6 +303,21 @@ def _prnorm_target(config):
     return PRNormStats(r_min=z, r_max=z, gamma=float(config.residual.gamma), eps=float(config.residual.eps))
 
 
+def apply_pick(config, meta: Mapping, path="checkpoint"):
+    """`config` with ranker.pick set to the checkpoint meta's "pick" (chosen on val under
+    training.choose_pick_on_val; absent otherwise, and `config` is returned unchanged)."""
+    pick = meta.get("pick")
+    if pick is None:
+        return config
+    if pick not in ("ranker", "decoder") or not config.ranker.enabled:
+        raise ValueError(f"{path}: checkpoint meta 'pick'={pick!r}: expected 'ranker' or 'decoder' with "
+                         f"ranker.enabled (it is {config.ranker.enabled})")
+    if pick != config.ranker.pick:
+        print(f"[checkpoint] {path}: picking with the {pick} (chosen on val, training.choose_pick_on_val)",
+              file=sys.stderr)
+    return config_lib.override(config, "ranker.pick", pick) if pick != config.ranker.pick else config
+
+
 def load_for_inference(path, model_factory=None):
     """(config, variables {"params", "batch_stats"}, prnorm, info) from an export or a training workdir.
 
@@ -330,6 +345,7 @@ def load_for_inference(path, model_factory=None):
             state, _, meta = mgr.restore(target, best=best)
         finally:
             mgr.close()
+        config = apply_pick(config, meta, path)
         info = dict(meta, source="workdir-best" if best else "workdir-latest", path=str(path),
                     code_version=code_version(), config_hash=config_lib.config_hash(config))
         return config, {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm, info
@@ -351,6 +367,7 @@ def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bo
         finally:
             mgr.close()
         variables, prnorm = {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm
+        config = apply_pick(config_lib.from_json((workdir / "config.json").read_text()), info, workdir)
     return export(out, config, variables["params"], variables["batch_stats"], prnorm, step=int(info.get("step", 0)),
                   score=info.get("score"), extra={"source": str(workdir)}, overwrite=overwrite)
 

@@ -192,6 +192,12 @@ class RankerConfig:
     # each other by the metric the pick is judged on (TRAINING.md, "A listwise PDMS target").
     imitation_target: Literal["expert", "pdms"] = "expert"
     imitation_temperature: float = 0.1
+    # What picks the plan among the K candidates when the ranker is enabled: "ranker" = the argmax of the
+    # ranker's selection score (the paper); "decoder" = the argmax of the diffusion decoder's per-mode
+    # score (M0's pick; the ranker is still trained and its logits still reported). With
+    # training.choose_pick_on_val the validation after the ranker stage sets it (TRAINING.md, "Choosing
+    # the pick on val").
+    pick: Literal["ranker", "decoder"] = "ranker"
     # Selection: sum_m w_m log sigmoid(s_m) + w_imi log softmax(imi).
     weight_imitation: float = 1.0
     weight_nc: float = 1.0
@@ -260,6 +266,11 @@ class TrainingConfig:
     # the body has not seen").
     ranker_holdout: float = 0.0
     eval_max_scenes: int = 0  # validation uses the first N scenes of data.val_split (0 = all)
+    # Validations of the final (ranker) stage score both picks (ranker.pick "ranker" and "decoder") on the
+    # same val candidates; the checkpoint's validation score is the better one and its meta records that
+    # pick ("pick"), which `checkpoint.load_for_inference` applies (export, evaluate). A ranker that picks
+    # below the decoder's own score on val is then not what the export uses. Needs ranker.enabled.
+    choose_pick_on_val: bool = False
     mesh_model_axis: int = 1  # >1 shards params over a 'model' axis
 
 

@@ -3,8 +3,9 @@
 `evaluate.py` (the command line) calls :func:`evaluate`; the training loop's periodic validation
 (`resad_jax.experiment`) calls :func:`validate`. Checkpoints are read by
 `resad_jax.checkpoint.load_for_inference`; the model comes from `resad_jax.model.factory.default_model`
-and the candidates are scored by `resad_jax.pdm.score.score_candidates`. This module imports neither
-`training` nor `experiment` and parses no arguments; old names that moved are still importable from
+and the candidates are scored by `resad_jax.pdm.score.score_candidates`. The validation summary
+(both picks) is `resad_jax.model.ranker.summarize_picks`; this module imports neither `training` nor
+`experiment` and parses no arguments; old names that moved are still importable from
 here for one release, with a DeprecationWarning (`__getattr__` at the end).
 
 Per batch one jitted program encodes, samples K candidates (DDIM), ranks them, and scores *all* K
@@ -39,13 +40,13 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import multihost_utils
 
 from resad_jax import baselines as B
 from resad_jax import checkpoint as ckpt_lib
 from resad_jax import compile_cache
 from resad_jax import config as config_lib
 from resad_jax.model.factory import default_model
+from resad_jax.model import ranker as ranker_lib
 from resad_jax import viz
 from resad_jax.data import source as source_lib
 from resad_jax.pdm import score as pdm_score
@@ -71,6 +72,11 @@ def make_plan_and_score(config, model, num_modes: int, num_steps: int, version: 
         out = model.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
         scores = pdm_score.score_candidates(scoring, out["candidates"], version)
         keep = {k: out[k] for k in ("trajectory", "index", "scores", "candidates", "references") if k in out}
+        # Both selections, whichever picks (`ranker_lib.summarize_picks` compares them on val).
+        if "mode_logits" in out:
+            keep["select_decoder"] = out["mode_logits"]
+        if out.get("logits") and hasattr(model, "selection"):
+            keep["select_ranker"] = model.selection(out["logits"])
         return keep, scores
 
     return jax.jit(fn)
@@ -86,12 +92,13 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
     """Plans and scores every scene of (this process's share of) `split`.
 
     Returns dict(tokens [S], picked {metric: [S]}, cand_score [S, K] (PDMS/EPDMS of every
-    candidate), sel_score [S, K] (ranker selection scores), kept (first `keep_candidates` scenes'
+    candidate), sel_score [S, K] (the selection scores that picked), selections {"ranker", "decoder":
+    [S, K]} (each selection the model gives, whichever picked), kept (first `keep_candidates` scenes'
     candidates / references / scores / index / ground truth / scoring scene), failed [tokens]).
     """
     fn = make_plan_and_score(config, model, num_modes, num_steps, version)
     key = jax.random.PRNGKey(seed)
-    tokens, picked, cand, sel, kept, failed = [], {}, [], [], [], []
+    tokens, picked, cand, sel, kept, failed, selections = [], {}, [], [], [], [], {}
     score_key = SCORE_KEY[version]
     t0 = time.perf_counter()
     for bi, (batch, toks, mask) in enumerate(data.eval_batches(split, batch_size, max_scenes, process_index,
@@ -109,6 +116,9 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
                 picked.setdefault(k, []).append(np.asarray(v)[i].astype(np.float64))
             cand.append(np.asarray(sc[score_key][i], np.float64))
             sel.append(np.asarray(out["scores"][i], np.float64))
+            for name in ("ranker", "decoder"):
+                if f"select_{name}" in out:
+                    selections.setdefault(name, []).append(np.asarray(out[f"select_{name}"][i], np.float64))
             if len(kept) < keep_candidates:
                 kept.append({"token": tok, "candidates": out["candidates"][i], "references": out.get("references")[i]
                              if "references" in out else None, "scores": out["scores"][i], "index": int(idx[i]),
@@ -122,7 +132,8 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
     cand_all = {k: np.asarray(v) for k, v in picked.items()}  # [S, K] per metric
     sel = np.asarray(sel)
     return {"tokens": tokens, "picked": pick_metrics(cand_all, sel, sel.shape[1] if sel.size else 1),
-            "cand_all": cand_all, "cand_score": np.asarray(cand), "sel_score": sel, "kept": kept, "failed": failed}
+            "cand_all": cand_all, "cand_score": np.asarray(cand), "sel_score": sel, "kept": kept, "failed": failed,
+            "selections": {k: np.asarray(v) for k, v in selections.items()}}
 
 
 def pick_metrics(cand_all: dict, sel_score: np.ndarray, k: int) -> dict:
@@ -148,20 +159,18 @@ def k_sweep_table(cand_score: np.ndarray, sel_score: np.ndarray, ks) -> list[dic
 
 
 def validate(config, variables, prnorm, data, model=None) -> dict:
-    """Mean validation score on data.val_split (training.eval_max_scenes scenes, 0 = all), all processes."""
+    """Mean validation score on data.val_split (training.eval_max_scenes scenes, 0 = all), all processes:
+    `ranker_lib.summarize_picks` (score and pick, p_m, scenes, score_ranker / score_decoder)."""
     model = model or default_model(config)
     e = config.evaluation
     res = run_split(config, variables, prnorm, data, config.data.val_split, model=model, num_modes=e.k_infer,
                     num_steps=e.num_steps, version=e.version, batch_size=e.batch_size,
                     max_scenes=config.training.eval_max_scenes, seed=config.training.seed)
-    key = SCORE_KEY[e.version]
-    vals = res["picked"].get(key, np.zeros((0,)))
-    total = np.array([np.nansum(vals), np.sum(np.isfinite(vals)), np.nansum(res["cand_score"])
-                      if res["cand_score"].size else 0.0, np.sum(np.isfinite(res["cand_score"]))], np.float64)
-    if jax.process_count() > 1:
-        total = np.asarray(multihost_utils.process_allgather(total)).sum(0)
-    n = max(total[1], 1.0)
-    return {"score": float(total[0] / n), "p_m": float(total[2] / max(total[3], 1.0)), "scenes": int(total[1])}
+    selections = dict(res["selections"])
+    selections.setdefault(ranker_lib.configured_pick(config), res["sel_score"])
+    score = res["cand_score"] if res["cand_score"].size else np.zeros((0, 1))
+    return ranker_lib.summarize_picks(config, score,
+                                      {k: np.reshape(v, score.shape) for k, v in selections.items()})
 
 
 # --------------------------------------------------------------------------
@@ -178,8 +187,13 @@ def _guard(path: Path, overwrite: bool):
 def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_steps=None, version=None,
              k_sweep=None, render: int = 0, batch_size=None, max_scenes: int = 0, allow_incomplete: bool = False,
              overwrite: bool = False, seed: int = 0, model_factory=None, data=None, progress: bool = True,
-             baselines: bool = True) -> dict:
+             baselines: bool = True, pick: str | None = None) -> dict:
     """Evaluates a checkpoint (export or workdir) on a split; writes the files listed in the module docstring.
+
+    pick: "ranker" or "decoder" overrides the checkpoint's ranker.pick (what picks the plan among the
+    candidates; default: the checkpoint's, which training.choose_pick_on_val sets on val); "val" scores
+    both picks on data.val_split first (`validate`'s draws) and evaluates `split` with the better one
+    (summary["pick_on_val"] holds both val scores), for a checkpoint trained without the option.
 
     baselines: also score the non-learned baselines (`resad_jax.baselines`) on the same scenes, with
     the same scorer (computed once per split and cached beside the dataset); in summary["baselines"].
@@ -189,6 +203,23 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     config, variables, prnorm, info = ckpt_lib.load_for_inference(checkpoint, model_factory)
     if data_root:
         config = config_lib.override(config, "data.data_root", str(data_root))
+    pick_on_val = None
+    if pick is not None:
+        if pick not in ("ranker", "decoder", "val") or not config.ranker.enabled:
+            raise ValueError(f"pick={pick!r}: expected 'ranker', 'decoder' or 'val', for a model with "
+                             f"ranker.enabled (it is {config.ranker.enabled})")
+        if pick == "val":
+            chooser = config_lib.override(config, "training.choose_pick_on_val", True)
+            if progress:
+                print(f"[evaluate] scoring both picks on {config.data.val_split} to choose one", file=sys.stderr)
+            val_data = data if data is not None else source_lib.NavsimSource(
+                chooser, reference_versions=(chooser.evaluation.version,))
+            pick_on_val = validate(chooser, variables, prnorm, val_data, model=(model_factory or default_model)(chooser))
+            pick = pick_on_val["pick"]
+            if progress:
+                print(f"[evaluate] {config.data.val_split}: ranker pick {pick_on_val['score_ranker']:.4f}, decoder "
+                      f"pick {pick_on_val['score_decoder']:.4f} -> {pick}", file=sys.stderr)
+        config = config_lib.override(config, "ranker.pick", pick)
     e = config.evaluation
     split = split or config.data.test_split
     version = version or e.version
@@ -244,10 +275,13 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         "metrics": {k: v for k, v in avg.items() if k not in ("token", "score")},
         "p_m": float(pm["mean"]), "scenes": len(res["tokens"]), "failed": len(res["failed"]),
         "split_scenes": n_split, "complete": bool(complete), "k_infer": k_infer, "num_steps": num_steps,
-        "config_name": config.name, "config_hash": chash, "checkpoint": str(checkpoint),
+        "pick": ranker_lib.configured_pick(config), "config_name": config.name, "config_hash": chash,
+        "checkpoint": str(checkpoint),
         "checkpoint_step": info.get("step"), "code_version": info.get("code_version", ckpt_lib.code_version()),
         "seconds": round(time.perf_counter() - t0, 2),
     }
+    if pick_on_val is not None:
+        summary["pick_on_val"] = pick_on_val
     if sweep:
         table = k_sweep_table(cand, sel, sweep)
         lines = ["k_infer,score,p_m,oracle"] + [f"{r['k']},{r['score']:.6f},{r['p_m']:.6f},{r['oracle']:.6f}"

@@ -267,6 +267,8 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                         last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
                 val_rec = {"step": step, "stage": stage,
                            **{f"val_{k}": v for k, v in last_val.items() if isinstance(v, (int, float))}}
+                if isinstance(last_val.get("pick"), str):
+                    val_rec["val_pick"] = last_val["pick"]
                 if compiled.seconds > 0.5:
                     val_rec.update(_report_compile("validation", compiled.seconds, compile_dir))
                 score = last_val.get("score")
@@ -277,7 +279,10 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                 # Only the final stage's validations compete for "best": a score taken before the ranker
                 # stage would otherwise let a model with an untrained ranker be exported.
                 best_score = score if stage == plan.final_stage else None
-                ckpt.save(step, state, it.get_state(), meta_for(step), score=best_score)
+                meta = meta_for(step)
+                if t.choose_pick_on_val and eval_now and isinstance(last_val.get("pick"), str):
+                    meta["pick"] = last_val["pick"]  # what load_for_inference picks with (ranker.pick)
+                ckpt.save(step, state, it.get_state(), meta, score=best_score)
             if stop:
                 break
         flush_pending()

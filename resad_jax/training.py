@@ -58,7 +58,7 @@ from resad_jax import state as state_lib
 from resad_jax.losses import (agent_loss, bev_semantic_loss, diffusion_loss, imitation_targets,  # noqa: F401
                               ranker_imitation_targets, ranker_loss)
 from resad_jax.model import resad as model_resad
-from resad_jax.model.ranker import ranker_metrics, selection_score
+from resad_jax.model.ranker import ranker_metrics, selection_score, summarize_picks
 from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.tables import SCORE_KEY
 
@@ -406,12 +406,16 @@ def make_candidate_program(config, model, num_modes: int, num_steps: int, versio
 
     def fn(variables, features, trajectory, scoring, prnorm, key):
         ctx, _ = model.encode(variables, features, train=False, key=None)
-        cands = model.sample(variables, ctx, features["ego_status"], key, num_modes, num_steps, prnorm)["candidates"]
+        sample = model.sample(variables, ctx, features["ego_status"], key, num_modes, num_steps, prnorm)
+        cands = sample["candidates"]
         scores = pdm_score.score_candidates(scoring, cands, train_version)
         final = scores if version == train_version else pdm_score.score_candidates(scoring, cands, version)
-        return {"context": {k: ctx[k] for k in keys}, "candidates": cands,
-                "imitation": ranker_imitation_targets(config, cands[..., :2], trajectory[..., :2], scores),
-                "targets": {n: scores[n] for n in names}, "score": final.get(SCORE_KEY[version])}
+        out = {"context": {k: ctx[k] for k in keys}, "candidates": cands,
+               "imitation": ranker_imitation_targets(config, cands[..., :2], trajectory[..., :2], scores),
+               "targets": {n: scores[n] for n in names}, "score": final.get(SCORE_KEY[version])}
+        if "mode_logits" in sample:
+            out["mode_logits"] = sample["mode_logits"]
+        return out
 
     if len(_CANDIDATE_PROGRAMS) > 4:
         _CANDIDATE_PROGRAMS.clear()
@@ -423,7 +427,8 @@ def build_validation_cache(config, variables, prnorm, data, model) -> dict:
     """Candidates, context and scores of the validation scenes (this process's share) drawn exactly as
     `evaluation.validate` draws them (same keys, K_infer, DDIM steps, metric version), for validations
     of the ranker stage, where only the ranker changes: {"context", "candidates", "score" [S, K],
-    "targets" {metric: [S, K]} (the ranker's sub-metric targets, `scoring.version`)}."""
+    "targets" {metric: [S, K]} (the ranker's sub-metric targets, `scoring.version`), "mode_logits" [S, K]
+    (the decoder's per-mode score, when the model gives one)}."""
     e = config.evaluation
     fn = make_candidate_program(config, model, e.k_infer, e.num_steps, e.version)
     key = jax.random.PRNGKey(config.training.seed)
@@ -433,35 +438,27 @@ def build_validation_cache(config, variables, prnorm, data, model) -> dict:
         feats = {k: jnp.asarray(batch[k]) for k in FEATURE_KEYS}
         out = fn(variables, feats, jnp.asarray(batch["trajectory"]), batch["scoring"], prnorm, jax.random.fold_in(key, bi))
         keep = np.asarray(mask, bool)
-        out = jax.device_get({k: out[k] for k in ("context", "candidates", "score", "targets")})
+        out = jax.device_get({k: out[k] for k in ("context", "candidates", "score", "targets", "mode_logits")
+                              if k in out})
         parts.append(jax.tree.map(lambda x: np.asarray(x)[keep], out))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
 
 def validate_from_cache(config, variables, cache: dict, model) -> dict:
-    """`evaluation.validate`'s summary (score of the pick, P_m, scenes) from a `build_validation_cache`:
-    the ranker ranks the cached candidates, the pick's score is read from the cached scores."""
-    if len(cache["candidates"]) == 0:
-        local = np.zeros(4)
-    else:
+    """`evaluation.validate`'s summary (`summarize_picks`) from a `build_validation_cache`: the ranker ranks
+    the cached candidates, each pick's score is read from the cached scores (the decoder's pick from the
+    cached per-mode scores)."""
+    selections = {}
+    if len(cache["candidates"]) and config.ranker.enabled:
         logits = model.rank(variables, jnp.asarray(cache["candidates"]), jax.tree.map(jnp.asarray, cache["context"]),
                             train=False, key=None)
         select = getattr(model, "selection", None)
-        if select is None:
-            sel = selection_score(logits, config)
-        else:
-            sel = select(logits)
-        idx = np.argmax(np.asarray(sel), axis=-1)
-        score = np.asarray(cache["score"], np.float64)
-        pick = score[np.arange(len(idx)), idx]
-        local = np.array([np.nansum(pick), np.sum(np.isfinite(pick)), np.nansum(score), np.sum(np.isfinite(score))])
-    total = local
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        total = np.asarray(multihost_utils.process_allgather(local)).sum(0)
-    return {"score": float(total[0] / max(total[1], 1.0)), "p_m": float(total[2] / max(total[3], 1.0)),
-            "scenes": int(total[1])}
+        selections["ranker"] = np.asarray(selection_score(logits, config) if select is None else select(logits))
+    elif config.ranker.enabled:
+        selections["ranker"] = np.zeros(np.shape(cache["score"]))
+    if "mode_logits" in cache:
+        selections["decoder"] = np.asarray(cache["mode_logits"])
+    return summarize_picks(config, cache["score"], selections)
 
 
 def _flatten_cache(tree: dict, prefix: str = "") -> dict:

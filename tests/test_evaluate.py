@@ -82,3 +82,35 @@ def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
         evaluation.evaluate(export, out, model_factory=FakeModel, data=data, progress=False)
     with pytest.raises(evaluation.IncompleteSplitError, match="allow-incomplete"):
         evaluation.evaluate(export, tmp_path / "e2", max_scenes=1, model_factory=FakeModel, data=data, progress=False)
+
+
+def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, monkeypatch):
+    """`evaluate(pick="val")` (evaluate.py --pick val) scores the ranker's and the decoder's pick on the val
+    split and evaluates with the better; here val is the test split, so its score is the larger of the two."""
+    import dataclasses
+
+    from resad_jax import evaluation
+    from resad_jax.data.source import NavsimSource
+
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
+    fake_references(monkeypatch)
+    monkeypatch.setattr(experiment.T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    config = tiny_config(max_steps=1, ranker_steps=2, ranker_source="cached", ranker_draws=1, checkpoint_every_steps=3)
+    config = dataclasses.replace(config, data=dataclasses.replace(
+        config.data, data_root=str(toy_root), batch_size=2, train_split="train", val_split="test", test_split="test"),
+        evaluation=dataclasses.replace(config.evaluation, batch_size=3, k_infer=4),
+        ranker=dataclasses.replace(config.ranker, enabled=True))
+    data = NavsimSource(config)
+    experiment.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False)
+    kw = dict(model_factory=FakeModel, data=data, progress=False, baselines=False)
+    by = {p: evaluation.evaluate(tmp_path / "run", tmp_path / p, pick=p, **kw) for p in ("ranker", "decoder")}
+    assert by["ranker"]["pick"] == "ranker" and by["decoder"]["pick"] == "decoder"
+    assert by["ranker"]["score"] != pytest.approx(by["decoder"]["score"])  # the two picks differ here
+    chosen = evaluation.evaluate(tmp_path / "run", tmp_path / "val", pick="val", **kw)
+    val = chosen["pick_on_val"]
+    assert val["score_ranker"] == pytest.approx(by["ranker"]["score"], abs=1e-5)
+    assert val["score_decoder"] == pytest.approx(by["decoder"]["score"], abs=1e-5)
+    best = max(("ranker", "decoder"), key=lambda p: by[p]["score"])
+    assert chosen["pick"] == best and chosen["score"] == pytest.approx(by[best]["score"], abs=1e-6)
+    with pytest.raises(ValueError, match="pick='oracle'"):
+        evaluation.evaluate(tmp_path / "run", tmp_path / "bad", pick="oracle", **kw)

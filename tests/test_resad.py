@@ -243,3 +243,23 @@ def test_train_forward_shapes(tiny):
     assert jax.tree.structure(updates["batch_stats"]) == jax.tree.structure(v["batch_stats"])
     ctx, upd = jax.eval_shape(lambda vv: resad.encode(vv, feats, train=True, key=jax.random.key(2)), v)
     assert ctx["ego_token"].shape == (b, 1, tiny.model.d_model) and "batch_stats" in upd
+
+
+def test_ranker_pick_decoder_picks_by_the_decoder_score_and_still_ranks(tiny, heads):
+    """ranker.pick="decoder": the same candidates, picked by the decoder's per-mode score (M0's pick),
+    while the ranker's logits are still computed; the default picks by the ranker's selection."""
+    v0, ctx = heads
+    key = jax.random.key(4)
+    by_ranker = resad.plan_from_context(v0, ctx, key, num_modes=6)
+    c = _replace(tiny, ranker=dict(pick="decoder"))
+    by_decoder = resad.plan_from_context(resad.bind(c, v0["params"], v0.get("batch_stats")), ctx, key, num_modes=6)
+    np.testing.assert_array_equal(np.asarray(by_decoder["candidates"]), np.asarray(by_ranker["candidates"]))
+    np.testing.assert_array_equal(np.asarray(by_decoder["scores"]), np.asarray(by_decoder["mode_logits"]))
+    np.testing.assert_array_equal(np.asarray(by_decoder["index"]), np.argmax(np.asarray(by_ranker["mode_logits"]), -1))
+    np.testing.assert_allclose(np.asarray(by_ranker["scores"]),
+                               np.asarray(resad.selection_score(by_ranker["logits"], tiny)), rtol=1e-6)
+    assert set(by_decoder["logits"]) == set(by_ranker["logits"]) and by_decoder["logits"]
+    assert not np.allclose(np.asarray(by_ranker["scores"]), np.asarray(by_ranker["mode_logits"]))
+    traj = np.take_along_axis(np.asarray(by_decoder["candidates"]),
+                              np.asarray(by_decoder["index"])[:, None, None, None], 1)[:, 0]
+    np.testing.assert_array_equal(np.asarray(by_decoder["trajectory"]), traj)

@@ -22,7 +22,7 @@ from resad_jax.pdm import score as pdm_score
 from resad_jax.residual import PRNormStats
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import FakeData, FakeModel, random_batch, tiny_config, fake_references  # noqa: E402
+from train_helpers import METRICS, FakeData, FakeModel, random_batch, tiny_config, fake_references  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -235,6 +235,11 @@ def test_validation_from_the_cache_equals_validate(monkeypatch):
     got = T.validate_from_cache(config, variables, cache, model)
     assert got["scenes"] == want["scenes"] == 16
     np.testing.assert_allclose([got["score"], got["p_m"]], [want["score"], want["p_m"]], rtol=1e-5)
+    # Both picks, from the same candidates (the decoder's from the cached per-mode scores).
+    assert got["pick"] == want["pick"] == "ranker" and cache["mode_logits"].shape == (16, 4)
+    np.testing.assert_allclose([got["score_ranker"], got["score_decoder"]],
+                               [want["score_ranker"], want["score_decoder"]], rtol=1e-5)
+    assert got["score_decoder"] != pytest.approx(got["score_ranker"])
     assert got["score"] != pytest.approx(got["p_m"])  # the pick is not the mean (the check can tell them apart)
 
 
@@ -410,3 +415,75 @@ def test_ranker_cache_stores_the_pdms_imitation_target(monkeypatch):
     d2 = ((caches["expert"]["candidates"][..., :2] - rows[:, None, :, :2]) ** 2).sum((-1, -2))
     want = np.exp(-(d2 - d2.min(-1, keepdims=True)))
     np.testing.assert_allclose(caches["expert"]["imitation"], want / want.sum(-1, keepdims=True), rtol=1e-4, atol=1e-6)
+
+
+def test_summarize_picks_reads_each_pick_and_chooses_the_better_on_val_only_when_asked():
+    """Hand values: the ranker's argmax takes 0.2 and 0.8 (mean 0.5), the decoder's 0.9 and 0.8 (0.85)."""
+    score = np.array([[0.2, 0.9], [0.8, 0.1]])
+    sel = {"ranker": np.array([[1.0, 0.0], [1.0, 0.0]]), "decoder": np.array([[0.0, 1.0], [3.0, 2.0]])}
+    config = tiny_config()
+    config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
+    out = T.summarize_picks(config, score, sel)
+    assert out["pick"] == "ranker" and out["score"] == pytest.approx(0.5) and out["scenes"] == 2
+    assert out["score_decoder"] == pytest.approx(0.85) and out["p_m"] == pytest.approx(0.5)
+    chooser = dataclasses.replace(config, training=dataclasses.replace(config.training, choose_pick_on_val=True))
+    out = T.summarize_picks(chooser, score, sel)
+    assert out["pick"] == "decoder" and out["score"] == pytest.approx(0.85)
+    # A tie keeps the configured pick; a pick that is missing is an error, not a silent fallback.
+    tie = {"ranker": sel["decoder"], "decoder": sel["decoder"]}
+    assert T.summarize_picks(chooser, score, tie)["pick"] == "ranker"
+    with pytest.raises(ValueError, match="no 'ranker' selection"):
+        T.summarize_picks(config, score, {"decoder": sel["decoder"]})
+    off = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=False))
+    assert T.summarize_picks(off, score, {"decoder": sel["decoder"]})["score"] == pytest.approx(0.85)
+
+
+@pytest.mark.parametrize("choose", [False, True])
+def test_choose_pick_on_val_records_the_best_validations_pick_and_inference_applies_it(tmp_path, monkeypatch,
+                                                                                       choose):
+    """training.choose_pick_on_val: the pick of the best validation goes into the checkpoint meta and
+    `load_for_inference` / the export pick with it; without the option nothing is recorded."""
+    from resad_jax import checkpoint as ckpt_lib
+    from resad_jax import config as config_lib
+
+    config = tiny_config(max_steps=1, ranker_steps=3, ranker_source="cached", ranker_draws=1, eval_every_steps=1,
+                         checkpoint_every_steps=1, choose_pick_on_val=choose)
+    config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
+    monkeypatch.setattr(pdm_score, "score_candidates",
+                        lambda scoring, cands, version: {m: jnp.ones(cands.shape[:2]) for m in METRICS})
+    fake_references(monkeypatch)
+    monkeypatch.setattr(T, "ranker_metric_names", lambda c: METRICS)
+    answers = iter([(0.9, "decoder"), (0.4, "ranker"), (0.6, "decoder"), (0.5, "ranker")])  # steps 1..4
+
+    def validate_fn(config, variables, prnorm, data):
+        score, pick = next(answers)
+        return {"score": score, "p_m": 0.3, "pick": pick}
+
+    w = tmp_path / "w"
+    experiment.train_and_evaluate(config, w, model=FakeModel(config), data=FakeData(config, num_batches=1),
+                                  progress=False, validate_fn=validate_fn)
+    recs = [json.loads(x) for x in (w / "metrics.jsonl").read_text().splitlines()]
+    assert [r["val_pick"] for r in recs if "val_pick" in r] == ["decoder", "ranker", "decoder", "ranker"]
+    cfg, _, _, info = ckpt_lib.load_for_inference(w, model_factory=FakeModel)
+    # Step 1 (0.9) is the diffusion stage's and does not compete; step 3 (0.6) is the best.
+    assert info["step"] == 3 and info["score"] == pytest.approx(0.6)
+    assert cfg.ranker.pick == ("decoder" if choose else "ranker") and ("pick" in info) == choose
+    ckpt_lib.export_from_workdir(w, tmp_path / "latest", best=False, model_factory=FakeModel)
+    latest = config_lib.from_json((tmp_path / "latest" / "config.json").read_text())
+    assert latest.ranker.pick == "ranker"  # the latest checkpoint's own validation picked the ranker
+    ckpt_lib.export_from_workdir(w, tmp_path / "best", model_factory=FakeModel)
+    best = config_lib.from_json((tmp_path / "best" / "config.json").read_text())
+    assert best.ranker.pick == cfg.ranker.pick
+
+
+def test_apply_pick_refuses_a_pick_it_cannot_honour():
+    from resad_jax import checkpoint as ckpt_lib
+
+    config = tiny_config()
+    assert ckpt_lib.apply_pick(config, {}) is config
+    with pytest.raises(ValueError, match="meta 'pick'='decoder'.*ranker.enabled"):
+        ckpt_lib.apply_pick(config, {"pick": "decoder"}, "w")
+    on = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
+    with pytest.raises(ValueError, match="expected 'ranker' or 'decoder'"):
+        ckpt_lib.apply_pick(on, {"pick": "oracle"}, "w")
+    assert ckpt_lib.apply_pick(on, {"pick": "decoder"}).ranker.pick == "decoder"

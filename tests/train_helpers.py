@@ -120,7 +120,9 @@ class FakeModel:
         xy = refs + res
         head = self.denoise(variables, x0, jnp.zeros((b, num_modes), jnp.int32), refs, context, prnorm=prnorm,
                             train=False, key=None)["heading"]
-        return {"candidates": jnp.concatenate([xy, head[..., None]], -1), "references": refs, "residuals": res}
+        # A per-mode score (the decoder's, as ResAD's mode_logits): prefers a 20 m long candidate.
+        return {"candidates": jnp.concatenate([xy, head[..., None]], -1), "references": refs, "residuals": res,
+                "mode_logits": -jnp.abs(xy[..., -1, 0] - 20.0)}
 
     def rank(self, variables, candidates, context, *, train, key):
         p = variables["params"]["ranker"]
@@ -144,7 +146,7 @@ class FakeModel:
         scores = logits["imi"]
         idx = jnp.argmax(scores, -1)
         traj = jnp.take_along_axis(s["candidates"], idx[:, None, None, None], 1)[:, 0]
-        return dict(s, trajectory=traj, scores=scores, index=idx)
+        return dict(s, trajectory=traj, scores=scores, index=idx, logits=logits)
 
     def __init__(self, config):
         self._config = config

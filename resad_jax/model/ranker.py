@@ -18,16 +18,20 @@ queries and the pooled BEV feature map to the keys, and to each pose of the cand
 feature map sampled at the pose and the distance to the nearest predicted agent (see `Ranker`).
 
 Selection (`selection_score`): sum_m w_m log sigmoid(s_m) + w_imi log softmax_K(s_imi), weights from
-`config.ranker.weight_*` (RESAD_DECISIONS.md).
+`config.ranker.weight_*` (RESAD_DECISIONS.md). What picks the plan (`ranker.pick`): this selection or
+the decoder's per-mode score; `summarize_picks` scores both on a validation split, and under
+`training.choose_pick_on_val` keeps the better one (TRAINING.md, "Choosing the pick on val").
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+import numpy as np
+from jax.experimental import multihost_utils
 
 from resad_jax.model.decoder import LN_EPS, _dtype, grid_sample, sine_position_embedding
 
@@ -172,3 +176,41 @@ def selection_score(logits: dict, config) -> jax.Array:
             raise KeyError(f"ranker logits have no {m!r} (have {sorted(logits)}); metrics_version={r.metrics_version}")
         score = score + getattr(r, f"weight_{m}") * jax.nn.log_sigmoid(logits[m])
     return score
+
+
+def configured_pick(config) -> str:
+    """The selection that picks the plan under `config`: "ranker" or "decoder" (the decoder's per-mode
+    score; always when the ranker is off)."""
+    return config.ranker.pick if config.ranker.enabled else "decoder"
+
+
+def summarize_picks(config, score, selections: Mapping[str, Any]) -> dict:
+    """The validation summary from the candidates' scores [S, K] and the selection score [S, K] of each
+    pick in `selections` ("ranker", "decoder"): `score_<pick>` (mean score of that pick's argmax) for
+    each, `p_m` (mean over all candidates), `scenes`, and `score` / `pick`: the configured pick's
+    (`configured_pick`), or under training.choose_pick_on_val the better one on these scenes (the
+    configured pick on a tie). Sums over all processes (host numpy, not jitted)."""
+    score = np.asarray(score, np.float64)
+    names = sorted(selections)
+    local = [np.nansum(score), np.sum(np.isfinite(score))]
+    for name in names:
+        if score.size:
+            pick = score[np.arange(len(score)), np.argmax(np.asarray(selections[name]), axis=-1)]
+            local += [np.nansum(pick), np.sum(np.isfinite(pick))]
+        else:
+            local += [0.0, 0.0]
+    total = np.asarray(local, np.float64)
+    if jax.process_count() > 1:
+        total = np.asarray(multihost_utils.process_allgather(total)).sum(0)
+    out = {"p_m": float(total[0] / max(total[1], 1.0))}
+    counts = {}
+    for i, name in enumerate(names):
+        out[f"score_{name}"] = float(total[2 + 2 * i] / max(total[3 + 2 * i], 1.0))
+        counts[name] = int(total[3 + 2 * i])
+    chosen = configured_pick(config)
+    if config.training.choose_pick_on_val and len(names) > 1:
+        chosen = max(names, key=lambda n: (out[f"score_{n}"], n == chosen))
+    if chosen not in names:
+        raise ValueError(f"no '{chosen}' selection among the validation's selections {names}")
+    out.update(score=out[f"score_{chosen}"], pick=chosen, scenes=counts[chosen])
+    return out

@@ -402,7 +402,7 @@ def _plan_from_context(variables, context, key, noise, prnorm, num_modes, num_st
     out = _sample_from_context(variables, context, key, num_modes, num_steps, noise, prnorm)
     if c.ranker.enabled:
         logits = _rank_impl(variables, out["candidates"], context)
-        scores = selection_score(logits, c)
+        scores = selection_score(logits, c) if c.ranker.pick == "ranker" else out["mode_logits"]
     else:
         logits = {}
         scores = out["mode_logits"]
@@ -557,7 +557,7 @@ def plan(variables, features, key, num_modes: int | None = None, num_steps: int 
     """Encode, sample K candidates, score them and pick one (one compiled program).
 
     Returns: trajectory [B, T, 3] (the pick), index [B], scores [B, K] (ranker selection score, or the
-    decoder's mode logit when the ranker is off), logits {metric: [B, K]} (empty without ranker),
+    decoder's mode logit when the ranker is off or ranker.pick="decoder"), logits {metric: [B, K]} (empty without ranker),
     candidates [B, K, T, 3], references [B, K, T, 2], residuals [B, K, T, 2], mode_logits [B, K].
     """
     variables = _bound(variables, config)
