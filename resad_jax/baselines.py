@@ -22,7 +22,7 @@ blind baseline (NAVSIM's ego-status MLP) is a config, `configs/ego_status_mlp.py
 `split_baselines(data_root, split, config)` scores a whole split and caches the per-scene rows in
 `<data_root>/baselines_cache/<split>_<key>.json` (key: the split's log files' names, sizes and
 mtimes, the scoring config and the scorer version), so evaluate.py prints them beside any model's
-score at no cost after the first time.
+score at no cost after the first time. The command line is `python -m resad_jax.benchmarks.baselines`.
 """
 
 from __future__ import annotations
@@ -274,32 +274,6 @@ def bootstrap_mean_ci(values, n_boot: int = 2000, seed: int = 0, groups=None, al
     return float(v.mean()), float(lo), float(hi)
 
 
-def main(argv=None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m resad_jax.baselines", description="Score the baselines on a split.")
-    p.add_argument("--data-root", required=True)
-    p.add_argument("--split", default="test")
-    p.add_argument("--config", default="configs/resad_tiny.py", help="for the scoring config and scene filter")
-    p.add_argument("--version", choices=("v1", "v2"), default="v1")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--no-cache", action="store_true")
-    p.add_argument("--cache-dir", default=None, help="default: <data-root>/baselines_cache")
-    p.add_argument("--bootstrap", action="store_true",
-                   help="print 95 %% bootstrap intervals (scenes and whole logs) of each mean and of paired differences")
-    p.add_argument("--set", action="append", default=[])
-    a = p.parse_args(argv)
-    config = config_lib.load_config(a.config, a.set)
-    res = split_baselines(a.data_root, a.split, config, a.version, batch_size=a.batch_size,
-                          use_cache=not a.no_cache, progress=True, cache_dir=a.cache_dir)
-    took = "cached" if res["cached"] else f"{res['seconds']:.1f} s"
-    print(f"baselines on {a.data_root} {a.split} ({res['scenes']} scenes, {a.version}, {took})")
-    print(format_table(res))
-    if a.bootstrap:
-        print(bootstrap_report(res, a.data_root))
-    return 0
-
-
 def scene_logs(data_root, tokens) -> list:
     """Log name of each token (from the log pickles' frames; '' when unknown)."""
     where = {}
@@ -339,4 +313,12 @@ def bootstrap_report(res: dict, data_root) -> str:
 
 
 if __name__ == "__main__":
+    # The old command, `python -m resad_jax.baselines ...`, for one release. Only when run as a program
+    # (never on import), so not an import edge of this module.
+    import warnings
+
+    from resad_jax.benchmarks.baselines import main
+
+    warnings.warn("`python -m resad_jax.baselines` is now `python -m resad_jax.benchmarks.baselines`",
+                  DeprecationWarning, stacklevel=1)
     sys.exit(main())

@@ -174,3 +174,14 @@ def test_stratified_log_bootstrap_removes_between_type_variance():
     _, lo1, hi1 = B.bootstrap_mean_ci(v, groups=logs)
     m, lo2, hi2 = B.bootstrap_mean_ci(v, groups=logs, strata=strata)
     assert lo2 < m < hi2 and (hi2 - lo2) < 0.2 * (hi1 - lo1)
+
+
+def test_the_baselines_command_lives_in_benchmarks(capsys):
+    """`python -m resad_jax.benchmarks.baselines` parses the arguments; the library module parses none (#15)."""
+    from resad_jax import baselines
+    from resad_jax.benchmarks import baselines as cli
+
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["--help"])
+    assert exit_info.value.code == 0 and "--bootstrap" in capsys.readouterr().out
+    assert not hasattr(baselines, "main")

@@ -34,6 +34,9 @@ ALLOWED = {
     ("checkpoint.py", "__main__"): "the old command `python -m resad_jax.checkpoint export ...`, kept for one "
                                    "release: runs the export CLI (resad_jax.export, which imports checkpoint) "
                                    "only when checkpoint.py is run as a program, never on import",
+    ("baselines.py", "__main__"): "the old command `python -m resad_jax.baselines ...`, kept for one release: "
+                                  "runs the baselines CLI (resad_jax.benchmarks.baselines, which imports "
+                                  "baselines) only when baselines.py is run as a program, never on import",
     ("deprecation.py", "forwarder"): "the one PEP 562 forwarder of moved names (the `__getattr__` it returns): "
                                      "imports a moved name's new home only when the old name is asked for, "
                                      "as every module-level `__getattr__` shim",
@@ -259,8 +262,8 @@ def test_top_layers_import_downward():
 
 
 def test_library_parses_no_arguments():
-    """The argument parsing lives in train.py, evaluate.py and resad_jax.export (#15)."""
-    for mod in ("training", "state", "checkpoint", "evaluation", "experiment", "model_adapter"):
+    """The argument parsing lives in train.py, evaluate.py, resad_jax.export and the benchmark scripts (#15)."""
+    for mod in ("training", "state", "checkpoint", "evaluation", "experiment", "model_adapter", "baselines"):
         tree = ast.parse((PACKAGE / f"{mod}.py").read_text())
         names = {a.name for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names}
         names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
