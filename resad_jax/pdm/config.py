@@ -34,7 +34,7 @@ class ScoringConfig:
     # Polygon edges in blocks of 8 (constants.EDGE_BLOCK) for the fast point-in-polygon tests.
     max_lane_edge_blocks: int = 32768
     max_area_edge_blocks: int = 16384
-    # Uniform grid over the polygon edges (exact point-in-polygon acceleration, build.edge_grid).
+    # Uniform grid over the polygon edges (exact point-in-polygon acceleration, edge_grid.edge_grid).
     grid_cells: int = 1024  # the grid's cell count (fixed: it sets the layout, not a cap)
     grid_cell_capacity: int = 16384  # edge slots per cell (all local words together)
     grid_local_words: int = 32  # uint32 words of a cell's polygon bit set (32 polygons per cell each)

@@ -187,7 +187,7 @@ def _point_block() -> int:
 
 
 def _edges_flat(scene):
-    """All polygon edges `[E + 1, 4]` as :func:`resad_jax.pdm.build.edge_grid` indexes them (area
+    """All polygon edges `[E + 1, 4]` as :func:`resad_jax.pdm.edge_grid.edge_grid` indexes them (area
     edges, lane edges, a never-crossing sentinel for unused slots)."""
     return jnp.concatenate([scene.area_edge_blocks.reshape(-1, 4), scene.lane_edge_blocks.reshape(-1, 4),
                             jnp.asarray([[0.0, 1e9, 0.0, 1e9]], scene.area_edge_blocks.dtype)])

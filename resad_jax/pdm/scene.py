@@ -59,7 +59,7 @@ class ScoringScene:
       area_edge_blocks [BA, 8, 4] / lane_edge_blocks [BL, 8, 4] (x1, y1, x2, y2; padding edges lie at
       y = 1e9 and never cross), area_block_owner [BA] / lane_block_owner [BL] int32 (polygon index,
       -1 for padding blocks). BA = config.max_area_edge_blocks, BL = config.max_lane_edge_blocks.
-    Edge grid (exact acceleration structure for the point-in-polygon tests, built by `build.edge_grid`;
+    Edge grid (exact acceleration structure for the point-in-polygon tests, built by `edge_grid.edge_grid`;
       derived from the edge blocks, so rebuild it if polygons are replaced): all edges E = [area
       edges (BA * 8), lane edges (BL * 8)] in that order, indexed by uniform cells over their
       bounding box (+ 1 m): grid_cells [NC, CAP] int16 (edge indices, E = "none"; NC =
@@ -263,7 +263,8 @@ def grid_index_dtype(num_edges: int):
 _MOVED = {
     **{n: ("resad_jax.pdm.build", n) for n in (
         "BASE_SIZES", "bucket_size", "scene_from_json", "candidate_arrays", "correct_route", "synthesize_history",
-        "ego_corners_np", "edge_grid", "GRID_MARGIN", "GRID_PAD")},
+        "ego_corners_np")},
+    **{n: ("resad_jax.pdm.edge_grid", n) for n in ("edge_grid", "GRID_MARGIN", "GRID_PAD")},
     **{n: ("resad_jax.pdm.batch", n) for n in (
         "pad_scene", "common_sizes", "stack_scenes", "with_pdm_closed", "align_pdm_closed")},
     "TOUCH_EPS": ("resad_jax.geometry", "TOUCH_EPS"),
