@@ -123,6 +123,76 @@ def _report_compile(program: str, seconds: float, cache) -> dict:
     return {f"compile_s/{program}": round(seconds, 3)}
 
 
+class _StepLog:
+    """Step metrics, checked one step late (the device stays busy while the host reads the previous
+    step's), averaged over windows of `training.log_every_steps` and written to W/metrics.jsonl with
+    the compile times of the programs compiled since the last record."""
+
+    def __init__(self, config, plan, path: Path, bar: _Progress):
+        self.config, self.plan, self.path, self.bar = config, plan, path, bar
+        self.window: list[dict] = []
+        self.last: dict = {}  # the last checked step's metrics
+        self.compile_notes: dict = {}  # compile_s/<program> entries for the next record
+        self.pending = None  # (step, metrics) of the previous step
+        self.t_window = time.perf_counter()
+
+    def push(self, step: int, metrics) -> None:
+        """Checks and logs the previous step's metrics, then keeps this step's for the next call."""
+        self.flush()
+        self.pending = (step, metrics)
+
+    def flush(self) -> None:
+        if self.pending is None:
+            return
+        s, mtr = self.pending
+        self.pending = None
+        vals = T.check_finite(s, mtr)
+        self.last = dict(vals)
+        self.window.append(vals)
+        plan = self.plan
+        self.bar.update(s + 1, plan.stage(s), vals["loss"])
+        stage_ends = plan.stage(s) != plan.stage(s + 1)
+        if (s + 1) % max(self.config.training.log_every_steps, 1) == 0 or s + 1 == plan.total_steps or stage_ends:
+            rec = {"step": s + 1, "stage": plan.stage(s), **_mean_metrics(self.window)}
+            rec["steps_per_s"] = len(self.window) / max(time.perf_counter() - self.t_window, 1e-9)
+            rec["samples_per_s"] = rec["steps_per_s"] * self.config.data.batch_size
+            rec.update(self.compile_notes)
+            self.compile_notes.clear()
+            _write_jsonl(self.path, rec)
+            self.window.clear()
+            self.t_window = time.perf_counter()
+
+    def drop(self) -> None:
+        """Forgets the unchecked step (an interrupt: its metrics may never arrive)."""
+        self.pending = None
+
+
+def _open_run(config, workdir: Path, model, data):
+    """The run's mesh, step plan, PRNorm, train state (restored when the workdir holds a checkpoint),
+    sharding, checkpoint manager and data iterator (its position restored with the state)."""
+    t = config.training
+    mesh = T.make_mesh(t.mesh_model_axis)
+    local_bs = T.local_batch_size(config, mesh)
+    steps_per_epoch = max(data.num_train_samples // config.data.batch_size, 1)
+    if t.ranker_holdout > 0 and jax.process_index() == 0:
+        print(f"[train] ranker holdout: {getattr(data, 'num_ranker_scenes', '?')} train scenes of "
+              f"{t.ranker_holdout:.0%} of the train logs are kept out of the diffusion stage for the ranker's "
+              f"candidates; the body trains on {data.num_train_samples}", file=sys.stderr, flush=True)
+    plan = state_lib.make_step_plan(config, steps_per_epoch)
+    prnorm = T.load_or_fit_prnorm(workdir, config, data.fit_batches)
+    state, tx = state_lib.create_train_state(config, prnorm, plan, model)
+    shard = T.state_sharding(state, mesh)
+    ckpt = checkpoint_lib.CheckpointManager(workdir, t.keep_checkpoints)
+    it = data.train_iterator(local_bs, t.seed, jax.process_index(), jax.process_count())
+    if ckpt.latest_step() is not None:
+        state, data_state, meta = ckpt.restore(state)
+        if data_state:
+            it.set_state(data_state)
+        print(f"[train] resumed from {workdir}/checkpoints/{int(state.step)} ({meta.get('stage')})", file=sys.stderr)
+    state = jax.device_put(state, shard)
+    return dict(mesh=mesh, local_bs=local_bs, plan=plan, state=state, tx=tx, shard=shard, ckpt=ckpt, it=it)
+
+
 def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool = True,
                        validate_fn: Callable | None = None, stop_at_step: int | None = None) -> dict:
     """Trains `config` in `workdir` (resuming when it holds checkpoints) and validates periodically.
@@ -156,66 +226,41 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     if validate_fn is None and config.training.eval_every_steps > 0:
         validate_fn = evaluation.validate
     t = config.training
-    mesh = T.make_mesh(t.mesh_model_axis)
-    local_bs = T.local_batch_size(config, mesh)
-    steps_per_epoch = max(data.num_train_samples // config.data.batch_size, 1)
-    if t.ranker_holdout > 0 and jax.process_index() == 0:
-        print(f"[train] ranker holdout: {getattr(data, 'num_ranker_scenes', '?')} train scenes of "
-              f"{t.ranker_holdout:.0%} of the train logs are kept out of the diffusion stage for the ranker's "
-              f"candidates; the body trains on {data.num_train_samples}", file=sys.stderr, flush=True)
-    plan = state_lib.make_step_plan(config, steps_per_epoch)
-    prnorm = T.load_or_fit_prnorm(workdir, config, data.fit_batches)
-    state, tx = state_lib.create_train_state(config, prnorm, plan, model)
-    shard = T.state_sharding(state, mesh)
-    ckpt = checkpoint_lib.CheckpointManager(workdir, t.keep_checkpoints)
-    it = data.train_iterator(local_bs, t.seed, jax.process_index(), jax.process_count())
-    metrics_path = workdir / "metrics.jsonl"
-    if ckpt.latest_step() is not None:
-        state, data_state, meta = ckpt.restore(state)
-        if data_state:
-            it.set_state(data_state)
-        print(f"[train] resumed from {workdir}/checkpoints/{int(state.step)} ({meta.get('stage')})", file=sys.stderr)
-    state = jax.device_put(state, shard)
+    run = _open_run(config, workdir, model, data)
+    plan, state, ckpt, it, mesh, shard = run["plan"], run["state"], run["ckpt"], run["it"], run["mesh"], run["shard"]
     steps = {}
     step = int(state.step)
     bar = _Progress(plan.total_steps, step, progress)
-    window: list[dict] = []
-    last_vals: dict = {}
+    log = _StepLog(config, plan, workdir / "metrics.jsonl", bar)
     last_val: dict = {}
-    t_window = time.perf_counter()
-    compile_notes: dict = {}  # compile_s/<program> entries for the next metrics record
-    pending = None  # (step, metrics) of the previous step: checked one step late to keep the device busy
     val_cache = None  # validation candidates of the (frozen-body) cached ranker stage
 
     def meta_for(s):
         return {"stage": plan.stage(s - 1 if s > 0 else 0), "config_hash": config_lib.config_hash(config),
                 "total_steps": plan.total_steps}
 
-    def flush_pending():
-        nonlocal pending, t_window
-        if pending is None:
-            return
-        s, mtr = pending
-        pending = None
-        vals = T.check_finite(s, mtr)
-        last_vals.clear()
-        last_vals.update(vals)
-        window.append(vals)
-        bar.update(s + 1, plan.stage(s), vals["loss"])
-        stage_ends = plan.stage(s) != plan.stage(s + 1)
-        if (s + 1) % max(t.log_every_steps, 1) == 0 or s + 1 == plan.total_steps or stage_ends:
-            rec = {"step": s + 1, "stage": plan.stage(s), **_mean_metrics(window)}
-            dt = time.perf_counter() - t_window
-            rec["steps_per_s"] = len(window) / max(dt, 1e-9)
-            rec["samples_per_s"] = rec["steps_per_s"] * config.data.batch_size
-            rec.update(compile_notes)
-            compile_notes.clear()
-            _write_jsonl(metrics_path, rec)
-            window.clear()
-            t_window = time.perf_counter()
-
     def variables_of(st):
         return {"params": st.params, "batch_stats": st.batch_stats}
+
+    def validate(stage, from_cache):
+        """One validation (the ranker stage's from its cached val candidates), logged; its summary."""
+        nonlocal val_cache
+        with compile_timer.measure() as compiled:
+            if from_cache and default_validation:
+                # Ranker stage, body frozen: the validation scenes' candidates are drawn and scored
+                # once; each validation only re-ranks them (same numbers as validate).
+                if val_cache is None:
+                    val_cache = T.build_validation_cache(config, variables_of(state), state.prnorm, data, model)
+                out = T.validate_from_cache(config, variables_of(state), val_cache, model)
+            else:
+                out = dict(validate_fn(config, variables_of(state), state.prnorm, data))
+        rec = {"step": step, "stage": stage, **{f"val_{k}": v for k, v in out.items() if isinstance(v, (int, float))}}
+        if isinstance(out.get("pick"), str):
+            rec["val_pick"] = out["pick"]
+        if compiled.seconds > 0.5:
+            rec.update(_report_compile("validation", compiled.seconds, compile_dir))
+        _write_jsonl(log.path, rec)
+        return out
 
     try:
         while step < plan.total_steps:
@@ -224,58 +269,41 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
             from_cache = stage == "ranker" and t.ranker_source == "cached"
             if first:
                 if from_cache:
-                    flush_pending()
+                    log.flush()
                     with compile_timer.measure() as compiled:
                         ranker_cache, build_s = T.load_or_build_ranker_cache(
                             workdir, config, variables_of(state), state.prnorm, data, model, plan, progress)
                     if build_s:
-                        compile_notes.update(_report_compile("ranker_cache", compiled.seconds, compile_dir))
-                        compile_notes["ranker_cache_build_s"] = round(build_s, 3)
-                    steps[stage] = T.make_cached_ranker_step(config, tx, mesh, shard, model)
+                        log.compile_notes.update(_report_compile("ranker_cache", compiled.seconds, compile_dir))
+                        log.compile_notes["ranker_cache_build_s"] = round(build_s, 3)
+                    steps[stage] = T.make_cached_ranker_step(config, run["tx"], mesh, shard, model)
                 else:
-                    steps[stage] = T.make_train_step(config, tx, mesh, shard, stage, model)
+                    steps[stage] = T.make_train_step(config, run["tx"], mesh, shard, stage, model)
                     if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
                         it.set_stage(stage)
             if from_cache:
-                batch = T.shard_batch(T.cached_ranker_batch(ranker_cache, step - plan.diffusion_steps, local_bs,
-                                                        t.seed + jax.process_index()), mesh)
+                batch = T.shard_batch(T.cached_ranker_batch(ranker_cache, step - plan.diffusion_steps, run["local_bs"],
+                                                            t.seed + jax.process_index()), mesh)
             else:
                 batch = T.shard_batch(next(it), mesh)
             with compile_timer.measure() as compiled:
                 state, metrics = steps[stage](state, batch)
-            flush_pending()  # the previous step's record first: the compile note belongs to this stage
+            log.flush()  # the previous step's record first: the compile note belongs to this stage
             if first:
-                compile_notes.update(_report_compile(f"train_step/{stage}", compiled.seconds, compile_dir))
-            pending = (step, metrics)
+                log.compile_notes.update(_report_compile(f"train_step/{stage}", compiled.seconds, compile_dir))
+            log.push(step, metrics)
             step += 1
             save_now = (step % max(t.checkpoint_every_steps, 1) == 0) or step == plan.total_steps
             eval_now = validate_fn is not None and t.eval_every_steps > 0 and (
                 step % t.eval_every_steps == 0 or step == plan.total_steps)
-            if save_now or eval_now:
-                flush_pending()
-            score = None
-            if eval_now:
-                with compile_timer.measure() as compiled:
-                    if from_cache and default_validation:
-                        # Ranker stage, body frozen: the validation scenes' candidates are drawn and
-                        # scored once; each validation only re-ranks them (same numbers as validate).
-                        if val_cache is None:
-                            val_cache = T.build_validation_cache(config, variables_of(state), state.prnorm, data,
-                                                               model)
-                        last_val = T.validate_from_cache(config, variables_of(state), val_cache, model)
-                    else:
-                        last_val = dict(validate_fn(config, variables_of(state), state.prnorm, data))
-                val_rec = {"step": step, "stage": stage,
-                           **{f"val_{k}": v for k, v in last_val.items() if isinstance(v, (int, float))}}
-                if isinstance(last_val.get("pick"), str):
-                    val_rec["val_pick"] = last_val["pick"]
-                if compiled.seconds > 0.5:
-                    val_rec.update(_report_compile("validation", compiled.seconds, compile_dir))
-                score = last_val.get("score")
-                _write_jsonl(metrics_path, val_rec)
             stop = stop_at_step is not None and step >= stop_at_step
             if save_now or eval_now or stop:
-                flush_pending()
+                log.flush()
+            score = None
+            if eval_now:
+                last_val = validate(stage, from_cache)
+                score = last_val.get("score")
+            if save_now or eval_now or stop:
                 # Only the final stage's validations compete for "best": a score taken before the ranker
                 # stage would otherwise let a model with an untrained ranker be exported.
                 best_score = score if stage == plan.final_stage else None
@@ -285,9 +313,9 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                 ckpt.save(step, state, it.get_state(), meta, score=best_score)
             if stop:
                 break
-        flush_pending()
+        log.flush()
     except KeyboardInterrupt:
-        pending = None
+        log.drop()
         done = int(state.step)
         if done > 0 and done not in (ckpt._latest.all_steps() or []):
             ckpt.save(done, state, it.get_state(), meta_for(done))
@@ -297,5 +325,5 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     finally:
         bar.close()
         ckpt.close()
-    return {"step": step, "workdir": str(workdir), "train": dict(last_vals), "validation": last_val,
+    return {"step": step, "workdir": str(workdir), "train": dict(log.last), "validation": last_val,
             "plan": dataclasses.asdict(plan)}

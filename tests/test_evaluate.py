@@ -102,15 +102,27 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
         ranker=dataclasses.replace(config.ranker, enabled=True))
     data = NavsimSource(config)
     experiment.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False)
-    kw = dict(model_factory=FakeModel, data=data, progress=False, baselines=False)
+
+    class Opposed(FakeModel):
+        """The trained stand-in, with a decoder score that picks the longest candidate (the best under
+        the stand-in scorer) and a ranker that picks the shortest (the worst)."""
+
+        def sample(self, *args, **kwargs):
+            out = super().sample(*args, **kwargs)
+            return dict(out, mode_logits=out["candidates"][..., -1, 0])
+
+        def rank(self, variables, candidates, context, *, train, key):
+            return dict(super().rank(variables, candidates, context, train=train, key=key),
+                        imi=-candidates[..., -1, 0])
+
+    kw = dict(model_factory=Opposed, data=data, progress=False, baselines=False)
     by = {p: evaluation.evaluate(tmp_path / "run", tmp_path / p, pick=p, **kw) for p in ("ranker", "decoder")}
     assert by["ranker"]["pick"] == "ranker" and by["decoder"]["pick"] == "decoder"
-    assert by["ranker"]["score"] != pytest.approx(by["decoder"]["score"])  # the two picks differ here
+    assert by["decoder"]["score"] > by["ranker"]["score"] + 0.01  # the two picks differ here
     chosen = evaluation.evaluate(tmp_path / "run", tmp_path / "val", pick="val", **kw)
     val = chosen["pick_on_val"]
     assert val["score_ranker"] == pytest.approx(by["ranker"]["score"], abs=1e-5)
     assert val["score_decoder"] == pytest.approx(by["decoder"]["score"], abs=1e-5)
-    best = max(("ranker", "decoder"), key=lambda p: by[p]["score"])
-    assert chosen["pick"] == best and chosen["score"] == pytest.approx(by[best]["score"], abs=1e-6)
+    assert chosen["pick"] == "decoder" and chosen["score"] == pytest.approx(by["decoder"]["score"], abs=1e-6)
     with pytest.raises(ValueError, match="pick='oracle'"):
         evaluation.evaluate(tmp_path / "run", tmp_path / "bad", pick="oracle", **kw)

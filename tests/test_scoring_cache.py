@@ -217,3 +217,24 @@ def test_compile_cache_folder_and_timer(monkeypatch, tmp_path):
     with timer.measure() as second:
         f(jnp.ones(7)).block_until_ready()
     assert first.seconds > 0 and second.seconds == 0
+
+
+def test_the_same_log_through_a_symlinked_root_reuses_the_cache(root, tmp_path):
+    """A cache built from one path of the dataset is valid for the same files reached through a
+    symlink (two checkouts sharing a cache); another log's entry is still stale."""
+    cfg = _cfg(root, tmp_path / "cache")
+    S.build_scoring_cache(cfg, loader=_loader(root), workers=0, progress=False)
+    link = tmp_path / "link"
+    link.symlink_to(root, target_is_directory=True)
+    linked = _loader(link)
+    cache = S.ScoringCache(tmp_path / "cache", cfg)
+    assert all(cache.check(t, linked._index[t][0])[0] == "valid" for t in linked.tokens)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no rebuild warning
+        assert S.build_scoring_cache(_cfg(link, tmp_path / "cache"), loader=linked, workers=0,
+                                     progress=False).reused == 4
+    other = {linked._index[t][0] for t in linked.tokens}
+    tok = linked.tokens[0]
+    wrong = next(p for p in other if p != linked._index[tok][0])
+    assert cache.check(tok, wrong) == ("stale", f"built from another log than {wrong}")
+

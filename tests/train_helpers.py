@@ -143,7 +143,7 @@ class FakeModel:
     def plan_from_context(self, variables, context, key, *, num_modes, num_steps, prnorm, noise=None):
         s = self.sample(variables, context, context["ego_status"], key, num_modes, num_steps, prnorm)
         logits = self.rank(variables, s["candidates"], context, train=False, key=None)
-        scores = logits["imi"]
+        scores = logits["imi"] if self._config.ranker.pick == "ranker" else s["mode_logits"]  # as ResAD's plan
         idx = jnp.argmax(scores, -1)
         traj = jnp.take_along_axis(s["candidates"], idx[:, None, None, None], 1)[:, 0]
         return dict(s, trajectory=traj, scores=scores, index=idx, logits=logits)

@@ -368,7 +368,9 @@ class ScoringCache:
         if meta.get("key") != self.key or meta.get("token") != token:
             return "stale", "built for another config or scene"
         files = meta.get("files", [])
-        if log_path is not None and str(log_path) not in [f[0] for f in files]:
+        # The same log reached through another path (a symlinked or relative data root) is the same
+        # source: compared as real paths, so two checkouts sharing a cache do not rebuild each other's.
+        if log_path is not None and os.path.realpath(log_path) not in {os.path.realpath(f[0]) for f in files}:
             return "stale", f"built from another log than {log_path}"
         for old, new in zip(files, _file_stats([f[0] for f in files])):
             if old != new:
