@@ -144,6 +144,12 @@ class ResidualConfig:
     eps: float = 1e-6
     use_perturbation: bool = True  # IRP on/off (off = K copies of the unperturbed reference)
     sigma_v: tuple[float, float] = (1.5, 0.75)  # (sigma_vx, sigma_vy) in m/s
+    # Speed-relative IRP (0 = off, the paper's constant sigma): below this ego speed (m/s) sigma_v
+    # shrinks in proportion to the speed, to no less than sigma_min_scale of it, so that a stopped or
+    # crawling ego (a red light, a yield) is not pushed metres forward by the perturbation
+    # (TRAINING.md, "Speed-relative IRP").
+    sigma_full_speed: float = 0.0
+    sigma_min_scale: float = 0.1
     keep_unperturbed_mode0: bool = False
     fit_with_perturbation: bool = True
     fit_draws_per_scene: int = 4

@@ -44,7 +44,8 @@ def inertial_reference(velocity, times=None, lateral_velocity: bool = True):
     return velocity[..., None, :] * t[:, None]
 
 
-def perturb_velocity(key, velocity, num_modes: int, sigma=(1.5, 0.75), keep_first: bool = False):
+def perturb_velocity(key, velocity, num_modes: int, sigma=(1.5, 0.75), keep_first: bool = False,
+                     full_speed: float = 0.0, min_scale: float = 0.1):
     """K perturbed initial velocities (IRP).
 
     Args:
@@ -53,15 +54,26 @@ def perturb_velocity(key, velocity, num_modes: int, sigma=(1.5, 0.75), keep_firs
       num_modes: K.
       sigma: (sigma_vx, sigma_vy) in m/s; the covariance is diag(sigma^2).
       keep_first: if True mode 0 is left unperturbed.
+      full_speed: 0 (default) keeps sigma for every speed (the paper); > 0 scales it by
+        clip(|v| / full_speed, min_scale, 1) per sample (`speed_scale`), a smaller spread at low speed.
     Returns:
       `[..., K, 2]`.
     """
     velocity = jnp.asarray(velocity)
     shape = velocity.shape[:-1] + (num_modes, 2)
     delta = jax.random.normal(key, shape, dtype=velocity.dtype) * jnp.asarray(sigma, dtype=velocity.dtype)
+    if full_speed > 0:
+        delta = delta * speed_scale(velocity, full_speed, min_scale)[..., None, None]
     if keep_first:
         delta = delta.at[..., 0, :].set(0.0)
     return velocity[..., None, :] + delta
+
+
+def speed_scale(velocity, full_speed: float, min_scale: float):
+    """clip(|v| / full_speed, min_scale, 1) `[...]` for velocities `[..., 2]`: the factor of the
+    speed-relative IRP sigma (1 at and above `full_speed`)."""
+    speed = jnp.linalg.norm(jnp.asarray(velocity), axis=-1)
+    return jnp.clip(speed / full_speed, min_scale, 1.0)
 
 
 @jax.tree_util.register_dataclass

@@ -144,6 +144,8 @@ def load_or_fit_prnorm(workdir: Path, config, batches_fn: Callable[[], Any]) -> 
            "seed": config.training.seed}
     if config.training.ranker_holdout:  # the fit skips the held-out logs (absent at 0: older keys stay valid)
         key["ranker_holdout"] = config.training.ranker_holdout
+    if r.sigma_full_speed > 0:  # the fit's perturbations are speed-relative (absent when off, as above)
+        key["sigma_full_speed"], key["sigma_min_scale"] = r.sigma_full_speed, r.sigma_min_scale
     path = Path(workdir) / "prnorm.json"
     if path.exists():
         cached = json.loads(path.read_text())

@@ -50,6 +50,42 @@ def test_perturb_velocity_statistics_and_keep_first():
     np.testing.assert_allclose(again, out, atol=1e-6)
 
 
+def test_speed_relative_perturbation_against_hand_values():
+    """residual.sigma_full_speed: the draw of each sample is the constant-sigma draw (same key) times
+    clip(|v| / full_speed, min_scale, 1): 0.1 at standstill, 0.5 at half the speed, 1 from it on."""
+    key = jax.random.PRNGKey(3)
+    v = jnp.array([[0.0, 0.0], [4.0, 3.0], [10.0, 0.0], [30.0, 0.0]])  # |v| = 0, 5, 10, 30 m/s
+    want_scale = np.array([0.1, 0.5, 1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(R.speed_scale(v, 10.0, 0.1)), want_scale, rtol=1e-6)
+    plain = np.asarray(R.perturb_velocity(key, v, 6, sigma=(1.5, 0.75)))
+    scaled = np.asarray(R.perturb_velocity(key, v, 6, sigma=(1.5, 0.75), full_speed=10.0, min_scale=0.1))
+    np.testing.assert_allclose(scaled - np.asarray(v)[:, None], (plain - np.asarray(v)[:, None])
+                               * want_scale[:, None, None], rtol=1e-5, atol=1e-6)
+    jitted = jax.jit(R.perturb_velocity, static_argnums=(2,), static_argnames=("full_speed", "min_scale"))
+    np.testing.assert_allclose(np.asarray(jitted(key, v, 6, sigma=(1.5, 0.75), full_speed=10.0)), scaled,
+                               atol=1e-6)
+    # Off (the default, 0) is the paper's constant sigma, bit for bit.
+    np.testing.assert_array_equal(np.asarray(R.perturb_velocity(key, v, 6, sigma=(1.5, 0.75), full_speed=0.0)),
+                                  plain)
+
+
+def test_make_references_use_the_speed_relative_sigma():
+    import dataclasses
+
+    from configs import resad_tiny
+    from resad_jax.model import resad
+
+    c = resad_tiny.get_config()
+    on = dataclasses.replace(c, residual=dataclasses.replace(c.residual, sigma_full_speed=8.0, sigma_min_scale=0.25))
+    ego = jnp.zeros((2, 8)).at[0, 4].set(0.0).at[1, 4].set(16.0)  # stopped, 16 m/s
+    key = jax.random.PRNGKey(0)
+    base = np.asarray(resad.make_references(c, ego, key, 4))
+    rel = np.asarray(resad.make_references(on, ego, key, 4))
+    cv = np.asarray(R.inertial_reference(ego[:, None, 4:6].repeat(4, 1)))
+    np.testing.assert_allclose(rel[0] - cv[0], 0.25 * (base[0] - cv[0]), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(rel[1], base[1], atol=1e-6)
+
+
 def random_residuals(seed, n=500):
     rng = np.random.default_rng(seed)
     scale = np.linspace(0.2, 6.0, 8)[:, None] * np.array([1.0, 0.4])  # far points larger

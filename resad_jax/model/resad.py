@@ -278,7 +278,8 @@ def make_references(config, ego_status, key, num_modes):
 
     v0 = ego_status[:, 4:6] (vx, vy; vy zeroed if `residual.lateral_velocity` is False); with IRP
     (`residual.use_perturbation`) v0 + N(0, diag(sigma_v^2)) per mode (mode 0 kept if
-    `keep_unperturbed_mode0`), else K copies of v0; p(t) = v t. All zeros when
+    `keep_unperturbed_mode0`; sigma scaled down below `sigma_full_speed` when that is > 0), else K
+    copies of v0; p(t) = v t. All zeros when
     `model.residual_modelling` is False. The training step uses the same function for its targets.
     """
     r = config.residual
@@ -288,7 +289,8 @@ def make_references(config, ego_status, key, num_modes):
         raise ValueError(f"residual.horizon_s / interval_s give {len(times)} poses, model.num_poses is "
                          f"{config.model.num_poses}")
     if r.use_perturbation:
-        v = residual_lib.perturb_velocity(key, velocity, num_modes, r.sigma_v, keep_first=r.keep_unperturbed_mode0)
+        v = residual_lib.perturb_velocity(key, velocity, num_modes, r.sigma_v, keep_first=r.keep_unperturbed_mode0,
+                                          full_speed=r.sigma_full_speed, min_scale=r.sigma_min_scale)
     else:
         v = jnp.broadcast_to(velocity[:, None, :], (velocity.shape[0], num_modes, 2))
     refs = residual_lib.inertial_reference(v, times, lateral_velocity=r.lateral_velocity)
