@@ -312,10 +312,11 @@ def apply_pick(config, meta: Mapping, path="checkpoint"):
     if pick not in ("ranker", "decoder") or not config.ranker.enabled:
         raise ValueError(f"{path}: checkpoint meta 'pick'={pick!r}: expected 'ranker' or 'decoder' with "
                          f"ranker.enabled (it is {config.ranker.enabled})")
-    if pick != config.ranker.pick:
-        print(f"[checkpoint] {path}: picking with the {pick} (chosen on val, training.choose_pick_on_val)",
-              file=sys.stderr)
-    return config_lib.override(config, "ranker.pick", pick) if pick != config.ranker.pick else config
+    if pick == config.ranker.pick:
+        return config
+    print(f"[checkpoint] {path}: picking with the {pick} (chosen on val, training.choose_pick_on_val)",
+          file=sys.stderr)
+    return config_lib.override(config, "ranker.pick", pick)
 
 
 def load_for_inference(path, model_factory=None):

@@ -72,10 +72,12 @@ def make_plan_and_score(config, model, num_modes: int, num_steps: int, version: 
         out = model.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
         scores = pdm_score.score_candidates(scoring, out["candidates"], version)
         keep = {k: out[k] for k in ("trajectory", "index", "scores", "candidates", "references") if k in out}
-        # Both selections, whichever picks (`ranker_lib.summarize_picks` compares them on val).
-        if "mode_logits" in out:
+        # The selection that did not pick, beside out["scores"] (the one that did), so that
+        # `ranker_lib.summarize_picks` can compare both on val.
+        picked_by = ranker_lib.configured_pick(config)
+        if picked_by != "decoder" and "mode_logits" in out:
             keep["select_decoder"] = out["mode_logits"]
-        if out.get("logits") and hasattr(model, "selection"):
+        if picked_by != "ranker" and out.get("logits") and hasattr(model, "selection"):
             keep["select_ranker"] = model.selection(out["logits"])
         return keep, scores
 
@@ -99,6 +101,7 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
     fn = make_plan_and_score(config, model, num_modes, num_steps, version)
     key = jax.random.PRNGKey(seed)
     tokens, picked, cand, sel, kept, failed, selections = [], {}, [], [], [], [], {}
+    picked_by = ranker_lib.configured_pick(config)
     score_key = SCORE_KEY[version]
     t0 = time.perf_counter()
     for bi, (batch, toks, mask) in enumerate(data.eval_batches(split, batch_size, max_scenes, process_index,
@@ -117,7 +120,7 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
             cand.append(np.asarray(sc[score_key][i], np.float64))
             sel.append(np.asarray(out["scores"][i], np.float64))
             for name in ("ranker", "decoder"):
-                if f"select_{name}" in out:
+                if name != picked_by and f"select_{name}" in out:
                     selections.setdefault(name, []).append(np.asarray(out[f"select_{name}"][i], np.float64))
             if len(kept) < keep_candidates:
                 kept.append({"token": tok, "candidates": out["candidates"][i], "references": out.get("references")[i]
@@ -133,7 +136,7 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
     sel = np.asarray(sel)
     return {"tokens": tokens, "picked": pick_metrics(cand_all, sel, sel.shape[1] if sel.size else 1),
             "cand_all": cand_all, "cand_score": np.asarray(cand), "sel_score": sel, "kept": kept, "failed": failed,
-            "selections": {k: np.asarray(v) for k, v in selections.items()}}
+            "selections": dict({k: np.asarray(v) for k, v in selections.items()}, **{picked_by: sel})}
 
 
 def pick_metrics(cand_all: dict, sel_score: np.ndarray, k: int) -> dict:
@@ -166,11 +169,9 @@ def validate(config, variables, prnorm, data, model=None) -> dict:
     res = run_split(config, variables, prnorm, data, config.data.val_split, model=model, num_modes=e.k_infer,
                     num_steps=e.num_steps, version=e.version, batch_size=e.batch_size,
                     max_scenes=config.training.eval_max_scenes, seed=config.training.seed)
-    selections = dict(res["selections"])
-    selections.setdefault(ranker_lib.configured_pick(config), res["sel_score"])
     score = res["cand_score"] if res["cand_score"].size else np.zeros((0, 1))
     return ranker_lib.summarize_picks(config, score,
-                                      {k: np.reshape(v, score.shape) for k, v in selections.items()})
+                                      {k: np.reshape(v, score.shape) for k, v in res["selections"].items()})
 
 
 # --------------------------------------------------------------------------
