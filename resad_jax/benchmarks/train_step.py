@@ -88,10 +88,20 @@ def _sub_config(config, batch_size, cache_dir, ranker=True):
 
 
 def _source(config, scenes):
+    """A NavsimSource whose train iterator reads only the first `scenes` scenes of the train split.
+
+    The subset must reach the token lists the iterator reads (`train_tokens`, computed at construction
+    from the loader), not only the loader: a "warm" loop over 64 cached scenes would otherwise draw
+    from the whole split and build most of its samples from the raw files.
+    """
     src = NavsimSource(config, progress=False)
     ld = src.train_loader
     ld.tokens = ld.tokens[:scenes]  # the benchmark's subset of the train split
-    src.num_train_samples = len(ld.tokens)
+    keep = set(ld.tokens)
+    src.train_tokens = [t for t in src.train_tokens if t in keep]
+    src.ranker_tokens = [t for t in src.ranker_tokens if t in keep]
+    src.num_train_samples = len(src.train_tokens)
+    src.num_ranker_scenes = len(src.ranker_tokens)
     return src
 
 
@@ -126,6 +136,13 @@ def time_stage(config, src, stage: str, steps: int) -> dict:
         state = state.replace(step=jax.device_put(np.asarray(plan.diffusion_steps, np.int32), shard.step))
     step = T.make_train_step(config, tx, mesh, shard, stage, model)
     it = src.train_iterator(config.data.batch_size, 0, 0, 1)
+    try:
+        return _time_loop(config, it, stage, step, state, mesh, steps)
+    finally:
+        it.close()  # the look-ahead thread must not write into a cache folder being removed
+
+
+def _time_loop(config, it, stage, step, state, mesh, steps) -> dict:
     it.set_stage(stage)
     t0 = time.perf_counter()
     first = T.shard_batch(next(it), mesh)
