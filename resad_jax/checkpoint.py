@@ -4,7 +4,7 @@ Layout of a training workdir `W`:
 
     W/checkpoints/<step>/   the last `training.keep_checkpoints` train states (state, data, meta)
     W/best/<step>/          the one train state with the highest validation score (meta.score)
-    W/prnorm.json           PRNorm statistics fit on the train split (written by training.py)
+    W/prnorm.json           PRNorm statistics fit on the train split (written by resad_jax/training/prnorm.py)
     W/metrics.jsonl         one JSON object per logged step / validation
 
 A train state is saved as a nested dict of arrays (`state`), the data iterator position as JSON
@@ -21,7 +21,7 @@ An export (`export(...)`) is a self-contained inference checkpoint folder:
 `export` refuses to write into an existing folder unless `overwrite=True`. `load_for_inference`
 reads an export or a training workdir back (what evaluation and the benchmarks plan with).
 
-Layering: this module imports only downward (config, residual, the train state `resad_jax.state`,
+Layering: this module imports only downward (config, residual, the train state `resad_jax.training.state`,
 the model factory `resad_jax.model.factory.default_model`); training and evaluation import it. The
 command line is `resad_jax.export` (`python -m resad_jax.export --workdir W --out E`; the old
 `python -m resad_jax.checkpoint export ...` still works for one release).
@@ -46,7 +46,7 @@ import resad_jax
 from resad_jax import config as config_lib
 from resad_jax import deprecation
 from resad_jax.model.factory import default_model
-from resad_jax import state as state_lib
+from resad_jax.training import state as state_lib
 from resad_jax.residual import PRNormStats
 
 

@@ -349,8 +349,8 @@ def _render(folder: Path, kept, data, split, version, overwrite) -> list[str]:
 _MOVED = {"load_for_inference": ("resad_jax.checkpoint", "load_for_inference"),
           "_abstract_variables": ("resad_jax.checkpoint", "_abstract_variables"),
           "_prnorm_target": ("resad_jax.checkpoint", "_prnorm_target"),
-          "_abstract_train_state": ("resad_jax.state", "abstract_train_state"),
-          "_zeros_prnorm": ("resad_jax.state", "zeros_prnorm")}
+          "_abstract_train_state": ("resad_jax.training.state", "abstract_train_state"),
+          "_zeros_prnorm": ("resad_jax.training.state", "zeros_prnorm")}
 _CLI = ("main", "build_parser")  # the command line, now in the repository's evaluate.py
 
 

@@ -28,8 +28,8 @@ from resad_jax import compile_cache
 from resad_jax import config as config_lib
 from resad_jax import evaluation
 from resad_jax.model.factory import default_model
-from resad_jax import state as state_lib
 from resad_jax import training as T
+from resad_jax.training import state as state_lib
 from resad_jax.data import source as source_lib
 from resad_jax.progress import ProgressLine
 

@@ -17,7 +17,7 @@ sys.path.insert(0, "tests")
 from train_helpers import FakeData, FakeModel, tiny_config  # noqa: E402
 
 from resad_jax import training as T  # noqa: E402
-from resad_jax import state as S  # noqa: E402
+from resad_jax.training import state as S  # noqa: E402
 
 config = tiny_config()
 mesh = T.make_mesh(1)

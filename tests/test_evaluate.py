@@ -94,7 +94,7 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
 
     monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)
-    monkeypatch.setattr(experiment.T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    monkeypatch.setattr(experiment.T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     config = tiny_config(max_steps=1, ranker_steps=2, ranker_source="cached", ranker_draws=1, checkpoint_every_steps=3)
     config = dataclasses.replace(config, data=dataclasses.replace(
         config.data, data_root=str(toy_root), batch_size=2, train_split="train", val_split="test", test_split="test"),

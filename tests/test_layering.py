@@ -1,6 +1,6 @@
 """The one-way house (#15): no import cycle and no function-level project import in any module of
 `resad_jax` (the benchmark scripts under `resad_jax/benchmarks/` included), `resad_jax.pdm` standalone (geometry, numpy and jax only), and the top
-layers in one direction: model -> state -> training -> checkpoint -> evaluation -> experiment.
+layers in one direction: model -> training (its state module first) -> checkpoint -> evaluation -> experiment.
 
 The scan reads the source (ast), so it sees imports that never run in a test. Two kinds of
 function-level import stay allowed: a module-level `__getattr__` (PEP 562: the lazy public names of
@@ -46,8 +46,9 @@ ALLOWED = {
                                                "has set JAX_PLATFORMS)",
 }
 
-# The top layers, lowest first: each may import only those before it (and everything below them).
-TOP_LAYERS = ("resad_jax.state", "resad_jax.training", "resad_jax.checkpoint",
+# The top layers, lowest first: each may import only those before it (and everything below them). A
+# module belongs to the layer of its longest prefix here (`resad_jax.training.step` to training).
+TOP_LAYERS = ("resad_jax.training.state", "resad_jax.training", "resad_jax.checkpoint",
               "resad_jax.export", "resad_jax.evaluation", "resad_jax.experiment")
 
 
@@ -247,24 +248,39 @@ def test_no_import_cycle():
     assert not cycles, f"import cycles: {cycles}"
 
 
+def _top_layer(module: str) -> int:
+    """Index in TOP_LAYERS of the module's longest prefix there; -1 for a module below them all."""
+    hits = [i for i, prefix in enumerate(TOP_LAYERS) if module == prefix or module.startswith(prefix + ".")]
+    return max(hits, key=lambda i: len(TOP_LAYERS[i])) if hits else -1
+
+
 def test_top_layers_import_downward():
-    """state -> training -> checkpoint -> export -> evaluation -> experiment: no
-    module of these imports one after it (training imports neither checkpoint nor evaluation,
-    checkpoint no training, evaluation no training)."""
+    """training.state -> training -> checkpoint -> export -> evaluation -> experiment: no module of
+    these (every module of the training package included) imports one of a later layer (training imports
+    neither checkpoint nor evaluation; the state imports nothing else of training; checkpoint and
+    evaluation import of training only the state)."""
     graph = _graph()
-    bad = []
-    for i, mod in enumerate(TOP_LAYERS):
-        above = set(TOP_LAYERS[i + 1:])
-        bad += [f"{mod} imports {d}" for d in sorted(graph[mod] & above)]
+    bad = [f"{m} imports {d}" for m in sorted(graph) if _top_layer(m) >= 0
+           for d in sorted(graph[m]) if _top_layer(d) > _top_layer(m)]
     assert not bad, "imports against the layer direction:\n" + "\n".join(bad)
-    assert "resad_jax.training" not in graph["resad_jax.evaluation"]
-    assert "resad_jax.training" not in graph["resad_jax.checkpoint"]
+    assert {m for m in graph if m.startswith("resad_jax.training.")} >= {
+        "resad_jax.training.state", "resad_jax.training.step", "resad_jax.training.ranker_cache"}
+    for mod in ("resad_jax.checkpoint", "resad_jax.evaluation"):
+        # importing the state runs the package's __init__ (a parent, always imported): not a use of training
+        used = {d for d in graph[mod] if d.startswith("resad_jax.training")} - {"resad_jax.training"}
+        assert used <= {"resad_jax.training.state"}, f"{mod} imports {sorted(used)}"
+    assert _top_layer("resad_jax.training.step") == 1 and _top_layer("resad_jax.training.state") == 0
+    assert _top_layer("resad_jax.model.resad") == -1
 
 
 def test_library_parses_no_arguments():
     """The argument parsing lives in train.py, evaluate.py, resad_jax.export and the benchmark scripts (#15)."""
-    for mod in ("training", "state", "checkpoint", "evaluation", "experiment", "model_adapter", "baselines"):
-        tree = ast.parse((PACKAGE / f"{mod}.py").read_text())
+    files = sorted((PACKAGE / "training").glob("*.py"))
+    files += [PACKAGE / f"{mod}.py" for mod in ("checkpoint", "evaluation", "experiment", "model_adapter", "baselines")]
+    assert PACKAGE / "training" / "step.py" in files
+    for path in files:
+        mod = path.relative_to(PACKAGE).with_suffix("").as_posix()
+        tree = ast.parse(path.read_text())
         names = {a.name for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names}
         names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
         assert "argparse" not in names, f"resad_jax/{mod}.py imports argparse"
@@ -375,9 +391,10 @@ def test_old_synthetic_modules_warn_and_forward():
 
 def test_top_layer_moved_names_warn_and_forward():
     """The names the top layers moved (#15) still import from their old modules for one release."""
-    from resad_jax import checkpoint, evaluation, experiment, export, model_adapter, state, training
+    from resad_jax import checkpoint, evaluation, experiment, export, model_adapter, training
     from resad_jax.model import factory, resad
     from resad_jax.pdm import score
+    from resad_jax.training import state
 
     moved = [(training, state, n) for n in ("TrainState", "StepPlan", "make_step_plan", "make_optimizer",
                                             "clip_by_group_norm", "param_labels", "create_train_state")]
@@ -389,7 +406,7 @@ def test_top_layer_moved_names_warn_and_forward():
         with pytest.warns(DeprecationWarning, match=f"{old.__name__}.{name} moved to {new.__name__}.{name}"):
             assert getattr(old, name) is getattr(new, name)
     with pytest.warns(DeprecationWarning, match="resad_jax.evaluation._abstract_train_state moved to "
-                                                "resad_jax.state.abstract_train_state"):
+                                                "resad_jax.training.state.abstract_train_state"):
         assert evaluation._abstract_train_state is state.abstract_train_state
     with pytest.warns(DeprecationWarning, match="resad_jax.checkpoint._default_model moved to "
                                                 "resad_jax.model.factory.default_model"):
@@ -402,6 +419,34 @@ def test_top_layer_moved_names_warn_and_forward():
     for mod in (training, evaluation, checkpoint, model_adapter):
         with pytest.raises(AttributeError):
             mod.no_such_name
+
+
+def test_old_training_modules_warn_and_forward():
+    """`resad_jax.state` and `resad_jax.losses` moved into the `resad_jax.training` package (#15); the old
+    module paths forward every name of the new modules for one release. The package itself keeps the
+    public names `resad_jax.training` had as a module, without a warning."""
+    import importlib
+    import warnings
+
+    from resad_jax import training
+    from resad_jax.training import ranker_cache, sharding, step
+
+    for old, names in (("state", ("TrainState", "make_optimizer", "abstract_train_state", "_gated")),
+                       ("losses", ("diffusion_loss", "agent_loss", "ranker_loss", "_bce_with_logits"))):
+        shim = importlib.import_module(f"resad_jax.{old}")
+        new = importlib.import_module(f"resad_jax.training.{old}")
+        for name in names:
+            with pytest.warns(DeprecationWarning, match=f"{shim.__name__}.{name} moved to {new.__name__}.{name}"):
+                assert getattr(shim, name) is getattr(new, name)
+        with pytest.raises(AttributeError):
+            shim.no_such_name
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert training.make_train_step is step.make_train_step and training.check_finite is step.check_finite
+        assert training.build_ranker_cache is ranker_cache.build_ranker_cache
+        assert training.make_mesh is sharding.make_mesh and training.losses.ranker_loss is training.ranker_loss
+        for name in training.__all__:
+            getattr(training, name)
 
 
 def test_pdm_scene_moved_names_warn_and_forward():
@@ -452,7 +497,8 @@ def test_old_export_command_still_works(tmp_path):
 
 
 # The README's Layout picture, bottom first: a module may import only modules of its own level or below.
-# (Shims that only forward moved names, `model_adapter` and `data_source`, import nothing at module top.)
+# (Shims that only forward moved names, `model_adapter`, `data_source`, `state` and `losses`, import nothing
+# at module top.)
 README_LEVELS = (
     ("resad_jax.geometry", "resad_jax.residual", "resad_jax.diffusion", "resad_jax.assignment", "resad_jax.progress",
      "resad_jax.deprecation"),
@@ -460,13 +506,14 @@ README_LEVELS = (
     ("resad_jax.config",),
     ("resad_jax.data", "resad_jax.compile_cache"),  # compile_cache finds its folder through data.scoring's cache root
     ("resad_jax.model",),
-    ("resad_jax.state",),
-    ("resad_jax.losses", "resad_jax.training"),
+    ("resad_jax.training.state",),
+    ("resad_jax.training",),
     ("resad_jax.checkpoint",),
     ("resad_jax.export", "resad_jax.viz", "resad_jax.baselines"),
     ("resad_jax.evaluation",),
     ("resad_jax.experiment",),
-    ("resad_jax.benchmarks", "resad_jax.model_adapter", "resad_jax.data_source"),  # shims: top, lazy forwarding only
+    ("resad_jax.benchmarks", "resad_jax.model_adapter", "resad_jax.data_source",  # shims: top, lazy forwarding only
+     "resad_jax.state", "resad_jax.losses"),
 )
 
 
@@ -491,6 +538,6 @@ def test_imports_follow_the_readme_layout_picture():
           if d != "resad_jax" and _readme_level(d) > _readme_level(m)]
     assert not up, "imports against the README's Layout picture:\n" + "\n".join(up)
     readme = (ROOT / "README.md").read_text()
-    for name in ("experiment.py", "evaluation.py", "checkpoint.py", "training.py", "state.py", "model/", "data/",
+    for name in ("experiment.py", "evaluation.py", "checkpoint.py", "training/", "state.py", "model/", "data/",
                  "config.py", "pdm/", "geometry.py"):
         assert f" {name} " in readme.split("## Layout", 1)[1].split("```")[1], name

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from resad_jax import losses
+from resad_jax.training import losses
 from resad_jax.assignment import linear_sum_assignment
 
 scipy_optimize = pytest.importorskip("scipy.optimize")

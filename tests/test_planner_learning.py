@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from configs import resad_tiny  # noqa: E402
 from resad_jax import diffusion as diffusion_lib  # noqa: E402
-from resad_jax import losses as L  # noqa: E402
+from resad_jax.training import losses as L  # noqa: E402
 from resad_jax import residual as residual_lib  # noqa: E402
 from resad_jax import training as T  # noqa: E402
 from resad_jax import experiment  # noqa: E402
@@ -397,7 +397,7 @@ def test_best_checkpoint_comes_from_the_ranker_stage(tmp_path, monkeypatch):
     config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
     monkeypatch.setattr(pdm_score, "score_candidates", lambda s, c, v: {m: jnp.ones(c.shape[:2]) for m in
                                                                 ("nc", "dac", "ep", "ttc", "c")})
-    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
 
     class Data(FakeData):

@@ -64,7 +64,7 @@ def test_cached_ranker_stage_draws_its_candidates_on_the_held_out_logs_only(tmp_
     monkeypatch.setattr(pdm_score, "score_candidates",
                         lambda scoring, cands, version: {m: jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
                                                          for m in ("nc", "dac", "ep", "ttc", "c")})
-    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     fake_references(monkeypatch)
     rows = {}
     for holdout in (0.0, 0.5):

@@ -17,7 +17,7 @@ import pytest
 
 from resad_jax import training as T
 from resad_jax import experiment
-from resad_jax import state as S
+from resad_jax.training import state as S
 from resad_jax.pdm import score as pdm_score
 from resad_jax.residual import PRNormStats
 
@@ -143,7 +143,7 @@ def test_two_stages_update_the_right_parameters(monkeypatch):
 
     monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
-    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     model, mesh, batch, state, tx, shard, plan = _setup(config)
     batch = dict(batch, scoring=np.zeros((config.data.batch_size, 1), np.float32))
     b = T.shard_batch(batch, mesh)
@@ -181,7 +181,7 @@ def test_cached_ranker_stage_scores_once_trains_the_ranker_and_resumes_from_the_
 
     monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
-    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     data = FakeData(config, num_batches=2)  # 16 train scenes
     w = tmp_path / "w"
     from resad_jax.checkpoint import CheckpointManager
@@ -225,7 +225,7 @@ def test_validation_from_the_cache_equals_validate(monkeypatch):
 
     monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
     fake_references(monkeypatch)  # no PDM-Closed compile for the cached references either
-    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     model, _, _, state, *_ = _setup(config)
     data = FakeData(config, num_batches=2)
     variables = {"params": state.params, "batch_stats": state.batch_stats}
@@ -257,7 +257,7 @@ _SHARD_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, "tests")
     from train_helpers import FakeModel, random_batch, tiny_config
     from resad_jax import training as T
-    from resad_jax import state as S
+    from resad_jax.training import state as S
 
     def run(model_axis, devices=None):
         config = tiny_config(mesh_model_axis=model_axis)
@@ -399,7 +399,7 @@ def test_ranker_cache_stores_the_pdms_imitation_target(monkeypatch):
         return out
 
     monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
-    monkeypatch.setattr(T, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     caches = {}
     for target in ("expert", "pdms"):
         config = tiny_config(max_steps=2, ranker_steps=2, ranker_source="cached", ranker_draws=1)
@@ -452,7 +452,7 @@ def test_choose_pick_on_val_records_the_best_validations_pick_and_inference_appl
     monkeypatch.setattr(pdm_score, "score_candidates",
                         lambda scoring, cands, version: {m: jnp.ones(cands.shape[:2]) for m in METRICS})
     fake_references(monkeypatch)
-    monkeypatch.setattr(T, "ranker_metric_names", lambda c: METRICS)
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: METRICS)
     answers = iter([(0.9, "decoder"), (0.4, "ranker"), (0.6, "decoder"), (0.5, "ranker")])  # steps 1..4
 
     def validate_fn(config, variables, prnorm, data):

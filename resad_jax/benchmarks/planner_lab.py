@@ -35,7 +35,7 @@ from resad_jax.data.source import NavsimSource
 from resad_jax.model.ranker import Ranker, selection_score
 from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
-from resad_jax.state import abstract_train_state
+from resad_jax.training.state import abstract_train_state
 
 BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states", "agent_labels", "bev_semantic")
 
@@ -271,7 +271,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     state, _, meta = mgr.restore(target)
     mgr.close()
     with np.load(workdir / training.RANKER_CACHE_FILE) as z:
-        cache = training._unflatten_cache({k: z[k] for k in z.files if k != "__key__"})
+        cache = training.ranker_cache._unflatten_cache({k: z[k] for k in z.files if k != "__key__"})
     src = MemorySource(config, data)
     body = {"params": state.params, "batch_stats": state.batch_stats}
     t0 = time.perf_counter()

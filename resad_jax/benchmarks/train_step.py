@@ -32,8 +32,8 @@ import numpy as np
 
 from resad_jax import compile_cache
 from resad_jax import config as C
-from resad_jax import state as S
 from resad_jax import training as T
+from resad_jax.training import state as S
 from resad_jax.data import navsim, pipeline, scoring
 from resad_jax.data.source import NavsimSource
 from resad_jax.model.resad import default_prnorm

@@ -1,0 +1,281 @@
+"""The ranker stage from a cache of scored candidates (training.ranker_source="cached").
+
+At the start of the ranker stage, `load_or_build_ranker_cache` samples `training.ranker_draws` draws
+of K_train candidates per train scene (or per scene of the held-out train logs,
+`training.ranker_holdout`) from the frozen body, scores them with the jnp PDM scorer and saves them in
+`<workdir>/ranker_cache.npz`; the stage's steps then train the ranker alone on minibatches of that cache
+(`cached_ranker_batch`, `make_cached_ranker_step`), and its validations re-rank cached validation
+candidates (`build_validation_cache`, `validate_from_cache`). `make_candidate_program` is the one
+jitted program both caches draw with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from resad_jax import config as config_lib
+from resad_jax.model.ranker import selection_score, summarize_picks
+from resad_jax.pdm import score as pdm_score
+from resad_jax.pdm.tables import SCORE_KEY
+from resad_jax.training import state as state_lib
+from resad_jax.training import step as step_lib
+from resad_jax.training.losses import ranker_imitation_targets, ranker_loss
+from resad_jax.training.sharding import batch_sharding
+
+RANKER_CONTEXT_KEYS = ("scene_tokens", "ego_status", "agent_tokens", "bev_feature", "agent_states", "agent_logits")
+RANKER_CACHE_FILE = "ranker_cache.npz"
+
+
+def ranker_context_keys(config) -> tuple[str, ...]:
+    """The encoder outputs the ranker reads (`ranker.context`)."""
+    if config.ranker.context != "perception":
+        return ("scene_tokens", "ego_status")
+    return RANKER_CONTEXT_KEYS + (("bev_semantic_logits",) if config.ranker.semantic_at_waypoints else ())
+
+
+_CANDIDATE_PROGRAMS: dict = {}
+
+
+def make_candidate_program(config, model, num_modes: int, num_steps: int, version: str | None = None):
+    """jit((variables, features, trajectory [B, T, 3], scoring, prnorm, key) -> dict) with the body frozen:
+    `context` (the ranker's inputs from the encoder, eval mode), `candidates` [B, K, T, 3] (K samples,
+    DDIM `num_steps`, drawn exactly as `plan` draws them for that key), `imitation` [B, K] (soft
+    targets), `targets` {metric: [B, K]} (the jnp PDM scorer's sub-scores, `scoring.version`) and `score`
+    [B, K] (PDMS / EPDMS of `version`, default `scoring.version`): what one online ranker step computes
+    before the ranker, and what a validation computes before ranking. One program per (model, K, steps,
+    versions), shared by the train cache and the validation cache when their shapes agree."""
+    names = step_lib.ranker_metric_names(config)  # looked up in step, where a test may replace it
+    train_version = config.scoring.version
+    version = version or train_version
+    keys = tuple(getattr(model, "ranker_context_keys", None) or ranker_context_keys(config))
+    cache_key = (id(model), config_lib.config_hash(config), num_modes, num_steps, version)
+    if cache_key in _CANDIDATE_PROGRAMS:
+        return _CANDIDATE_PROGRAMS[cache_key][1]
+
+    def fn(variables, features, trajectory, scoring, prnorm, key):
+        ctx, _ = model.encode(variables, features, train=False, key=None)
+        sample = model.sample(variables, ctx, features["ego_status"], key, num_modes, num_steps, prnorm)
+        cands = sample["candidates"]
+        scores = pdm_score.score_candidates(scoring, cands, train_version)
+        final = scores if version == train_version else pdm_score.score_candidates(scoring, cands, version)
+        out = {"context": {k: ctx[k] for k in keys}, "candidates": cands,
+               "imitation": ranker_imitation_targets(config, cands[..., :2], trajectory[..., :2], scores),
+               "targets": {n: scores[n] for n in names}, "score": final.get(SCORE_KEY[version])}
+        if "mode_logits" in sample:
+            out["mode_logits"] = sample["mode_logits"]
+        return out
+
+    if len(_CANDIDATE_PROGRAMS) > 4:
+        _CANDIDATE_PROGRAMS.clear()
+    _CANDIDATE_PROGRAMS[cache_key] = (model, jax.jit(fn))  # the model is kept so its id stays unique
+    return _CANDIDATE_PROGRAMS[cache_key][1]
+
+
+def build_validation_cache(config, variables, prnorm, data, model) -> dict:
+    """Candidates, context and scores of the validation scenes (this process's share) drawn exactly as
+    `evaluation.validate` draws them (same keys, K_infer, DDIM steps, metric version), for validations
+    of the ranker stage, where only the ranker changes: {"context", "candidates", "score" [S, K],
+    "targets" {metric: [S, K]} (the ranker's sub-metric targets, `scoring.version`), "mode_logits" [S, K]
+    (the decoder's per-mode score, when the model gives one)}."""
+    e = config.evaluation
+    fn = make_candidate_program(config, model, e.k_infer, e.num_steps, e.version)
+    key = jax.random.PRNGKey(config.training.seed)
+    parts = []
+    for bi, (batch, _toks, mask) in enumerate(data.eval_batches(config.data.val_split, e.batch_size,
+                                                                config.training.eval_max_scenes)):
+        feats = {k: jnp.asarray(batch[k]) for k in step_lib.FEATURE_KEYS}
+        out = fn(variables, feats, jnp.asarray(batch["trajectory"]), batch["scoring"], prnorm, jax.random.fold_in(key, bi))
+        keep = np.asarray(mask, bool)
+        out = jax.device_get({k: out[k] for k in ("context", "candidates", "score", "targets", "mode_logits")
+                              if k in out})
+        parts.append(jax.tree.map(lambda x: np.asarray(x)[keep], out))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def validate_from_cache(config, variables, cache: dict, model) -> dict:
+    """`evaluation.validate`'s summary (`summarize_picks`) from a `build_validation_cache`: the ranker ranks
+    the cached candidates, each pick's score is read from the cached scores (the decoder's pick from the
+    cached per-mode scores)."""
+    selections = {}
+    if len(cache["candidates"]) and config.ranker.enabled:
+        logits = model.rank(variables, jnp.asarray(cache["candidates"]), jax.tree.map(jnp.asarray, cache["context"]),
+                            train=False, key=None)
+        select = getattr(model, "selection", None)
+        selections["ranker"] = np.asarray(selection_score(logits, config) if select is None else select(logits))
+    elif config.ranker.enabled:
+        selections["ranker"] = np.zeros(np.shape(cache["score"]))
+    if "mode_logits" in cache:
+        selections["decoder"] = np.asarray(cache["mode_logits"])
+    return summarize_picks(config, cache["score"], selections)
+
+
+def _flatten_cache(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flatten_cache(v, f"{prefix}{k}/"))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _unflatten_cache(flat: Mapping[str, np.ndarray]) -> dict:
+    out: dict = {}
+    for k, v in flat.items():
+        node = out
+        *parents, leaf = k.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return out
+
+
+def ranker_scene_batches(config, data, batch_size: int):
+    """(eval-style batches, number of scenes, what they are) the cached ranker stage draws candidates on:
+    the held-out train logs (training.ranker_holdout > 0, the source's `ranker_batches`) or the whole
+    train split."""
+    split = config.data.train_split
+    if config.training.ranker_holdout > 0:
+        if not hasattr(data, "ranker_batches"):
+            raise ValueError(f"training.ranker_holdout={config.training.ranker_holdout} needs a data source that "
+                             f"holds train logs out (resad_jax.data.source.NavsimSource); {type(data).__name__} "
+                             "has no ranker_batches")
+        return (data.ranker_batches(batch_size), data.num_ranker_scenes,
+                f"the train logs held out for the ranker (split {split!r})")
+    return data.eval_batches(split, batch_size), data.num_scenes(split), f"the train split {split!r}"
+
+
+def build_ranker_cache(config, variables, prnorm, data, model, *, seed: int = 0, progress: bool = True) -> dict:
+    """Scored candidates of every train scene (this process's share; with training.ranker_holdout > 0
+    only the held-out logs' scenes, `ranker_scene_batches`), `training.ranker_draws` draws of
+    K_train candidates each (fresh noise and IRP draws per draw), as host arrays [N * draws, ...]:
+    {"context": {...}, "candidates", "imitation", "targets": {metric: ...}}."""
+    t, e = config.training, config.evaluation
+    if t.ranker_draws < 1:
+        raise ValueError(f"training.ranker_draws must be >= 1 with ranker_source='cached', got {t.ranker_draws}")
+    batches, num_scenes, where = ranker_scene_batches(config, data, e.batch_size)
+    fn = make_candidate_program(config, model, t.num_modes, e.num_steps)
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), 0x52414E4B)  # "RANK"
+    parts, t0, done = [], time.perf_counter(), 0
+    total = t.ranker_draws * num_scenes
+    # Each batch is read (sensors decoded, features built, scoring scenes stacked) once and sampled
+    # `ranker_draws` times: the host work does not grow with the draws.
+    for bi, (batch, _toks, mask) in enumerate(batches):
+        feats = {k: jnp.asarray(batch[k]) for k in step_lib.FEATURE_KEYS}
+        traj = jnp.asarray(batch["trajectory"])
+        keep = np.asarray(mask, bool)
+        for d in range(t.ranker_draws):
+            out = fn(variables, feats, traj, batch["scoring"], prnorm, jax.random.fold_in(jax.random.fold_in(base, d), bi))
+            out = {k: out[k] for k in ("context", "candidates", "imitation", "targets")}
+            parts.append(jax.tree.map(lambda x: np.asarray(x)[keep], jax.device_get(out)))
+            done += int(keep.sum())
+        if progress and jax.process_index() == 0:
+            rate = done / max(time.perf_counter() - t0, 1e-9)
+            sys.stderr.write(f"\r[train] ranker cache: {done}/{total} scene draws scored ({t.ranker_draws} per "
+                             f"scene), {rate:.1f} draws/s   ")
+    if progress and jax.process_index() == 0:
+        sys.stderr.write("\n")
+    if not parts:
+        raise ValueError(f"ranker cache: {where} gave no scenes")
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, model, plan: state_lib.StepPlan,
+                               progress: bool = True) -> tuple[dict, float]:
+    """The ranker cache of this workdir (built at the start of the ranker stage and saved in
+    `<workdir>/ranker_cache.npz`, so a resumed run does not rebuild it), keyed by the config hash and
+    the diffusion-stage length (the frozen body it was sampled from). Returns (cache, build seconds;
+    0 when loaded)."""
+    path = Path(workdir) / (RANKER_CACHE_FILE if jax.process_count() == 1
+                            else f"ranker_cache.p{jax.process_index()}.npz")
+    # What the cached candidates depend on: everything but the ranker stage's length and the loop's
+    # bookkeeping (so a longer ranker stage, another ranker clip or selection weights reuse the cache).
+    t = config.training
+    key_config = dataclasses.replace(config, training=dataclasses.replace(
+        t, ranker_steps=0, eval_every_steps=0, log_every_steps=0, checkpoint_every_steps=0, keep_checkpoints=0,
+        ranker_grad_clip_norm=0.0),
+        ranker=dataclasses.replace(config.ranker, **{f"weight_{m}": 0.0 for m in
+                                                     ("imitation", "nc", "dac", "ep", "ttc", "c", "ddc", "tlc", "lk")}))
+    key = f"{config_lib.config_hash(key_config)}:{plan.diffusion_steps}"
+    if path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["__key__"]) == key:
+                    return _unflatten_cache({k: z[k] for k in z.files if k != "__key__"}), 0.0
+            print(f"[train] {path} was built for another config or diffusion stage; rebuilding", file=sys.stderr)
+        except (OSError, ValueError, KeyError) as err:
+            print(f"[train] {path} is unreadable ({err}); rebuilding", file=sys.stderr)
+    t0 = time.perf_counter()
+    cache = build_ranker_cache(config, variables, prnorm, data, model, seed=config.training.seed, progress=progress)
+    seconds = time.perf_counter() - t0
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, __key__=np.asarray(key), **_flatten_cache(cache))
+    os.replace(tmp, path)
+    n = len(cache["candidates"])
+    if jax.process_index() == 0:
+        print(f"[train] ranker cache: {n} scene draws x {cache['candidates'].shape[1]} candidates in {seconds:.1f} s "
+              f"-> {path}", file=sys.stderr, flush=True)
+    return cache, seconds
+
+
+def cached_ranker_batch(cache: dict, index: int, batch_size: int, seed: int) -> dict:
+    """Minibatch `index` (0-based within the ranker stage) of the cache: consecutive slices of one random
+    permutation per epoch (seeded by (seed, epoch)), so a resumed run continues the same sequence."""
+    n = len(cache["candidates"])
+    rows = []
+    for j in range(batch_size):
+        epoch, i = divmod(index * batch_size + j, n)
+        rows.append(int(_epoch_permutation(seed, epoch, n)[i]))
+    idx = np.asarray(rows)
+    return jax.tree.map(lambda x: x[idx], cache)
+
+
+_PERMS: dict = {}
+
+
+def _epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    k = (seed, epoch, n)
+    if k not in _PERMS:
+        if len(_PERMS) > 8:
+            _PERMS.clear()
+        _PERMS[k] = np.random.default_rng((seed, 0x52414E4B, epoch)).permutation(n)
+    return _PERMS[k]
+
+
+def cached_ranker_loss(params, batch_stats, batch, key, *, config, model):
+    """(weighted ranker loss, its terms) of a `cached_ranker_batch`, the ranker's dropout on."""
+    w = step_lib.loss_weights(config)
+    logits = model.rank({"params": params, "batch_stats": batch_stats}, batch["candidates"], batch["context"],
+                        train=True, key=key)
+    terms = ranker_loss(logits, batch["imitation"], batch["targets"])
+    return sum(w[k] * v for k, v in terms.items()), terms
+
+
+def make_cached_ranker_step(config, tx, mesh: Mesh, state_shard, model, donate: bool = True):
+    """The jitted ranker-stage step on a cached minibatch (`cached_ranker_batch`): the ranker's forward
+    (dropout on) and loss only; same optimizer and metrics as the online ranker step."""
+
+    def step_fn(state: state_lib.TrainState, batch):
+        key = jax.random.fold_in(state.rng, state.step)
+        (total, terms), grads = jax.value_and_grad(cached_ranker_loss, has_aux=True)(
+            state.params, state.batch_stats, batch, key, config=config, model=model)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = dict(terms, loss=total, grad_norm=optax.tree.norm(grads))
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    rep = NamedSharding(mesh, P())
+    return jax.jit(step_fn, in_shardings=(state_shard, batch_sharding(mesh)), out_shardings=(state_shard, rep),
+                   donate_argnums=(0,) if donate else ())
+
