@@ -457,10 +457,11 @@ def test_pdm_scene_moved_names_warn_and_forward():
     import warnings
 
     from resad_jax import geometry
-    from resad_jax.pdm import batch, build, constants, edge_grid, scene
+    from resad_jax.pdm import batch, build, constants, edge_grid, route, scene
 
     moved = [(build, n, n) for n in ("BASE_SIZES", "bucket_size", "scene_from_json", "candidate_arrays",
-                                     "correct_route", "synthesize_history", "ego_corners_np")]
+                                     "synthesize_history")]
+    moved += [(route, n, n) for n in ("correct_route", "ego_corners_np")]
     moved += [(edge_grid, n, n) for n in ("edge_grid", "GRID_MARGIN", "GRID_PAD")]
     moved += [(batch, n, n) for n in ("pad_scene", "common_sizes", "stack_scenes", "with_pdm_closed",
                                       "align_pdm_closed")]

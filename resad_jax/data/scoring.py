@@ -9,8 +9,8 @@ Cache (`ScoringCache`): one uncompressed `.npz` per scene under
 `<cache root>/scoring/<scoring key>/<token>.npz`, next to the feature cache (data.cache_dir). The key
 hashes every ScoringConfig field (padding caps, version), the data window (history / future
 frames), the map radius of the JSON export, SCORING_CACHE_VERSION and the bytes of the files
-that compute a scene (this module, resad_jax/pdm/build.py, edge_grid.py, scene.py, constants.py, lane_graph.py and
-resad_jax/geometry.py), so a change of any of them selects a new folder. Each entry records its source files (log pickle and map GeoPackage) with a hash of
+that compute a scene (this module, resad_jax/pdm/build.py, edge_grid.py, route.py, scene.py, constants.py,
+lane_graph.py and resad_jax/geometry.py), so a change of any of them selects a new folder. Each entry records its source files (log pickle and map GeoPackage) with a hash of
 their (path, size, mtime) and is rebuilt when one changed; an entry that cannot be read (truncated,
 foreign, missing fields) is rebuilt too, with a `ScoringCacheWarning` naming the file: a stale
 entry is never used. Entries are written atomically (temporary file + rename), so a killed build
@@ -70,6 +70,7 @@ from resad_jax.pdm import constants as pdm_constants
 from resad_jax.pdm import edge_grid as pdm_edge_grid
 from resad_jax.pdm import lane_graph as pdm_lane_graph
 from resad_jax.pdm import pdm_closed as pdm_closed_lib
+from resad_jax.pdm import route as pdm_route
 from resad_jax.pdm import scene as pdm_scene
 from resad_jax.pdm.batch import align_pdm_closed, stack_scenes, with_pdm_closed
 from resad_jax.pdm.build import scene_from_json
@@ -272,10 +273,11 @@ def _hash_files(files, with_names: bool = False) -> str:
 
 def _code_hash() -> str:
     """Hash of the bytes of the code that computes a ScoringScene (this module, pdm/build.py and its
-    pdm/edge_grid.py, the pytree in pdm/scene.py, the constants and lane search they use and resad_jax/geometry.py)."""
+    pdm/edge_grid.py and pdm/route.py, the pytree in pdm/scene.py, the constants and lane search they use
+    and resad_jax/geometry.py)."""
     if not _CODE_HASH:
         _CODE_HASH.append(_hash_files((Path(__file__), Path(pdm_build.__file__), Path(pdm_edge_grid.__file__),
-                                       Path(pdm_scene.__file__), Path(pdm_constants.__file__),
+                                       Path(pdm_route.__file__), Path(pdm_scene.__file__), Path(pdm_constants.__file__),
                                        Path(pdm_lane_graph.__file__), Path(geo.__file__))))
     return _CODE_HASH[0]
 

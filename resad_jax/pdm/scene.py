@@ -16,8 +16,8 @@ Ego state vectors follow NAVSIM's `StateIndex` layout (`STATE_DIM` = 11):
 x, y, heading, vx, vy, ax, ay, steering angle, steering rate, angular velocity, angular
 acceleration (velocities / accelerations at the rear axle, in the ego's own frame).
 
-The names that moved out of this module (#15: the build to `pdm.build`, padding and stacking to
-`pdm.batch`, the host polygon geometry to `resad_jax.geometry`, the re-exported constants to
+The names that moved out of this module (#15: the build to `pdm.build`, the route search to `pdm.route`, padding and
+stacking to `pdm.batch`, the host polygon geometry to `resad_jax.geometry`, the re-exported constants to
 `pdm.constants`) still import from here for one release, with a DeprecationWarning.
 """
 
@@ -262,8 +262,8 @@ def grid_index_dtype(num_edges: int):
 # name -> (module, name there): the names that moved out of this module (#15), forwarded for one release
 _MOVED = {
     **{n: ("resad_jax.pdm.build", n) for n in (
-        "BASE_SIZES", "bucket_size", "scene_from_json", "candidate_arrays", "correct_route", "synthesize_history",
-        "ego_corners_np")},
+        "BASE_SIZES", "bucket_size", "scene_from_json", "candidate_arrays", "synthesize_history")},
+    **{n: ("resad_jax.pdm.route", n) for n in ("correct_route", "ego_corners_np")},
     **{n: ("resad_jax.pdm.edge_grid", n) for n in ("edge_grid", "GRID_MARGIN", "GRID_PAD")},
     **{n: ("resad_jax.pdm.batch", n) for n in (
         "pad_scene", "common_sizes", "stack_scenes", "with_pdm_closed", "align_pdm_closed")},
