@@ -28,13 +28,11 @@ planned or scored is refused unless --allow-incomplete.
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import json
 import os
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import jax
@@ -45,6 +43,7 @@ from resad_jax import baselines as B
 from resad_jax import checkpoint as ckpt_lib
 from resad_jax import compile_cache
 from resad_jax import config as config_lib
+from resad_jax import deprecation
 from resad_jax.model.factory import default_model
 from resad_jax.model import ranker as ranker_lib
 from resad_jax import viz
@@ -365,15 +364,9 @@ def _evaluate_script():
     return module
 
 
-def __getattr__(name):
-    """The moved names, from their new homes with a DeprecationWarning (PEP 562)."""
-    if name in _MOVED:
-        mod, new = _MOVED[name]
-        warnings.warn(f"{__name__}.{name} moved to {mod}.{new}; this alias goes away in the next release",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(mod), new)
-    if name in _CLI:
-        warnings.warn(f"{__name__}.{name} moved to evaluate.py (the command line); this alias goes away in the "
-                      "next release", DeprecationWarning, stacklevel=2)
-        return getattr(_evaluate_script(), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# The moved names, from their new homes with a DeprecationWarning (PEP 562), through the project's one
+# forwarder. Not plain imports: an old name must warn when it is used. The new homes lie below this
+# module (checkpoint, training.state); evaluate.py, where the command line went, imports this module,
+# so it is loaded only when `main` or `build_parser` is asked for.
+__getattr__ = deprecation.forwarder(
+    __name__, _MOVED, outside={n: ("evaluate.py (the command line)", _evaluate_script) for n in _CLI})

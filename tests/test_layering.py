@@ -40,6 +40,8 @@ ALLOWED = {
     ("deprecation.py", "forwarder"): "the one PEP 562 forwarder of moved names (the `__getattr__` it returns): "
                                      "imports a moved name's new home only when the old name is asked for, "
                                      "as every module-level `__getattr__` shim",
+    ("pdm/deprecation.py", "forwarder"): "pdm's copy of deprecation.forwarder (pdm imports only geometry), for "
+                                         "pdm.scene and pdm.metrics_v2: the same lazy import of a new home",
     ("benchmarks/pipeline.py", "main"): "resad_jax.data.pipeline loads jax, and main sets JAX_PLATFORMS=cpu (the "
                                         "benchmark measures the CPU pipeline) before jax reads it at import",
     ("benchmarks/pipeline.py", "_throughput"): "the same import as main's (data.pipeline loads jax; after main "
@@ -358,6 +360,9 @@ def test_moved_names_warn_and_forward():
 
         assert ScoringConfig is S and navsim.read_jpeg is read_jpeg and navsim.read_pcd is read_pcd
         assert navsim.read_log is read_log
+    with pytest.warns(DeprecationWarning) as record:
+        metrics_v2.score_v2
+    assert record[0].filename == __file__  # the warning names the line that used the old name
     with pytest.raises(AttributeError):
         metrics_v2.no_such_name
 
@@ -411,8 +416,15 @@ def test_top_layer_moved_names_warn_and_forward():
     with pytest.warns(DeprecationWarning, match="resad_jax.checkpoint._default_model moved to "
                                                 "resad_jax.model.factory.default_model"):
         assert checkpoint._default_model is factory.default_model
-    with pytest.warns(DeprecationWarning, match="resad_jax.evaluation.main moved to evaluate.py"):
+    for name in ("_abstract_variables", "_prnorm_target"):
+        with pytest.warns(DeprecationWarning, match=f"resad_jax.evaluation.{name} moved to resad_jax.checkpoint.{name}"):
+            assert getattr(evaluation, name) is getattr(checkpoint, name)
+    with pytest.warns(DeprecationWarning, match="resad_jax.evaluation._zeros_prnorm moved to "
+                                                "resad_jax.training.state.zeros_prnorm"):
+        assert evaluation._zeros_prnorm is state.zeros_prnorm
+    with pytest.warns(DeprecationWarning, match="resad_jax.evaluation.main moved to evaluate.py") as record:
         main = evaluation.main
+    assert record[0].filename == __file__  # the warning names the line that used the old name
     with pytest.warns(DeprecationWarning, match="resad_jax.evaluation.build_parser moved to evaluate.py"):
         args = evaluation.build_parser().parse_args(["--checkpoint", "c", "--out", "o", "--k-sweep", "1,2"])
     assert callable(main) and args.checkpoint == "c" and args.k_sweep == "1,2"

@@ -2,8 +2,9 @@
 score), with PDM-Closed (pdm_closed) as the EP reference. See resad_jax/pdm/README.md.
 
 Layering (each module imports only those above it, plus `resad_jax.geometry`, numpy and jax):
-constants, config, lane_graph -> scene (the ScoringScene pytree) -> edge_grid (the point-in-polygon
-grid), route (the map graph and the route search) -> build (scenario dict -> scene),
+constants, config, lane_graph, deprecation (the forwarder of moved names) -> scene (the ScoringScene
+pytree) -> edge_grid (the point-in-polygon grid), route (the map graph and the route search) -> build
+(scenario dict -> scene),
 batch (pad / stack scenes) -> simulate -> metrics -> metrics_v2 -> pdm_closed -> score.
 
 The public names below (`score_trajectories`, `scene_from_json`, ...) are loaded on first use

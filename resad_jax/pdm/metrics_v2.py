@@ -41,14 +41,13 @@ shapely boundary cases (a corner exactly on an edge) may fall either way.
 from __future__ import annotations
 
 import functools
-import importlib
-import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from resad_jax import geometry as geo
+from resad_jax.pdm import deprecation
 from resad_jax.pdm import metrics as M
 from resad_jax.pdm.constants import ANG_ACC, ANG_VEL, AREA_INTERSECTION, AX, AY, DT, EGO_REAR_AXLE_TO_CENTER, HEADING
 from resad_jax.pdm.simulate import simulate_trajectories
@@ -335,15 +334,9 @@ def v2_submetrics(scene, states):
 # Deprecated names (the v2 aggregate moved to resad_jax.pdm.score)
 # --------------------------------------------------------------------------
 
-_MOVED_TO_SCORE = ("epdms", "human_penalty_filter", "score_v2")
+# The v2 aggregate lives in `resad_jax.pdm.score` now (the v1 and v2 aggregates side by side, above
+# PDM-Closed); the old names go away in the next release. Not a plain import: `score` imports this
+# module (through `pdm_closed`), and an old name must warn when it is used.
+_MOVED = {n: ("resad_jax.pdm.score", n) for n in ("epdms", "human_penalty_filter", "score_v2")}
 
-
-def __getattr__(name):
-    """`epdms`, `human_penalty_filter` and `score_v2` live in `resad_jax.pdm.score` now (the v1 and v2
-    aggregates side by side, above PDM-Closed); the old names go away in the next release. The
-    import is lazy because `score` imports this module (through `pdm_closed`)."""
-    if name in _MOVED_TO_SCORE:
-        warnings.warn(f"resad_jax.pdm.metrics_v2.{name} moved to resad_jax.pdm.score.{name}; the old name "
-                      f"goes away in the next release", DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module("resad_jax.pdm.score"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deprecation.forwarder(__name__, _MOVED)

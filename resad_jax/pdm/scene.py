@@ -24,13 +24,12 @@ stacking to `pdm.batch`, the host polygon geometry to `resad_jax.geometry`, the 
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import warnings
 from typing import Any
 
 import jax
 import numpy as np
 
+from resad_jax.pdm import deprecation
 from resad_jax.pdm.constants import EDGE_BLOCK, NUM_HISTORY_10HZ, NUM_OBS_STEPS, NUM_POSES, STATE_DIM
 
 NUM_REFERENCE_POSES = NUM_POSES + 1  # PDM-Closed's poses at 10 Hz, t = 0 ... 4 s
@@ -281,11 +280,4 @@ _MOVED = {
 }
 
 
-def __getattr__(name):
-    """The moved names, from their new modules with a DeprecationWarning (PEP 562)."""
-    if name in _MOVED:
-        mod, new = _MOVED[name]
-        warnings.warn(f"{__name__}.{name} moved to {mod}.{new}; this alias goes away in the next release",
-                      DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(mod), new)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = deprecation.forwarder(__name__, _MOVED)
