@@ -38,3 +38,41 @@ def test_source_subset_reaches_the_iterator(root, tmp_path):
         it.close()
     assert seen == {0, 1, 2}  # positions in the 3-token list, not in the whole split
     assert it._pool is None  # closed: no look-ahead thread left writing into the cache folder
+
+
+def test_source_subset_reaches_the_eval_loader(root, tmp_path):
+    """The ranker cache of the benchmark's cached stage is drawn from `eval_batches`: the subset too."""
+    from resad_jax.benchmarks import train_step as B
+
+    config = C.load_config(REPO / "configs" / "resad_tiny.py", [
+        f"data.data_root={root}", "data.batch_size=2", "ranker.enabled=false", f"data.cache_dir={tmp_path}"])
+    src = B._source(config, 3)
+    assert src.loader(config.data.train_split, train=False).tokens == src.train_loader.tokens
+    assert src.num_scenes(config.data.train_split) == 3
+
+
+def test_cached_loop_reads_the_minibatches_the_training_reads():
+    """The cached ranker loop's batches are `cached_ranker_batch(cache, i)` for i = 1..steps (minibatch 0
+    is the step-alone batch), as `train_and_evaluate` reads them; the ratio is step-alone over loop."""
+    import dataclasses
+
+    import jax
+    from resad_jax import training as T
+    from resad_jax.benchmarks import train_step as B
+
+    config = C.load_config(REPO / "configs" / "resad_tiny.py", [])
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=2))
+    cache = {"candidates": np.arange(7 * 3, dtype=np.float32).reshape(7, 3), "context": {"x": np.arange(7.0)}}
+    seen = []
+
+    def fake_step(state, batch):
+        seen.append(np.asarray(batch["context"]["x"]).tolist())
+        return state + 1, {"loss": jax.numpy.float32(0.0)}
+
+    mesh = T.make_mesh(1, jax.devices()[:1])
+    out = B._time_cached_loop(config, cache, fake_step, 0, mesh, 4)
+    want = [np.asarray(T.cached_ranker_batch(cache, i, 2, config.training.seed)["context"]["x"]).tolist()
+            for i in (0, 0, 0, 0, 0, 1, 2, 3, 4)]
+    assert seen == want  # compile call + 4 alone on minibatch 0, then minibatches 1..4
+    assert out["alone_sps"] > 0 and out["loop_sps"] > 0
+    np.testing.assert_allclose(out["ratio"], out["loop_sps"] / out["alone_sps"], rtol=1e-9)

@@ -1,7 +1,7 @@
 """Train-step benchmark: the step alone, the full training loop (data included) and the scoring-cache build.
 
     python -m resad_jax.benchmarks.train_step [--configs tiny,paper] [--steps 5] [--paper-batch 2]
-        [--data-root data/synthetic] [--scenes 64] [--build-scenes 8] [--stages diffusion,ranker]
+        [--data-root data/synthetic] [--scenes 64] [--build-scenes 8] [--stages diffusion,ranker,ranker_cached]
 
 For each config, in one run on the default device:
   * scoring-cache build: `--build-scenes` scenes built into a fresh cache in this process (ms per
@@ -13,7 +13,11 @@ For each config, in one run on the default device:
       feature cache and the scoring cache already filled (built first, their build times printed);
     - full loop, cold: the same with empty caches (features from the JPEG / PCD files, scoring
       scenes built on demand);
-    and the loop's share of the step-alone samples/s.
+    and the loop's share of the step-alone samples/s;
+  * ranker_cached (the tiny config's ranker stage, `training.ranker_source=cached`): a ranker cache
+    of the subset (one draw per scene; its build time printed, the candidate program's compile
+    included), then the cached ranker step alone on one minibatch against the loop that the
+    training runs (`cached_ranker_batch` -> shard -> step -> read the previous step's metrics).
 The train split is cut to its first `--scenes` scenes (the caches are built for those). The paper
 config's step alone uses a random batch of its shapes (as before), its loop the same data. Compile
 times are printed (JAX's persistent compilation cache is on, so a second run loads them).
@@ -92,7 +96,8 @@ def _source(config, scenes):
 
     The subset must reach the token lists the iterator reads (`train_tokens`, computed at construction
     from the loader), not only the loader: a "warm" loop over 64 cached scenes would otherwise draw
-    from the whole split and build most of its samples from the raw files.
+    from the whole split and build most of its samples from the raw files. The split's eval-mode
+    loader (`eval_batches`, what a ranker cache is drawn from) gets the same subset.
     """
     src = NavsimSource(config, progress=False)
     ld = src.train_loader
@@ -102,6 +107,8 @@ def _source(config, scenes):
     src.ranker_tokens = [t for t in src.ranker_tokens if t in keep]
     src.num_train_samples = len(src.train_tokens)
     src.num_ranker_scenes = len(src.ranker_tokens)
+    ev = src.loader(config.data.train_split, train=False)  # what eval_batches (the ranker cache's scenes) reads
+    ev.tokens = [t for t in ev.tokens if t in keep]
     return src
 
 
@@ -174,6 +181,58 @@ def _time_loop(config, it, stage, step, state, mesh, steps) -> dict:
             "compile_s": comp.seconds, "first_batch_s": t_first_batch}
 
 
+def time_cached_ranker(config, src, steps: int) -> dict:
+    """The cached ranker stage: a ranker cache of `src`'s train scenes (one draw of K_train candidates
+    per scene, from the freshly initialised body), then `_time_cached_loop`. Adds the cache's build
+    seconds (`cache_build_s`, compiles included) and row count."""
+    config = dataclasses.replace(config, training=dataclasses.replace(config.training, ranker_draws=1))
+    model = default_model(config)
+    mesh = T.make_mesh(1, jax.devices()[:1])
+    plan = S.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(
+        config.training, max_steps=1000, ranker_steps=1000)), 1)
+    state, tx = S.create_train_state(config, default_prnorm(config), plan, model)
+    t0 = time.perf_counter()
+    cache = T.build_ranker_cache(config, {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm,
+                                 src, model, progress=False)
+    build_s = time.perf_counter() - t0
+    shard = T.state_sharding(state, mesh)
+    state = jax.device_put(state.replace(step=np.asarray(plan.diffusion_steps, np.int32)), shard)
+    step = T.make_cached_ranker_step(config, tx, mesh, shard, model)
+    out = _time_cached_loop(config, cache, step, state, mesh, steps)
+    return dict(out, cache_build_s=build_s, cache_rows=len(cache["candidates"]))
+
+
+def _time_cached_loop(config, cache, step, state, mesh, steps) -> dict:
+    """Step alone (minibatch 0, again and again) against the loop of `experiment.train_and_evaluate`'s
+    cached ranker stage (minibatch i = `cached_ranker_batch(cache, i, ...)`, shard, step, the previous
+    step's metrics read)."""
+    bs, seed = config.data.batch_size, config.training.seed
+    first = T.shard_batch(T.cached_ranker_batch(cache, 0, bs, seed), mesh)
+    timer = compile_cache.CompileTimer()
+    with timer.measure() as comp:
+        state, m = step(state, first)
+        jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, first)
+        float(m["loss"])
+    alone = (time.perf_counter() - t0) / steps
+    t0 = time.perf_counter()
+    data_s, prev = 0.0, None
+    for i in range(1, steps + 1):
+        a = time.perf_counter()
+        batch = T.shard_batch(T.cached_ranker_batch(cache, i, bs, seed), mesh)
+        data_s += time.perf_counter() - a
+        state, m = step(state, batch)
+        if prev is not None:
+            float(prev["loss"])
+        prev = m
+    float(prev["loss"])
+    loop = (time.perf_counter() - t0) / steps
+    return {"alone_sps": bs / alone, "loop_sps": bs / loop, "ratio": alone / loop, "data_ms": 1e3 * data_s / steps,
+            "compile_s": comp.seconds}
+
+
 def main(argv=None):
     import tempfile
 
@@ -186,7 +245,7 @@ def main(argv=None):
     p.add_argument("--train-split", default="train", help="split of --data-root the loop reads")
     p.add_argument("--scenes", type=int, default=64, help="the loop's subset of the train split")
     p.add_argument("--build-scenes", type=int, default=8, help="scenes per scoring-build measurement")
-    p.add_argument("--stages", default="diffusion,ranker")
+    p.add_argument("--stages", default="diffusion,ranker,ranker_cached")
     p.add_argument("--num-workers", type=int, default=None, help="grain workers (default data.num_workers)")
     p.add_argument("--no-loop", action="store_true", help="only the step alone on a random batch (old table)")
     args = p.parse_args(argv)
@@ -215,6 +274,17 @@ def main(argv=None):
             print(f"  scoring-cache build: {b['seq_ms']:.0f} ms/scene in one process (CPU {b['seq_cpu_ms']:.0f} ms), "
                   f"{b['par_ms']:.0f} ms/scene wall with {b['workers']} worker process(es) ({b['par_scenes']} scenes)")
             for stage in [s.strip() for s in args.stages.split(",") if s.strip()]:
+                if stage == "ranker_cached":
+                    cfg_warm = _sub_config(config, bs, Path(tmp) / "warm")
+                    r = time_cached_ranker(cfg_warm, _source(cfg_warm, args.scenes), args.steps)
+                    print(f"  ranker_cached: cache of {r['cache_rows']} scene draws built in {r['cache_build_s']:.1f} s "
+                          f"(compiles and the scoring scenes included)")
+                    print(f"    step alone {r['alone_sps']:.2f} samples/s (compile {r['compile_s']:.1f} s); "
+                          f"loop {r['loop_sps']:.2f} samples/s = {100 * r['ratio']:.0f} % of the step "
+                          f"(minibatch {r['data_ms']:.1f} ms/step)")
+                    continue
+                if stage not in ("diffusion", "ranker"):
+                    raise SystemExit(f"--stages: unknown stage {stage!r} (diffusion, ranker, ranker_cached)")
                 cold_dir, warm_dir = Path(tmp) / f"cold-{stage}", Path(tmp) / "warm"
                 cfg_cold = _sub_config(config, bs, cold_dir)
                 cfg_warm = _sub_config(config, bs, warm_dir)
