@@ -154,6 +154,14 @@ def _time_loop(config, it, stage, step, state, mesh, steps) -> dict:
     t0 = time.perf_counter()
     first = T.shard_batch(next(it), mesh)
     t_first_batch = time.perf_counter() - t0
+    out = _time_alone_and_loop(config, first, lambda i: T.shard_batch(next(it), mesh), step, state, steps)
+    return dict(out, first_batch_s=t_first_batch)
+
+
+def _time_alone_and_loop(config, first, batch_at, step, state, steps) -> dict:
+    """The step alone on `first` (after its compile call) for `steps` calls, then the loop: for i = 1 ...
+    steps, `batch_at(i)` (timed as data), the step, the previous step's metrics read (as the training
+    loop checks them one step late)."""
     timer = compile_cache.CompileTimer()
     with timer.measure() as comp:
         state, m = step(state, first)
@@ -164,11 +172,10 @@ def _time_loop(config, it, stage, step, state, mesh, steps) -> dict:
         float(m["loss"])
     alone = (time.perf_counter() - t0) / steps
     t0 = time.perf_counter()
-    data_s = 0.0
-    prev = None
-    for _ in range(steps):
+    data_s, prev = 0.0, None
+    for i in range(1, steps + 1):
         a = time.perf_counter()
-        batch = T.shard_batch(next(it), mesh)
+        batch = batch_at(i)
         data_s += time.perf_counter() - a
         state, m = step(state, batch)
         if prev is not None:
@@ -178,8 +185,7 @@ def _time_loop(config, it, stage, step, state, mesh, steps) -> dict:
     loop = (time.perf_counter() - t0) / steps
     bs = config.data.batch_size
     return {"alone_sps": bs / alone, "loop_sps": bs / loop, "ratio": alone / loop, "data_ms": 1e3 * data_s / steps,
-            "compile_s": comp.seconds, "first_batch_s": t_first_batch}
-
+            "compile_s": comp.seconds}
 
 def time_cached_ranker(config, src, steps: int) -> dict:
     """The cached ranker stage: a ranker cache of `src`'s train scenes (one draw of K_train candidates
@@ -207,31 +213,8 @@ def _time_cached_loop(config, cache, step, state, mesh, steps) -> dict:
     cached ranker stage (minibatch i = `cached_ranker_batch(cache, i, ...)`, shard, step, the previous
     step's metrics read)."""
     bs, seed = config.data.batch_size, config.training.seed
-    first = T.shard_batch(T.cached_ranker_batch(cache, 0, bs, seed), mesh)
-    timer = compile_cache.CompileTimer()
-    with timer.measure() as comp:
-        state, m = step(state, first)
-        jax.block_until_ready(m)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        state, m = step(state, first)
-        float(m["loss"])
-    alone = (time.perf_counter() - t0) / steps
-    t0 = time.perf_counter()
-    data_s, prev = 0.0, None
-    for i in range(1, steps + 1):
-        a = time.perf_counter()
-        batch = T.shard_batch(T.cached_ranker_batch(cache, i, bs, seed), mesh)
-        data_s += time.perf_counter() - a
-        state, m = step(state, batch)
-        if prev is not None:
-            float(prev["loss"])
-        prev = m
-    float(prev["loss"])
-    loop = (time.perf_counter() - t0) / steps
-    return {"alone_sps": bs / alone, "loop_sps": bs / loop, "ratio": alone / loop, "data_ms": 1e3 * data_s / steps,
-            "compile_s": comp.seconds}
-
+    batch_at = lambda i: T.shard_batch(T.cached_ranker_batch(cache, i, bs, seed), mesh)  # noqa: E731
+    return _time_alone_and_loop(config, batch_at(0), batch_at, step, state, steps)
 
 def main(argv=None):
     import tempfile
