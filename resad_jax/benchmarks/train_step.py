@@ -130,8 +130,9 @@ def time_scoring_build(config, scenes: int, root) -> dict:
             "par_ms": 1e3 * wall2 / max(rep2.built, 1), "par_scenes": rep2.built, "workers": rep2.workers}
 
 
-def time_stage(config, src, stage: str, steps: int) -> dict:
-    """Step alone and full loop (from the source's current caches) for one stage; the source decides cold/warm."""
+def _fresh_run(config, stage: str):
+    """(model, mesh, sharded fresh train state, optimizer, state sharding) for timing `stage` on one
+    device; a ranker stage's state starts at step S1, where its optimizer gate opens."""
     model = default_model(config)
     mesh = T.make_mesh(1, jax.devices()[:1])
     plan = S.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(
@@ -139,8 +140,14 @@ def time_stage(config, src, stage: str, steps: int) -> dict:
     state, tx = S.create_train_state(config, default_prnorm(config), plan, model)
     shard = T.state_sharding(state, mesh)
     state = jax.device_put(state, shard)
-    if stage == "ranker":  # the ranker stage's optimizer gate opens at step S1
+    if stage != "diffusion":
         state = state.replace(step=jax.device_put(np.asarray(plan.diffusion_steps, np.int32), shard.step))
+    return model, mesh, state, tx, shard
+
+
+def time_stage(config, src, stage: str, steps: int) -> dict:
+    """Step alone and full loop (from the source's current caches) for one stage; the source decides cold/warm."""
+    model, mesh, state, tx, shard = _fresh_run(config, stage)
     step = T.make_train_step(config, tx, mesh, shard, stage, model)
     it = src.train_iterator(config.data.batch_size, 0, 0, 1)
     try:
@@ -187,22 +194,17 @@ def _time_alone_and_loop(config, first, batch_at, step, state, steps) -> dict:
     return {"alone_sps": bs / alone, "loop_sps": bs / loop, "ratio": alone / loop, "data_ms": 1e3 * data_s / steps,
             "compile_s": comp.seconds}
 
+
 def time_cached_ranker(config, src, steps: int) -> dict:
     """The cached ranker stage: a ranker cache of `src`'s train scenes (one draw of K_train candidates
     per scene, from the freshly initialised body), then `_time_cached_loop`. Adds the cache's build
     seconds (`cache_build_s`, compiles included) and row count."""
     config = dataclasses.replace(config, training=dataclasses.replace(config.training, ranker_draws=1))
-    model = default_model(config)
-    mesh = T.make_mesh(1, jax.devices()[:1])
-    plan = S.make_step_plan(dataclasses.replace(config, training=dataclasses.replace(
-        config.training, max_steps=1000, ranker_steps=1000)), 1)
-    state, tx = S.create_train_state(config, default_prnorm(config), plan, model)
+    model, mesh, state, tx, shard = _fresh_run(config, "ranker")
     t0 = time.perf_counter()
     cache = T.build_ranker_cache(config, {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm,
                                  src, model, progress=False)
     build_s = time.perf_counter() - t0
-    shard = T.state_sharding(state, mesh)
-    state = jax.device_put(state.replace(step=np.asarray(plan.diffusion_steps, np.int32)), shard)
     step = T.make_cached_ranker_step(config, tx, mesh, shard, model)
     out = _time_cached_loop(config, cache, step, state, mesh, steps)
     return dict(out, cache_build_s=build_s, cache_rows=len(cache["candidates"]))
@@ -215,6 +217,7 @@ def _time_cached_loop(config, cache, step, state, mesh, steps) -> dict:
     bs, seed = config.data.batch_size, config.training.seed
     batch_at = lambda i: T.shard_batch(T.cached_ranker_batch(cache, i, bs, seed), mesh)  # noqa: E731
     return _time_alone_and_loop(config, batch_at(0), batch_at, step, state, steps)
+
 
 def main(argv=None):
     import tempfile
