@@ -20,6 +20,8 @@ Then, in `<out>`:
               baselines (resad_jax.baselines: same test scenes, same scorer); the worst ten scenes
               of each config's first seed linked
   k_sweep.png  PDMS of the pick, P_m and oracle best-of-K against K_infer, one colour per config
+  and, in leaderboard.md, the paired differences between the configs on the same test scenes (v1,
+  per-scene scores averaged over each config's seeds; `resad_jax.benchmarks.compare`)
 Validation and checkpoint selection read data.val_split only; test is read by evaluation alone.
 """
 
@@ -38,7 +40,7 @@ from resad_jax import baselines as B
 from resad_jax import config as config_lib
 from resad_jax import evaluation
 from resad_jax import experiment
-from resad_jax.benchmarks import error_analysis
+from resad_jax.benchmarks import compare, error_analysis
 from resad_jax.viz import _plt
 
 V1 = ("nc", "dac", "ep", "ttc", "c")
@@ -151,7 +153,8 @@ def _fmt(mc, digits=3):
     return f"{m:.{digits}f}" if not np.isfinite(h) else f"{m:.{digits}f} ± {h:.{digits}f}"
 
 
-def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, split: str) -> tuple[Path, Path]:
+def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, split: str,
+                 paired: str = "") -> tuple[Path, Path]:
     cols = ["pdms"] + list(V1) + ["p_m", "gain", "epdms", "train_s", "steps"]
     names = {"p_m": "P_m", "gain": "pick - P_m", "train_s": "train s", "steps": "steps"}
     head = ["config", "seeds"] + [names.get(c, c.upper()) for c in cols]
@@ -186,9 +189,32 @@ def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, spli
                 ks = r["k_sweep"]
                 md.append(f"- {r['config']}: " + ", ".join(
                     f"K={k}: {a:.3f} / {b:.3f} / {c:.3f}" for k, a, b, c in zip(ks["k"], ks["score"], ks["p_m"], ks["oracle"])))
+    if paired:
+        md += ["", paired]
     (out / "leaderboard.md").write_text("\n".join(md) + "\n")
     (out / "leaderboard.csv").write_text("\n".join(csv) + "\n")
     return out / "leaderboard.md", out / "leaderboard.csv"
+
+
+def paired_differences(runs: list[dict], data_root) -> str:
+    """The paired v1 differences between the configs of the finished `runs` (markdown; "" for fewer
+    than two configs). A config whose runs cannot be compared scene by scene is reported, not dropped
+    silently."""
+    planners = {}
+    for r in runs:
+        d = Path(r["dir"]) / "eval_v1"
+        if (d / "scenes.csv").is_file():
+            planners.setdefault(r["config"], []).append(d)
+    if len(planners) < 2:
+        return ""
+    try:
+        rows = compare.paired_table(planners, data_root)
+        toks, _ = compare.planner_scores(next(iter(planners.values())))
+        n_logs = len(set(compare.log_strata(data_root, toks)[0]))
+    except compare.CompareError as e:
+        _log(f"paired differences left out: {e}")
+        return f"Paired differences left out: {e}"
+    return compare.format_table(rows, len(toks), n_logs)
 
 
 def plot_k_sweep(path: Path, rows: list[dict]) -> Path | None:
@@ -279,7 +305,7 @@ def run_leaderboard(data_root, configs, seeds, out, *, overrides=(), k_sweep=(1,
             baselines[v] = B.split_baselines(data_root, split, first_cfg, v, progress=False)
     finished = [r for r in runs if r["train"].get("done")]
     rows = aggregate(finished)
-    md, csv = write_tables(out, rows, baselines, device_string(), split)
+    md, csv = write_tables(out, rows, baselines, device_string(), split, paired_differences(finished, data_root))
     plot_k_sweep(out / "k_sweep.png", rows)
     (out / "runs.json").write_text(json.dumps(runs, indent=1, default=str))
     _log(f"wrote {md}, {csv}" + (", k_sweep.png" if any("k_sweep" in r for r in rows) else "")
