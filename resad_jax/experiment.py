@@ -13,6 +13,8 @@ W/metrics.jsonl (and W/tensorboard when tensorboardX is installed); see `resad_j
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import dataclasses
 import json
 import sys
@@ -135,6 +137,18 @@ class _StepLog:
         self.compile_notes: dict = {}  # compile_s/<program> entries for the next record
         self.pending = None  # (step, metrics) of the previous step
         self.t_window = time.perf_counter()
+        # Host seconds of the window by activity (what the loop waited on, besides the step itself):
+        # data = next batch + shard, device = reading the previous step's metrics (the host waits for
+        # the device there, since steps are dispatched asynchronously), checkpoint = saves.
+        self.host_s: collections.Counter = collections.Counter()
+
+    @contextlib.contextmanager
+    def timed(self, what: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.host_s[what] += time.perf_counter() - t0
 
     def push(self, step: int, metrics) -> None:
         """Checks and logs the previous step's metrics, then keeps this step's for the next call."""
@@ -156,6 +170,9 @@ class _StepLog:
             rec = {"step": s + 1, "stage": plan.stage(s), **_mean_metrics(self.window)}
             rec["steps_per_s"] = len(self.window) / max(time.perf_counter() - self.t_window, 1e-9)
             rec["samples_per_s"] = rec["steps_per_s"] * self.config.data.batch_size
+            for what, sec in sorted(self.host_s.items()):
+                rec[f"host_ms_per_step/{what}"] = round(1e3 * sec / len(self.window), 3)
+            self.host_s.clear()
             rec.update(self.compile_notes)
             self.compile_notes.clear()
             _write_jsonl(self.path, rec)
@@ -281,14 +298,16 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                     steps[stage] = T.make_train_step(config, run["tx"], mesh, shard, stage, model)
                     if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
                         it.set_stage(stage)
-            if from_cache:
-                batch = T.shard_batch(T.cached_ranker_batch(ranker_cache, step - plan.diffusion_steps, run["local_bs"],
-                                                            t.seed + jax.process_index()), mesh)
-            else:
-                batch = T.shard_batch(next(it), mesh)
+            with log.timed("data"):
+                if from_cache:
+                    batch = T.shard_batch(T.cached_ranker_batch(ranker_cache, step - plan.diffusion_steps,
+                                                                run["local_bs"], t.seed + jax.process_index()), mesh)
+                else:
+                    batch = T.shard_batch(next(it), mesh)
             with compile_timer.measure() as compiled:
                 state, metrics = steps[stage](state, batch)
-            log.flush()  # the previous step's record first: the compile note belongs to this stage
+            with log.timed("device"):
+                log.flush()  # the previous step's record first: the compile note belongs to this stage
             if first:
                 log.compile_notes.update(_report_compile(f"train_step/{stage}", compiled.seconds, compile_dir))
             log.push(step, metrics)
@@ -310,7 +329,8 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                 meta = meta_for(step)
                 if t.choose_pick_on_val and eval_now and isinstance(last_val.get("pick"), str):
                     meta["pick"] = last_val["pick"]  # what load_for_inference picks with (ranker.pick)
-                ckpt.save(step, state, it.get_state(), meta, score=best_score)
+                with log.timed("checkpoint"):
+                    ckpt.save(step, state, it.get_state(), meta, score=best_score)
             if stop:
                 break
         log.flush()

@@ -122,6 +122,47 @@ def test_resume_equals_straight_run(tmp_path):
     assert [r["step"] for r in lines] == [4, 8, 12]
 
 
+def test_metrics_records_say_where_the_host_waited(tmp_path):
+    """Each metrics record splits the host's time per step: data (next batch + shard), device (the
+    previous step's metrics read) and checkpoint (saves). A data source that sleeps 40 ms per batch
+    must show up as data >= 40 ms per step."""
+    import time as _time
+
+    config = dataclasses.replace(tiny_config(), training=dataclasses.replace(
+        tiny_config().training, max_steps=6, checkpoint_every_steps=3, log_every_steps=3))
+    data = FakeData(config, num_batches=2)
+    make = data.train_iterator
+
+    class Slow:
+        def __init__(self, it):
+            self.it = it
+
+        def __iter__(self):
+            return self
+
+        def __next__(self):
+            _time.sleep(0.04)
+            return next(self.it)
+
+        def get_state(self):
+            return self.it.get_state()
+
+        def set_state(self, st):
+            self.it.set_state(st)
+
+    data.train_iterator = lambda *a: Slow(make(*a))
+    experiment.train_and_evaluate(config, tmp_path / "w", model=FakeModel(config), data=data, progress=False)
+    recs = [json.loads(x) for x in (tmp_path / "w" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs] == [3, 6]
+    for r in recs:
+        assert r["host_ms_per_step/data"] >= 40.0
+        assert r["host_ms_per_step/device"] >= 0.0
+    # the save at step 3 is timed in the window that follows it (steps 4-6), as is the one at 6's end
+    assert recs[1].get("host_ms_per_step/checkpoint", 0.0) > 0.0
+    # the step's own time is what is left of the window: far below 40 ms with the fake model
+    assert recs[1]["samples_per_s"] < config.data.batch_size / 0.04
+
+
 def test_resume_refuses_a_different_config(tmp_path):
     config = tiny_config(seed=0)
     data = FakeData(config, num_batches=1)
