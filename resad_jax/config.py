@@ -169,6 +169,11 @@ class DiffusionConfig:
     # (the inertial reference itself, DiffusionDrive's truncated diffusion from its anchor) noised to t1,
     # i.e. exactly a training input at t1 for a ground truth equal to the reference.
     sampler_start: Literal["noise", "reference"] = "noise"
+    # Training timesteps t ~ U{train_t_min, ..., num_timesteps - 1} (0 = the paper's full range). The
+    # 2-step sampler evaluates the model at two timesteps only ([500, 0] leading, [999, 499]
+    # trailing); with t >= train_t_min the steps of training go to the noise levels the sampler uses
+    # (a recipe option, off by default; TRAINING.md, "Training where the sampler evaluates").
+    train_t_min: int = 0
 
 
 @dataclasses.dataclass(frozen=True)

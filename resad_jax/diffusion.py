@@ -80,6 +80,14 @@ def q_sample(schedule: Schedule, x0, t, noise):
     return jnp.sqrt(a) * x0 + jnp.sqrt(1.0 - a) * noise
 
 
+def train_t_min(diffusion_config) -> int:
+    """The smallest training timestep of `config.diffusion` (`train_t_min`), checked against its range."""
+    t_min, n = int(diffusion_config.train_t_min), int(diffusion_config.num_timesteps)
+    if not 0 <= t_min < n:
+        raise ValueError(f"diffusion.train_t_min must be in [0, {n - 1}] (num_timesteps {n}), got {t_min}")
+    return t_min
+
+
 def ddim_timesteps(num_steps: int, num_timesteps: int = 1000, spacing: str = "leading") -> np.ndarray:
     """Inference timesteps, descending, int32 `[num_steps]` (diffusers' DDIMScheduler.set_timesteps)."""
     if not 1 <= num_steps <= num_timesteps:

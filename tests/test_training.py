@@ -15,6 +15,7 @@ import numpy as np
 import optax
 import pytest
 
+from resad_jax import diffusion as diffusion_lib
 from resad_jax import training as T
 from resad_jax import experiment
 from resad_jax.training import state as S
@@ -51,6 +52,34 @@ def test_loss_finite_and_falls_on_a_fixed_batch():
     assert all(np.isfinite(losses))
     assert np.mean(losses[-5:]) < 0.8 * losses[0], losses
     assert all(b < a for a, b in zip(losses[:10:3], losses[3:13:3])), losses
+
+
+@pytest.mark.parametrize("t_min", [0, 400])
+def test_training_timesteps_cover_train_t_min_to_the_end(t_min):
+    """t ~ U{diffusion.train_t_min, ..., T - 1}: the decoder sees only those timesteps (an out-of-range
+    value is refused, naming the field)."""
+    base = tiny_config()
+    config = dataclasses.replace(base, diffusion=dataclasses.replace(base.diffusion, train_t_min=t_min))
+    model, _, batch, state, _, _, _ = _setup(config)
+    seen = []
+    denoise = model.denoise
+
+    def spy(variables, z_t, t, *a, **k):
+        seen.append(np.asarray(t))
+        return denoise(variables, z_t, t, *a, **k)
+
+    model.denoise = spy
+    sched = diffusion_lib.make_schedule(config.diffusion.num_timesteps)
+    for i in range(20):
+        T.step.compute_losses(state.params, state.batch_stats, batch, jax.random.PRNGKey(i), state.prnorm,
+                              config=config, schedule=sched, stage="diffusion", model=model)
+    t = np.concatenate([x.ravel() for x in seen])
+    assert t.min() >= t_min and t.max() <= 999
+    assert t.min() < t_min + 60 and t.max() > 940  # the whole range is drawn (20 x B x K draws)
+    bad = dataclasses.replace(base, diffusion=dataclasses.replace(base.diffusion, train_t_min=1000))
+    with pytest.raises(ValueError, match="train_t_min"):
+        T.step.compute_losses(state.params, state.batch_stats, batch, jax.random.PRNGKey(0), state.prnorm,
+                              config=bad, schedule=sched, stage="diffusion", model=model)
 
 
 def test_second_step_compiles_nothing():

@@ -136,7 +136,8 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
         r = gt[:, None, :, :2] - refs
         r_t = residual_lib.normalize(r, prnorm)
         if diffusion_head:
-            t = jax.random.randint(k_t, r_t.shape[:2], 0, schedule.num_timesteps)
+            t = jax.random.randint(k_t, r_t.shape[:2], diffusion_lib.train_t_min(config.diffusion),
+                                   schedule.num_timesteps)
             z_t = diffusion_lib.q_sample(schedule, r_t, t, jax.random.normal(k_noise, r_t.shape, r_t.dtype))
         else:
             t = z_t = None
