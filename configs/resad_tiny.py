@@ -16,7 +16,7 @@ def get_config():
         data=dataclasses.replace(
             c.data, data_root="data/synthetic", train_split="train", val_split="val", test_split="test",
             camera_height=64, camera_width=256, lidar_resolution=64, bev_height=32, bev_width=64,
-            batch_size=8, num_workers=0,
+            batch_size=8, num_workers=0, feature_cache=True,
         ),
         model=dataclasses.replace(
             c.model, d_model=64, num_heads=4,

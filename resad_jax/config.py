@@ -75,7 +75,11 @@ class DataConfig:
     num_workers: int = 2
     prefetch_buffer_size: int = 2
     shuffle_seed: int = 0
-    cache_dir: str = ""  # "" = no on-disk feature cache
+    cache_dir: str = ""  # "" = no on-disk feature cache unless feature_cache (then under the cache root)
+    # Cache the featurized scenes on disk when cache_dir is "": under <cache root>/features ($RESAD_CACHE_DIR,
+    # else ~/.cache/resad_jax), so epochs after the first read .npz files instead of decoding JPEG / PCD
+    # files and rasterising the map on the cores the train step uses (README, "Loop speed").
+    feature_cache: bool = False
     skip_bad_scenes: bool = False
 
 

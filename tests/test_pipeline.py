@@ -161,6 +161,35 @@ def test_cache_incremental_reuse_and_invalidation(cfg, loader, tmp_path, capsys)
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+def test_feature_cache_under_the_cache_root(cfg, loader, tmp_path, monkeypatch):
+    """data.feature_cache without data.cache_dir caches under <cache root>/features: the second pass
+    over the scenes reads the .npz entries and opens no log pickle; without it nothing is written."""
+    import dataclasses as dc
+
+    from resad_jax.data import navsim
+
+    monkeypatch.setenv("RESAD_CACHE_DIR", str(tmp_path / "root"))
+    off = dc.replace(cfg, data=dc.replace(cfg.data, cache_dir="", feature_cache=False))
+    on = dc.replace(cfg, data=dc.replace(cfg.data, cache_dir="", feature_cache=True))
+    assert P.feature_cache_dir(off.data) is None
+    assert P.feature_cache_dir(on.data) == str(tmp_path / "root" / "features")
+    assert P.feature_cache_dir(dc.replace(on.data, cache_dir=str(tmp_path / "x"))) == str(tmp_path / "x")
+    n = len(loader.tokens)
+    plain = [next(iter(_pipe(off, loader, batch_size=n, seed=3, train=False)))]
+    assert not (tmp_path / "root").exists()
+    navsim._LOG_CACHE.clear()
+    first = next(iter(_pipe(on, loader, batch_size=n, seed=3, train=False)))
+    entries = list((tmp_path / "root" / "features" / P.feature_key(on.data)).glob("*.npz"))
+    assert len(entries) == n
+    navsim._LOG_CACHE.clear()
+    navsim.LOG_READS.clear()
+    again = next(iter(_pipe(on, loader, batch_size=n, seed=3, train=False)))
+    assert sum(navsim.LOG_READS.values()) == 0  # every sample from its .npz entry
+    for k in plain[0]:
+        np.testing.assert_array_equal(first[k], plain[0][k], err_msg=k)
+        np.testing.assert_array_equal(again[k], plain[0][k], err_msg=k)
+
+
 def test_bad_scene_names_token_and_skip(cfg, tmp_path, capfd):
     ld = _loader(_write(tmp_path / "ds"))
     tok = ld.tokens[4]

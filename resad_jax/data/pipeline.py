@@ -24,7 +24,8 @@ Order and sharding
   records the next position, so a restored iterator yields the batch after the last one consumed
   (restore with the same worker count).
 
-Feature cache (`cache_dir`): one `.npz` per scene under `<cache_dir>/<feature key>/`, where the key
+Feature cache (`cache_dir`; with `data.feature_cache` and no cache_dir: `<cache root>/features`, see
+`feature_cache_dir`): one `.npz` per scene under `<cache_dir>/<feature key>/`, where the key
 hashes the feature-relevant config fields and FEATURES_VERSION; each entry stores its source files
 (log pickle, camera JPEGs, point cloud, map) and a hash of their (path, size, mtime), and is rebuilt
 when they change. A valid entry is read without opening the log pickle, so shuffled training from
@@ -124,6 +125,17 @@ def source_hash(files: Iterable) -> str:
         except OSError:
             h.update(f"{f}|missing\n".encode())
     return h.hexdigest()[:16]
+
+
+def feature_cache_dir(data_config) -> str | None:
+    """Where the feature cache of `data_config` lives: data.cache_dir, else `<cache root>/features` when
+    data.feature_cache (the root of `scoring.default_cache_root`: $RESAD_CACHE_DIR, else
+    ~/.cache/resad_jax), else None (no feature cache)."""
+    if getattr(data_config, "cache_dir", ""):
+        return str(data_config.cache_dir)
+    if getattr(data_config, "feature_cache", False):
+        return str(S.default_cache_root() / "features")
+    return None
 
 
 class FeatureCache:
@@ -421,7 +433,7 @@ def make_pipeline(
     seed = d.shuffle_seed if seed is None else seed
     num_workers = d.num_workers if num_workers is None else num_workers
     prefetch = d.prefetch_buffer_size if prefetch_buffer_size is None else prefetch_buffer_size
-    cache_dir = (d.cache_dir or None) if cache_dir is None else (cache_dir or None)
+    cache_dir = feature_cache_dir(d) if cache_dir is None else (cache_dir or None)
     skip = d.skip_bad_scenes if skip_bad_scenes is None else skip_bad_scenes
 
     if train:
@@ -480,9 +492,9 @@ def build_cache(config, split: str | None = None, *, loader=None, tokens=None, c
     skip_bad_scenes (then the failures are counted and listed in the report).
     """
     d = config.data if hasattr(config, "data") else config
-    cache_dir = cache_dir or d.cache_dir
+    cache_dir = cache_dir or feature_cache_dir(d)
     if not cache_dir:
-        raise ValueError("build_cache: no cache directory (set data.cache_dir or pass cache_dir)")
+        raise ValueError("build_cache: no cache directory (set data.cache_dir or data.feature_cache, or pass cache_dir)")
     skip = d.skip_bad_scenes if skip_bad_scenes is None else skip_bad_scenes
     if loader is None:
         loader = make_loader(config, split, train)
@@ -544,10 +556,10 @@ def main(argv=None) -> int:
     try:
         loader = make_loader(config, args.split, not args.eval)
         if not args.scoring_only:
-            cache_dir = args.cache_dir or config.data.cache_dir
+            cache_dir = args.cache_dir or feature_cache_dir(config.data)
             if not cache_dir:
-                raise ValueError("no feature-cache directory: pass --cache-dir or set data.cache_dir "
-                                 "(or --scoring-only)")
+                raise ValueError("no feature-cache directory: pass --cache-dir or set data.cache_dir or "
+                                 "data.feature_cache=true (or --scoring-only)")
             rep = build_cache(config, args.split, loader=loader, cache_dir=cache_dir, train=not args.eval,
                               skip_bad_scenes=args.skip_bad_scenes or None)
             failed += rep.failed
