@@ -76,3 +76,30 @@ def test_cached_loop_reads_the_minibatches_the_training_reads():
     assert seen == want  # compile call + 4 alone on minibatch 0, then minibatches 1..4
     assert out["alone_sps"] > 0 and out["loop_sps"] > 0
     np.testing.assert_allclose(out["ratio"], out["loop_sps"] / out["alone_sps"], rtol=1e-9)
+
+
+def test_uncached_loop_has_no_feature_cache(root, tmp_path, monkeypatch):
+    """The loop "without a feature cache" builds every sample from the raw files: no cache folder,
+    neither data.cache_dir nor data.feature_cache, and a second pass re-reads the logs."""
+    from resad_jax.benchmarks import train_step as B
+    from resad_jax.data import navsim, pipeline
+
+    monkeypatch.setenv("RESAD_CACHE_DIR", str(tmp_path / "root"))
+    config = C.load_config(REPO / "configs" / "resad_tiny.py", [f"data.data_root={root}", "ranker.enabled=false"])
+    assert config.data.feature_cache  # the tiny config caches features by default
+    none = B._sub_config(config, 2, None)
+    assert none.data.cache_dir == "" and not none.data.feature_cache and pipeline.feature_cache_dir(none.data) is None
+    warm = B._sub_config(config, 2, tmp_path / "warm")
+    assert pipeline.feature_cache_dir(warm.data) == str(tmp_path / "warm")
+    src = B._source(none, 2)
+    for _ in range(2):
+        navsim._LOG_CACHE.clear()
+        navsim.LOG_READS.clear()
+        it = src.train_iterator(2, 0, 0, 1)
+        try:
+            it.set_stage("diffusion")
+            next(it)
+        finally:
+            it.close()
+        assert sum(navsim.LOG_READS.values()) >= 1  # built from the log every time
+    assert not (tmp_path / "root" / "features").exists()

@@ -12,7 +12,9 @@ For each config, in one run on the default device:
       `NavsimSource.train_iterator` -> shard -> step -> read the previous step's metrics) with the
       feature cache and the scoring cache already filled (built first, their build times printed);
     - full loop, cold: the same with empty caches (features from the JPEG / PCD files, scoring
-      scenes built on demand);
+      scenes built on demand; the first pass over the subset fills the feature cache, later ones read it);
+    - full loop without a feature cache (`data.cache_dir` "" and `data.feature_cache` off): every
+      sample built from the raw files in the loop, on the cores the step uses;
     and the loop's share of the step-alone samples/s;
   * ranker_cached (the tiny config's ranker stage, `training.ranker_source=cached`): a ranker cache
     of the subset (one draw per scene; its build time printed, the candidate program's compile
@@ -86,9 +88,11 @@ def time_train_step(config, batch_size: int, steps: int):
 
 
 def _sub_config(config, batch_size, cache_dir, ranker=True):
-    return dataclasses.replace(config, data=dataclasses.replace(config.data, batch_size=batch_size,
-                                                                 cache_dir=str(cache_dir)),
-                               ranker=dataclasses.replace(config.ranker, enabled=ranker))
+    """`config` at `batch_size` with its feature cache in `cache_dir` (None: no feature cache at all,
+    every sample built from the raw files in the loop)."""
+    data = dataclasses.replace(config.data, batch_size=batch_size, cache_dir=str(cache_dir or ""),
+                               feature_cache=cache_dir is not None and config.data.feature_cache)
+    return dataclasses.replace(config, data=data, ranker=dataclasses.replace(config.ranker, enabled=ranker))
 
 
 def _source(config, scenes):
@@ -290,10 +294,16 @@ def main(argv=None):
                 cold_src = _source(cfg_cold, args.scenes)
                 cold_src.scoring.ensure = lambda *a, **k: None  # cold: scoring scenes built on demand
                 c = time_stage(cfg_cold, cold_src, stage, args.steps)
+                cfg_none = _sub_config(config, bs, None)
+                none_src = _source(cfg_none, args.scenes)
+                none_src.scoring.ensure = lambda *a, **k: None
+                u = time_stage(cfg_none, none_src, stage, args.steps)
                 print(f"    step alone {w['alone_sps']:.2f} samples/s (compile {w['compile_s']:.1f} s); "
                       f"loop warm {w['loop_sps']:.2f} samples/s = {100 * w['ratio']:.0f} % of the step "
                       f"(data {w['data_ms']:.0f} ms/step); loop cold {c['loop_sps']:.2f} samples/s = "
-                      f"{100 * c['ratio']:.0f} % (data {c['data_ms']:.0f} ms/step)")
+                      f"{100 * c['ratio']:.0f} % (data {c['data_ms']:.0f} ms/step; the first pass fills the "
+                      f"feature cache); loop without a feature cache {u['loop_sps']:.2f} samples/s = "
+                      f"{100 * u['ratio']:.0f} % (data {u['data_ms']:.0f} ms/step: every sample from the raw files)")
 
 
 if __name__ == "__main__":
