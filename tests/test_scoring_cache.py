@@ -238,3 +238,26 @@ def test_the_same_log_through_a_symlinked_root_reuses_the_cache(root, tmp_path):
     wrong = next(p for p in other if p != linked._index[tok][0])
     assert cache.check(tok, wrong) == ("stale", f"built from another log than {wrong}")
 
+
+
+def test_a_relative_data_root_is_valid_from_another_working_directory(root, tmp_path, monkeypatch):
+    """Entries record real paths: a cache filled through a relative data root (`--data-root
+    data/...` from one directory) is valid when the same files are read through an absolute path
+    from elsewhere; before, every entry was rebuilt as "built from another log" (the scoring cache)
+    or silently (the feature cache)."""
+    from resad_jax.data import pipeline as P
+
+    monkeypatch.chdir(root.parent)
+    rel = Path(root.name)
+    cfg = _cfg(rel, tmp_path / "cache")
+    S.build_scoring_cache(cfg, loader=_loader(rel), workers=0, progress=False)
+    P.build_cache(cfg, "train", loader=_loader(rel), cache_dir=tmp_path / "feat", verbose=False)
+    monkeypatch.chdir(tmp_path)  # elsewhere, the dataset by its absolute path
+    absolute = _loader(root)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no rebuild warning
+        rep = S.build_scoring_cache(_cfg(root, tmp_path / "cache"), loader=absolute, workers=0, progress=False)
+    assert rep.reused == 4 and rep.built == rep.rebuilt == 0
+    frep = P.build_cache(_cfg(root, tmp_path / "cache"), "train", loader=absolute, cache_dir=tmp_path / "feat",
+                         verbose=False)
+    assert frep.reused == 4 and frep.built == frep.rebuilt == 0

@@ -166,7 +166,7 @@ class FeatureCache:
         try:
             with np.load(p, allow_pickle=False) as z:
                 files = [str(f) for f in z["__source_files__"].tolist()]
-                if log_path is not None and str(log_path) not in files:
+                if log_path is not None and os.path.realpath(log_path) not in {os.path.realpath(f) for f in files}:
                     return None
                 if str(z["__source_hash__"]) != source_hash(files):
                     return None
@@ -181,6 +181,8 @@ class FeatureCache:
         return "valid" if self.load(token, log_path) is not None else "stale"
 
     def save(self, token: str, files: Sequence, record: dict) -> None:
+        # real paths, so the entry is valid from any working directory (see scoring._file_stats)
+        files = [os.path.realpath(f) for f in files]
         arrays = {k: np.asarray(v) for k, v in record.items()}
         arrays["__source_files__"] = np.asarray([str(f) for f in files])
         arrays["__source_hash__"] = np.asarray(source_hash(files))

@@ -294,11 +294,15 @@ def scoring_key_fields(config) -> dict:
 
 
 def _file_stats(files) -> list:
+    """[real path, size, mtime_ns] per file ([path, -1, -1] when missing). Real paths: an entry built
+    through a relative or symlinked data root stays valid from another working directory (recorded
+    relative, it was checked against whatever that path meant from the reader's directory, and
+    rebuilt: the "another log" rebuilds of an earlier session)."""
     out = []
     for f in files:
         try:
             st = os.stat(f)
-            out.append([str(f), int(st.st_size), int(st.st_mtime_ns)])
+            out.append([os.path.realpath(f), int(st.st_size), int(st.st_mtime_ns)])
         except OSError:
             out.append([str(f), -1, -1])
     return out
