@@ -99,7 +99,8 @@ class MemorySource:
         import jax
 
         self.config, self.data, self._jax = config, data, jax
-        self.num_train_samples = len(data[config.data.train_split]["tokens"])
+        # `analyze` needs only the val split (`build --splits val`); training needs the train split
+        self.num_train_samples = len(data.get(config.data.train_split, {}).get("tokens", []))
         self.with_scoring = config.ranker.enabled
 
     def rows(self, split, idx, with_scoring=True):
