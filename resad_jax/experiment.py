@@ -293,13 +293,20 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                     if build_s:
                         log.compile_notes.update(_report_compile("ranker_cache", compiled.seconds, compile_dir))
                         log.compile_notes["ranker_cache_build_s"] = round(build_s, 3)
-                    steps[stage] = T.make_cached_ranker_step(config, run["tx"], mesh, shard, model)
+                    if jax.process_count() == 1:  # the cache on the device, rows gathered in the program
+                        steps[stage] = T.make_cached_ranker_device_step(config, run["tx"], mesh, shard, model,
+                                                                        ranker_cache)
+                    else:
+                        steps[stage] = T.make_cached_ranker_step(config, run["tx"], mesh, shard, model)
                 else:
                     steps[stage] = T.make_train_step(config, run["tx"], mesh, shard, stage, model)
                     if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
                         it.set_stage(stage)
             with log.timed("data"):
-                if from_cache:
+                if from_cache and jax.process_count() == 1:
+                    batch = T.cached_ranker_rows(len(ranker_cache["candidates"]), step - plan.diffusion_steps,
+                                                 run["local_bs"], t.seed)
+                elif from_cache:
                     batch = T.shard_batch(T.cached_ranker_batch(ranker_cache, step - plan.diffusion_steps,
                                                                 run["local_bs"], t.seed + jax.process_index()), mesh)
                 else:

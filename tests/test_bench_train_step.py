@@ -52,8 +52,9 @@ def test_source_subset_reaches_the_eval_loader(root, tmp_path):
 
 
 def test_cached_loop_reads_the_minibatches_the_training_reads():
-    """The cached ranker loop's batches are `cached_ranker_batch(cache, i)` for i = 1..steps (minibatch 0
-    is the step-alone batch), as `train_and_evaluate` reads them; the ratio is step-alone over loop."""
+    """The cached ranker loop's steps get the rows of minibatch i = 1..steps (minibatch 0 is the
+    step-alone batch), as `train_and_evaluate` passes them to its device-gather step; the rows are
+    those `cached_ranker_batch(cache, i)` gathers; the ratio is step-alone over loop."""
     import dataclasses
 
     import jax
@@ -65,8 +66,8 @@ def test_cached_loop_reads_the_minibatches_the_training_reads():
     cache = {"candidates": np.arange(7 * 3, dtype=np.float32).reshape(7, 3), "context": {"x": np.arange(7.0)}}
     seen = []
 
-    def fake_step(state, batch):
-        seen.append(np.asarray(batch["context"]["x"]).tolist())
+    def fake_step(state, rows):  # what make_cached_ranker_device_step's step gathers on the device
+        seen.append(cache["context"]["x"][np.asarray(rows)].tolist())
         return state + 1, {"loss": jax.numpy.float32(0.0)}
 
     mesh = T.make_mesh(1, jax.devices()[:1])

@@ -281,6 +281,46 @@ def test_cached_ranker_stage_scores_once_trains_the_ranker_and_resumes_from_the_
                for a, b in zip(jax.tree.leaves(final.params["ranker"]), jax.tree.leaves(body.params["ranker"])))
 
 
+def test_cached_ranker_step_gathering_on_the_device_equals_the_host_gather(tmp_path, monkeypatch):
+    """`make_cached_ranker_device_step` (the cache on the device, minibatch rows gathered in the
+    program: what the one-process training loop runs) gives the host-gathered step's loss and
+    parameters, step after step."""
+    config = tiny_config(max_steps=2, ranker_steps=60, ranker_source="cached", ranker_draws=2,
+                         learning_rate=1e-2)
+    config = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, enabled=True))
+
+    def fake_scores(scoring, cands, version):
+        prog = jnp.clip(cands[..., -1, 0] / 40.0, 0, 1)
+        return {m: prog for m in ("nc", "dac", "ep", "ttc", "c")}
+
+    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
+    fake_references(monkeypatch)
+    monkeypatch.setattr(T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
+    data = FakeData(config, num_batches=2)
+    w = tmp_path / "w"
+    experiment.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False, stop_at_step=3)
+    with np.load(w / T.RANKER_CACHE_FILE) as z:
+        flat = {k: z[k] for k in z.files if k != "__key__"}
+    from resad_jax.training.ranker_cache import _unflatten_cache  # the saved layout -> the loop's dict
+
+    cache = _unflatten_cache(flat)
+    model, mesh, _, state, tx, shard, plan = _setup(config)
+    state = state.replace(step=jax.device_put(np.asarray(plan.diffusion_steps, np.int32), shard.step))
+    host = T.make_cached_ranker_step(config, tx, mesh, shard, model, donate=False)
+    dev = T.make_cached_ranker_device_step(config, tx, mesh, shard, model, cache, donate=False)
+    a = b = state
+    n = len(cache["candidates"])
+    for i in range(5):
+        rows = T.cached_ranker_rows(n, i, config.data.batch_size, 0)
+        np.testing.assert_array_equal(T.cached_ranker_batch(cache, i, config.data.batch_size, 0)["candidates"],
+                                      cache["candidates"][rows])
+        a, ma = host(a, T.shard_batch(T.cached_ranker_batch(cache, i, config.data.batch_size, 0), mesh))
+        b, mb = dev(b, rows)
+        np.testing.assert_allclose(float(ma["loss"]), float(mb["loss"]), rtol=1e-6)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
+
+
 def test_validation_from_the_cache_equals_validate(monkeypatch):
     """The ranker stage's validations re-rank cached validation candidates: same numbers as validate."""
     from resad_jax import evaluation

@@ -209,18 +209,19 @@ def time_cached_ranker(config, src, steps: int) -> dict:
     cache = T.build_ranker_cache(config, {"params": state.params, "batch_stats": state.batch_stats}, state.prnorm,
                                  src, model, progress=False)
     build_s = time.perf_counter() - t0
-    step = T.make_cached_ranker_step(config, tx, mesh, shard, model)
+    step = T.make_cached_ranker_device_step(config, tx, mesh, shard, model, cache)
     out = _time_cached_loop(config, cache, step, state, mesh, steps)
     return dict(out, cache_build_s=build_s, cache_rows=len(cache["candidates"]))
 
 
 def _time_cached_loop(config, cache, step, state, mesh, steps) -> dict:
     """Step alone (minibatch 0, again and again) against the loop of `experiment.train_and_evaluate`'s
-    cached ranker stage (minibatch i = `cached_ranker_batch(cache, i, ...)`, shard, step, the previous
-    step's metrics read)."""
-    bs, seed = config.data.batch_size, config.training.seed
-    batch_at = lambda i: T.shard_batch(T.cached_ranker_batch(cache, i, bs, seed), mesh)  # noqa: E731
-    return _time_alone_and_loop(config, batch_at(0), batch_at, step, state, steps)
+    cached ranker stage in one process: minibatch i's rows (`cached_ranker_rows`) -> `step`, which
+    gathers them from the cache on the device (`make_cached_ranker_device_step`) -> the previous step's
+    metrics read."""
+    bs, seed, n = config.data.batch_size, config.training.seed, len(cache["candidates"])
+    rows_at = lambda i: T.cached_ranker_rows(n, i, bs, seed)  # noqa: E731
+    return _time_alone_and_loop(config, rows_at(0), rows_at, step, state, steps)
 
 
 def main(argv=None):

@@ -32,7 +32,8 @@ from resad_jax.training.losses import (agent_loss, bev_semantic_loss, diffusion_
 from resad_jax.training.prnorm import fit_prnorm_stats, load_or_fit_prnorm, prnorm_granularity
 from resad_jax.training.ranker_cache import (RANKER_CACHE_FILE, RANKER_CONTEXT_KEYS, build_ranker_cache,
                                              build_validation_cache, cached_ranker_batch, cached_ranker_loss,
-                                             load_or_build_ranker_cache, make_cached_ranker_step,
+                                             cached_ranker_rows, load_or_build_ranker_cache,
+                                             make_cached_ranker_device_step, make_cached_ranker_step,
                                              make_candidate_program, ranker_context_keys, ranker_scene_batches,
                                              validate_from_cache)
 from resad_jax.training.sharding import (batch_sharding, local_batch_size, make_mesh, param_sharding, shard_batch,
@@ -44,9 +45,9 @@ from resad_jax.training.step import (FEATURE_KEYS, TARGET_KEYS, NonFiniteError, 
 __all__ = [
     "FEATURE_KEYS", "TARGET_KEYS", "NonFiniteError", "RANKER_CACHE_FILE", "RANKER_CONTEXT_KEYS", "SCORE_KEY",
     "agent_loss", "batch_sharding", "bev_semantic_loss", "build_ranker_cache", "build_validation_cache",
-    "cached_ranker_batch", "cached_ranker_loss", "check_finite", "check_stages", "compute_losses", "diffusion_loss",
+    "cached_ranker_batch", "cached_ranker_loss", "cached_ranker_rows", "check_finite", "check_stages", "compute_losses", "diffusion_loss",
     "fit_prnorm_stats", "imitation_targets", "load_or_build_ranker_cache", "load_or_fit_prnorm", "local_batch_size",
-    "loss_weights", "make_cached_ranker_step", "make_candidate_program", "make_mesh", "make_references",
+    "loss_weights", "make_cached_ranker_device_step", "make_cached_ranker_step", "make_candidate_program", "make_mesh", "make_references",
     "make_train_step", "param_sharding", "prnorm_granularity", "ranker_context_keys", "ranker_imitation_targets",
     "ranker_loss", "ranker_metric_names", "ranker_metrics", "ranker_scene_batches", "selection_score",
     "shard_batch", "state_sharding", "summarize_picks", "validate_from_cache",

@@ -4,7 +4,8 @@ At the start of the ranker stage, `load_or_build_ranker_cache` samples `training
 of K_train candidates per train scene (or per scene of the held-out train logs,
 `training.ranker_holdout`) from the frozen body, scores them with the jnp PDM scorer and saves them in
 `<workdir>/ranker_cache.npz`; the stage's steps then train the ranker alone on minibatches of that cache
-(`cached_ranker_batch`, `make_cached_ranker_step`), and its validations re-rank cached validation
+(`cached_ranker_batch`, `make_cached_ranker_step`; in one process the cache sits on the device and
+each step gathers its rows in the program: `make_cached_ranker_device_step`), and its validations re-rank cached validation
 candidates (`build_validation_cache`, `validate_from_cache`). `make_candidate_program` is the one
 jitted program both caches draw with.
 """
@@ -229,15 +230,20 @@ def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, m
     return cache, seconds
 
 
-def cached_ranker_batch(cache: dict, index: int, batch_size: int, seed: int) -> dict:
-    """Minibatch `index` (0-based within the ranker stage) of the cache: consecutive slices of one random
-    permutation per epoch (seeded by (seed, epoch)), so a resumed run continues the same sequence."""
-    n = len(cache["candidates"])
-    rows = []
+def cached_ranker_rows(num_rows: int, index: int, batch_size: int, seed: int) -> np.ndarray:
+    """The cache rows of minibatch `index` (0-based within the ranker stage), int32 [batch_size]:
+    consecutive slices of one random permutation per epoch (seeded by (seed, epoch)), so a resumed run
+    continues the same sequence."""
+    rows = np.empty(batch_size, np.int32)
     for j in range(batch_size):
-        epoch, i = divmod(index * batch_size + j, n)
-        rows.append(int(_epoch_permutation(seed, epoch, n)[i]))
-    idx = np.asarray(rows)
+        epoch, i = divmod(index * batch_size + j, num_rows)
+        rows[j] = _epoch_permutation(seed, epoch, num_rows)[i]
+    return rows
+
+
+def cached_ranker_batch(cache: dict, index: int, batch_size: int, seed: int) -> dict:
+    """Minibatch `index` of the cache (the rows of `cached_ranker_rows`), gathered on the host."""
+    idx = cached_ranker_rows(len(cache["candidates"]), index, batch_size, seed)
     return jax.tree.map(lambda x: x[idx], cache)
 
 
@@ -262,11 +268,10 @@ def cached_ranker_loss(params, batch_stats, batch, key, *, config, model):
     return sum(w[k] * v for k, v in terms.items()), terms
 
 
-def make_cached_ranker_step(config, tx, mesh: Mesh, state_shard, model, donate: bool = True):
-    """The jitted ranker-stage step on a cached minibatch (`cached_ranker_batch`): the ranker's forward
-    (dropout on) and loss only; same optimizer and metrics as the online ranker step."""
+def _cached_ranker_update(config, tx, model):
+    """(state, minibatch) -> (state, metrics): the ranker's forward (dropout on), loss and update."""
 
-    def step_fn(state: state_lib.TrainState, batch):
+    def update(state: state_lib.TrainState, batch):
         key = jax.random.fold_in(state.rng, state.step)
         (total, terms), grads = jax.value_and_grad(cached_ranker_loss, has_aux=True)(
             state.params, state.batch_stats, batch, key, config=config, model=model)
@@ -275,7 +280,36 @@ def make_cached_ranker_step(config, tx, mesh: Mesh, state_shard, model, donate: 
         metrics = dict(terms, loss=total, grad_norm=optax.tree.norm(grads))
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
+    return update
+
+
+def make_cached_ranker_step(config, tx, mesh: Mesh, state_shard, model, donate: bool = True):
+    """The jitted ranker-stage step on a cached minibatch (`cached_ranker_batch`, sharded): the ranker's
+    forward (dropout on) and loss only; same optimizer and metrics as the online ranker step."""
     rep = NamedSharding(mesh, P())
-    return jax.jit(step_fn, in_shardings=(state_shard, batch_sharding(mesh)), out_shardings=(state_shard, rep),
-                   donate_argnums=(0,) if donate else ())
+    return jax.jit(_cached_ranker_update(config, tx, model), in_shardings=(state_shard, batch_sharding(mesh)),
+                   out_shardings=(state_shard, rep), donate_argnums=(0,) if donate else ())
+
+
+def make_cached_ranker_device_step(config, tx, mesh: Mesh, state_shard, model, cache: dict,
+                                   donate: bool = True):
+    """The cached ranker step with the cache on the device: `step(state, rows)` gathers minibatch
+    `rows` (`cached_ranker_rows`) inside the jitted program, so a step costs the host no numpy gather
+    and no minibatch transfer (on a 2-core CPU those ran on the cores the ~14 ms step needs: the loop
+    reached 71 % of the step alone). One process only: with several, each holds its own cache rows,
+    and `make_cached_ranker_step` on host-gathered minibatches is the path."""
+    if jax.process_count() != 1:
+        raise ValueError("make_cached_ranker_device_step: one process only (use make_cached_ranker_step)")
+    rep = NamedSharding(mesh, P())
+    data = batch_sharding(mesh)
+    on_device = jax.device_put(cache, rep)
+    update = _cached_ranker_update(config, tx, model)
+
+    def step_fn(state, table, rows):
+        batch = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x[rows], data), table)
+        return update(state, batch)
+
+    jitted = jax.jit(step_fn, in_shardings=(state_shard, rep, rep), out_shardings=(state_shard, rep),
+                     donate_argnums=(0,) if donate else ())
+    return lambda state, rows: jitted(state, on_device, rows)
 
