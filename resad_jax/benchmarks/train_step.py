@@ -170,17 +170,18 @@ def _time_loop(config, it, stage, step, state, mesh, steps) -> dict:
 
 
 def _time_alone_and_loop(config, first, batch_at, step, state, steps) -> dict:
-    """The step alone on `first` (after its compile call) for `steps` calls, then the loop: for i = 1 ...
-    steps, `batch_at(i)` (timed as data), the step, the previous step's metrics read (as the training
-    loop checks them one step late)."""
+    """The step alone on `first` (after its compile call) for `steps` calls dispatched back to back
+    with one sync at the end (no host work between steps: the step's own throughput), then the loop:
+    for i = 1 ... steps, `batch_at(i)` (timed as data), the step, the previous step's metrics read (as
+    the training loop checks them one step late)."""
     timer = compile_cache.CompileTimer()
     with timer.measure() as comp:
         state, m = step(state, first)
         jax.block_until_ready(m)
     t0 = time.perf_counter()
-    for _ in range(steps):
+    for _ in range(steps):  # dispatched back to back, one sync at the end: the step's own throughput
         state, m = step(state, first)
-        float(m["loss"])
+    float(m["loss"])
     alone = (time.perf_counter() - t0) / steps
     t0 = time.perf_counter()
     data_s, prev = 0.0, None
