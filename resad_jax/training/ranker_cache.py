@@ -297,7 +297,10 @@ def make_cached_ranker_device_step(config, tx, mesh: Mesh, state_shard, model, c
     `rows` (`cached_ranker_rows`) inside the jitted program, so a step costs the host no numpy gather
     and no minibatch transfer (on a 2-core CPU those ran on the cores the ~14 ms step needs: the loop
     reached 71 % of the step alone). One process only: with several, each holds its own cache rows,
-    and `make_cached_ranker_step` on host-gathered minibatches is the path."""
+    and `make_cached_ranker_step` on host-gathered minibatches is the path. The whole cache is put on
+    the device once (replicated); it must fit there (the tiny config's: 104 MB on the README dataset,
+    259 MB on the benchmark preset; `ranker_source`
+    defaults to "online", which keeps no cache)."""
     if jax.process_count() != 1:
         raise ValueError("make_cached_ranker_device_step: one process only (use make_cached_ranker_step)")
     rep = NamedSharding(mesh, P())
