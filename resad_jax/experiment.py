@@ -251,6 +251,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
     log = _StepLog(config, plan, workdir / "metrics.jsonl", bar)
     last_val: dict = {}
     val_cache = None  # validation candidates of the (frozen-body) cached ranker stage
+    device_gather = jax.process_count() == 1  # the cached ranker stage gathers its rows on the device
 
     def meta_for(s):
         return {"stage": plan.stage(s - 1 if s > 0 else 0), "config_hash": config_lib.config_hash(config),
@@ -293,7 +294,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                     if build_s:
                         log.compile_notes.update(_report_compile("ranker_cache", compiled.seconds, compile_dir))
                         log.compile_notes["ranker_cache_build_s"] = round(build_s, 3)
-                    if jax.process_count() == 1:  # the cache on the device, rows gathered in the program
+                    if device_gather:  # the cache on the device, rows gathered in the program
                         steps[stage] = T.make_cached_ranker_device_step(config, run["tx"], mesh, shard, model,
                                                                         ranker_cache)
                     else:
@@ -303,7 +304,7 @@ def train_and_evaluate(config, workdir, *, model=None, data=None, progress: bool
                     if hasattr(it, "set_stage"):  # the diffusion stage reads no scoring scene
                         it.set_stage(stage)
             with log.timed("data"):
-                if from_cache and jax.process_count() == 1:
+                if from_cache and device_gather:
                     batch = T.cached_ranker_rows(len(ranker_cache["candidates"]), step - plan.diffusion_steps,
                                                  run["local_bs"], t.seed)
                 elif from_cache:

@@ -76,6 +76,17 @@ def log_strata(data_root, tokens) -> tuple[list, list]:
 def paired_table(planners: dict, data_root, n_boot: int = 2000) -> list[dict]:
     """planners: {label: [eval dir per seed]}. One dict per pair (a, b) of labels, in order: mean of
     a - b, and the (lo, hi) 95 % intervals over scenes, logs and logs within scenario types."""
+    return _paired(planners, data_root, n_boot)[0]
+
+
+def paired_report(planners: dict, data_root, n_boot: int = 2000) -> str:
+    """`format_table` of `paired_table`, with the scene and log counts (every file read once)."""
+    rows, scenes, logs = _paired(planners, data_root, n_boot)
+    return format_table(rows, scenes, logs)
+
+
+def _paired(planners: dict, data_root, n_boot: int) -> tuple[list[dict], int, int]:
+    """(paired_table's rows, number of scenes, number of logs)."""
     labels = list(planners)
     tokens, scores = None, {}
     for lab in labels:
@@ -94,7 +105,7 @@ def paired_table(planners: dict, data_root, n_boot: int = 2000) -> list[dict]:
             out.append({"a": a, "b": b, "diff": float(m), "scenes": (float(slo), float(shi)),
                         "logs": (float(llo), float(lhi)), "logs_scenario": (float(tlo), float(thi)),
                         "seeds": (len(planners[a]), len(planners[b]))})
-    return out
+    return out, len(tokens), len(set(logs))
 
 
 def format_table(rows: list[dict], scenes: int | None = None, logs: int | None = None) -> str:
@@ -137,13 +148,10 @@ def main(argv=None) -> int:
     if a.out and Path(a.out).exists():
         p.error(f"{a.out} exists; choose another --out or remove it")
     try:
-        rows = paired_table(planners, a.data_root, n_boot=a.boot)
-        toks, _ = planner_scores(next(iter(planners.values())))
-        n_logs = len(set(log_strata(a.data_root, toks)[0]))
+        text = paired_report(planners, a.data_root, n_boot=a.boot)
     except CompareError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    text = format_table(rows, len(toks), n_logs)
     print(text)
     if a.out:
         Path(a.out).write_text(text + "\n")

@@ -208,13 +208,10 @@ def paired_differences(runs: list[dict], data_root) -> str:
     if len(planners) < 2:
         return ""
     try:
-        rows = compare.paired_table(planners, data_root)
-        toks, _ = compare.planner_scores(next(iter(planners.values())))
-        n_logs = len(set(compare.log_strata(data_root, toks)[0]))
+        return compare.paired_report(planners, data_root)
     except compare.CompareError as e:
         _log(f"paired differences left out: {e}")
         return f"Paired differences left out: {e}"
-    return compare.format_table(rows, len(toks), n_logs)
 
 
 def plot_k_sweep(path: Path, rows: list[dict]) -> Path | None:
