@@ -66,6 +66,12 @@ class DataConfig:
     lidar_hist_max_per_pixel: int = 5
     # Targets.
     num_agents: int = 30
+    # Annotation classes that are agent targets (the encoder's agent head detects them and the ranker's
+    # nearest-agent features see them): NAVSIM's Transfuser keeps `vehicle` only. Adding "pedestrian"
+    # puts the crossing pedestrians among the detections (one "agent" class, nearest first; TRAINING.md,
+    # "Pedestrians among the agents; an ensemble of rankers; the vocabulary on the longer body"). Names
+    # are the log pickles' annotation names.
+    agent_classes: tuple[str, ...] = ("vehicle",)
     bev_height: int = 128
     bev_width: int = 256
     bev_num_classes: int = 7
@@ -190,6 +196,12 @@ class RankerConfig:
     # learns from trajectories the body does not draw on the scenes it was fit to (Hydra-MDP / GTRS score
     # such a vocabulary); inference ranks the body's candidates alone. 0 = none (the paper).
     vocabulary_size: int = 0
+    # R independent rankers (own initialisations and dropout, trained side by side on the same rows, the
+    # loss the mean of their losses); what picks and what is reported are the mean of their logits. The
+    # ranker's own training noise is half of the pick's seed spread on the benchmark; four rankers did
+    # not measurably help there (TRAINING.md, "Pedestrians among the agents; an ensemble of rankers;
+    # the vocabulary on the longer body"). 1 = one ranker (the paper).
+    ensemble: int = 1
     stage: Literal["second", "joint"] = "second"
     # What the ranker's candidates attend to (the paper's E_env): "scene" = the encoder's keyval tokens
     # (fused BEV grid + status token); "perception" = those plus the 30 agent queries and the BEV feature

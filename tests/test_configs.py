@@ -80,6 +80,20 @@ def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
     vocab = _flat(C.load_config(CONFIGS / "resad_bench_vocab.py"))  # the ranker-vocabulary recipe
     assert {k for k in vocab if vocab[k] != recipe[k]} == {"name", "ranker.vocabulary_size"}
     assert vocab["ranker.vocabulary_size"] == 64 and recipe["ranker.vocabulary_size"] == 0
+    ped = _flat(C.load_config(CONFIGS / "resad_bench_vocab_ped.py"))  # + pedestrians among the agents
+    assert {k for k in ped if ped[k] != vocab[k]} == {"name", "data.agent_classes"}
+    assert tuple(ped["data.agent_classes"]) == ("vehicle", "pedestrian")
+    assert tuple(vocab["data.agent_classes"]) == ("vehicle",)
+    ens = _flat(C.load_config(CONFIGS / "resad_bench_vocab_ens.py"))  # + an ensemble of 4 rankers
+    assert {k for k in ens if ens[k] != vocab[k]} == {"name", "ranker.ensemble"}
+    assert ens["ranker.ensemble"] == 4 and vocab["ranker.ensemble"] == 1
+    long = _flat(C.load_config(CONFIGS / "resad_bench_vocab_long.py"))  # twice the diffusion steps
+    assert {k for k in long if long[k] != vocab[k]} == {"name", "training.max_steps"}
+    assert long["training.max_steps"] == 2 * vocab["training.max_steps"] == 3000
+    assert long["training.ranker_steps"] == vocab["training.ranker_steps"] == 2000
+    lid = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256.py"))  # Transfuser's LiDAR resolution
+    assert {k for k in lid if lid[k] != vocab[k]} == {"name", "data.lidar_resolution"}
+    assert lid["data.lidar_resolution"] == 256 and vocab["data.lidar_resolution"] == 64
     mlp = _flat(C.load_config(CONFIGS / "bench_ego_status_mlp.py"))
     assert mlp["model.trajectory_head"] == "ego_mlp" and mlp["data.data_root"] == recipe["data.data_root"]
     assert mlp["training.max_steps"] == recipe["training.max_steps"] and mlp["data.val_split"] == "val"

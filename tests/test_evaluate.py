@@ -111,9 +111,10 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
             out = super().sample(*args, **kwargs)
             return dict(out, mode_logits=out["candidates"][..., -1, 0])
 
-        def rank(self, variables, candidates, context, *, train, key):
-            return dict(super().rank(variables, candidates, context, train=train, key=key),
-                        imi=-candidates[..., -1, 0])
+        def rank(self, variables, candidates, context, *, train, key, members=False):
+            out = dict(super().rank(variables, candidates, context, train=train, key=key),
+                       imi=-candidates[..., -1, 0])
+            return {n: v[None] for n, v in out.items()} if members else out
 
     kw = dict(model_factory=Opposed, data=data, progress=False, baselines=False)
     by = {p: evaluation.evaluate(tmp_path / "run", tmp_path / p, pick=p, **kw) for p in ("ranker", "decoder")}

@@ -244,6 +244,43 @@ def test_agent_targets_filter_and_order():
     assert (states[3] == 0).all()
     s2, l2 = F.agent_targets(boxes, names, num_agents=1)
     assert l2.tolist() == [True] and s2[0, 0] == 3
+    # data.agent_classes with "pedestrian": the pedestrian (d = 1.4) joins the detections, nearest first.
+    s3, l3 = F.agent_targets(boxes, names, num_agents=4, classes=("vehicle", "pedestrian"))
+    assert l3.tolist() == [True, True, True, True]
+    np.testing.assert_allclose(s3[0], [1, 1, 0, 0.6, 0.6])
+    np.testing.assert_allclose(s3[1:], states[:3])
+    s4, l4 = F.agent_targets(boxes, names, num_agents=4, classes=("pedestrian",))
+    assert l4.tolist() == [True, False, False, False] and s4[0, 0] == 1
+    for bad in ((), ("pedestrains",)):  # empty, or a typo that would silently keep nothing
+        with pytest.raises(F.FeatureError, match="data.agent_classes"):
+            F.agent_targets(boxes, names, classes=bad)
+
+
+def test_build_targets_agent_classes_from_config(mini):
+    """build_targets reads data.agent_classes on real NAVSIM scenes: the default keeps the official
+    vehicle-only agents; with pedestrians the targets are the in-range vehicle and pedestrian boxes,
+    nearest first, and nothing else of the sample changes."""
+    from resad_jax.config import DataConfig
+    _, loader = mini
+    d = DataConfig()
+    ped = dataclasses.replace(d, agent_classes=("vehicle", "pedestrian"))
+    more = 0
+    for tok in loader.tokens:
+        scene = loader.load(tok)
+        base, with_ped = F.build_targets(scene, d), F.build_targets(scene, ped)
+        ann = scene.frames[scene.current_index].annotations
+        b, n = np.asarray(ann.boxes).reshape(-1, 7), np.asarray(ann.names)
+        inside = (np.abs(b[:, 0]) <= d.lidar_range_m) & (np.abs(b[:, 1]) <= d.lidar_range_m)
+        n_veh = int(((n == "vehicle") & inside).sum())
+        n_ped = int(((n == "pedestrian") & inside).sum())
+        assert base["agent_labels"].sum() == min(n_veh, d.num_agents), tok
+        assert with_ped["agent_labels"].sum() == min(n_veh + n_ped, d.num_agents), tok
+        dist = np.hypot(*with_ped["agent_states"][with_ped["agent_labels"], :2].T)
+        assert (np.diff(dist) >= -1e-6).all(), tok
+        for k in ("trajectory", "bev_semantic"):
+            np.testing.assert_array_equal(base[k], with_ped[k], err_msg=tok)
+        more += int(with_ped["agent_labels"].sum() - base["agent_labels"].sum())
+    assert more > 0  # the fixture's scenes hold pedestrians in range
 
 
 def test_box_paints_right_bev_pixels():

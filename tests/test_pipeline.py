@@ -154,6 +154,14 @@ def test_cache_incremental_reuse_and_invalidation(cfg, loader, tmp_path, capsys)
     # Another feature config gets its own cache directory.
     small = cfg.data.__class__(**{**cfg.data.__dict__, "camera_width": 128})
     assert P.feature_key(small) != P.feature_key(cfg.data)
+    # data.agent_classes changes the targets, so the key; at its default (vehicle only, the features
+    # before the field existed) it is left out of the key, and caches written before it stay valid.
+    ped = cfg.data.__class__(**{**cfg.data.__dict__, "agent_classes": ("vehicle", "pedestrian")})
+    assert P.feature_key(ped) != P.feature_key(cfg.data)
+    import hashlib, json
+    old = {k: getattr(cfg.data, k) for k in P._FEATURE_FIELDS}
+    old["version"] = P.FEATURES_VERSION
+    assert P.feature_key(cfg.data) == hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest()[:16]
     # The cached pipeline returns exactly the uncached batches.
     a = next(iter(_pipe(cfg, loader, batch_size=2, seed=7, cache_dir=str(tmp_path))))
     b = next(iter(_pipe(cfg, loader, batch_size=2, seed=7)))

@@ -124,14 +124,14 @@ class FakeModel:
         return {"candidates": jnp.concatenate([xy, head[..., None]], -1), "references": refs, "residuals": res,
                 "mode_logits": -jnp.abs(xy[..., -1, 0] - 20.0)}
 
-    def rank(self, variables, candidates, context, *, train, key):
+    def rank(self, variables, candidates, context, *, train, key, members=False):
         p = variables["params"]["ranker"]
         b, k = candidates.shape[:2]
         h = jnp.broadcast_to(context["ego_token"], (b, k, context["ego_token"].shape[-1]))
         out = _apply(p["fc"], jnp.concatenate([candidates.reshape(b, k, -1) / 10.0, h], -1))
         d = {"imi": out[..., 0]}
         d.update({m: out[..., i + 1] for i, m in enumerate(METRICS)})
-        return d
+        return {n: v[None] for n, v in d.items()} if members else d
 
     def selection(self, logits):
         return logits["imi"]

@@ -24,7 +24,8 @@ Features (`build_features(scene, data_config)`), all from the current frame (his
 Targets (`build_targets(scene, data_config)`):
 - `trajectory` float32 [8, 3]: poses of the 8 frames after the current one, relative to it.
 - `agent_states` float32 [num_agents, 5] (x, y, heading, length, width) and `agent_labels` bool
-  [num_agents]: `vehicle` boxes with centre in [-range, range]^2, nearest first.
+  [num_agents]: `vehicle` boxes (the names of `agent_classes`; NAVSIM: vehicle only) with centre in
+  [-range, range]^2, nearest first.
 - `bev_semantic` int32 [bev_height, bev_width], index [x_px, y_px], pixel size
   2 * lidar_range_m / bev_width (0.25 m), x in [0, bev_height * pixel), y_px = y / pixel + bev_width / 2.
   Classes painted in order (later overwrite): 1 road (LANE + INTERSECTION polygons), 2 walkways,
@@ -53,6 +54,8 @@ _CROP_SIDE_COLS = 416
 
 BEV_CLASSES = ("background", "road", "walkway", "centerline", "static_object", "vehicle", "pedestrian")
 STATIC_OBJECT_NAMES = ("czone_sign", "barrier", "traffic_cone", "generic_object")
+# The box names of NAVSIM's (nuPlan's) annotations: what data.agent_classes may name.
+ANNOTATION_NAMES = ("vehicle", "pedestrian", "bicycle") + STATIC_OBJECT_NAMES
 _RESIZE_BITS = 11
 _RESIZE_SCALE = 1 << _RESIZE_BITS
 
@@ -416,17 +419,30 @@ def trajectory_target(global_poses: np.ndarray, current_index: int = 3, num_pose
     return relative_poses(g[current_index], g[current_index + 1 : current_index + 1 + num_poses]).astype(np.float32)
 
 
-def agent_targets(boxes: np.ndarray, names, num_agents: int = 30, range_m: float = 32.0):
+def check_agent_classes(classes) -> tuple[str, ...]:
+    """`classes` as a tuple; FeatureError unless it is a non-empty tuple of NAVSIM annotation names (a
+    typo would silently keep no agents)."""
+    classes = tuple(classes)
+    if not classes or any(c not in ANNOTATION_NAMES for c in classes):
+        raise FeatureError(f"data.agent_classes must be a non-empty tuple of NAVSIM annotation names "
+                           f"({', '.join(ANNOTATION_NAMES)}), got {classes!r}")
+    return classes
+
+
+def agent_targets(boxes: np.ndarray, names, num_agents: int = 30, range_m: float = 32.0,
+                  classes=("vehicle",)):
     """(agent_states float32 [num_agents, 5], agent_labels bool [num_agents]) from boxes [N, 7].
 
-    boxes: x, y, z, length, width, height, yaw (ego frame). Keeps `vehicle` boxes whose centre is in
-    [-range, range]^2 (inclusive), sorted by centre distance (float32, np.argsort), first num_agents.
+    boxes: x, y, z, length, width, height, yaw (ego frame). Keeps the boxes whose name is in `classes`
+    (NAVSIM's Transfuser: `vehicle` only) and whose centre is in [-range, range]^2 (inclusive), sorted
+    by centre distance (float32, np.argsort), first num_agents.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     names = np.asarray(names).reshape(-1)
     if len(names) != len(boxes):
         raise FeatureError(f"annotations: {len(boxes)} boxes but {len(names)} names")
-    sel = (names == "vehicle") & (boxes[:, 0] >= -range_m) & (boxes[:, 0] <= range_m)
+    classes = check_agent_classes(classes)
+    sel = np.isin(names, np.asarray(classes)) & (boxes[:, 0] >= -range_m) & (boxes[:, 0] <= range_m)
     sel &= (boxes[:, 1] >= -range_m) & (boxes[:, 1] <= range_m)
     arr = boxes[sel][:, [0, 1, 6, 3, 4]].astype(np.float32)
     states = np.zeros((num_agents, 5), dtype=np.float32)
@@ -619,7 +635,8 @@ def build_targets(scene, config=None, *, num_poses: int = 8) -> dict:
     if ann is None:
         raise FeatureError(f"scene {scene.token}: the current frame has no annotations ('anns'), targets need them")
     traj = trajectory_target(scene.global_ego_poses, scene.current_index, num_poses)
-    states, labels = agent_targets(ann.boxes, ann.names, _cfg(config, "num_agents", 30), range_m)
+    states, labels = agent_targets(ann.boxes, ann.names, _cfg(config, "num_agents", 30), range_m,
+                                   _cfg(config, "agent_classes", ("vehicle",)))
     road, walk, lines = map_geometry_for_bev(scene.map_api, frame.ego_pose, _cfg(config, "bev_radius_m", 32.0))
     bev = bev_semantic_map(road, walk, lines, ann.boxes, ann.names, bev_h, bev_w, pixel)
     return {"trajectory": traj, "agent_states": states, "agent_labels": labels, "bev_semantic": bev}

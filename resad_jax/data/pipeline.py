@@ -67,6 +67,18 @@ _FEATURE_FIELDS = (
     "lidar_range_m", "lidar_split_height_m", "lidar_max_height_m", "lidar_hist_max_per_pixel",
     "num_agents", "bev_height", "bev_width", "bev_num_classes", "bev_radius_m",
 )
+# Fields added to DataConfig after caches were written, with the default that reproduces the earlier
+# features: at that default they are left out of the key, so the caches written before them stay valid.
+_FEATURE_FIELDS_LATER = {"agent_classes": ("vehicle",)}
+
+
+def _feature_fields(data_config) -> dict:
+    d = {k: getattr(data_config, k) for k in _FEATURE_FIELDS if hasattr(data_config, k)}
+    for k, default in _FEATURE_FIELDS_LATER.items():
+        v = getattr(data_config, k, default)
+        if tuple(v) != tuple(default):
+            d[k] = list(v)
+    return d
 
 
 class SceneDataError(RuntimeError):
@@ -84,7 +96,7 @@ class EmptyDatasetError(ValueError):
 
 def feature_key(data_config) -> str:
     """16-hex hash of the feature-relevant DataConfig fields and FEATURES_VERSION."""
-    d = {k: getattr(data_config, k) for k in _FEATURE_FIELDS if hasattr(data_config, k)}
+    d = _feature_fields(data_config)
     d["version"] = FEATURES_VERSION
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -147,7 +159,7 @@ class FeatureCache:
         self.dir.mkdir(parents=True, exist_ok=True)
         meta = self.dir / "config.json"
         if not meta.exists():
-            d = {k: getattr(data_config, k) for k in _FEATURE_FIELDS if hasattr(data_config, k)}
+            d = _feature_fields(data_config)
             d["version"] = FEATURES_VERSION
             _atomic_write_bytes(meta, json.dumps(d, indent=2).encode())
 
@@ -413,6 +425,7 @@ def make_pipeline(
     import grain
 
     d = config.data if hasattr(config, "data") else config
+    F.check_agent_classes(getattr(d, "agent_classes", ("vehicle",)))  # once, not per scene (skip_bad_scenes)
     if split is None:
         split = d.train_split if (train is None or train) else d.test_split
     if train is None:

@@ -75,7 +75,7 @@ class EgoStatusMLPModel:
         cand = traj[:, None]
         return {"candidates": cand, "references": ref[:, None], "residuals": cand[..., :2] - ref[:, None]}
 
-    def rank(self, variables, candidates, context, *, train=False, key=None):
+    def rank(self, variables, candidates, context, *, train=False, key=None, members=False):
         raise ValueError("the ego-status MLP has no ranker (set ranker.enabled=false)")
 
     def plan(self, variables, features, key, *, num_modes, num_steps, prnorm, noise=None):

@@ -50,8 +50,10 @@ class PlannerModel(Protocol):
         """K candidates from a context: {candidates [B, K, T, 3], references [B, K, T, 2],
         residuals [B, K, T, 2] metres}."""
 
-    def rank(self, variables, candidates, context, *, train=False, key=None) -> dict:
-        """Ranker logits {"imi": [B, K], <sub-metric>: [B, K], ...} of candidates [B, K, T, 3]."""
+    def rank(self, variables, candidates, context, *, train=False, key=None, members=False) -> dict:
+        """Ranker logits {"imi": [B, K], <sub-metric>: [B, K], ...} of candidates [B, K, T, 3]; with
+        members=True (train steps only) every ranker of an ensemble, {name: [R, B, K]} (R = 1 for one
+        ranker), which the training losses average over (`ranker.ensemble`)."""
 
     def plan(self, variables, features, key, *, num_modes, num_steps, prnorm, noise=None) -> dict:
         """encode + plan_from_context."""

@@ -17,6 +17,10 @@ E_env (`ranker.context`): "scene" = the encoder's keyval tokens only; "perceptio
 queries and the pooled BEV feature map to the keys, and to each pose of the candidate embedding the BEV
 feature map sampled at the pose and the distance to the nearest predicted agent (see `Ranker`).
 
+Ensemble (`ranker.ensemble` R > 1; `model.resad.ResAD` wraps this module in a flax `vmap`): R rankers
+with their own parameters (a leading axis R on every leaf) and dropout; what picks and what is reported
+are the mean of their logits, and the training losses average theirs (`losses.ranker_ensemble_loss`).
+
 Selection (`selection_score`): sum_m w_m log sigmoid(s_m) + w_imi log softmax_K(s_imi), weights from
 `config.ranker.weight_*` (RESAD_DECISIONS.md). What picks the plan (`ranker.pick`): this selection or
 the decoder's per-mode score; `summarize_picks` scores both on a validation split, and under

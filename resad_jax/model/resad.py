@@ -132,7 +132,14 @@ class ResAD(nn.Module):
         else:
             raise ValueError(f"model.trajectory_head must be 'diffusion' or 'mlp', got {c.model.trajectory_head!r}")
         if c.ranker.enabled:
-            self.ranker = Ranker(c, deterministic=not self.train)
+            if c.ranker.ensemble < 1:
+                raise ValueError(f"ranker.ensemble must be >= 1, got {c.ranker.ensemble}")
+            if c.ranker.ensemble == 1:
+                self.ranker = Ranker(c, deterministic=not self.train)
+            else:  # R members: every parameter gets a leading axis R, own init and dropout per member
+                self.ranker = nn.vmap(Ranker, variable_axes={"params": 0}, split_rngs={"params": True, "dropout": True},
+                                      in_axes=None, out_axes=0, axis_size=c.ranker.ensemble)(
+                                          c, deterministic=not self.train)
 
     def encode(self, features):
         return self.encoder(features, train=self.train)
@@ -143,12 +150,18 @@ class ResAD(nn.Module):
     def mlp(self, context):
         return self.mlp_head(context["ego_token"])
 
-    def rank(self, candidates, context):
+    def rank(self, candidates, context, members: bool = False):
+        """Logits {name: [B, K]}; with ranker.ensemble R > 1 the mean over the members, or with
+        members=True every member's, {name: [R, B, K]} (R = 1 included)."""
         if self.config.ranker.context == "perception":
-            return self.ranker(candidates, context["scene_tokens"], context["ego_status"], context["agent_tokens"],
-                               context["bev_feature"], context["agent_states"], context["agent_logits"],
-                               context.get("bev_semantic_logits"))
-        return self.ranker(candidates, context["scene_tokens"], context["ego_status"])
+            out = self.ranker(candidates, context["scene_tokens"], context["ego_status"], context["agent_tokens"],
+                              context["bev_feature"], context["agent_states"], context["agent_logits"],
+                              context.get("bev_semantic_logits"))
+        else:
+            out = self.ranker(candidates, context["scene_tokens"], context["ego_status"])
+        if self.config.ranker.ensemble == 1:
+            return {k: v[None] for k, v in out.items()} if members else out
+        return out if members else {k: jnp.mean(v, axis=0) for k, v in out.items()}
 
     def init_all(self, features, prnorm):
         context = self.encode(features)
@@ -537,11 +550,15 @@ def sample(variables, features, key, num_modes: int | None = None, num_steps: in
     return _jitted("sample")(variables, features, key, noise, _prnorm(c, prnorm), num_modes=k, num_steps=s)
 
 
-def rank(variables, candidates, context, *, train: bool = False, key=None, config=None) -> dict:
-    """Ranker logits {metric: [B, K], "imi": [B, K]} for candidates [B, K, T, 3].
+def rank(variables, candidates, context, *, train: bool = False, key=None, config=None,
+         members: bool = False) -> dict:
+    """Ranker logits {metric: [B, K], "imi": [B, K]} for candidates [B, K, T, 3]; with
+    ranker.ensemble R > 1 the mean of the R members' logits.
 
     train=True applies the ranker's dropout (`model.decoder.dropout`) with `key` (the ranker stage's
-    train step); it is not cached and is meant to be called inside a jitted step."""
+    train step); it is not cached and is meant to be called inside a jitted step. With train=True,
+    members=True returns every member's logits {name: [R, B, K]} (R = 1 included), what
+    `losses.ranker_ensemble_loss` takes."""
     variables = _bound(variables, config)
     c = _config(variables)
     if not c.ranker.enabled:
@@ -549,8 +566,10 @@ def rank(variables, candidates, context, *, train: bool = False, key=None, confi
     if train:
         if key is None:
             raise ValueError("rank(train=True) needs a dropout key")
-        return _module(c, train=True).apply(_flax_vars(variables), candidates, context, method=ResAD.rank,
-                                            rngs={"dropout": key})
+        return _module(c, train=True).apply(_flax_vars(variables), candidates, context, members,
+                                            method=ResAD.rank, rngs={"dropout": key})
+    if members:
+        raise ValueError("rank(members=True) is for the train step (train=True)")
     return _jitted("rank")(variables, candidates, context)
 
 
@@ -657,8 +676,8 @@ class ResADModel:
         # ego_status is in the context (the encoder passes it through); the argument is the interface's.
         return sample_from_context(self._bound(variables), context, key, num_modes, num_steps, prnorm=prnorm)
 
-    def rank(self, variables, candidates, context, *, train=False, key=None):
-        return rank(self._bound(variables), candidates, context, train=train, key=key)
+    def rank(self, variables, candidates, context, *, train=False, key=None, members=False):
+        return rank(self._bound(variables), candidates, context, train=train, key=key, members=members)
 
     def selection(self, logits):
         """The ranker's selection score [B, K] from its logits (what `plan` picks the argmax of)."""

@@ -28,7 +28,7 @@ from resad_jax.model.ranker import ranker_metrics, selection_score, summarize_pi
 from resad_jax.pdm.tables import SCORE_KEY
 from resad_jax.training import losses, prnorm, ranker_cache, sharding, state, step
 from resad_jax.training.losses import (agent_loss, bev_semantic_loss, diffusion_loss, imitation_targets,
-                                       ranker_imitation_targets, ranker_loss)
+                                       ranker_ensemble_loss, ranker_imitation_targets, ranker_loss)
 from resad_jax.training.prnorm import fit_prnorm_stats, load_or_fit_prnorm, prnorm_granularity
 from resad_jax.training.ranker_cache import (RANKER_CACHE_FILE, RANKER_CONTEXT_KEYS, build_ranker_cache,
                                              build_validation_cache, cached_ranker_batch, cached_ranker_loss,
@@ -49,7 +49,7 @@ __all__ = [
     "fit_prnorm_stats", "imitation_targets", "load_or_build_ranker_cache", "load_or_fit_prnorm", "local_batch_size",
     "loss_weights", "make_cached_ranker_device_step", "make_cached_ranker_step", "make_candidate_program", "make_mesh", "make_references",
     "make_train_step", "param_sharding", "prnorm_granularity", "ranker_context_keys", "ranker_imitation_targets",
-    "ranker_loss", "ranker_metric_names", "ranker_metrics", "ranker_scene_batches", "selection_score",
+    "ranker_ensemble_loss", "ranker_loss", "ranker_metric_names", "ranker_metrics", "ranker_scene_batches", "selection_score",
     "shard_batch", "state_sharding", "summarize_picks", "validate_from_cache",
     "losses", "prnorm", "ranker_cache", "sharding", "state", "step",
 ]

@@ -11,7 +11,8 @@
   closest to the ground truth is the positive), sigmoid focal loss; it trains the head that picks
   when the ranker is off (ablation M0).
 - :func:`ranker_loss`: the paper's ranker loss: soft-target imitation cross-entropy with
-  y_i = softmax_i(-||tau_gt - tau_i||^2) plus per-metric BCE against PDM sub-scores.
+  y_i = softmax_i(-||tau_gt - tau_i||^2) plus per-metric BCE against PDM sub-scores;
+  :func:`ranker_ensemble_loss` its mean over the members of a ranker ensemble (`ranker.ensemble`).
 
 Deviation from the paper's notation: the paper writes L_diff as a sum over the K modes; we average
 over modes (and points) so that `loss.trajectory_weight` keeps DiffusionDrive's meaning (the L1 of one
@@ -202,6 +203,17 @@ def ranker_imitation_targets(config, candidates_xy: jax.Array, gt_xy: jax.Array,
             raise KeyError(f"ranker.imitation_target='pdms' needs the scorer's {key!r}; it gave {sorted(scores)}")
         return pdms_imitation_targets(scores[key], r.imitation_temperature)
     raise ValueError(f"ranker.imitation_target must be 'expert' or 'pdms', got {r.imitation_target!r}")
+
+
+def ranker_ensemble_loss(member_logits: Mapping[str, jax.Array], imitation_target: jax.Array,
+                         metric_targets: Mapping[str, jax.Array], **kwargs) -> dict[str, jax.Array]:
+    """`ranker_loss` of every member of a ranker ensemble, averaged: `member_logits` {name: [R, B, K]}
+    (`model.rank(..., members=True)`), the same targets for every member (R = 1 is `ranker_loss`)."""
+    r = next(iter(member_logits.values())).shape[0]
+    if r == 1:
+        return ranker_loss({k: v[0] for k, v in member_logits.items()}, imitation_target, metric_targets, **kwargs)
+    terms = jax.vmap(lambda lg: ranker_loss(lg, imitation_target, metric_targets, **kwargs))(dict(member_logits))
+    return {k: jnp.mean(v) for k, v in terms.items()}
 
 
 def ranker_loss(

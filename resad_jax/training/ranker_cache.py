@@ -31,7 +31,7 @@ from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.tables import SCORE_KEY
 from resad_jax.training import state as state_lib
 from resad_jax.training import step as step_lib
-from resad_jax.training.losses import ranker_imitation_targets, ranker_loss
+from resad_jax.training.losses import ranker_ensemble_loss, ranker_imitation_targets
 from resad_jax.training.sharding import batch_sharding
 
 RANKER_CONTEXT_KEYS = ("scene_tokens", "ego_status", "agent_tokens", "bev_feature", "agent_states", "agent_logits")
@@ -367,8 +367,8 @@ def cached_ranker_loss(params, batch_stats, batch, key, *, config, model):
     """(weighted ranker loss, its terms) of a `cached_ranker_batch`, the ranker's dropout on."""
     w = step_lib.loss_weights(config)
     logits = model.rank({"params": params, "batch_stats": batch_stats}, batch["candidates"], batch["context"],
-                        train=True, key=key)
-    terms = ranker_loss(logits, batch["imitation"], batch["targets"])
+                        train=True, key=key, members=True)
+    terms = ranker_ensemble_loss(logits, batch["imitation"], batch["targets"])
     return sum(w[k] * v for k, v in terms.items()), terms
 
 

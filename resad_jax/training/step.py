@@ -32,8 +32,8 @@ from resad_jax.model.ranker import ranker_metrics
 from resad_jax.pdm import score as pdm_score
 from resad_jax.training import losses as losses_lib
 from resad_jax.training import state as state_lib
-from resad_jax.training.losses import (agent_loss, bev_semantic_loss, diffusion_loss, ranker_imitation_targets,
-                                       ranker_loss)
+from resad_jax.training.losses import (agent_loss, bev_semantic_loss, diffusion_loss, ranker_ensemble_loss,
+                                       ranker_imitation_targets)
 from resad_jax.training.sharding import batch_sharding
 
 FEATURE_KEYS = ("camera", "lidar_bev", "ego_status")
@@ -194,9 +194,9 @@ def compute_losses(params, batch_stats, batch, key, prnorm, *, config, schedule,
         cands = jax.lax.stop_gradient(sample["candidates"])
         scores = pdm_score.score_candidates(batch["scoring"], cands, config.scoring.version)
         names = ranker_metric_names(config)
-        logits = m.rank(variables, cands, context, train=True, key=k_rank)
+        logits = m.rank(variables, cands, context, train=True, key=k_rank, members=True)
         imi = ranker_imitation_targets(config, cands[..., :2], gt[..., :2], scores)
-        terms.update(ranker_loss(logits, imi, {n: jax.lax.stop_gradient(scores[n]) for n in names}))
+        terms.update(ranker_ensemble_loss(logits, imi, {n: jax.lax.stop_gradient(scores[n]) for n in names}))
     w = loss_weights(config)
     total = sum(w[k] * v for k, v in terms.items())
     return total, (terms, new_stats)
