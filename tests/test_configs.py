@@ -94,6 +94,10 @@ def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
     lid = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256.py"))  # Transfuser's LiDAR resolution
     assert {k for k in lid if lid[k] != vocab[k]} == {"name", "data.lidar_resolution"}
     assert lid["data.lidar_resolution"] == 256 and vocab["data.lidar_resolution"] == 64
+    m0 = _flat(C.load_config(CONFIGS / "bench_m0_base.py"))
+    m0_lid = _flat(C.load_config(CONFIGS / "bench_m0_lidar256.py"))  # M0 at the 256-px recipe's resolution
+    assert {k for k in m0_lid if m0_lid[k] != m0[k]} == {"name", "data.lidar_resolution"}
+    assert m0_lid["data.lidar_resolution"] == lid["data.lidar_resolution"] == 256
     mlp = _flat(C.load_config(CONFIGS / "bench_ego_status_mlp.py"))
     assert mlp["model.trajectory_head"] == "ego_mlp" and mlp["data.data_root"] == recipe["data.data_root"]
     assert mlp["training.max_steps"] == recipe["training.max_steps"] and mlp["data.val_split"] == "val"
