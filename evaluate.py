@@ -57,6 +57,9 @@ def main(argv=None) -> int:
         print(f"  {k:6s} {v:.4f}")
     if "k_sweep" in s:
         print("  K_infer sweep: " + ", ".join(f"{r['k']}: {r['score']:.4f}" for r in s["k_sweep"]))
+    if s.get("ranker_auc"):
+        print("  ranker AUC (pass / fail of each sub-metric, first K_infer candidates): " +
+              ", ".join(f"{m} {v:.3f}" for m, v in s["ranker_auc"].items()))
     if s.get("baselines"):
         key = "pdms" if s["version"] == "v1" else "epdms"
         model_row = dict(s["metrics"], name=f"{s['config_name']} (K_infer {s['k_infer']})")

@@ -19,7 +19,8 @@ are i.i.d. over modes (IRP and noise), so the first k of K_max are a k-sample dr
 
 Outputs in `--out O`:
   O/scenes.csv        per-scene sub-metrics and score of the pick (resad_jax.pdm.tables format)
-  O/summary.json      score (PDMS or EPDMS), every sub-metric, P_m, scene count, version, config hash
+  O/summary.json      score (PDMS or EPDMS), every sub-metric, P_m, scene count, version, config hash;
+                      with a ranker, its per-metric AUC (`ranker_auc`, `resad_jax.pdm.tables.ranker_auc`)
   O/k_sweep.csv/.png  with --k-sweep
   O/render/<token>_bev.png, <token>_front.png   with --render N
 Existing files are not overwritten unless --overwrite. A split with scenes that could not be
@@ -78,6 +79,8 @@ def make_plan_and_score(config, model, num_modes: int, num_steps: int, version: 
             keep["select_decoder"] = out["mode_logits"]
         if picked_by != "ranker" and out.get("logits") and hasattr(model, "selection"):
             keep["select_ranker"] = model.selection(out["logits"])
+        if out.get("logits"):  # the ranker's per-metric logits, for its AUC against the sub-scores
+            keep["ranker_logits"] = {m: v for m, v in out["logits"].items() if m != "imi"}
         return keep, scores
 
     return jax.jit(fn)
@@ -93,13 +96,15 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
     """Plans and scores every scene of (this process's share of) `split`.
 
     Returns dict(tokens [S], picked {metric: [S]}, cand_score [S, K] (PDMS/EPDMS of every
-    candidate), sel_score [S, K] (the selection scores that picked), selections {"ranker", "decoder":
-    [S, K]} (each selection the model gives, whichever picked), kept (first `keep_candidates` scenes'
-    candidates / references / scores / index / ground truth / scoring scene), failed [tokens]).
+    candidate), cand_all {metric: [S, K]} (every candidate's sub-scores), sel_score [S, K] (the
+    selection scores that picked), selections {"ranker", "decoder": [S, K]} (each selection the model
+    gives, whichever picked), ranker_logits {metric: [S, K]} (the ranker's per-metric logits; empty
+    without a ranker), kept (first `keep_candidates` scenes' candidates / references / scores / index /
+    ground truth / scoring scene), failed [tokens]).
     """
     fn = make_plan_and_score(config, model, num_modes, num_steps, version)
     key = jax.random.PRNGKey(seed)
-    tokens, picked, cand, sel, kept, failed, selections = [], {}, [], [], [], [], {}
+    tokens, picked, cand, sel, kept, failed, selections, rlogits = [], {}, [], [], [], [], {}, {}
     picked_by = ranker_lib.configured_pick(config)
     score_key = SCORE_KEY[version]
     t0 = time.perf_counter()
@@ -118,6 +123,8 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
                 picked.setdefault(k, []).append(np.asarray(v)[i].astype(np.float64))
             cand.append(np.asarray(sc[score_key][i], np.float64))
             sel.append(np.asarray(out["scores"][i], np.float64))
+            for m, v in out.get("ranker_logits", {}).items():
+                rlogits.setdefault(m, []).append(np.asarray(v[i], np.float64))
             for name in ("ranker", "decoder"):
                 if name != picked_by and f"select_{name}" in out:
                     selections.setdefault(name, []).append(np.asarray(out[f"select_{name}"][i], np.float64))
@@ -135,6 +142,7 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
     sel = np.asarray(sel)
     return {"tokens": tokens, "picked": pick_metrics(cand_all, sel, sel.shape[1] if sel.size else 1),
             "cand_all": cand_all, "cand_score": np.asarray(cand), "sel_score": sel, "kept": kept, "failed": failed,
+            "ranker_logits": {m: np.asarray(v) for m, v in rlogits.items()},
             "selections": dict({k: np.asarray(v) for k, v in selections.items()}, **{picked_by: sel})}
 
 
@@ -280,6 +288,10 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         "checkpoint_step": info.get("step"), "code_version": info.get("code_version", ckpt_lib.code_version()),
         "seconds": round(time.perf_counter() - t0, 2),
     }
+    if res["ranker_logits"]:
+        # How well each ranker head separates the candidates that pass its sub-metric from those that
+        # fail it (ROC AUC over every scene x the first K_infer candidates; 0.5 = chance, NaN = one class).
+        summary["ranker_auc"] = tables.ranker_auc(res["ranker_logits"], res["cand_all"], k=k_infer)
     if pick_on_val is not None:
         summary["pick_on_val"] = pick_on_val
     if sweep:

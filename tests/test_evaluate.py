@@ -29,6 +29,17 @@ def fake_scores(scoring, cands, version):
     return out
 
 
+def centred_scores(scoring, cands, version):
+    """fake_scores with EP (and PDMS) 0.5 + 0.5 tanh(length - the scene's mean length): within every
+    scene the longer candidates score higher, and some candidates pass EP > 0.5 and some fail."""
+    x = cands[..., -1, 0]
+    ep = 0.5 + 0.5 * jnp.tanh(x - jnp.mean(x, axis=-1, keepdims=True))
+    out = {m: jnp.ones_like(ep) for m in METRICS}
+    out["ep"] = ep
+    out["pdms"] = ep
+    return out
+
+
 @pytest.fixture(scope="module")
 def toy_root(tmp_path_factory):
     from resad_jax.data import toy
@@ -92,7 +103,7 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
     from resad_jax import evaluation
     from resad_jax.data.source import NavsimSource
 
-    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", centred_scores)
     fake_references(monkeypatch)
     monkeypatch.setattr(experiment.T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     config = tiny_config(max_steps=1, ranker_steps=2, ranker_source="cached", ranker_draws=1, checkpoint_every_steps=3)
@@ -112,14 +123,22 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
             return dict(out, mode_logits=out["candidates"][..., -1, 0])
 
         def rank(self, variables, candidates, context, *, train, key, members=False):
+            x = candidates[..., -1, 0]
             out = dict(super().rank(variables, candidates, context, train=train, key=key),
-                       imi=-candidates[..., -1, 0])
+                       imi=-x, ep=x - jnp.mean(x, axis=-1, keepdims=True))
             return {n: v[None] for n, v in out.items()} if members else out
 
     kw = dict(model_factory=Opposed, data=data, progress=False, baselines=False)
     by = {p: evaluation.evaluate(tmp_path / "run", tmp_path / p, pick=p, **kw) for p in ("ranker", "decoder")}
     assert by["ranker"]["pick"] == "ranker" and by["decoder"]["pick"] == "decoder"
     assert by["decoder"]["score"] > by["ranker"]["score"] + 0.01  # the two picks differ here
+    # The ranker's per-metric AUC: under `centred_scores` a candidate's EP is a rising function of its
+    # length minus the scene's mean length, the stand-in ranker's EP logit, so the logit separates
+    # EP > 0.5 from the rest perfectly; every other sub-score is 1 (one class: no AUC).
+    for s in by.values():
+        auc = s["ranker_auc"]
+        assert auc["ep"] == 1.0 and set(auc) == {"nc", "dac", "ep", "ttc", "c"}
+        assert all(np.isnan(auc[m]) for m in ("nc", "dac", "ttc", "c"))
     chosen = evaluation.evaluate(tmp_path / "run", tmp_path / "val", pick="val", **kw)
     val = chosen["pick_on_val"]
     assert val["score_ranker"] == pytest.approx(by["ranker"]["score"], abs=1e-5)

@@ -67,11 +67,20 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     row = res["rows"][0]
     assert row["config"] == "toy_fake" and row["pdms"][0] == pytest.approx(s["score"])
     assert row["gain"][0] == pytest.approx(s["score"] - s["p_m"])  # the pick's gain over P_m
+    val = json.loads((out / "runs" / "toy_fake_s0" / "eval_val_v1" / "summary.json").read_text())
+    assert val["split"] == "val" and val["scenes"] > 0 and "k_sweep" not in val and "baselines" not in val
+    assert row["val"][0] == pytest.approx(val["score"])
+    assert np.isnan(row["auc_nc"][0])  # the stand-in has no ranker here: no AUC, shown "-"
     md = (out / "leaderboard.md").read_text()
     assert "toy_fake" in md and "PDM-Closed" in md and "stand still" in md and "worst.md" in md
-    assert "| pick - P_m |" in md
+    assert "| pick - P_m |" in md and "| val PDMS |" in md and "| val AUC NC |" in md
+    lines = md.splitlines()
+    table = lines[2:lines.index("", 2)]  # the leaderboard table: header, rule, runs, baselines
+    assert len(table) >= 4 and {len(line.split("|")) for line in table} == {len(table[0].split("|"))}
     csv = (out / "leaderboard.csv").read_text().splitlines()
     assert csv[0].startswith("config,seeds,n,pdms,pdms_ci95") and any(l.startswith("baseline:expert") for l in csv)
+    assert "val,val_ci95,auc_nc,auc_nc_ci95" in csv[0]
+    assert {len(line.split(",")) for line in csv} == {len(csv[0].split(","))}
     worst = (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst.csv").read_text().splitlines()
     assert worst[0].startswith("token,") and len(worst) == 1 + min(3, s["scenes"])
     wmd = (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst.md").read_text()

@@ -10,13 +10,16 @@ Per run (config x seed) in `<out>/runs/<config name>_s<seed>/`:
   train.json  {done, step, seconds (wall, summed over the sessions that trained it)}
   eval_v1/, eval_v2/   evaluate.py's outputs on the test split (best checkpoint by val score): v1
               with the K_infer sweep (pick, P_m, oracle best-of-K) and the worst scenes (worst.md)
+  eval_val_v1/  evaluate.py's outputs on the val split (v1, K_infer, no sweep, no baselines): the val
+              PDMS and the ranker's per-metric AUC that the table reports beside the test numbers
 A run whose train.json says done and whose eval folders hold a summary is skipped, so the table
 can be built across several sessions; `--report-only` trains and evaluates nothing and tabulates the
 runs that are finished (trained and evaluated in every version), listing the others as missing.
 Then, in `<out>`:
   leaderboard.md / .csv   per config: mean and 95 % interval over seeds (t interval; one seed: no
               interval) of PDMS, every v1 sub-metric, P_m, pick - P_m (the selection's gain over a
-              random candidate, paired per seed), EPDMS, train time and steps; the
+              random candidate, paired per seed), EPDMS, val PDMS, the ranker's AUC per v1 sub-metric
+              on val (`resad_jax.pdm.tables.ranker_auc`; "-" without a ranker), train time and steps; the
               baselines (resad_jax.baselines: same test scenes, same scorer); the worst ten scenes
               of each config's first seed linked
   k_sweep.png  PDMS of the pick, P_m and oracle best-of-K against K_infer, one colour per config
@@ -44,6 +47,7 @@ from resad_jax.benchmarks import compare, error_analysis
 from resad_jax.viz import _plt
 
 V1 = ("nc", "dac", "ep", "ttc", "c")
+VAL_FOLDER = "eval_val_v1"
 V2 = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
 
@@ -93,16 +97,17 @@ def train_run(config, run_dir: Path, *, model_factory=None, stop_at_step=None) -
     return info
 
 
-def eval_run(run_dir: Path, version: str, split: str, k_sweep, *, model_factory=None, worst=10, render=False) -> dict:
-    out = run_dir / f"eval_{version}"
+def eval_run(run_dir: Path, version: str, split: str, k_sweep, *, model_factory=None, worst=10, render=False,
+             folder: str | None = None, baselines: bool = True) -> dict:
+    out = run_dir / (folder or f"eval_{version}")
     if (out / "summary.json").is_file():
         return json.loads((out / "summary.json").read_text())
     ck = run_dir / "train"
     cfg = json.loads((ck / "config.json").read_text())
     single = cfg["model"]["trajectory_head"] in ("mlp", "ego_mlp")
-    sweep = None if (single or version != "v1") else list(k_sweep)
+    sweep = None if (single or version != "v1" or not k_sweep) else list(k_sweep)
     s = evaluation.evaluate(ck, out, split=split, version=version, k_sweep=sweep, model_factory=model_factory,
-                            progress=False, overwrite=True, baselines=True)
+                            progress=False, overwrite=True, baselines=baselines)
     if version == "v1" and worst:
         try:
             error_analysis.analyse(out, checkpoint=ck, worst=worst, render=render, model_factory=model_factory)
@@ -129,6 +134,10 @@ def aggregate(runs: list[dict]) -> list[dict]:
         row["gain"] = mean_ci([s["score"] - s["p_m"] for s in v1 if s.get("score") is not None
                                and s.get("p_m") is not None])
         row["epdms"] = mean_ci([s.get("score") for s in v2])
+        val = [r.get("val") or {} for r in rs]
+        row["val"] = mean_ci([s.get("score") for s in val])
+        for m in V1:  # NaN (shown "-") for a planner without a ranker
+            row[f"auc_{m}"] = mean_ci([s.get("ranker_auc", {}).get(m) for s in val])
         for m in V2:
             row[f"v2_{m}"] = mean_ci([s.get("metrics", {}).get(m) for s in v2])
         row["train_s"] = mean_ci([r["train"].get("seconds") for r in rs])
@@ -155,8 +164,9 @@ def _fmt(mc, digits=3):
 
 def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, split: str,
                  paired: str = "") -> tuple[Path, Path]:
-    cols = ["pdms"] + list(V1) + ["p_m", "gain", "epdms", "train_s", "steps"]
-    names = {"p_m": "P_m", "gain": "pick - P_m", "train_s": "train s", "steps": "steps"}
+    cols = ["pdms"] + list(V1) + ["p_m", "gain", "epdms", "val"] + [f"auc_{m}" for m in V1] + ["train_s", "steps"]
+    names = {"p_m": "P_m", "gain": "pick - P_m", "val": "val PDMS", "train_s": "train s", "steps": "steps",
+             **{f"auc_{m}": f"val AUC {m.upper()}" for m in V1}}
     head = ["config", "seeds"] + [names.get(c, c.upper()) for c in cols]
     md = [f"Test split `{split}`: {rows[0]['scenes'] if rows else '?'} scenes; mean ± 95 % t interval over seeds "
           f"(one seed: no interval). Device: {device}.", "",
@@ -172,7 +182,7 @@ def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, spli
         s1 = v1b["summary"][n] if v1b else {}
         s2 = v2b["summary"][n] if v2b else {}
         vals = [s1.get("pdms", float("nan"))] + [s1.get(m, float("nan")) for m in V1] + \
-            [float("nan"), float("nan"), s2.get("epdms", float("nan")), float("nan"), float("nan")]
+            [float("nan"), float("nan"), s2.get("epdms", float("nan"))] + [float("nan")] * (len(cols) - 4 - len(V1))
         md.append("| " + " | ".join([f"*{B.LABELS[n]}*", "-"] + [_fmt((v, float("nan"))) for v in vals]) + " |")
         csv.append(",".join([f"baseline:{n}", "", "0"] + [f"{v:.6g},nan" for v in vals] + [""]))
     if v1b:
@@ -293,6 +303,13 @@ def run_leaderboard(data_root, configs, seeds, out, *, overrides=(), k_sweep=(1,
                 rec[v] = s
                 _log(f"[{k}/{total}] {name} seed {seed}: {s['score_name']} {s['score']:.4f} on {s['scenes']} "
                      f"test scenes" + (" (cached)" if had else f" ({s['seconds']:.0f} s)"))
+            had = (run_dir / VAL_FOLDER / "summary.json").is_file()
+            if cfg.data.val_split and (had or not report_only):  # the val PDMS and the ranker's AUC on val
+                s = eval_run(run_dir, "v1", cfg.data.val_split, (), model_factory=model_factory, worst=0,
+                             folder=VAL_FOLDER, baselines=False)
+                rec["val"] = s
+                _log(f"[{k}/{total}] {name} seed {seed}: val PDMS {s['score']:.4f} on {s['scenes']} scenes"
+                     + (" (cached)" if had else f" ({s['seconds']:.0f} s)"))
             wmd = run_dir / "eval_v1" / "worst.md"
             rec["worst_md"] = str(wmd) if wmd.is_file() else ""
             runs.append(rec)

@@ -35,6 +35,7 @@ from resad_jax.data.source import NavsimSource
 from resad_jax.model.ranker import Ranker, selection_score
 from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
+from resad_jax.pdm.tables import auc
 from resad_jax.training.state import abstract_train_state, inference_variables
 
 BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states", "agent_labels", "bev_semantic")
@@ -139,27 +140,6 @@ def load_data(path):
 # --------------------------------------------------------------------------------------------------
 # Analysis of a trained workdir on val
 # --------------------------------------------------------------------------------------------------
-
-
-def auc(scores: np.ndarray, labels: np.ndarray) -> float:
-    """ROC AUC of `scores` for binary `labels` (ties count half); nan when one class is missing."""
-    scores, labels = np.asarray(scores, np.float64).ravel(), np.asarray(labels, bool).ravel()
-    pos, neg = scores[labels], scores[~labels]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    order = np.argsort(np.concatenate([pos, neg]), kind="mergesort")
-    allv = np.concatenate([pos, neg])[order]
-    ranks = np.empty(len(allv))
-    i = 0
-    while i < len(allv):  # average ranks over ties
-        j = i
-        while j + 1 < len(allv) and allv[j + 1] == allv[i]:
-            j += 1
-        ranks[i:j + 1] = 0.5 * (i + j) + 1
-        i = j + 1
-    r = np.empty(len(allv))
-    r[order] = ranks
-    return float((r[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
 def collect(config, variables, prnorm, src, split, k, seed=0, num_steps=None):

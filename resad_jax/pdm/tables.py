@@ -206,3 +206,48 @@ def p_m(scores, valid=None) -> dict:
     per_scene = np.where(cnt > 0, np.where(m, s, 0.0).sum(1) / np.maximum(cnt, 1), np.nan)
     ok = cnt > 0
     return dict(per_scene=per_scene, mean=float(per_scene[ok].mean()) if ok.any() else float("nan"))
+
+
+def auc(scores, labels) -> float:
+    """ROC AUC of `scores` for binary `labels`: the probability that a positive scores above a negative,
+    ties counted half (the Mann-Whitney U over average ranks); NaN when one class is missing.
+    NaN scores are an error (a ranker logit is never NaN unless something upstream broke)."""
+    s = np.asarray(scores, np.float64).ravel()
+    y = np.asarray(labels, bool).ravel()
+    if s.shape != y.shape:
+        raise TableError(f"auc: {s.size} scores against {y.size} labels")
+    if not np.all(np.isfinite(s)):
+        raise TableError(f"auc: {int(np.sum(~np.isfinite(s)))} non-finite scores")
+    n_pos = int(y.sum())
+    n_neg = int(y.size - n_pos)
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    _, inverse, counts = np.unique(s, return_inverse=True, return_counts=True)
+    rank = (np.cumsum(counts) - (counts - 1) / 2.0)[inverse]  # 1-based, ties share their mean rank
+    return float((rank[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def ranker_auc(logits: Mapping, metrics: Mapping, k: int | None = None, threshold: float = 0.5) -> dict:
+    """Per PDM sub-metric, how well the ranker's logit for it separates the candidates that pass it
+    (sub-score > `threshold`) from those that fail it: `auc` pooled over every scene and candidate.
+
+    logits: {metric: [S, K]} (the ranker's heads; the imitation head "imi" has no sub-score and is
+    skipped); metrics: {metric: [S, K]} the scorer's sub-scores of the same candidates; k: only the
+    first k candidates of each scene (the K_infer the pick is reported at). Returns {metric: auc} for
+    the metrics both hold (NaN where every candidate passes or every one fails). The sub-scores are
+    0 / 1 for DAC, TTC and comfort, 0 / 0.5 / 1 for NC (0.5 = an at-fault collision with a static
+    object, NAVSIM's partial penalty: it halves the PDMS, so it counts as failing) and in [0, 1] for
+    EP (passing = more than half of the achievable progress)."""
+    out = {}
+    for m, lg in logits.items():
+        if m not in metrics:
+            continue
+        lg, sc = np.asarray(lg, np.float64), np.asarray(metrics[m], np.float64)
+        if lg.shape != sc.shape or lg.ndim != 2:
+            raise TableError(f"ranker_auc: logits[{m!r}] {lg.shape} against sub-scores {sc.shape}; expected "
+                             f"the same [scenes, candidates]")
+        if k is not None:
+            lg, sc = lg[:, :k], sc[:, :k]
+        ok = np.isfinite(sc)  # a scene that could not be scored is left out, not counted as failing
+        out[m] = auc(lg[ok], sc[ok] > threshold)
+    return out
