@@ -32,6 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what picks the plan among the candidates: the ranker or the decoder's per-mode score; "
                         "'val' scores both on the val split first and uses the better (default: the "
                         "checkpoint's ranker.pick, set on val by training.choose_pick_on_val)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="an inference-time setting on the checkpoint's config (repeatable): evaluation.*, "
+                        "residual.sigma_v / keep_unperturbed_mode0 / sigma_full_speed / sigma_min_scale / "
+                        "use_perturbation, diffusion.spacing / clip_sample, ranker.pick, ranker.weight_*")
     p.add_argument("--no-baselines", action="store_true",
                    help="do not score the baselines (stand still, constant velocity, expert, PDM-Closed) beside it")
     return p
@@ -46,7 +50,7 @@ def main(argv=None) -> int:
                                       k_sweep=sweep, render=args.render, batch_size=args.batch_size,
                                       max_scenes=args.max_scenes, allow_incomplete=args.allow_incomplete,
                                       overwrite=args.overwrite, seed=args.seed, baselines=not args.no_baselines,
-                                      pick=args.pick)
+                                      pick=args.pick, overrides=args.set)
     except (evaluation.IncompleteSplitError, FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"evaluate: {err}", file=sys.stderr)
         return 2

@@ -56,6 +56,26 @@ SCORE_NAME = {"v1": "PDMS", "v2": "EPDMS"}
 SCORE_KEY = {"v1": "pdms", "v2": "epdms"}
 
 
+# Config keys an evaluation may change on a trained checkpoint (evaluate.py --set): what builds the
+# references, drives the sampler and weighs the selection; nothing that shapes a parameter or that the
+# training fitted (PRNorm's bounds, the architecture, the losses). A prefix ending in "." allows a section.
+INFERENCE_KEYS = ("evaluation.", "residual.sigma_v", "residual.keep_unperturbed_mode0", "residual.sigma_full_speed",
+                  "residual.sigma_min_scale", "residual.use_perturbation", "diffusion.spacing", "diffusion.clip_sample",
+                  "ranker.pick", "ranker.weight_")
+
+
+def inference_overrides(config, overrides):
+    """`config` with the `key=value` strings applied; a key outside INFERENCE_KEYS is refused (it would
+    change what the checkpoint's parameters mean, or a shape)."""
+    for item in overrides or ():
+        key = item.split("=", 1)[0].strip()
+        if not any(key.startswith(k) if k.endswith((".", "_")) else key == k for k in INFERENCE_KEYS):
+            raise ValueError(f"--set {item!r}: {key!r} is not an inference-time setting; evaluate may change "
+                             f"only {', '.join(k + '*' if k.endswith(('.', '_')) else k for k in INFERENCE_KEYS)} "
+                             "(retrain for the others)")
+    return config_lib.apply_overrides(config, overrides)
+
+
 class IncompleteSplitError(RuntimeError):
     """Fewer scenes were scored than the split holds (and --allow-incomplete was not given)."""
 
@@ -195,7 +215,7 @@ def _guard(path: Path, overwrite: bool):
 def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_steps=None, version=None,
              k_sweep=None, render: int = 0, batch_size=None, max_scenes: int = 0, allow_incomplete: bool = False,
              overwrite: bool = False, seed: int = 0, model_factory=None, data=None, progress: bool = True,
-             baselines: bool = True, pick: str | None = None) -> dict:
+             baselines: bool = True, pick: str | None = None, overrides=()) -> dict:
     """Evaluates a checkpoint (export or workdir) on a split; writes the files listed in the module docstring.
 
     pick: "ranker" or "decoder" overrides the checkpoint's ranker.pick (what picks the plan among the
@@ -205,10 +225,14 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
 
     baselines: also score the non-learned baselines (`resad_jax.baselines`) on the same scenes, with
     the same scorer (computed once per split and cached beside the dataset); in summary["baselines"].
+    overrides: inference-time `key=value` settings (`inference_overrides`: the references' perturbation,
+    the sampler's spacing, the selection weights and pick), applied to the checkpoint's config before
+    anything is drawn; in summary["overrides"], and the summary's config hash is the changed config's.
     Returns the summary dict.
     """
     t0 = time.perf_counter()
     config, variables, prnorm, info = ckpt_lib.load_for_inference(checkpoint, model_factory)
+    config = inference_overrides(config, overrides)
     if data_root:
         config = config_lib.override(config, "data.data_root", str(data_root))
     pick_on_val = None
@@ -294,6 +318,8 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         summary["ranker_auc"] = tables.ranker_auc(res["ranker_logits"], res["cand_all"], k=k_infer)
     if pick_on_val is not None:
         summary["pick_on_val"] = pick_on_val
+    if overrides:
+        summary["overrides"] = list(overrides)
     if sweep:
         table = k_sweep_table(cand, sel, sweep)
         lines = ["k_infer,score,p_m,oracle"] + [f"{r['k']},{r['score']:.6f},{r['p_m']:.6f},{r['oracle']:.6f}"

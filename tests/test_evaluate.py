@@ -93,6 +93,29 @@ def test_train_export_evaluate_with_stand_ins(toy_root, tmp_path, monkeypatch):
         evaluation.evaluate(export, out, model_factory=FakeModel, data=data, progress=False)
     with pytest.raises(evaluation.IncompleteSplitError, match="allow-incomplete"):
         evaluation.evaluate(export, tmp_path / "e2", max_scenes=1, model_factory=FakeModel, data=data, progress=False)
+    # Inference-time settings (evaluate.py --set): applied before drawing, recorded, others refused.
+    kw = dict(model_factory=FakeModel, data=data, progress=False, baselines=False)
+    sets = ["evaluation.k_infer=2", "diffusion.spacing=trailing"]
+    s2 = evaluation.evaluate(export, tmp_path / "e3", overrides=sets, **kw)
+    assert s2["k_infer"] == 2 and s2["overrides"] == sets and s2["config_hash"] != summary["config_hash"]
+    assert "overrides" not in summary
+    for bad in ("model.d_model=8", "residual.use_prnorm=false", "ranker.num_layers=1"):
+        with pytest.raises(ValueError, match="not an inference-time setting"):
+            evaluation.evaluate(export, tmp_path / "e4", overrides=[bad], **kw)
+    assert not (tmp_path / "e4").exists()  # refused before anything was written
+
+
+def test_inference_overrides_allow_list():
+    from resad_jax import evaluation
+
+    c = tiny_config()
+    c2 = evaluation.inference_overrides(c, ["residual.keep_unperturbed_mode0=true", "ranker.weight_imitation=0.1",
+                                            "residual.sigma_v=1.0,0.5", "evaluation.num_steps=4"])
+    assert c2.residual.keep_unperturbed_mode0 and c2.ranker.weight_imitation == 0.1
+    assert tuple(c2.residual.sigma_v) == (1.0, 0.5) and c2.evaluation.num_steps == 4
+    assert c2.model == c.model and c2.residual.use_prnorm == c.residual.use_prnorm
+    with pytest.raises(ValueError, match="residual.sigma_vx"):
+        evaluation.inference_overrides(c, ["residual.sigma_vx=1"])  # exact keys, not prefixes
 
 
 def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, monkeypatch):
