@@ -215,6 +215,12 @@ class RankerConfig:
     # the hazards that are not among the vehicle-only agent queries (pedestrians) are explicit
     # (TRAINING.md, "Where M4 loses on test").
     semantic_at_waypoints: bool = False
+    # With context="perception": also give each pose the raw LiDAR occupancy along the segment that
+    # leads to it (the input histogram pooled to 1 m cells, its max within 0 / +-1 / +-2 cells;
+    # `model/ranker.occupancy_at_points`). A deviation from the paper's E_env (the encoder's output):
+    # the sensor itself, where the tiny encoder's agent head misses most obstacles (TRAINING.md,
+    # "LiDAR occupancy at the ranker's waypoints").
+    lidar_at_waypoints: bool = False
     metrics_version: Literal["v1", "v2"] = "v1"  # v1 heads: nc dac ep ttc c; v2 adds ddc tlc lk
     # The soft target of the "imi" head (a softmax over the K candidates): "expert" = the paper's
     # softmax_K(-||tau_i - tau_gt||^2), imitation of the logged trajectory; "pdms" = softmax_K(S_i / T)

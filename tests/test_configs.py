@@ -94,6 +94,9 @@ def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
     lid = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256.py"))  # Transfuser's LiDAR resolution
     assert {k for k in lid if lid[k] != vocab[k]} == {"name", "data.lidar_resolution"}
     assert lid["data.lidar_resolution"] == 256 and vocab["data.lidar_resolution"] == 64
+    occ = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256_occ.py"))  # + LiDAR at the ranker's waypoints
+    assert {k for k in occ if occ[k] != lid[k]} == {"name", "ranker.lidar_at_waypoints"}
+    assert occ["ranker.lidar_at_waypoints"] and not lid["ranker.lidar_at_waypoints"]
     m0 = _flat(C.load_config(CONFIGS / "bench_m0_base.py"))
     m0_lid = _flat(C.load_config(CONFIGS / "bench_m0_lidar256.py"))  # M0 at the 256-px recipe's resolution
     assert {k for k in m0_lid if m0_lid[k] != m0[k]} == {"name", "data.lidar_resolution"}

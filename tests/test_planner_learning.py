@@ -129,7 +129,7 @@ def _collision_batch(config, n, k, seed):
 
 def _ranker_args(c, x):
     return (c, x["scene_tokens"], x["ego_status"], x["agent_tokens"], x["bev_feature"], x["agent_states"],
-            x["agent_logits"], x.get("bev_semantic_logits"))
+            x["agent_logits"], x.get("bev_semantic_logits"), x.get("lidar_occupancy"))
 
 
 def _pedestrian_map(config, xy):

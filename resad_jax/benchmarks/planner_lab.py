@@ -278,7 +278,8 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         model = default_model(cfg)
         ctx = cache["context"]
         args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
-                             c.get("agent_states"), c.get("agent_logits"), c.get("bev_semantic_logits"))
+                             c.get("agent_states"), c.get("agent_logits"), c.get("bev_semantic_logits"),
+                             c.get("lidar_occupancy"))
         small = jax.tree.map(lambda x: jnp.asarray(x[:2]), ctx)
         rparams = Ranker(cfg).init(jax.random.PRNGKey(vseed), *args(small, jnp.asarray(cache["candidates"][:2])))["params"]
         warm = int(lab.get("warmup", max(n_steps // 10, 1)))

@@ -70,7 +70,7 @@ class Ranker(nn.Module):
 
     @nn.compact
     def __call__(self, candidates, scene_tokens, ego_status, agent_tokens=None, bev_feature=None,
-                 agent_states=None, agent_logits=None, bev_semantic_logits=None):
+                 agent_states=None, agent_logits=None, bev_semantic_logits=None, lidar_occupancy=None):
         c = self.config
         d, ffn, dt = c.model.d_model, c.ranker.d_ffn, _dtype(c)
         pe = c.model.decoder.pos_embed_dim
@@ -93,6 +93,11 @@ class Ranker(nn.Module):
                 if bev_semantic_logits is None:
                     raise ValueError("ranker.semantic_at_waypoints needs bev_semantic_logits from the encoder context")
                 parts.append(semantic_at_points(candidates[..., :2], bev_semantic_logits, c.data.lidar_range_m))
+            if c.ranker.lidar_at_waypoints:
+                if lidar_occupancy is None:
+                    raise ValueError("ranker.lidar_at_waypoints needs lidar_occupancy in the encoder context "
+                                     "(`lidar_occupancy_grid` of the LiDAR input)")
+                parts.append(occupancy_at_points(candidates[..., :2], lidar_occupancy, c.data.lidar_range_m))
             pooled = pool_tokens(bev_feature, c.ranker.bev_tokens_side)
             kv = jnp.concatenate([kv, agent_tokens.astype(dt), pooled.astype(dt)], axis=1)
         e = jnp.concatenate(parts, axis=-1)
@@ -135,6 +140,64 @@ def semantic_at_points(points: jax.Array, bev_semantic_logits: jax.Array, lidar_
     v = dense[..., 0] / (h * px) * 2.0 - 1.0  # rows: x
     probs = jax.nn.softmax(bev_semantic_logits.astype(jnp.float32), axis=-1)
     return jnp.max(jax.vmap(grid_sample)(probs, jnp.stack([u, v], -1)), axis=-2)
+
+
+OCCUPANCY_CELL_M = 1.0  # the cell of the ranker's LiDAR occupancy grid (`lidar_occupancy_grid`)
+OCCUPANCY_DILATION = (0, 1, 2)  # cells: the grid itself, and the max within +-1 and +-2 cells
+
+
+def lidar_occupancy_grid(lidar_bev: jax.Array, lidar_range_m: float, cell_m: float = OCCUPANCY_CELL_M) -> jax.Array:
+    """The LiDAR input [B, R, R, C] (`data/features.lidar_bev_histogram`: rows x, columns y, both
+    linspace(-range, range, R + 1), clipped point counts / hist_max of the points above the ground
+    split) -> its maximum over the channels and over blocks of `cell_m` metres: [B, G, G, 1], G = 2 *
+    range / cell_m (64 at 32 m and 1 m: 16 KB a scene whatever the LiDAR resolution, so that the
+    ranker cache can hold it). R must be a multiple of G, or G of R (a coarser input is repeated)."""
+    b, r = lidar_bev.shape[0], lidar_bev.shape[1]
+    g = int(round(2.0 * lidar_range_m / cell_m))
+    occ = jnp.max(lidar_bev.astype(jnp.float32), axis=-1)  # [B, R, R]
+    if r % g == 0:
+        f = r // g
+        occ = occ.reshape(b, g, f, g, f).max(axis=(2, 4))
+    elif g % r == 0:
+        occ = jnp.repeat(jnp.repeat(occ, g // r, axis=1), g // r, axis=2)
+    else:
+        raise ValueError(f"lidar_occupancy_grid: a {r} x {r} LiDAR map cannot be pooled to {g} x {g} cells of "
+                         f"{cell_m} m over +-{lidar_range_m} m (one must divide the other)")
+    return occ[..., None]
+
+
+def occupancy_at_points(points: jax.Array, occupancy: jax.Array, lidar_range_m: float, substeps: int = 4,
+                        dilation=OCCUPANCY_DILATION) -> jax.Array:
+    """The LiDAR occupancy along a candidate, per pose: for each pose of `points` [B, K, T, 2] (ego-frame
+    metres) and each d of `dilation`, the maximum of the occupancy grid [B, G, G, 1]
+    (`lidar_occupancy_grid`: rows x, columns y over [-range, range)) taken over +-d cells around the
+    cells of `substeps` points evenly spaced on the segment from the previous pose (the ego origin
+    before the first) to it -> [B, K, T, len(dilation)], 0 outside the grid. Nearest cell, no
+    interpolation: an obstacle the ego box would touch (a pedestrian, a parked car, a stopped queue) shows
+    in the raw sensor where the tiny encoder's detections miss it (TRAINING.md, "LiDAR occupancy at the
+    ranker's waypoints")."""
+    b, g = occupancy.shape[0], occupancy.shape[1]
+    cell = 2.0 * lidar_range_m / g
+    occ = occupancy[..., 0].astype(jnp.float32)
+    dil = []
+    for d in dilation:  # max filter of half-width d (zero padding: beyond the grid is free)
+        if d == 0:
+            dil.append(occ)
+        else:
+            dil.append(jax.lax.reduce_window(occ, -jnp.inf, jax.lax.max, (1, 2 * d + 1, 2 * d + 1), (1, 1, 1),
+                                             [(0, 0), (d, d), (d, d)]))
+    maps = jnp.maximum(jnp.stack(dil, -1), 0.0)  # [B, G, G, D]
+    prev = jnp.concatenate([jnp.zeros_like(points[..., :1, :]), points[..., :-1, :]], axis=-2)
+    frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps
+    dense = prev[..., None, :] + (points - prev)[..., None, :] * frac[:, None]  # [B, K, T, S, 2]
+    ij = jnp.floor((dense.astype(jnp.float32) + lidar_range_m) / cell).astype(jnp.int32)  # rows x, columns y
+    inside = jnp.all((ij >= 0) & (ij < g), axis=-1)
+    ij = jnp.clip(ij, 0, g - 1)
+    flat = maps.reshape(b, g * g, -1)
+    idx = (ij[..., 0] * g + ij[..., 1]).reshape(b, -1)
+    vals = jnp.take_along_axis(flat, idx[..., None], axis=1).reshape(dense.shape[:-1] + (maps.shape[-1],))
+    vals = jnp.where(inside[..., None], vals, 0.0)
+    return jnp.max(vals, axis=-2)
 
 
 def pool_tokens(bev_feature: jax.Array, side: int) -> jax.Array:

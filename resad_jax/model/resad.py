@@ -57,7 +57,7 @@ from resad_jax import residual as residual_lib
 from resad_jax.config import Config
 from resad_jax.model import encoder as encoder_lib
 from resad_jax.model.decoder import DiffusionDecoder
-from resad_jax.model.ranker import Ranker, selection_score
+from resad_jax.model.ranker import Ranker, lidar_occupancy_grid, selection_score
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,6 +132,9 @@ class ResAD(nn.Module):
         else:
             raise ValueError(f"model.trajectory_head must be 'diffusion' or 'mlp', got {c.model.trajectory_head!r}")
         if c.ranker.enabled:
+            if c.ranker.lidar_at_waypoints and c.ranker.context != "perception":
+                raise ValueError("ranker.lidar_at_waypoints=true needs ranker.context='perception' (the per-waypoint "
+                                 f"features are part of it), got {c.ranker.context!r}")
             if c.ranker.ensemble < 1:
                 raise ValueError(f"ranker.ensemble must be >= 1, got {c.ranker.ensemble}")
             if c.ranker.ensemble == 1:
@@ -142,7 +145,10 @@ class ResAD(nn.Module):
                                           c, deterministic=not self.train)
 
     def encode(self, features):
-        return self.encoder(features, train=self.train)
+        ctx = self.encoder(features, train=self.train)
+        if self.config.ranker.enabled and self.config.ranker.lidar_at_waypoints:
+            ctx = dict(ctx, lidar_occupancy=lidar_occupancy_grid(features["lidar_bev"], self.config.data.lidar_range_m))
+        return ctx
 
     def decode(self, residual_m, t, references, context, prnorm):
         return self.decoder(residual_m, t, references, context, prnorm)
@@ -156,7 +162,7 @@ class ResAD(nn.Module):
         if self.config.ranker.context == "perception":
             out = self.ranker(candidates, context["scene_tokens"], context["ego_status"], context["agent_tokens"],
                               context["bev_feature"], context["agent_states"], context["agent_logits"],
-                              context.get("bev_semantic_logits"))
+                              context.get("bev_semantic_logits"), context.get("lidar_occupancy"))
         else:
             out = self.ranker(candidates, context["scene_tokens"], context["ego_status"])
         if self.config.ranker.ensemble == 1:

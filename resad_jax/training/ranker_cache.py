@@ -42,7 +42,8 @@ def ranker_context_keys(config) -> tuple[str, ...]:
     """The encoder outputs the ranker reads (`ranker.context`)."""
     if config.ranker.context != "perception":
         return ("scene_tokens", "ego_status")
-    return RANKER_CONTEXT_KEYS + (("bev_semantic_logits",) if config.ranker.semantic_at_waypoints else ())
+    return (RANKER_CONTEXT_KEYS + (("bev_semantic_logits",) if config.ranker.semantic_at_waypoints else ())
+            + (("lidar_occupancy",) if config.ranker.lidar_at_waypoints else ()))
 
 
 _CANDIDATE_PROGRAMS: dict = {}
