@@ -17,7 +17,7 @@ from configs import resad_tiny  # noqa: E402
 from resad_jax import training as T  # noqa: E402
 from resad_jax.model import ranker as rk  # noqa: E402
 from resad_jax.model import resad  # noqa: E402
-from test_planner_learning import _collision_batch, _ranker_args, _through_and_clear, _train_ranker  # noqa: E402
+from test_planner_learning import _collision_batch, clear_ranked_first_with_and_without  # noqa: E402
 
 
 def grid_reference(lidar, range_m=32.0, cell=1.0):
@@ -138,15 +138,7 @@ def test_ranker_sees_a_lidar_only_obstacle_only_with_the_option():
     """An obstacle the agent head does not detect (a pedestrian, a parked car it misses) is in the LiDAR;
     with ranker.lidar_at_waypoints the ranker learns that the candidate through it collides and ranks
     the clear one first on unseen scenes; without the option it cannot."""
-    tiny = resad_tiny.get_config()
-    frac = {}
-    for on in (True, False):
-        cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context="perception",
-                                                                   lidar_at_waypoints=on))
-        ranker, params, _, _, _ = _train_ranker(cfg, 200, make_batch=_lidar_only_batch)
-        two, ctx = _through_and_clear(cfg)
-        ctx = dict(ctx, agent_logits=jnp.full_like(ctx["agent_logits"], -8.0),
-                   lidar_occupancy=_occupancy(cfg, np.asarray(ctx["agent_states"])[:, 0, :2]))
-        nc = np.asarray(jax.jit(ranker.apply)(params, *_ranker_args(two, ctx))["nc"])
-        frac[on] = float(np.mean(nc[:, 1] > nc[:, 0]))
+    frac = clear_ranked_first_with_and_without(
+        resad_tiny.get_config(), "lidar_at_waypoints", _lidar_only_batch,
+        lambda cfg, ctx, xy: dict(ctx, lidar_occupancy=_occupancy(cfg, xy)))
     assert frac[True] > 0.9 and frac[False] < 0.75, frac

@@ -300,20 +300,30 @@ def test_semantic_at_points_hand_values_jit_and_batched(tiny):
                                    full[b:b + 1], atol=1e-6)
 
 
+def clear_ranked_first_with_and_without(tiny, option, make_batch, undetected):
+    """Trains a ranker (200 steps) with `ranker.<option>` on and off on `make_batch` scenes, and returns
+    {on: the fraction of unseen `_through_and_clear` scenes, their obstacle undetected and shown only
+    as `undetected(cfg, ctx, obstacle xy [B, 2])` puts it in the context, where the NC head ranks the
+    clear candidate above the one through the obstacle}."""
+    frac = {}
+    for on in (True, False):
+        cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context="perception", **{option: on}))
+        ranker, params, _, _, _ = _train_ranker(cfg, 200, make_batch=make_batch)
+        two, ctx = _through_and_clear(cfg)
+        ctx = undetected(cfg, dict(ctx, agent_logits=jnp.full_like(ctx["agent_logits"], -8.0)),
+                         np.asarray(ctx["agent_states"])[:, 0, :2])
+        nc = np.asarray(jax.jit(ranker.apply)(params, *_ranker_args(two, ctx))["nc"])
+        frac[on] = float(np.mean(nc[:, 1] > nc[:, 0]))
+    return frac
+
+
 def test_ranker_sees_a_pedestrian_only_with_the_semantic_map(tiny):
     """A pedestrian is not among the (vehicle-only) agent detections; with ranker.semantic_at_waypoints
     the ranker learns from the BEV semantic probabilities at its poses that the candidate crossing it
     collides, and ranks the clear one first on unseen scenes; without them it cannot."""
-    frac = {}
-    for on in (True, False):
-        cfg = dataclasses.replace(tiny, ranker=dataclasses.replace(tiny.ranker, context="perception",
-                                                                   semantic_at_waypoints=on))
-        ranker, params, _, _, _ = _train_ranker(cfg, 200, make_batch=_pedestrian_batch)
-        two, ctx = _through_and_clear(cfg)
-        ctx = dict(ctx, agent_logits=jnp.full_like(ctx["agent_logits"], -8.0),
-                   bev_semantic_logits=_pedestrian_map(cfg, np.asarray(ctx["agent_states"])[:, 0, :2]))
-        nc = np.asarray(jax.jit(ranker.apply)(params, *_ranker_args(two, ctx))["nc"])
-        frac[on] = float(np.mean(nc[:, 1] > nc[:, 0]))
+    frac = clear_ranked_first_with_and_without(
+        tiny, "semantic_at_waypoints", _pedestrian_batch,
+        lambda cfg, ctx, xy: dict(ctx, bev_semantic_logits=_pedestrian_map(cfg, xy)))
     assert frac[True] > 0.9 and frac[False] < 0.75, frac
 
 
