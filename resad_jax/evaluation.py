@@ -58,7 +58,8 @@ SCORE_KEY = {"v1": "pdms", "v2": "epdms"}
 
 # Config keys an evaluation may change on a trained checkpoint (evaluate.py --set): what builds the
 # references, drives the sampler and weighs the selection; nothing that shapes a parameter or that the
-# training fitted (PRNorm's bounds, the architecture, the losses). A prefix ending in "." allows a section.
+# training fitted (PRNorm's bounds, the architecture, the losses). An entry ending in "." allows a section,
+# one ending in "_" every key it begins (ranker.weight_nc, ...); the others are exact keys.
 INFERENCE_KEYS = ("evaluation.", "residual.sigma_v", "residual.keep_unperturbed_mode0", "residual.sigma_full_speed",
                   "residual.sigma_min_scale", "residual.use_perturbation", "diffusion.spacing", "diffusion.clip_sample",
                   "ranker.pick", "ranker.weight_")
