@@ -123,6 +123,14 @@ class Ranker(nn.Module):
         return out
 
 
+def segment_points(points: jax.Array, substeps: int) -> jax.Array:
+    """`substeps` points evenly spaced on the segment from each pose's predecessor (the ego origin
+    before the first) up to the pose, the pose itself last: [..., T, 2] -> [..., T, S, 2]."""
+    prev = jnp.concatenate([jnp.zeros_like(points[..., :1, :]), points[..., :-1, :]], axis=-2)
+    frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps  # [S]
+    return prev[..., None, :] + (points - prev)[..., None, :] * frac[:, None]
+
+
 def semantic_at_points(points: jax.Array, bev_semantic_logits: jax.Array, lidar_range_m: float,
                        substeps: int = 4) -> jax.Array:
     """The BEV semantic head's class probabilities along a candidate, per pose: for each pose of
@@ -133,9 +141,7 @@ def semantic_at_points(points: jax.Array, bev_semantic_logits: jax.Array, lidar_
     [0, H * px), columns y in [-W * px / 2, W * px / 2), px = 2 * lidar_range_m / W."""
     h, w = bev_semantic_logits.shape[1:3]
     px = 2.0 * lidar_range_m / w
-    prev = jnp.concatenate([jnp.zeros_like(points[..., :1, :]), points[..., :-1, :]], axis=-2)
-    frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps  # [S]
-    dense = prev[..., None, :] + (points - prev)[..., None, :] * frac[:, None]  # [B, K, T, S, 2]
+    dense = segment_points(points, substeps)  # [B, K, T, S, 2]
     u = dense[..., 1] / lidar_range_m  # columns: y (the map is W * px = 2 * lidar_range_m wide)
     v = dense[..., 0] / (h * px) * 2.0 - 1.0  # rows: x
     probs = jax.nn.softmax(bev_semantic_logits.astype(jnp.float32), axis=-1)
@@ -187,9 +193,7 @@ def occupancy_at_points(points: jax.Array, occupancy: jax.Array, lidar_range_m: 
             dil.append(jax.lax.reduce_window(occ, -jnp.inf, jax.lax.max, (1, 2 * d + 1, 2 * d + 1), (1, 1, 1),
                                              [(0, 0), (d, d), (d, d)]))
     maps = jnp.maximum(jnp.stack(dil, -1), 0.0)  # [B, G, G, D]
-    prev = jnp.concatenate([jnp.zeros_like(points[..., :1, :]), points[..., :-1, :]], axis=-2)
-    frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps
-    dense = prev[..., None, :] + (points - prev)[..., None, :] * frac[:, None]  # [B, K, T, S, 2]
+    dense = segment_points(points, substeps)  # [B, K, T, S, 2]
     ij = jnp.floor((dense.astype(jnp.float32) + lidar_range_m) / cell).astype(jnp.int32)  # rows x, columns y
     inside = jnp.all((ij >= 0) & (ij < g), axis=-1)
     ij = jnp.clip(ij, 0, g - 1)
