@@ -64,6 +64,11 @@ def main(argv=None) -> int:
     if s.get("ranker_auc"):
         print("  ranker AUC (pass / fail of each sub-metric, first K_infer candidates): " +
               ", ".join(f"{m} {v:.3f}" for m, v in s["ranker_auc"].items()))
+    w = s.get("within_scene")
+    if w and w.get("scenes"):
+        print(f"  within a scene ({w['scenes']} scenes whose candidates span >= {w['min_spread']:.2f}): selection-score "
+              f"Spearman {w['spearman']:+.3f}, pick - mean candidate {w['pick_minus_mean']:+.4f}, "
+              f"best - pick {w['regret']:.4f}")
     if s.get("baselines"):
         key = "pdms" if s["version"] == "v1" else "epdms"
         model_row = dict(s["metrics"], name=f"{s['config_name']} (K_infer {s['k_infer']})")

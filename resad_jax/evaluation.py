@@ -20,7 +20,9 @@ are i.i.d. over modes (IRP and noise), so the first k of K_max are a k-sample dr
 Outputs in `--out O`:
   O/scenes.csv        per-scene sub-metrics and score of the pick (resad_jax.pdm.tables format)
   O/summary.json      score (PDMS or EPDMS), every sub-metric, P_m, scene count, version, config hash;
-                      with a ranker, its per-metric AUC (`ranker_auc`, `resad_jax.pdm.tables.ranker_auc`)
+                      with a ranker, its per-metric AUC (`ranker_auc`, `resad_jax.pdm.tables.ranker_auc`);
+                      `within_scene`: the selection's ordering of each scene's candidates
+                      (`resad_jax.pdm.tables.within_scene_ranking`: Spearman, pick - mean, regret)
   O/k_sweep.csv/.png  with --k-sweep
   O/render/<token>_bev.png, <token>_front.png   with --render N
 Existing files are not overwritten unless --overwrite. A split with scenes that could not be
@@ -317,6 +319,10 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         # How well each ranker head separates the candidates that pass its sub-metric from those that
         # fail it (ROC AUC over every scene x the first K_infer candidates; 0.5 = chance, NaN = one class).
         summary["ranker_auc"] = tables.ranker_auc(res["ranker_logits"], res["cand_all"], k=k_infer)
+    if cand.size and sel.size:
+        # How well the selection orders the candidates within a scene (what the pick needs; a pooled AUC
+        # also credits telling easy scenes from hard ones).
+        summary["within_scene"] = tables.within_scene_ranking(sel[:, :k_infer], cand[:, :k_infer])
     if pick_on_val is not None:
         summary["pick_on_val"] = pick_on_val
     if overrides:

@@ -97,6 +97,11 @@ def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
     occ = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256_occ.py"))  # + LiDAR at the ranker's waypoints
     assert {k for k in occ if occ[k] != lid[k]} == {"name", "ranker.lidar_at_waypoints"}
     assert occ["ranker.lidar_at_waypoints"] and not lid["ranker.lidar_at_waypoints"]
+    pdms = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256_pdms.py"))  # + the listwise PDMS target
+    assert {k for k in pdms if pdms[k] != lid[k]} == {"name", "ranker.imitation_target", "ranker.imitation_temperature",
+                                                      "ranker.weight_imitation"}
+    assert (pdms["ranker.imitation_target"], pdms["ranker.imitation_temperature"], pdms["ranker.weight_imitation"]) == \
+        ("pdms", 0.03, 1.0)
     m0 = _flat(C.load_config(CONFIGS / "bench_m0_base.py"))
     m0_lid = _flat(C.load_config(CONFIGS / "bench_m0_lidar256.py"))  # M0 at the 256-px recipe's resolution
     assert {k for k in m0_lid if m0_lid[k] != m0[k]} == {"name", "data.lidar_resolution"}

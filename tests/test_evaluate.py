@@ -162,6 +162,12 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
         auc = s["ranker_auc"]
         assert auc["ep"] == 1.0 and set(auc) == {"nc", "dac", "ep", "ttc", "c"}
         assert all(np.isnan(auc[m]) for m in ("nc", "dac", "ttc", "c"))
+    # Within a scene the decoder's score (the length) orders the candidates as their PDMS does and the
+    # ranker's selection (shortest first) the other way round: what the pooled AUC above cannot tell.
+    wd, wr = by["decoder"]["within_scene"], by["ranker"]["within_scene"]
+    assert wd["scenes"] == wr["scenes"] > 0
+    assert wd["spearman"] > 0.9 and wr["spearman"] < 0.0
+    assert wd["pick_minus_mean"] > 0.0 > wr["pick_minus_mean"] and wd["regret"] < wr["regret"]
     chosen = evaluation.evaluate(tmp_path / "run", tmp_path / "val", pick="val", **kw)
     val = chosen["pick_on_val"]
     assert val["score_ranker"] == pytest.approx(by["ranker"]["score"], abs=1e-5)

@@ -79,7 +79,7 @@ def test_leaderboard_resumes_then_skips(setup, monkeypatch, capsys):
     assert len(table) >= 4 and {len(line.split("|")) for line in table} == {len(table[0].split("|"))}
     csv = (out / "leaderboard.csv").read_text().splitlines()
     assert csv[0].startswith("config,seeds,n,pdms,pdms_ci95") and any(l.startswith("baseline:expert") for l in csv)
-    assert "val,val_ci95,auc_nc,auc_nc_ci95" in csv[0]
+    assert "val,val_ci95,val_rho,val_rho_ci95,auc_nc,auc_nc_ci95" in csv[0]
     assert {len(line.split(",")) for line in csv} == {len(csv[0].split(","))}
     worst = (out / "runs" / "toy_fake_s0" / "eval_v1" / "worst.csv").read_text().splitlines()
     assert worst[0].startswith("token,") and len(worst) == 1 + min(3, s["scenes"])

@@ -12,3 +12,26 @@ def test_memory_source_over_a_val_only_pickle():
     assert val_only.num_train_samples == 0
     both = planner_lab.MemorySource(config, {"val": {"tokens": ["a"]}, "train": {"tokens": ["x", "y", "z"]}})
     assert both.num_train_samples == 3
+
+
+def test_body_rows_and_pdms_imitation():
+    """`lab.body_only` keeps a cached row's first K (the body's) candidates and renormalises their
+    imitation targets (uniform where the vocabulary held all of the mass); `lab.imitation_pdms=T` is
+    softmax(PDMS / T) of the row's cached sub-scores, PDMS = NC DAC (5 EP + 5 TTC + 2 C) / 12."""
+    import numpy as np
+    import pytest
+
+    cache = {"context": {"x": np.zeros((2, 1))}, "candidates": np.arange(2 * 4 * 8 * 3, dtype=np.float32).reshape(2, 4, 8, 3),
+             "imitation": np.array([[0.1, 0.3, 0.6, 0.0], [0.0, 0.0, 1.0, 0.0]], np.float32),
+             "targets": {m: np.ones((2, 4), np.float32) for m in ("nc", "dac", "ep", "ttc", "c")}}
+    body = planner_lab.body_rows(cache, 2)
+    assert body["candidates"].shape == (2, 2, 8, 3) and np.array_equal(body["candidates"], cache["candidates"][:, :2])
+    np.testing.assert_allclose(body["imitation"], [[0.25, 0.75], [0.5, 0.5]], rtol=1e-6)
+    assert body["targets"]["nc"].shape == (2, 2) and body["context"] is cache["context"]
+    t = {m: np.ones((1, 3)) for m in ("nc", "dac", "ttc", "c")}
+    t["ep"] = np.array([[1.0, 0.4, 1.0]])
+    t["nc"] = np.array([[1.0, 1.0, 0.5]])
+    pdms = np.array([1.0, (5 * 0.4 + 7) / 12, 0.5])
+    want = np.exp(pdms / 0.1) / np.exp(pdms / 0.1).sum()
+    np.testing.assert_allclose(planner_lab.pdms_imitation(t, 0.1)[0], want, rtol=1e-6)
+    assert planner_lab.pdms_imitation(t, 0.1).sum() == pytest.approx(1.0)

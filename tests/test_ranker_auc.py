@@ -62,3 +62,57 @@ def test_ranker_auc_per_metric_first_k_and_thresholds():
         pairwise_auc(logits["nc"][1:].ravel(), (nc[1:] == 1.0).ravel()))
     with pytest.raises(tables.TableError, match=r"logits\['ep'\]"):
         tables.ranker_auc({"ep": logits["ep"][:, :3]}, metrics)
+
+
+def spearman_loop(a, b):
+    """Spearman's rho in float64 from first principles: Pearson correlation of mid-ranks, the ranks
+    counted pairwise (rank_i = 1 + #{j: x_j < x_i} + 0.5 #{j != i: x_j == x_i})."""
+    def ranks(x):
+        x = np.asarray(x, np.float64)
+        return np.array([1 + np.sum(x < v) + 0.5 * (np.sum(x == v) - 1) for v in x])
+    ra, rb = ranks(a), ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    den = np.sqrt(np.sum(ra ** 2) * np.sum(rb ** 2))
+    return float(np.sum(ra * rb) / den) if den > 0 else 0.0
+
+
+def test_within_scene_ranking_hand_values():
+    # scene 0: the selection orders the candidates exactly (rho 1, picks the best 0.9: +0.4 over the
+    # mean 0.5, regret 0); scene 1: reversed (rho -1, picks the worst 0.1: -0.4, regret 0.8); scene 2
+    # spans 0.01 < min_spread and is left out.
+    sel = [[0.0, 1.0, 2.0], [2.0, 1.0, 0.0], [0.0, 1.0, 2.0]]
+    sc = [[0.1, 0.5, 0.9], [0.1, 0.5, 0.9], [0.90, 0.91, 0.90]]
+    r = tables.within_scene_ranking(sel, sc, min_spread=0.05)
+    assert r["scenes"] == 2
+    assert r["spearman"] == pytest.approx(0.0, abs=1e-12)
+    assert r["pick_minus_mean"] == pytest.approx(0.0, abs=1e-12)
+    assert r["regret"] == pytest.approx(0.4, abs=1e-12)
+    one = tables.within_scene_ranking(sel[:1], sc[:1])
+    assert one["spearman"] == pytest.approx(1.0) and one["pick_minus_mean"] == pytest.approx(0.4)
+    # a constant selection carries no ordering: rho 0, and argmax takes the first candidate
+    flat = tables.within_scene_ranking([[1.0, 1.0, 1.0]], [[0.2, 0.5, 0.8]])
+    assert flat["spearman"] == 0.0 and flat["pick_minus_mean"] == pytest.approx(0.2 - 0.5)
+    none = tables.within_scene_ranking([[0.0, 1.0]], [[0.5, 0.52]])
+    assert none["scenes"] == 0 and np.isnan(none["spearman"])
+
+
+def test_within_scene_ranking_matches_float64_loop_with_ties():
+    rng = np.random.default_rng(3)
+    sel = np.round(rng.normal(size=(40, 8)), 1)  # ties in the selection
+    sc = np.round(rng.random((40, 8)), 1)  # and in the scores
+    sc[5] = 0.7  # a scene with no spread
+    sc[9, 2] = np.nan  # a scene that could not be scored
+    r = tables.within_scene_ranking(sel, sc, min_spread=0.05)
+    keep = [i for i in range(40) if np.all(np.isfinite(sc[i])) and np.ptp(sc[i]) >= 0.05]
+    assert r["scenes"] == len(keep) == 38
+    assert r["spearman"] == pytest.approx(np.mean([spearman_loop(sel[i], sc[i]) for i in keep]), abs=1e-12)
+    picks = [sc[i][np.argmax(sel[i])] for i in keep]
+    assert r["pick_minus_mean"] == pytest.approx(np.mean([p - sc[i].mean() for p, i in zip(picks, keep)]), abs=1e-12)
+    assert r["regret"] == pytest.approx(np.mean([sc[i].max() - p for p, i in zip(picks, keep)]), abs=1e-12)
+
+
+def test_within_scene_ranking_rejects_bad_input():
+    with pytest.raises(tables.TableError, match="expected the same"):
+        tables.within_scene_ranking(np.zeros((2, 3)), np.zeros((2, 4)))
+    with pytest.raises(tables.TableError, match="non-finite selection"):
+        tables.within_scene_ranking([[np.nan, 0.0]], [[0.1, 0.9]])

@@ -18,8 +18,10 @@ runs that are finished (trained and evaluated in every version), listing the oth
 Then, in `<out>`:
   leaderboard.md / .csv   per config: mean and 95 % interval over seeds (t interval; one seed: no
               interval) of PDMS, every v1 sub-metric, P_m, pick - P_m (the selection's gain over a
-              random candidate, paired per seed), EPDMS, val PDMS, the ranker's AUC per v1 sub-metric
-              on val (`resad_jax.pdm.tables.ranker_auc`; "-" without a ranker), train time and steps; the
+              random candidate, paired per seed), EPDMS, val PDMS, "val rho in scene" (the selection's
+              Spearman correlation with the candidates' PDMS within each val scene,
+              `resad_jax.pdm.tables.within_scene_ranking`: ~0 = it picks no better than chance), the
+              ranker's AUC per v1 sub-metric on val (`resad_jax.pdm.tables.ranker_auc`; "-" without a ranker), train time and steps; the
               baselines (resad_jax.baselines: same test scenes, same scorer); the worst ten scenes
               of each config's first seed linked
   k_sweep.png  PDMS of the pick, P_m and oracle best-of-K against K_infer, one colour per config
@@ -136,6 +138,7 @@ def aggregate(runs: list[dict]) -> list[dict]:
         row["epdms"] = mean_ci([s.get("score") for s in v2])
         val = [r.get("val") or {} for r in rs]
         row["val"] = mean_ci([s.get("score") for s in val])
+        row["val_rho"] = mean_ci([(s.get("within_scene") or {}).get("spearman") for s in val])
         for m in V1:  # NaN (shown "-") for a planner without a ranker
             row[f"auc_{m}"] = mean_ci([s.get("ranker_auc", {}).get(m) for s in val])
         for m in V2:
@@ -164,8 +167,10 @@ def _fmt(mc, digits=3):
 
 def write_tables(out: Path, rows: list[dict], baselines: dict, device: str, split: str,
                  paired: str = "") -> tuple[Path, Path]:
-    cols = ["pdms"] + list(V1) + ["p_m", "gain", "epdms", "val"] + [f"auc_{m}" for m in V1] + ["train_s", "steps"]
-    names = {"p_m": "P_m", "gain": "pick - P_m", "val": "val PDMS", "train_s": "train s", "steps": "steps",
+    cols = ["pdms"] + list(V1) + ["p_m", "gain", "epdms", "val", "val_rho"] + [f"auc_{m}" for m in V1] + ["train_s",
+                                                                                                      "steps"]
+    names = {"p_m": "P_m", "gain": "pick - P_m", "val": "val PDMS", "val_rho": "val rho in scene", "train_s": "train s",
+             "steps": "steps",
              **{f"auc_{m}": f"val AUC {m.upper()}" for m in V1}}
     head = ["config", "seeds"] + [names.get(c, c.upper()) for c in cols]
     md = [f"Test split `{split}`: {rows[0]['scenes'] if rows else '?'} scenes; mean ± 95 % t interval over seeds "

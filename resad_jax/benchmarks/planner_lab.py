@@ -35,7 +35,7 @@ from resad_jax.data.source import NavsimSource
 from resad_jax.model.ranker import Ranker, selection_score
 from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
-from resad_jax.pdm.tables import auc
+from resad_jax.pdm.tables import auc, within_scene_ranking
 from resad_jax.training.state import abstract_train_state, inference_variables
 
 BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states", "agent_labels", "bev_semantic")
@@ -235,6 +235,28 @@ def analyze(workdir, data, k, split="val", seed=0, num_steps=None, latest=False,
     return out
 
 
+def body_rows(cache: dict, k: int) -> dict:
+    """A ranker cache's rows without their vocabulary (`ranker.vocabulary_size`): the first k (the body's
+    K_train) candidates, targets and imitation targets (renormalised over those k)."""
+    out = {"context": cache["context"], "candidates": cache["candidates"][:, :k],
+           "targets": {m: v[:, :k] for m, v in cache["targets"].items()}}
+    imi = np.asarray(cache["imitation"][:, :k], np.float64)
+    total = imi.sum(-1, keepdims=True)
+    # Where a vocabulary entry took all of the mass (float32 underflow for the body's), uniform.
+    out["imitation"] = np.where(total > 1e-30, imi / np.maximum(total, 1e-30), 1.0 / k).astype(np.float32)
+    return out
+
+
+def pdms_imitation(targets: dict, temperature: float) -> np.ndarray:
+    """softmax(PDMS / T) over each cached row's candidates, PDMS (v1) from its cached sub-scores: what
+    `ranker.imitation_target="pdms"` gives a training run's cache, for a cache built without it."""
+    t = {m: np.asarray(v, np.float64) for m, v in targets.items()}
+    pdms = t["nc"] * t["dac"] * (5.0 * t["ep"] + 5.0 * t["ttc"] + 2.0 * t["c"]) / 12.0
+    z = pdms / temperature
+    z = np.exp(z - z.max(-1, keepdims=True))
+    return (z / z.sum(-1, keepdims=True)).astype(np.float32)
+
+
 def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0):
     """Fresh rankers trained on a workdir's ranker cache (`training.ranker_source="cached"`), one per
     variant (a list of `ranker.*` overrides), with that workdir's frozen body; each scored on val
@@ -268,20 +290,23 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         # dropout; default --seed) set the lab's own optimizer, to compare it with the training's ranker
         # stage or to measure the ranker's seed-to-seed spread on one cache.
         lab = {o.split("=", 1)[0][4:]: float(o.split("=", 1)[1]) for o in overrides if o.startswith("lab.")}
-        unknown = set(lab) - {"warmup", "clip", "steps", "seed"}
+        unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms"}
         if unknown:
             raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip, lab.steps, "
-                             "lab.seed)")
+                             "lab.seed, lab.body_only, lab.imitation_pdms)")
         vseed = int(lab.get("seed", seed))
         n_steps = int(lab.get("steps", steps))
         cfg = config_lib.apply_overrides(config, [o for o in overrides if not o.startswith("lab.")])
         model = default_model(cfg)
-        ctx = cache["context"]
+        rows_cache = body_rows(cache, config.training.num_modes) if lab.get("body_only") else cache
+        if lab.get("imitation_pdms"):  # the imitation head's target: softmax(PDMS / T) over each row
+            rows_cache = dict(rows_cache, imitation=pdms_imitation(rows_cache["targets"], lab["imitation_pdms"]))
+        ctx = rows_cache["context"]
         args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
                              c.get("agent_states"), c.get("agent_logits"), c.get("bev_semantic_logits"),
                              c.get("lidar_occupancy"))
         small = jax.tree.map(lambda x: jnp.asarray(x[:2]), ctx)
-        rparams = Ranker(cfg).init(jax.random.PRNGKey(vseed), *args(small, jnp.asarray(cache["candidates"][:2])))["params"]
+        rparams = Ranker(cfg).init(jax.random.PRNGKey(vseed), *args(small, jnp.asarray(rows_cache["candidates"][:2])))["params"]
         warm = int(lab.get("warmup", max(n_steps // 10, 1)))
         sched = optax.warmup_cosine_decay_schedule(lr / 3 if warm else lr, lr, warm, n_steps, 1e-6)
         tx = optax.adamw(sched, weight_decay=cfg.training.weight_decay)
@@ -302,7 +327,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         t0 = time.perf_counter()
         losses = []
         for i in range(n_steps):
-            b = jax.tree.map(jnp.asarray, training.cached_ranker_batch(cache, i, bs, vseed))
+            b = jax.tree.map(jnp.asarray, training.cached_ranker_batch(rows_cache, i, bs, vseed))
             rparams, opt, loss = step(rparams, opt, b, jax.random.fold_in(jax.random.PRNGKey(vseed + 1), i), body)
             if i % 100 == 0 or i == n_steps - 1:
                 losses.append(float(loss))
@@ -318,6 +343,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                "pick": float(np.mean(pick(score, sel))), "p_m": float(np.mean(score)),
                "oracle": float(np.mean(score.max(1))),
                "auc": {m: round(auc(logits[m], np.asarray(val["targets"][m]) >= 0.5), 3) for m in names},
+               "within_scene": within_scene_ranking(sel, score),
                "weight_search": weight_search(r)[:3]}
         print(json.dumps(row), flush=True)
         rows.append(row)

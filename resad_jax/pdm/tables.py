@@ -251,3 +251,44 @@ def ranker_auc(logits: Mapping, metrics: Mapping, k: int | None = None, threshol
         ok = np.isfinite(sc)  # a scene that could not be scored is left out, not counted as failing
         out[m] = auc(lg[ok], sc[ok] > threshold)
     return out
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """1-based ranks of a 1-d array, ties sharing their mean rank."""
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    return (np.cumsum(counts) - (counts - 1) / 2.0)[inverse]
+
+
+def within_scene_ranking(selection, scores, min_spread: float = 0.05) -> dict:
+    """How well a selection orders the candidates *of one scene*, which is what the pick needs (a pooled
+    AUC also rewards telling easy scenes from hard ones, and a ranker that only does that picks no
+    better than a random candidate).
+
+    selection, scores: [S, K] (the selection score that picks, e.g. `ranker.selection_score`, and each
+    candidate's PDMS / EPDMS). Over the scenes whose candidates' scores span at least `min_spread`
+    (max - min; in the others every pick is about as good): `spearman` (the mean over those scenes of
+    the Spearman rank correlation between selection and score, ties at their mean rank; a scene whose
+    selection is constant counts 0), `pick_minus_mean` (the pick's score minus the scene's mean
+    candidate, averaged), `regret` (best candidate minus the pick) and `scenes` (how many); NaN
+    statistics when no scene spans `min_spread`. Scenes with a non-finite score are left out."""
+    sel = np.asarray(selection, np.float64)
+    sc = np.asarray(scores, np.float64)
+    if sel.shape != sc.shape or sel.ndim != 2:
+        raise TableError(f"within_scene_ranking: selection {sel.shape} against scores {sc.shape}; expected the "
+                         f"same [scenes, candidates]")
+    if not np.all(np.isfinite(sel)):
+        raise TableError(f"within_scene_ranking: {int(np.sum(~np.isfinite(sel)))} non-finite selection scores")
+    rho, gain, regret = [], [], []
+    for s, y in zip(sel, sc):
+        if not np.all(np.isfinite(y)) or np.max(y) - np.min(y) < min_spread:
+            continue
+        rs, ry = _average_ranks(s), _average_ranks(y)
+        rs, ry = rs - rs.mean(), ry - ry.mean()
+        den = np.sqrt(np.sum(rs * rs) * np.sum(ry * ry))
+        rho.append(float(np.sum(rs * ry) / den) if den > 0 else 0.0)
+        picked = y[int(np.argmax(s))]
+        gain.append(picked - y.mean())
+        regret.append(y.max() - picked)
+    nan = float("nan")
+    return {"spearman": float(np.mean(rho)) if rho else nan, "pick_minus_mean": float(np.mean(gain)) if gain else nan,
+            "regret": float(np.mean(regret)) if regret else nan, "scenes": len(rho), "min_spread": float(min_spread)}
