@@ -129,3 +129,14 @@ def test_ranker_loss_matches_numpy():
     assert float(out["ranker_metric"]) == pytest.approx(ref_bce, rel=1e-5)
     with pytest.raises(KeyError, match="no head for metric 'dac'"):
         losses.ranker_loss(logits, yr, {"dac": targets["nc"]})
+    # candidate_weights: EP's BCE over the first 3 candidates of each row only (the vocabulary after
+    # them left out), NC's over all; a row whose EP weights are all 0 adds no EP term
+    w = np.ones((b, k), np.float32)
+    w[:, 3:] = 0.0
+    w[2] = 0.0
+    out = losses.ranker_loss(logits, yr.astype(np.float32), targets, {"nc": 2.0, "ep": 1.0},
+                             candidate_weights={"ep": w})
+    bce_ep = _bce(logits["ep"].astype(np.float64), targets["ep"])
+    ref_ep = np.array([bce_ep[0, :3].mean(), bce_ep[1, :3].mean(), 0.0])
+    ref = (2.0 * _bce(logits["nc"].astype(np.float64), targets["nc"]).mean(-1) + ref_ep).mean()
+    assert float(out["ranker_metric"]) == pytest.approx(ref, rel=1e-5)

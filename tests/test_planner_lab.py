@@ -35,3 +35,14 @@ def test_body_rows_and_pdms_imitation():
     want = np.exp(pdms / 0.1) / np.exp(pdms / 0.1).sum()
     np.testing.assert_allclose(planner_lab.pdms_imitation(t, 0.1)[0], want, rtol=1e-6)
     assert planner_lab.pdms_imitation(t, 0.1).sum() == pytest.approx(1.0)
+
+
+def test_vocabulary_weights():
+    """`lab.vocab_skip=ep`: EP's BCE weighs the body's first k candidates 1 and the vocabulary 0."""
+    import numpy as np
+    import pytest
+
+    w = planner_lab.vocabulary_weights({"ep": np.zeros((2, 5)), "nc": np.zeros((2, 5))}, ["ep"], 3)
+    assert set(w) == {"ep"} and np.array_equal(w["ep"], np.array([[1, 1, 1, 0, 0]] * 2, np.float32))
+    with pytest.raises(ValueError, match="no cached target 'ttc'"):
+        planner_lab.vocabulary_weights({"ep": np.zeros((1, 2))}, ["ttc"], 1)

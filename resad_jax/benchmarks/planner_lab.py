@@ -257,11 +257,25 @@ def pdms_imitation(targets: dict, temperature: float) -> np.ndarray:
     return (z / z.sum(-1, keepdims=True)).astype(np.float32)
 
 
+def vocabulary_weights(targets: dict, metrics, k: int) -> dict:
+    """Per-candidate BCE weights of a cached row (`losses.ranker_loss`'s candidate_weights): 1 for the
+    body's first k candidates, 0 for the vocabulary after them, for each metric in `metrics`."""
+    out = {}
+    for m in metrics:
+        if m not in targets:
+            raise ValueError(f"lab.vocab_skip: no cached target {m!r} (have {sorted(targets)})")
+        w = np.ones(np.shape(targets[m]), np.float32)
+        w[:, k:] = 0.0
+        out[m] = w
+    return out
+
+
 def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0):
     """Fresh rankers trained on a workdir's ranker cache (`training.ranker_source="cached"`), one per
     variant (a list of `ranker.*` overrides), with that workdir's frozen body; each scored on val
-    (cached val candidates drawn as `evaluation.validate` draws them): pick, P_m, oracle, per-metric AUC
-    and the selection-weight search. Only the ranker is compiled per variant (seconds), so ranker
+    (cached val candidates drawn as `evaluation.validate` draws them): pick, P_m, oracle, per-metric AUC,
+    the within-scene ranking of the selection and the Spearman of each head's logit with the PDMS
+    within a scene (`pdm.tables.within_scene_ranking`), and the selection-weight search. Only the ranker is compiled per variant (seconds), so ranker
     architecture / input / loss choices can be compared on the same candidates."""
     import jax
     import jax.numpy as jnp
@@ -288,12 +302,17 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         # "lab.warmup=N" (warm-up steps; default steps // 10), "lab.clip=X" (global-norm clip; default
         # none), "lab.steps=N" (default --steps) and "lab.seed=N" (the ranker's init, minibatch order and
         # dropout; default --seed) set the lab's own optimizer, to compare it with the training's ranker
-        # stage or to measure the ranker's seed-to-seed spread on one cache.
-        lab = {o.split("=", 1)[0][4:]: float(o.split("=", 1)[1]) for o in overrides if o.startswith("lab.")}
-        unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms"}
+        # stage or to measure the ranker's seed-to-seed spread on one cache. The cache's rows: "lab.body_only=1"
+        # keeps the body's K_train candidates only (`body_rows`), "lab.imitation_pdms=T" replaces the
+        # imitation targets by softmax(PDMS / T) of the cached sub-scores (`pdms_imitation`), and
+        # "lab.vocab_skip=ep+ttc" leaves the vocabulary out of those metrics' BCE (`vocabulary_weights`).
+        lab = {o.split("=", 1)[0][4:]: o.split("=", 1)[1] for o in overrides if o.startswith("lab.")}
+        unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms", "vocab_skip"}
         if unknown:
             raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip, lab.steps, "
-                             "lab.seed, lab.body_only, lab.imitation_pdms)")
+                             "lab.seed, lab.body_only, lab.imitation_pdms, lab.vocab_skip)")
+        skip = [m for m in lab.pop("vocab_skip", "").split("+") if m]
+        lab = {k: float(v) for k, v in lab.items()}
         vseed = int(lab.get("seed", seed))
         n_steps = int(lab.get("steps", steps))
         cfg = config_lib.apply_overrides(config, [o for o in overrides if not o.startswith("lab.")])
@@ -301,6 +320,9 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         rows_cache = body_rows(cache, config.training.num_modes) if lab.get("body_only") else cache
         if lab.get("imitation_pdms"):  # the imitation head's target: softmax(PDMS / T) over each row
             rows_cache = dict(rows_cache, imitation=pdms_imitation(rows_cache["targets"], lab["imitation_pdms"]))
+        if skip:  # those metrics' BCE leaves out the vocabulary candidates (after the body's K)
+            rows_cache = dict(rows_cache, target_weights=vocabulary_weights(rows_cache["targets"], skip,
+                                                                            config.training.num_modes))
         ctx = rows_cache["context"]
         args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
                              c.get("agent_states"), c.get("agent_logits"), c.get("bev_semantic_logits"),
@@ -344,6 +366,8 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                "oracle": float(np.mean(score.max(1))),
                "auc": {m: round(auc(logits[m], np.asarray(val["targets"][m]) >= 0.5), 3) for m in names},
                "within_scene": within_scene_ranking(sel, score),
+               "within_scene_heads": {m: round(within_scene_ranking(logits[m], score)["spearman"], 3)
+                                      for m in list(names) + ["imi"]},
                "weight_search": weight_search(r)[:3]}
         print(json.dumps(row), flush=True)
         rows.append(row)

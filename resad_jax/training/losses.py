@@ -223,6 +223,7 @@ def ranker_loss(
     metric_weights: Mapping[str, float] | None = None,
     valid: jax.Array | None = None,
     imitation_key: str = "imi",
+    candidate_weights: Mapping[str, jax.Array] | None = None,
 ) -> dict[str, jax.Array]:
     """The paper's ranker loss.
 
@@ -233,6 +234,9 @@ def ranker_loss(
         continuous; BCE with soft targets).
       metric_weights: optional per-metric weights (default 1).
       valid: optional [B] bool/float mask of samples that count (padded batch rows).
+      candidate_weights: optional {metric: [B, K]} weights of each candidate's BCE for that metric
+        (a metric's BCE is then the weighted mean over the row's candidates instead of the mean; a
+        row whose weights are all 0 adds nothing); metrics not in it weigh every candidate 1.
 
     Returns:
       dict(ranker_imitation, ranker_metric): the imitation cross-entropy -sum_i y_i log softmax(s_im)_i
@@ -247,7 +251,12 @@ def ranker_loss(
     for name, target in metric_targets.items():
         if name not in logits:
             raise KeyError(f"ranker_loss: the ranker has no head for metric {name!r}; heads: {sorted(logits)}")
-        bce = jnp.mean(_bce_with_logits(logits[name].astype(jnp.float32), jax.lax.stop_gradient(target)), -1)
+        elementwise = _bce_with_logits(logits[name].astype(jnp.float32), jax.lax.stop_gradient(target))
+        if candidate_weights is not None and name in candidate_weights:
+            cw = candidate_weights[name].astype(jnp.float32)
+            bce = jnp.sum(elementwise * cw, -1) / jnp.maximum(jnp.sum(cw, -1), 1e-6)
+        else:
+            bce = jnp.mean(elementwise, -1)
         total_bce = total_bce + (1.0 if metric_weights is None else metric_weights.get(name, 1.0)) * bce
     return {
         "ranker_imitation": jnp.sum(imi * w) / denom,

@@ -369,7 +369,8 @@ def cached_ranker_loss(params, batch_stats, batch, key, *, config, model):
     w = step_lib.loss_weights(config)
     logits = model.rank({"params": params, "batch_stats": batch_stats}, batch["candidates"], batch["context"],
                         train=True, key=key, members=True)
-    terms = ranker_ensemble_loss(logits, batch["imitation"], batch["targets"])
+    terms = ranker_ensemble_loss(logits, batch["imitation"], batch["targets"],
+                                 candidate_weights=batch.get("target_weights"))
     return sum(w[k] * v for k, v in terms.items()), terms
 
 
