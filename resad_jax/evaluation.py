@@ -322,7 +322,9 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     if cand.size and sel.size:
         # How well the selection orders the candidates within a scene (what the pick needs; a pooled AUC
         # also credits telling easy scenes from hard ones).
-        summary["within_scene"] = tables.within_scene_ranking(sel[:, :k_infer], cand[:, :k_infer])
+        # A scene whose planning failed (non-finite selection) is left out here; it is reported as failed.
+        ok = np.all(np.isfinite(sel[:, :k_infer]), axis=1)
+        summary["within_scene"] = tables.within_scene_ranking(sel[ok, :k_infer], cand[ok, :k_infer])
     if pick_on_val is not None:
         summary["pick_on_val"] = pick_on_val
     if overrides:
