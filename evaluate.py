@@ -69,6 +69,9 @@ def main(argv=None) -> int:
         print(f"  within a scene ({w['scenes']} scenes whose candidates span >= {w['min_spread']:.2f}): selection-score "
               f"Spearman {w['spearman']:+.3f}, pick - mean candidate {w['pick_minus_mean']:+.4f}, "
               f"best - pick {w['regret']:.4f}")
+        if w.get("heads"):
+            print("  within a scene, each ranker head's Spearman with the PDMS: " +
+                  ", ".join(f"{m} {v:+.3f}" for m, v in w["heads"].items()))
     if s.get("baselines"):
         key = "pdms" if s["version"] == "v1" else "epdms"
         model_row = dict(s["metrics"], name=f"{s['config_name']} (K_infer {s['k_infer']})")

@@ -22,7 +22,8 @@ Outputs in `--out O`:
   O/summary.json      score (PDMS or EPDMS), every sub-metric, P_m, scene count, version, config hash;
                       with a ranker, its per-metric AUC (`ranker_auc`, `resad_jax.pdm.tables.ranker_auc`);
                       `within_scene`: the selection's ordering of each scene's candidates
-                      (`resad_jax.pdm.tables.within_scene_ranking`: Spearman, pick - mean, regret)
+                      (`resad_jax.pdm.tables.within_scene_ranking`: Spearman, pick - mean, regret;
+                      `heads`: each ranker head's logit's Spearman with the PDMS)
   O/k_sweep.csv/.png  with --k-sweep
   O/render/<token>_bev.png, <token>_front.png   with --render N
 Existing files are not overwritten unless --overwrite. A split with scenes that could not be
@@ -325,6 +326,10 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         # A scene whose planning failed (non-finite selection) is left out here; it is reported as failed.
         ok = np.all(np.isfinite(sel[:, :k_infer]), axis=1)
         summary["within_scene"] = tables.within_scene_ranking(sel[ok, :k_infer], cand[ok, :k_infer])
+        if res["ranker_logits"]:  # each head's logit alone as the selection: its Spearman with the PDMS
+            summary["within_scene"]["heads"] = {
+                m: tables.within_scene_ranking(lg[ok, :k_infer], cand[ok, :k_infer])["spearman"]
+                for m, lg in res["ranker_logits"].items()}
     if pick_on_val is not None:
         summary["pick_on_val"] = pick_on_val
     if overrides:

@@ -168,6 +168,8 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
     assert wd["scenes"] == wr["scenes"] > 0
     assert wd["spearman"] > 0.9 and wr["spearman"] < 0.0
     assert wd["pick_minus_mean"] > 0.0 > wr["pick_minus_mean"] and wd["regret"] < wr["regret"]
+    # per head: the stand-in's EP logit is the length minus the scene's mean, ordered as the PDMS
+    assert wr["heads"]["ep"] > 0.9 and set(wr["heads"]) == {"nc", "dac", "ep", "ttc", "c"}
     chosen = evaluation.evaluate(tmp_path / "run", tmp_path / "val", pick="val", **kw)
     val = chosen["pick_on_val"]
     assert val["score_ranker"] == pytest.approx(by["ranker"]["score"], abs=1e-5)
