@@ -69,7 +69,7 @@ def first_collision(states, boxes, valid, first_velocity, is_agent):
     n = states.shape[0]
     ov, af = _overlap_at_fault(states, boxes[:n], valid[:n], first_velocity, is_agent)
     hit = ov & af
-    hit[0] = False  # nuPlan ignores what overlaps already at t = 0
+    hit[0] = False  # the scorer's collisions start after t = 0 (v1 keeps the agents that overlap then)
     ts = np.flatnonzero(hit.any(-1))
     if not ts.size:
         return None
