@@ -90,6 +90,15 @@ def test_no_collision_and_a_rear_end_is_not_at_fault():
     ov, at_fault = C._overlap_at_fault(st, boxes[:41], valid[:41], first_v, is_agent)
     assert ov[25:].all() and not ov[:24].any() and not at_fault[ov].any()
     assert C.first_collision(st, boxes, valid, first_v, is_agent) is None
+    # a car overlapping the ego from t = 0 (not the ego's fault: it is behind) and later passing through
+    # it (its front overlap at steps 26+ would be at fault): the scorer ignores an agent after its first,
+    # not-at-fault overlap, so nothing counts
+    b = np.tile([-3.0, 0.0, 0.0, 4.0, 2.0], (T, 1))
+    b[:, 0] += 12.0 * 0.1 * np.arange(T)
+    boxes, vel, valid, first_v, is_agent = scene((b, v, np.ones(T, bool), np.array([12.0, 0.0]), True))
+    ov, at_fault = C._overlap_at_fault(st, boxes[:41], valid[:41], first_v, is_agent)
+    assert ov[0, 0] and not at_fault[0, 0] and (ov & at_fault)[26:, 0].all()
+    assert C.first_collision(st, boxes, valid, first_v, is_agent) is None
 
 
 def test_clearance_features_hand_values():

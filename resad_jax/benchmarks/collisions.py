@@ -4,8 +4,9 @@
 
 Plans every scene of the split (K candidates, as evaluate.py draws them), scores them with the jnp PDM
 scorer, and for each candidate that fails NC finds the first step t (10 Hz) at which its simulated ego
-box overlaps a logged agent box at fault (`pdm.metrics._collision_terms`, without the lateral-fault
-term that needs the map: a collision that only a lateral fault makes at fault is reported "unfound").
+box collides with a logged agent box at fault, counted as the scorer counts (`first_collision`;
+`pdm.metrics._collision_terms` without the lateral-fault term that needs the map: a collision that only
+a lateral fault makes at fault is reported "unfound").
 Each collision is classified by the agent (agent / static object, moving = more than 1 m between t = 0
 and t) and by what the t = 0 scene shows of it:
 
@@ -64,17 +65,19 @@ def _overlap_at_fault(states, boxes, valid, first_velocity, is_agent):
 
 
 def first_collision(states, boxes, valid, first_velocity, is_agent):
-    """The first (step t >= 1, agent a) at which the ego states [41, 11] overlap an agent box at fault
-    (boxes [T >= 41, A, 5], valid [T, A] at 10 Hz from t = 0); None if there is none."""
+    """The first (step t, agent a) at which the ego states [41, 11] collide at fault with an agent box
+    (boxes [T >= 41, A, 5], valid [T, A] at 10 Hz from t = 0), counted as the scorer counts
+    (`pdm.metrics.no_at_fault_collision`): every step from t = 0, and an agent whose first overlap is
+    not the ego's fault is ignored from then on, so an agent counts iff its first overlap is at fault;
+    None if none counts."""
     n = states.shape[0]
     ov, af = _overlap_at_fault(states, boxes[:n], valid[:n], first_velocity, is_agent)
-    hit = ov & af
-    hit[0] = False  # the scorer's collisions start after t = 0 (v1 keeps the agents that overlap then)
-    ts = np.flatnonzero(hit.any(-1))
-    if not ts.size:
+    first = np.where(ov.any(0), np.argmax(ov, axis=0), n)  # [A] each agent's first overlapping step
+    counts = (first < n) & af[np.minimum(first, n - 1), np.arange(ov.shape[1])]
+    if not counts.any():
         return None
-    t = int(ts[0])
-    return t, int(np.argmax(hit[t]))
+    a = int(np.argmin(np.where(counts, first, n)))
+    return int(first[a]), a
 
 
 def classify_collision(state_t, t: int, a: int, boxes, velocity, valid, is_agent) -> dict:
