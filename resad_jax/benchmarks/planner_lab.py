@@ -35,6 +35,8 @@ from resad_jax.data.source import NavsimSource
 from resad_jax.model.ranker import Ranker, selection_score
 from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
+from resad_jax.pdm.metrics import pdms_v1
+from resad_jax.training.losses import pdms_imitation_targets
 from resad_jax.pdm.tables import auc, within_scene_ranking
 from resad_jax.training.state import abstract_train_state, inference_variables
 
@@ -250,11 +252,9 @@ def body_rows(cache: dict, k: int) -> dict:
 def pdms_imitation(targets: dict, temperature: float) -> np.ndarray:
     """softmax(PDMS / T) over each cached row's candidates, PDMS (v1) from its cached sub-scores: what
     `ranker.imitation_target="pdms"` gives a training run's cache, for a cache built without it."""
-    t = {m: np.asarray(v, np.float64) for m, v in targets.items()}
-    pdms = t["nc"] * t["dac"] * (5.0 * t["ep"] + 5.0 * t["ttc"] + 2.0 * t["c"]) / 12.0
-    z = pdms / temperature
-    z = np.exp(z - z.max(-1, keepdims=True))
-    return (z / z.sum(-1, keepdims=True)).astype(np.float32)
+    t = {m: np.asarray(v, np.float32) for m, v in targets.items()}
+    pdms = pdms_v1(t["nc"], t["dac"], t["ep"], t["ttc"], t["c"])
+    return np.asarray(pdms_imitation_targets(pdms, temperature), np.float32)
 
 
 def vocabulary_weights(targets: dict, metrics, k: int) -> dict:

@@ -222,8 +222,7 @@ def auc(scores, labels) -> float:
     n_neg = int(y.size - n_pos)
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    _, inverse, counts = np.unique(s, return_inverse=True, return_counts=True)
-    rank = (np.cumsum(counts) - (counts - 1) / 2.0)[inverse]  # 1-based, ties share their mean rank
+    rank = _average_ranks(s)
     return float((rank[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
 
 
