@@ -202,6 +202,11 @@ class RankerConfig:
     # not measurably help there (TRAINING.md, "Pedestrians among the agents; an ensemble of rankers;
     # the vocabulary on the longer body"). 1 = one ranker (the paper).
     ensemble: int = 1
+    # A self-attention among a scene's candidates before each block's cross-attention (GTRS's
+    # HydraTrajHead), so that each candidate is scored beside the others; in the ranker cache's rows only
+    # the body's K_train candidates are its keys, not the vocabulary (`model/ranker.ranker_key_mask`).
+    # false = each candidate scored alone (the paper). TRAINING.md, "Candidates that see each other".
+    candidate_attention: bool = False
     stage: Literal["second", "joint"] = "second"
     # What the ranker's candidates attend to (the paper's E_env): "scene" = the encoder's keyval tokens
     # (fused BEV grid + status token); "perception" = those plus the 30 agent queries and the BEV feature

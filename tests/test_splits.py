@@ -142,3 +142,26 @@ def test_resume_rewrites_only_unfinished_logs(three_splits, tmp_path):
     assert pkl.read_bytes() == want and meta.is_file()
     assert (root / "scene_filters" / "navtest.yaml").read_text() == filt
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())  # finished logs untouched
+
+
+def test_first_log_gives_new_logs_of_the_same_world(three_splits, tmp_path):
+    """first_log=1: the test split's log is the second log of a 2-log split (same bytes), none of the
+    first_log=0 dataset's logs or tokens, and the map is the same (what `--preset benchmark_dev` uses to
+    draw a larger val beside the benchmark)."""
+    from resad_jax.data.navsim import read_log
+
+    kw = dict(val_logs=0, seed=0, image_size=(32, 18), num_frames=15, workers=1, progress=False,
+              lidar_cfg=dict(beams=4, azimuth_steps=36))
+    two, later = tmp_path / "two", tmp_path / "later"
+    S.generate(two, train_logs=0, test_logs=2, **kw)
+    S.generate(later, train_logs=0, test_logs=1, first_log=1, **kw)
+    got = sorted((later / "navsim_logs" / "test").glob("*.pkl"))
+    assert len(got) == 1
+    assert got[0].read_bytes() == (two / "navsim_logs" / "test" / got[0].name).read_bytes()
+    first = sorted((three_splits / "navsim_logs" / "test").glob("*.pkl"))  # log 0 of the same seed
+    assert got[0].name not in {f.name for f in first}
+    assert not {fr["token"] for fr in read_log(got[0])} & {fr["token"] for f in first for fr in read_log(f)}
+    maps = lambda root: sorted((p.relative_to(root), p.read_bytes()) for p in (root / "maps").rglob("*.gpkg"))  # noqa: E731
+    assert maps(later) == maps(three_splits)
+    with pytest.raises(ValueError, match="first_log"):
+        S.generate(tmp_path / "bad", train_logs=0, test_logs=1, first_log=-1, **kw)

@@ -7,9 +7,16 @@
 PosEmb: per pose, the sine embedding of (x, y) (`model.decoder.pos_embed_dim` values) and of the
 heading (half as many), flattened over T -> Linear(d_ffn) -> ReLU -> Linear(D).
 Transformer: `ranker.num_layers` post-LN blocks of cross-attention (candidates attend to the scene
-tokens) + FFN (`ranker.d_ffn`, ReLU). Deviation from GTRS's HydraTrajHead: no self-attention between
-candidates, so each candidate is scored independently of the others and K can be anything (the paper
-writes the ranker as cross-attention only).
+tokens) + FFN (`ranker.d_ffn`, ReLU). By default (the paper writes the ranker as cross-attention only)
+there is no self-attention between candidates, so each candidate is scored independently of the others
+and K can be anything. `ranker.candidate_attention=true` puts a self-attention among the candidates of
+a scene before each block's cross-attention (GTRS's HydraTrajHead is a transformer decoder over its
+vocabulary queries), so that a candidate is scored beside the others: the order within a scene is
+what the pick needs (TRAINING.md, "Candidates that see each other"). The keys of that self-attention
+are the candidates marked in `key_mask` [B, K] (default all): the ranker cache's rows carry the body's
+K_train candidates and then the vocabulary (`ranker.vocabulary_size`), and only the body's are keys, so
+that every candidate of a training row sees what it sees at inference, where the body's candidates
+are all there is (`ranker_key_mask`).
 Metrics: v1 = nc, dac, ep, ttc, c; v2 adds ddc, tlc, lk (`ranker.metrics_version`). Metric heads are
 Linear(d_ffn)-ReLU-Linear(1); the imitation head is a 3-layer MLP.
 
@@ -62,6 +69,8 @@ class Ranker(nn.Module):
     Args (call):
       candidates: [B, K, T, 3] ego-frame poses.
       scene_tokens: [B, N, D]; ego_status: [B, 8].
+      key_mask: [B, K] bool, the candidates the others attend to under ranker.candidate_attention
+        (None: all; ignored without it).
     Returns: dict name -> logits [B, K] for every metric of `ranker_metrics(config)` and "imi".
     """
 
@@ -70,7 +79,8 @@ class Ranker(nn.Module):
 
     @nn.compact
     def __call__(self, candidates, scene_tokens, ego_status, agent_tokens=None, bev_feature=None,
-                 agent_states=None, agent_logits=None, bev_semantic_logits=None, lidar_occupancy=None):
+                 agent_states=None, agent_logits=None, bev_semantic_logits=None, lidar_occupancy=None,
+                 key_mask=None):
         c = self.config
         d, ffn, dt = c.model.d_model, c.ranker.d_ffn, _dtype(c)
         pe = c.model.decoder.pos_embed_dim
@@ -105,7 +115,14 @@ class Ranker(nn.Module):
         e = nn.relu(nn.Dense(ffn, dtype=dt, name="embed_fc1")(e))
         q = nn.Dense(d, dtype=dt, name="embed_fc2")(e)
         drop = nn.Dropout(c.model.decoder.dropout, deterministic=self.deterministic)
+        self_mask = None
+        if c.ranker.candidate_attention and key_mask is not None:
+            self_mask = jnp.asarray(key_mask, bool)[:, None, None, :]  # [B, heads, queries, keys]
         for i in range(c.ranker.num_layers):
+            if c.ranker.candidate_attention:
+                a = nn.MultiHeadDotProductAttention(num_heads=c.model.num_heads, dtype=dt, name=f"layer{i}_self_attn")(
+                    q, q, mask=self_mask)
+                q = nn.LayerNorm(epsilon=LN_EPS, dtype=dt, name=f"layer{i}_norm0")(q + drop(a))
             a = nn.MultiHeadDotProductAttention(num_heads=c.model.num_heads, dtype=dt, name=f"layer{i}_attn")(q, kv)
             q = nn.LayerNorm(epsilon=LN_EPS, dtype=dt, name=f"layer{i}_norm1")(q + drop(a))
             h = nn.relu(nn.Dense(ffn, dtype=dt, name=f"layer{i}_ffn1")(q))
@@ -121,6 +138,20 @@ class Ranker(nn.Module):
         h = nn.relu(nn.Dense(ffn, dtype=dt, name="head_imi_fc2")(h))
         out["imi"] = nn.Dense(1, dtype=dt, name="head_imi_fc3")(h)[..., 0].astype(jnp.float32)
         return out
+
+
+CANDIDATE_KEY_MASK = "candidate_key_mask"  # the context entry `ResAD.rank` passes on as the key_mask
+
+
+def ranker_key_mask(config, num_candidates: int, batch: int):
+    """The key_mask [batch, num_candidates] of a ranker-cache row under ranker.candidate_attention: its
+    first `training.num_modes` candidates (the body's K_train) are keys, the vocabulary after them is not;
+    None (all are keys) when the row has no more than K_train candidates or without candidate
+    attention."""
+    k = config.training.num_modes
+    if not config.ranker.candidate_attention or num_candidates <= k:
+        return None
+    return jnp.broadcast_to(jnp.arange(num_candidates) < k, (batch, num_candidates))
 
 
 def segment_points(points: jax.Array, substeps: int) -> jax.Array:

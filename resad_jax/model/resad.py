@@ -57,7 +57,7 @@ from resad_jax import residual as residual_lib
 from resad_jax.config import Config
 from resad_jax.model import encoder as encoder_lib
 from resad_jax.model.decoder import DiffusionDecoder
-from resad_jax.model.ranker import Ranker, lidar_occupancy_grid, selection_score
+from resad_jax.model.ranker import CANDIDATE_KEY_MASK, Ranker, lidar_occupancy_grid, selection_score
 
 
 # --------------------------------------------------------------------------------------------
@@ -159,12 +159,14 @@ class ResAD(nn.Module):
     def rank(self, candidates, context, members: bool = False):
         """Logits {name: [B, K]}; with ranker.ensemble R > 1 the mean over the members, or with
         members=True every member's, {name: [R, B, K]} (R = 1 included)."""
+        key_mask = context.get(CANDIDATE_KEY_MASK)  # which candidates are keys (`ranker_key_mask`)
         if self.config.ranker.context == "perception":
             out = self.ranker(candidates, context["scene_tokens"], context["ego_status"], context["agent_tokens"],
                               context["bev_feature"], context["agent_states"], context["agent_logits"],
-                              context.get("bev_semantic_logits"), context.get("lidar_occupancy"))
+                              context.get("bev_semantic_logits"), context.get("lidar_occupancy"), key_mask)
         else:
-            out = self.ranker(candidates, context["scene_tokens"], context["ego_status"])
+            out = self.ranker(candidates, context["scene_tokens"], context["ego_status"], None, None, None, None,
+                              None, None, key_mask)
         if self.config.ranker.ensemble == 1:
             return {k: v[None] for k, v in out.items()} if members else out
         return out if members else {k: jnp.mean(v, axis=0) for k, v in out.items()}

@@ -26,7 +26,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from resad_jax import config as config_lib
-from resad_jax.model.ranker import selection_score, summarize_picks
+from resad_jax.model.ranker import CANDIDATE_KEY_MASK, ranker_key_mask, selection_score, summarize_picks
 from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.tables import SCORE_KEY
 from resad_jax.training import state as state_lib
@@ -367,7 +367,11 @@ def _epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
 def cached_ranker_loss(params, batch_stats, batch, key, *, config, model):
     """(weighted ranker loss, its terms) of a `cached_ranker_batch`, the ranker's dropout on."""
     w = step_lib.loss_weights(config)
-    logits = model.rank({"params": params, "batch_stats": batch_stats}, batch["candidates"], batch["context"],
+    context = batch["context"]
+    mask = ranker_key_mask(config, batch["candidates"].shape[1], batch["candidates"].shape[0])
+    if mask is not None:  # candidate attention: the vocabulary after the body's K_train is not a key
+        context = dict(context, **{CANDIDATE_KEY_MASK: mask})
+    logits = model.rank({"params": params, "batch_stats": batch_stats}, batch["candidates"], context,
                         train=True, key=key, members=True)
     terms = ranker_ensemble_loss(logits, batch["imitation"], batch["targets"],
                                  candidate_weights=batch.get("target_weights"))

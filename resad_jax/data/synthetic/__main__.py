@@ -49,15 +49,19 @@ def main(argv=None):
     ap.add_argument("--stats-only", action="store_true", help="only print statistics of an existing dataset")
     ap.add_argument("--pdm-scenes", type=int, default=0,
                     help="with --stats: score the expert on this many scenes per split with resad_jax.pdm")
+    ap.add_argument("--first-log", type=int, default=None,
+                    help="index of each split's first log (default 0): logs of a dataset with the same seed and "
+                         "a first log past its count are new logs in the same world")
     ap.add_argument("--overwrite", action="store_true")
     ap.add_argument("--resume", action="store_true", help="finish an interrupted generation (keeps finished logs)")
     a = ap.parse_args(argv)
-    base = dict(train_logs=20, val_logs=0, test_logs=5, seed=0, image_size=(480, 270), num_frames=30, stratify=())
+    base = dict(train_logs=20, val_logs=0, test_logs=5, seed=0, image_size=(480, 270), num_frames=30, stratify=(),
+                first_log=0)
     preset = PRESETS[a.preset] if a.preset else {}
     given = dict(train_logs=a.train_logs, val_logs=a.val_logs, test_logs=a.test_logs, seed=a.seed,
                  image_size=tuple(a.image_size) if a.image_size else None, num_frames=a.frames_per_log,
                  stratify=tuple(x.strip() for x in a.stratify.split(",") if x.strip()) if a.stratify is not None
-                 else None)
+                 else None, first_log=a.first_log)
     clash = [k for k, v in given.items() if v is not None and k in preset and v != preset[k]]
     if clash:
         ap.error(f"--preset {a.preset} fixes {', '.join(clash)}; drop those flags (or the preset)")
@@ -70,7 +74,7 @@ def main(argv=None):
         generate(a.out, opt["train_logs"], opt["test_logs"], opt["seed"], size, opt["num_frames"], a.workers,
                  a.all_cameras, dict(beams=a.lidar_beams, azimuth_steps=a.lidar_azimuth_steps), a.overwrite,
                  a.jpeg_quality, a.train_split, a.test_split, val_logs=opt["val_logs"], val_split=a.val_split,
-                 stratify=opt["stratify"], resume=a.resume)
+                 stratify=opt["stratify"], resume=a.resume, first_log=opt["first_log"])
         if a.preset:
             info = dict(preset=a.preset, **{k: list(v) if isinstance(v, tuple) else v for k, v in opt.items()},
                         workers=a.workers, wall_s=round(time.time() - t0, 1), cpu_count=os.cpu_count())

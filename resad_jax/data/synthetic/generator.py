@@ -37,6 +37,12 @@ SPLIT_IDS = {"train": 1, "test": 2, "val": 3}
 PRESETS = {
     "benchmark": dict(train_logs=50, val_logs=10, test_logs=60, seed=1, image_size=(160, 90), num_frames=30,
                       stratify=("val", "test")),
+    # A second, larger val for decisions the benchmark's 170 val scenes cannot resolve (the ranker lab):
+    # the benchmark's world (seed 1: the same map) and sensors, 40 stratified val logs (680 scenes) from
+    # log index 100 on, so none of the benchmark's logs (val 0-9, test 0-59, train 0-49); its one train
+    # log is there because the data source opens the train split; nothing trains on it.
+    "benchmark_dev": dict(train_logs=1, val_logs=40, test_logs=0, seed=1, image_size=(160, 90), num_frames=30,
+                          stratify=("val",), first_log=100),
 }
 
 
@@ -321,15 +327,20 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
              num_frames: int = 30, workers: int = 2, all_cameras: bool = False, lidar_cfg=None,
              overwrite: bool = False, jpeg_quality: int = 90, train_split: str = "train",
              test_split: str = "test", progress: bool = True, stream=sys.stderr, val_logs: int = 0,
-             val_split: str = "val", stratify: tuple = (), resume: bool = False) -> dict:
+             val_split: str = "val", stratify: tuple = (), resume: bool = False, first_log: int = 0) -> dict:
     """Write a synthetic dataset to `out` (the layout: the docstring of `resad_jax.data.synthetic`). Returns
     {split: [log metadata]}.
 
     `stratify`: split names whose log scenarios come from `stratified_scenarios` (every scenario type
     in the split) instead of the per-log random draw; the default () keeps the README default's logs
     as they were. `resume`: keep the logs an interrupted run finished (their synthetic_meta file is
-    written last) and (re)write the others; the result equals an uninterrupted run."""
+    written last) and (re)write the others; the result equals an uninterrupted run. `first_log`: the
+    index of each split's first log (its random stream is (seed, split, index)): logs first_log ...
+    first_log + n - 1, so a dataset with first_log >= another's log count of a split holds none of that
+    one's logs of the split, in the same world (the map is the seed's)."""
     out = Path(out)
+    if first_log < 0:
+        raise ValueError(f"first_log={first_log}: expected an index >= 0")
     if num_frames < 14:
         raise ValueError(f"num_frames={num_frames}: a NAVSIM scene needs 14 frames (4 history + 10 future)")
     lidar_cfg = {**dict(beams=32, azimuth_steps=360, max_range=80.0, noise_m=0.02), **(lidar_cfg or {})}
@@ -352,11 +363,11 @@ def generate(out, train_logs: int = 20, test_logs: int = 5, seed: int = 0, image
     for split, n in ((test_split, test_logs), (val_split, val_logs), (train_split, train_logs)):
         forced = stratified_scenarios(n, seed, split) if split in stratify else [None] * n
         for i in range(n):
-            done = _finished_log(out, split, i, seed, forced[i]) if resume else None
+            done = _finished_log(out, split, first_log + i, seed, forced[i]) if resume else None
             if done is not None:
                 metas.append(done)
                 continue
-            jobs.append((str(out), split, i, seed, width, height, num_frames, all_cameras, lidar_cfg,
+            jobs.append((str(out), split, first_log + i, seed, width, height, num_frames, all_cameras, lidar_cfg,
                          overwrite or resume, jpeg_quality, forced[i]))
     if resume:
         print(f"synthetic: resuming, {len(metas)} logs already written, {len(jobs)} to go", file=stream)
