@@ -72,6 +72,10 @@ def main(argv=None) -> int:
         if w.get("heads"):
             print("  within a scene, each ranker head's Spearman with the PDMS: " +
                   ", ".join(f"{m} {v:+.3f}" for m, v in w["heads"].items()))
+    r = (w or {}).get("regret_by_metric")
+    if r and r.get("scenes"):
+        print(f"  best candidate - pick over all {r['scenes']} scenes {r['regret']:.4f}, lost on: " +
+              ", ".join(f"{m} {r[m]:+.4f}" for m in ("nc", "dac", "ep", "ttc", "c")))
     if s.get("baselines"):
         key = "pdms" if s["version"] == "v1" else "epdms"
         model_row = dict(s["metrics"], name=f"{s['config_name']} (K_infer {s['k_infer']})")

@@ -170,6 +170,10 @@ def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, mo
     assert wd["pick_minus_mean"] > 0.0 > wr["pick_minus_mean"] and wd["regret"] < wr["regret"]
     # per head: the stand-in's EP logit is the length minus the scene's mean, ordered as the PDMS
     assert wr["heads"]["ep"] > 0.9 and set(wr["heads"]) == {"nc", "dac", "ep", "ttc", "c"}
+    # the regret split by sub-metric: only EP varies under the stand-in scorer, so all of it is EP's
+    rd, rr = wd["regret_by_metric"], wr["regret_by_metric"]
+    assert rr["ep"] == pytest.approx(rr["regret"], abs=1e-9) and rr["ep"] > rd["ep"] >= 0.0
+    assert all(abs(r[m]) < 1e-9 for r in (rd, rr) for m in ("nc", "dac", "ttc", "c"))
     chosen = evaluation.evaluate(tmp_path / "run", tmp_path / "val", pick="val", **kw)
     val = chosen["pick_on_val"]
     assert val["score_ranker"] == pytest.approx(by["ranker"]["score"], abs=1e-5)

@@ -116,3 +116,53 @@ def test_within_scene_ranking_rejects_bad_input():
         tables.within_scene_ranking(np.zeros((2, 3)), np.zeros((2, 4)))
     with pytest.raises(tables.TableError, match="non-finite selection"):
         tables.within_scene_ranking([[np.nan, 0.0]], [[0.1, 0.9]])
+
+
+def _v1(sub):
+    return sub["nc"] * sub["dac"] * (5 * sub["ep"] + 5 * sub["ttc"] + 2 * sub["c"]) / 12
+
+
+def test_regret_by_metric_hand_values():
+    # scene 0: the pick (candidate 0) fails TTC, the best (1) passes everything -> all of 5/12 on ttc.
+    # scene 1: the pick collides (NC 0), the best has EP 0.6 -> nc term 1 * 1 * (3 + 5 + 2) / 12 = 10/12.
+    # scene 2: the pick is the best -> nothing.
+    sub = {"nc": np.array([[1, 1], [0, 1], [1, 1]], float), "dac": np.ones((3, 2)),
+           "ep": np.array([[1, 1], [1, 0.6], [0.5, 0.2]]), "ttc": np.array([[0, 1], [1, 1], [1, 1]], float),
+           "c": np.ones((3, 2))}
+    sel = np.array([[2.0, 1.0], [5.0, 0.0], [1.0, 0.0]])
+    r = tables.regret_by_metric(sel, sub)
+    assert r["scenes"] == 3
+    assert r["ttc"] == pytest.approx(5 / 12 / 3)
+    assert r["nc"] == pytest.approx(10 / 12 / 3)
+    assert r["dac"] == 0 and r["ep"] == 0 and r["c"] == 0
+    assert r["regret"] == pytest.approx((5 / 12 + 10 / 12) / 3)
+
+
+def test_regret_by_metric_sums_to_the_regret_of_a_float64_loop():
+    rng = np.random.default_rng(3)
+    s, k = 40, 6
+    sub = {"nc": rng.choice([0.0, 0.5, 1.0], (s, k), p=[0.1, 0.1, 0.8]),
+           "dac": rng.choice([0.0, 1.0], (s, k), p=[0.1, 0.9]), "ep": rng.uniform(size=(s, k)),
+           "ttc": rng.choice([0.0, 1.0], (s, k), p=[0.2, 0.8]), "c": rng.choice([0.0, 1.0], (s, k), p=[0.1, 0.9])}
+    sel = rng.normal(size=(s, k))
+    sub["ep"][5] = np.nan  # an unscored scene is left out
+    r = tables.regret_by_metric(sel, sub)
+    pd = _v1(sub)
+    want, n = 0.0, 0
+    for i in range(s):
+        if not np.all(np.isfinite(pd[i])):
+            continue
+        want += pd[i].max() - pd[i][np.argmax(sel[i])]
+        n += 1
+    assert r["scenes"] == n == s - 1
+    assert r["regret"] == pytest.approx(want / n, rel=1e-12)
+    assert sum(r[m] for m in ("nc", "dac", "ep", "ttc", "c")) == pytest.approx(r["regret"], rel=1e-12)
+    assert r["regret"] > 0
+
+
+def test_regret_by_metric_rejects_bad_input():
+    sub = {m: np.ones((2, 3)) for m in ("nc", "dac", "ep", "ttc", "c")}
+    with pytest.raises(tables.TableError, match="ttc"):
+        tables.regret_by_metric(np.zeros((2, 3)), {m: v for m, v in sub.items() if m != "ttc"})
+    with pytest.raises(tables.TableError, match="same"):
+        tables.regret_by_metric(np.zeros((2, 4)), sub)

@@ -37,7 +37,7 @@ from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.metrics import pdms_v1
 from resad_jax.training.losses import pdms_imitation_targets
-from resad_jax.pdm.tables import auc, within_scene_ranking
+from resad_jax.pdm.tables import auc, regret_by_metric, within_scene_ranking
 from resad_jax.training.state import abstract_train_state, inference_variables
 
 BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states", "agent_labels", "bev_semantic")
@@ -270,13 +270,16 @@ def vocabulary_weights(targets: dict, metrics, k: int) -> dict:
     return out
 
 
-def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0):
+def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0,
+                 dump: str | Path | None = None):
     """Fresh rankers trained on a workdir's ranker cache (`training.ranker_source="cached"`), one per
     variant (a list of `ranker.*` overrides), with that workdir's frozen body; each scored on val
     (cached val candidates drawn as `evaluation.validate` draws them): pick, P_m, oracle, per-metric AUC,
     the within-scene ranking of the selection and the Spearman of each head's logit with the PDMS
     within a scene (`pdm.tables.within_scene_ranking`), and the selection-weight search. Only the ranker is compiled per variant (seconds), so ranker
-    architecture / input / loss choices can be compared on the same candidates."""
+    architecture / input / loss choices can be compared on the same candidates. `dump`: an .npz with the
+    val candidates' PDMS ("score" [S, K]) and sub-scores ("target_<metric>"), and each variant's selection
+    score ("selection_<i>") and logits ("logit_<i>_<head>"), for analyses beyond the printed rows."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -297,7 +300,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     n = len(cache["candidates"])
     bs = batch_size or config.data.batch_size
     names = training.ranker_metric_names(config)
-    rows, sels = [], []
+    rows, sels, heads = [], [], []
     for overrides in variants:
         # "lab.warmup=N" (warm-up steps; default steps // 10), "lab.clip=X" (global-norm clip; default
         # none), "lab.steps=N" (default --steps) and "lab.seed=N" (the ranker's init, minibatch order and
@@ -366,18 +369,34 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                "oracle": float(np.mean(score.max(1))),
                "auc": {m: round(auc(logits[m], np.asarray(val["targets"][m]) >= 0.5), 3) for m in names},
                "within_scene": within_scene_ranking(sel, score),
+               "regret_by_metric": {m: round(v, 4) if m != "scenes" else v for m, v in regret_by_metric(
+                   sel, {m: np.asarray(val["targets"][m]) for m in ("nc", "dac", "ep", "ttc", "c")}).items()}
+               if all(m in val["targets"] for m in ("nc", "dac", "ep", "ttc", "c")) else None,
                "within_scene_heads": {m: round(within_scene_ranking(logits[m], score)["spearman"], 3)
                                       for m in list(names) + ["imi"]},
                "weight_search": weight_search(r)[:3]}
         print(json.dumps(row), flush=True)
         rows.append(row)
         sels.append(sel)
+        heads.append(logits)
     if len(sels) > 1:  # the variants as an ensemble: the pick of their mean selection score
         picks = [r["pick"] for r in rows]
         ens = {"ensemble_of": len(sels), "pick": float(np.mean(pick(score, np.mean(sels, axis=0)))),
                "variant_picks_mean_min_max": [float(np.mean(picks)), min(picks), max(picks)]}
         print(json.dumps(ens), flush=True)
         rows.append(ens)
+    if dump:
+        arrays = {"score": score}
+        tokens = data.get("val", {}).get("tokens", [])
+        if len(tokens) == len(score):  # the validation cache keeps the split's order
+            arrays["tokens"] = np.asarray(tokens, dtype=str)
+        arrays.update({f"target_{m}": np.asarray(v) for m, v in val["targets"].items()})
+        for i, (sel, lg) in enumerate(zip(sels, heads)):
+            arrays[f"selection_{i}"] = sel
+            arrays.update({f"logit_{i}_{h}": v for h, v in lg.items()})
+        Path(dump).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(dump, **arrays)
+        print(f"[lab] wrote {dump}", file=sys.stderr)
     return rows
 
 
@@ -413,11 +432,13 @@ def main(argv=None) -> int:
     r.add_argument("--variant", action="append", default=[],
                    help="';'-separated overrides of one variant, e.g. 'ranker.num_layers=2;ranker.d_ffn=256' "
                         "('' = the workdir's ranker); repeat for more")
+    r.add_argument("--dump", default=None, help="write the val scores, sub-scores and every variant's selection "
+                                                 "and logits to this .npz")
     args = p.parse_args(argv)
     if args.cmd == "ranker":
         variants = [[o for o in v.split(";") if o] for v in (args.variant or [""])]
         ranker_sweep(args.workdir, load_data(args.data), variants, args.steps, seed=args.seed, lr=args.lr,
-                     batch_size=args.batch_size)
+                     batch_size=args.batch_size, dump=args.dump)
         return 0
     if args.cmd == "build":
         cfg = config_lib.load_config(args.config, args.set)

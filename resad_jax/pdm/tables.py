@@ -258,6 +258,54 @@ def _average_ranks(x: np.ndarray) -> np.ndarray:
     return (np.cumsum(counts) - (counts - 1) / 2.0)[inverse]
 
 
+V1_MULTIPLIERS = ("nc", "dac")
+V1_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "c": 2.0}  # PDMS v1 = NC * DAC * (5 EP + 5 TTC + 2 C) / 12
+
+
+def regret_by_metric(selection, subscores: Mapping) -> dict:
+    """Where the pick loses against the best candidate of its scene, per PDMS (v1) sub-metric.
+
+    selection [S, K] (what picks: its argmax) and subscores {nc, dac, ep, ttc, c: [S, K]}. With M = NC *
+    DAC and A = (5 EP + 5 TTC + 2 C) / 12 of the pick p and of the scene's best candidate b (argmax of the
+    PDMS), the regret PDMS_b - PDMS_p is split exactly, multipliers first:
+        nc  = (NC_b - NC_p) DAC_b A_b,   dac = NC_p (DAC_b - DAC_p) A_b,
+        m   = NC_p DAC_p w_m (m_b - m_p) / 12   for m in ep, ttc, c,
+    so the terms sum to the regret (a term is negative where the pick is better on that metric). Returns
+    the mean of each over the scenes with finite sub-scores, "regret" (their sum) and "scenes"."""
+    names = V1_MULTIPLIERS + tuple(V1_WEIGHTS)
+    missing = [m for m in names if m not in subscores]
+    if missing:
+        raise TableError(f"regret_by_metric: no sub-scores {missing} (have {sorted(subscores)}); it splits the "
+                         f"v1 PDMS (nc, dac, ep, ttc, c)")
+    sel = np.asarray(selection, np.float64)
+    sub = {m: np.asarray(subscores[m], np.float64) for m in names}
+    for m, v in sub.items():
+        if v.shape != sel.shape or sel.ndim != 2:
+            raise TableError(f"regret_by_metric: selection {sel.shape} against sub-scores[{m!r}] {v.shape}; "
+                             f"expected the same [scenes, candidates]")
+    ok = np.all(np.stack([np.all(np.isfinite(v), axis=1) for v in sub.values()]), axis=0)
+    if not np.all(np.isfinite(sel[ok])):
+        raise TableError(f"regret_by_metric: {int(np.sum(~np.isfinite(sel[ok])))} non-finite selection scores")
+    sub = {m: v[ok] for m, v in sub.items()}
+    sel = sel[ok]
+    total = sum(V1_WEIGHTS.values())
+    avg = sum(w * sub[m] for m, w in V1_WEIGHTS.items()) / total
+    pdms = sub["nc"] * sub["dac"] * avg
+    rows = np.arange(len(sel))
+    p, b = np.argmax(sel, axis=1), np.argmax(pdms, axis=1)
+    at = lambda v, i: v[rows, i]  # noqa: E731
+    out = {"nc": (at(sub["nc"], b) - at(sub["nc"], p)) * at(sub["dac"], b) * at(avg, b),
+           "dac": at(sub["nc"], p) * (at(sub["dac"], b) - at(sub["dac"], p)) * at(avg, b)}
+    mult_p = at(sub["nc"], p) * at(sub["dac"], p)
+    for m, w in V1_WEIGHTS.items():
+        out[m] = mult_p * w * (at(sub[m], b) - at(sub[m], p)) / total
+    n = len(sel)
+    res = {m: float(np.mean(v)) if n else float("nan") for m, v in out.items()}
+    res["regret"] = float(np.mean(at(pdms, b) - at(pdms, p))) if n else float("nan")
+    res["scenes"] = n
+    return res
+
+
 def within_scene_ranking(selection, scores, min_spread: float = 0.05) -> dict:
     """How well a selection orders the candidates *of one scene*, which is what the pick needs (a pooled
     AUC also rewards telling easy scenes from hard ones, and a ranker that only does that picks no
