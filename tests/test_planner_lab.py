@@ -46,3 +46,47 @@ def test_vocabulary_weights():
     assert set(w) == {"ep"} and np.array_equal(w["ep"], np.array([[1, 1, 1, 0, 0]] * 2, np.float32))
     with pytest.raises(ValueError, match="no cached target 'ttc'"):
         planner_lab.vocabulary_weights({"ep": np.zeros((1, 2))}, ["ttc"], 1)
+
+
+def test_log_folds_keep_a_log_in_one_fold():
+    """`lab.cross_fit=F`: the val scenes' logs (sorted names) go to folds round-robin; every scene of a
+    log lands in its log's fold; a pickle without log names, a count mismatch or too many folds is refused."""
+    import numpy as np
+    import pytest
+
+    logs = ["b", "b", "a", "c", "c", "c", "a"]
+    data = {"val": {"logs": logs}}
+    f = planner_lab.log_folds(data, 7, 2)
+    np.testing.assert_array_equal(f, [1, 1, 0, 0, 0, 0, 0])  # a -> 0, b -> 1, c -> 0
+    np.testing.assert_array_equal(planner_lab.log_folds(data, 7, 3), [1, 1, 0, 2, 2, 2, 0])
+    with pytest.raises(ValueError, match="rebuild"):
+        planner_lab.log_folds({"val": {"tokens": ["x"]}}, 1, 2)
+    with pytest.raises(ValueError, match="holds 6"):
+        planner_lab.log_folds(data, 6, 2)
+    with pytest.raises(ValueError, match="2 to 3 folds"):
+        planner_lab.log_folds(data, 7, 4)
+
+
+def test_validation_rows_take_the_expert_or_the_pdms_imitation_target():
+    """The cross-fit's training rows: the validation cache's candidates and sub-scores with the imitation
+    target of the config (expert: softmax of minus the squared distance to the logged trajectory)."""
+    import dataclasses
+
+    import numpy as np
+
+    config = resad_tiny.get_config()
+    t = np.arange(1, 9, dtype=np.float32)
+    gt = np.stack([t, np.zeros(8), np.zeros(8)], -1)[None]  # [1, 8, 3]
+    cand = np.stack([gt[0], gt[0] + np.array([0.0, 1.0, 0.0]), gt[0] + np.array([0.0, 2.0, 0.0])])[None]
+    targets = {m: np.ones((1, 3), np.float32) for m in ("nc", "dac", "ep", "ttc", "c")}
+    targets["nc"] = np.array([[0.0, 1.0, 1.0]], np.float32)
+    val = {"context": {"x": np.zeros((1, 2))}, "candidates": cand.astype(np.float32), "targets": targets}
+    data = {"val": {"arrays": {"trajectory": gt}}}
+    rows = planner_lab.validation_rows(val, data, config)
+    d2 = np.array([0.0, 8.0, 32.0])  # 8 poses at 0, 1 and 2 m
+    np.testing.assert_allclose(rows["imitation"][0], np.exp(-d2) / np.exp(-d2).sum(), rtol=1e-5)
+    assert rows["candidates"].shape == (1, 3, 8, 3) and rows["context"] is val["context"]
+    pdms_cfg = dataclasses.replace(config, ranker=dataclasses.replace(config.ranker, imitation_target="pdms"))
+    rows = planner_lab.validation_rows(val, data, pdms_cfg)
+    np.testing.assert_allclose(rows["imitation"], planner_lab.pdms_imitation(targets, config.ranker.imitation_temperature))
+    assert rows["imitation"][0, 0] < rows["imitation"][0, 1]  # the colliding candidate gets the least mass

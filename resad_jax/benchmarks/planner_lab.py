@@ -36,7 +36,7 @@ from resad_jax.model.ranker import Ranker, selection_score
 from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.metrics import pdms_v1
-from resad_jax.training.losses import pdms_imitation_targets
+from resad_jax.training.losses import imitation_targets, pdms_imitation_targets
 from resad_jax.pdm.tables import auc, regret_by_metric, within_scene_ranking
 from resad_jax.training.state import abstract_train_state, inference_variables
 
@@ -63,7 +63,7 @@ def build(config, splits, out: Path) -> dict:
             if (i + 1) % 20 == 0:
                 print(f"[lab] {split}: {i + 1}/{len(loader.tokens)} ({time.perf_counter() - t0:.0f} s)",
                       file=sys.stderr)
-        data[split] = {"tokens": list(loader.tokens),
+        data[split] = {"tokens": list(loader.tokens), "logs": [loader.log_of(t) for t in loader.tokens],
                        "arrays": {k: np.stack([r[k] for r in rows]) for k in BATCH_KEYS},
                        "scoring": jax.tree.map(lambda *xs: np.stack(xs), *scenes)}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -270,6 +270,38 @@ def vocabulary_weights(targets: dict, metrics, k: int) -> dict:
     return out
 
 
+def log_folds(data: dict, n: int, folds: int) -> np.ndarray:
+    """Fold [n] of each val scene of a `build` pickle: its log's position among the split's sorted log
+    names, modulo `folds` (a log's scenes stay in one fold)."""
+    logs = data.get("val", {}).get("logs")
+    if logs is None:
+        raise ValueError("lab.cross_fit needs each val scene's log name: rebuild the pickle (planner_lab build) "
+                         "with this version")
+    if len(logs) != n:
+        raise ValueError(f"lab.cross_fit: the pickle names the logs of {len(logs)} val scenes, the validation "
+                         f"cache holds {n}")
+    if folds < 2 or folds > len(set(logs)):
+        raise ValueError(f"lab.cross_fit={folds}: expected 2 to {len(set(logs))} folds (the val split's logs)")
+    order = {name: i for i, name in enumerate(sorted(set(logs)))}
+    return np.asarray([order[name] % folds for name in logs])
+
+
+def validation_rows(val: dict, data: dict, config) -> dict:
+    """The validation cache's scenes as ranker-cache rows (the body's K_infer candidates, no
+    vocabulary): context, candidates, targets, and the imitation target of `config.ranker`
+    (`ranker.imitation_target`: the softmax of the distance to the logged trajectory, or of the PDMS)."""
+    gt = np.asarray(data["val"]["arrays"]["trajectory"], np.float32)
+    cand = np.asarray(val["candidates"], np.float32)
+    if len(gt) != len(cand):
+        raise ValueError(f"validation_rows: {len(gt)} val trajectories against {len(cand)} cached scenes")
+    if config.ranker.imitation_target == "pdms":
+        imi = pdms_imitation(val["targets"], config.ranker.imitation_temperature)
+    else:
+        imi = np.asarray(imitation_targets(cand[..., :2], gt[..., :2]), np.float32)
+    return {"context": val["context"], "candidates": cand, "imitation": imi,
+            "targets": {m: np.asarray(v, np.float32) for m, v in val["targets"].items()}}
+
+
 def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0,
                  dump: str | Path | None = None):
     """Fresh rankers trained on a workdir's ranker cache (`training.ranker_source="cached"`), one per
@@ -309,11 +341,17 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         # keeps the body's K_train candidates only (`body_rows`), "lab.imitation_pdms=T" replaces the
         # imitation targets by softmax(PDMS / T) of the cached sub-scores (`pdms_imitation`), and
         # "lab.vocab_skip=ep+ttc" leaves the vocabulary out of those metrics' BCE (`vocabulary_weights`).
+        # "lab.cross_fit=F" trains on val itself, cross-fitted: the val scenes' logs in F folds
+        # (`log_folds`), and each fold scored by a ranker trained on the other folds' val rows
+        # (`validation_rows`: the body's candidates as validation draws them) instead of the train cache,
+        # i.e. a ranker whose training scenes are drawn like the ones it ranks (a diagnostic: how much of
+        # the pick's gap comes from training on the body's own train scenes).
         lab = {o.split("=", 1)[0][4:]: o.split("=", 1)[1] for o in overrides if o.startswith("lab.")}
-        unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms", "vocab_skip"}
+        unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms", "vocab_skip",
+                              "cross_fit"}
         if unknown:
             raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip, lab.steps, "
-                             "lab.seed, lab.body_only, lab.imitation_pdms, lab.vocab_skip)")
+                             "lab.seed, lab.body_only, lab.imitation_pdms, lab.vocab_skip, lab.cross_fit)")
         skip = [m for m in lab.pop("vocab_skip", "").split("+") if m]
         lab = {k: float(v) for k, v in lab.items()}
         vseed = int(lab.get("seed", seed))
@@ -326,40 +364,63 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         if skip:  # those metrics' BCE leaves out the vocabulary candidates (after the body's K)
             rows_cache = dict(rows_cache, target_weights=vocabulary_weights(rows_cache["targets"], skip,
                                                                             config.training.num_modes))
-        ctx = rows_cache["context"]
         args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
                              c.get("agent_states"), c.get("agent_logits"), c.get("bev_semantic_logits"),
                              c.get("lidar_occupancy"))
-        small = jax.tree.map(lambda x: jnp.asarray(x[:2]), ctx)
-        rparams = Ranker(cfg).init(jax.random.PRNGKey(vseed), *args(small, jnp.asarray(rows_cache["candidates"][:2])))["params"]
-        warm = int(lab.get("warmup", max(n_steps // 10, 1)))
-        sched = optax.warmup_cosine_decay_schedule(lr / 3 if warm else lr, lr, warm, n_steps, 1e-6)
-        tx = optax.adamw(sched, weight_decay=cfg.training.weight_decay)
-        if lab.get("clip", 0) > 0:
-            tx = optax.chain(optax.clip_by_global_norm(lab["clip"]), tx)
-        opt = tx.init(rparams)
 
-        @jax.jit
-        def step(rp, opt, batch, key, body):
-            def loss_fn(rp):
-                return training.cached_ranker_loss(dict(body["params"], ranker=rp), body["batch_stats"], batch, key,
-                                                   config=cfg, model=model)[0]
+        def fit_and_rank(rows_cache, eval_idx):
+            """A fresh ranker trained on `rows_cache`; its logits on the val rows `eval_idx`, and its losses."""
+            small = jax.tree.map(lambda x: jnp.asarray(x[:2]), rows_cache["context"])
+            rparams = Ranker(cfg).init(jax.random.PRNGKey(vseed),
+                                       *args(small, jnp.asarray(rows_cache["candidates"][:2])))["params"]
+            warm = int(lab.get("warmup", max(n_steps // 10, 1)))
+            sched = optax.warmup_cosine_decay_schedule(lr / 3 if warm else lr, lr, warm, n_steps, 1e-6)
+            tx = optax.adamw(sched, weight_decay=cfg.training.weight_decay)
+            if lab.get("clip", 0) > 0:
+                tx = optax.chain(optax.clip_by_global_norm(lab["clip"]), tx)
+            opt = tx.init(rparams)
 
-            loss, g = jax.value_and_grad(loss_fn)(rp)
-            up, opt = tx.update(g, opt, rp)
-            return optax.apply_updates(rp, up), opt, loss
+            @jax.jit
+            def step(rp, opt, batch, key, body):
+                def loss_fn(rp):
+                    return training.cached_ranker_loss(dict(body["params"], ranker=rp), body["batch_stats"], batch,
+                                                       key, config=cfg, model=model)[0]
+
+                loss, g = jax.value_and_grad(loss_fn)(rp)
+                up, opt = tx.update(g, opt, rp)
+                return optax.apply_updates(rp, up), opt, loss
+
+            losses = []
+            for i in range(n_steps):
+                b = jax.tree.map(jnp.asarray, training.cached_ranker_batch(rows_cache, i, bs, vseed))
+                rparams, opt, loss = step(rparams, opt, b, jax.random.fold_in(jax.random.PRNGKey(vseed + 1), i), body)
+                if i % 100 == 0 or i == n_steps - 1:
+                    losses.append(float(loss))
+            variables = {"params": dict(body["params"], ranker=rparams), "batch_stats": body["batch_stats"]}
+            lg = jax.device_get(model.rank(variables, jnp.asarray(val["candidates"][eval_idx]),
+                                           jax.tree.map(lambda x: jnp.asarray(x[eval_idx]), val["context"]),
+                                           train=False, key=None))
+            return {k: np.asarray(v) for k, v in lg.items()}, losses
 
         t0 = time.perf_counter()
-        losses = []
-        for i in range(n_steps):
-            b = jax.tree.map(jnp.asarray, training.cached_ranker_batch(rows_cache, i, bs, vseed))
-            rparams, opt, loss = step(rparams, opt, b, jax.random.fold_in(jax.random.PRNGKey(vseed + 1), i), body)
-            if i % 100 == 0 or i == n_steps - 1:
-                losses.append(float(loss))
-        variables = {"params": dict(body["params"], ranker=rparams), "batch_stats": body["batch_stats"]}
-        logits = jax.device_get(model.rank(variables, jnp.asarray(val["candidates"]),
-                                           jax.tree.map(jnp.asarray, val["context"]), train=False, key=None))
-        logits = {k: np.asarray(v) for k, v in logits.items()}
+        n_val = len(val["candidates"])
+        if lab.get("cross_fit"):  # rankers trained on the other folds' val rows, each scored on its own fold
+            if skip:
+                raise ValueError("lab.cross_fit trains on val rows, which have no vocabulary: drop lab.vocab_skip")
+            folds = int(lab["cross_fit"])
+            fold_of = log_folds(data, n_val, folds)
+            vrows = validation_rows(val, data, cfg)
+            if lab.get("imitation_pdms"):
+                vrows["imitation"] = pdms_imitation(vrows["targets"], lab["imitation_pdms"])
+            logits, losses = {}, []
+            for f in range(folds):
+                train_idx, eval_idx = np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)
+                lg, ls = fit_and_rank(jax.tree.map(lambda x: x[train_idx], vrows), eval_idx)
+                losses = losses or ls
+                for k, v in lg.items():
+                    logits.setdefault(k, np.zeros((n_val,) + v.shape[1:], v.dtype))[eval_idx] = v
+        else:
+            logits, losses = fit_and_rank(rows_cache, np.arange(n_val))
         score = np.asarray(val["score"], np.float64)
         sel = np.asarray(selection_score(logits, cfg))
         r = {"pdms": score, "logits": logits}
