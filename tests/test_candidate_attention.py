@@ -34,27 +34,26 @@ def _candidates(b, k, seed):
     return jnp.asarray(np.stack([x, y, 0.1 * y], -1), jnp.float32)
 
 
-@pytest.fixture(scope="module")
-def with_attention():
-    cfg = _cfg(True)
+def _ranker(attention: bool, k: int):
+    """(config, 2-scene perception context, k candidates, params, jitted apply(params, cand, ctx, key_mask))."""
+    cfg = _cfg(attention)
     ctx = _stub_context(cfg, 2, 0)
-    cand = _candidates(2, 5, 1)
+    cand = _candidates(2, k, 1)
     ranker = rk.Ranker(cfg)
     params = ranker.init(jax.random.key(0), *_ranker_args(cand, ctx))
-    apply = jax.jit(lambda p, c, x, m: ranker.apply(p, *_ranker_args(c, x), m))
-    return cfg, ctx, cand, params, apply
+    return cfg, ctx, cand, params, jax.jit(lambda p, c, x, m: ranker.apply(p, *_ranker_args(c, x), m))
+
+
+@pytest.fixture(scope="module")
+def with_attention():
+    return _ranker(True, 5)
 
 
 def test_without_candidate_attention_a_candidate_is_scored_alone():
-    cfg = _cfg(False)
-    ctx = _stub_context(cfg, 2, 0)
-    cand = _candidates(2, 4, 1)
-    ranker = rk.Ranker(cfg)
-    params = ranker.init(jax.random.key(0), *_ranker_args(cand, ctx))
+    _, ctx, cand, params, apply = _ranker(False, 4)
     assert not any("self_attn" in k for k in params["params"])  # the paper's ranker: old checkpoints load
-    a = ranker.apply(params, *_ranker_args(cand, ctx))
-    other = cand.at[:, 1:].set(_candidates(2, 3, 7))
-    b = ranker.apply(params, *_ranker_args(other, ctx))
+    a = apply(params, cand, ctx, None)
+    b = apply(params, cand.at[:, 1:].set(_candidates(2, 3, 7)), ctx, None)
     for m in a:
         np.testing.assert_allclose(a[m][:, 0], b[m][:, 0], rtol=1e-5, atol=1e-5)
 
