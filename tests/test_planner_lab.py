@@ -90,3 +90,22 @@ def test_validation_rows_take_the_expert_or_the_pdms_imitation_target():
     rows = planner_lab.validation_rows(val, data, pdms_cfg)
     np.testing.assert_allclose(rows["imitation"], planner_lab.pdms_imitation(targets, config.ranker.imitation_temperature))
     assert rows["imitation"][0, 0] < rows["imitation"][0, 1]  # the colliding candidate gets the least mass
+
+
+def test_logged_agents_replace_the_detections():
+    """`lab.gt_agents=1`: the context's agent_states become the pickle's logged agent targets and the
+    logits +-8 by label; the rest of the context is kept; a shape mismatch is refused."""
+    import numpy as np
+    import pytest
+
+    states = np.arange(2 * 3 * 5, dtype=np.float32).reshape(2, 3, 5)
+    labels = np.array([[True, False, True], [False, False, True]])
+    ctx = {"agent_states": np.zeros((2, 3, 5), np.float32), "agent_logits": np.zeros((2, 3), np.float32),
+           "scene_tokens": np.ones((2, 4, 8), np.float32)}
+    data = {"val": {"arrays": {"agent_states": states, "agent_labels": labels}}}
+    out = planner_lab.logged_agents(ctx, data)
+    np.testing.assert_array_equal(out["agent_states"], states)
+    np.testing.assert_array_equal(out["agent_logits"], np.where(labels, 8.0, -8.0))
+    assert out["scene_tokens"] is ctx["scene_tokens"] and ctx["agent_logits"].sum() == 0  # input untouched
+    with pytest.raises(ValueError, match="against the context"):
+        planner_lab.logged_agents(dict(ctx, agent_states=np.zeros((2, 4, 5))), data)

@@ -302,6 +302,21 @@ def validation_rows(val: dict, data: dict, config) -> dict:
             "targets": {m: np.asarray(v, np.float32) for m, v in val["targets"].items()}}
 
 
+def logged_agents(context: dict, data: dict) -> dict:
+    """The context with the val scenes' logged agent boxes at t = 0 (the agent targets of the `build`
+    pickle, [S, A, 5] with their labels) as the detections the ranker reads: agent_states, and
+    agent_logits +-8 (probability 0.9997 for a logged agent, 0.0003 for an empty slot)."""
+    arr = data["val"]["arrays"]
+    states, labels = np.asarray(arr["agent_states"], np.float32), np.asarray(arr["agent_labels"], bool)
+    if "agent_states" not in context:
+        raise ValueError("lab.gt_agents: the ranker context has no agent_states (ranker.context='perception' "
+                         "reads them)")
+    want = np.shape(context["agent_states"])
+    if states.shape != tuple(want):
+        raise ValueError(f"lab.gt_agents: logged agents {states.shape} against the context's detections {tuple(want)}")
+    return dict(context, agent_states=states, agent_logits=np.where(labels, 8.0, -8.0).astype(np.float32))
+
+
 def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0,
                  dump: str | Path | None = None):
     """Fresh rankers trained on a workdir's ranker cache (`training.ranker_source="cached"`), one per
@@ -345,13 +360,16 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         # (`log_folds`), and each fold scored by a ranker trained on the other folds' val rows
         # (`validation_rows`: the body's candidates as validation draws them) instead of the train cache,
         # i.e. a ranker whose training scenes are drawn like the ones it ranks (a diagnostic: how much of
-        # the pick's gap comes from training on the body's own train scenes).
+        # the pick's gap comes from training on the body's own train scenes). With it, "lab.gt_agents=1"
+        # gives the ranker the scenes' logged agent boxes at t = 0 instead of the detections
+        # (`logged_agents`; a diagnostic: what perfect detection at t = 0 would buy).
         lab = {o.split("=", 1)[0][4:]: o.split("=", 1)[1] for o in overrides if o.startswith("lab.")}
         unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms", "vocab_skip",
-                              "cross_fit"}
+                              "cross_fit", "gt_agents"}
         if unknown:
             raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip, lab.steps, "
-                             "lab.seed, lab.body_only, lab.imitation_pdms, lab.vocab_skip, lab.cross_fit)")
+                             "lab.seed, lab.body_only, lab.imitation_pdms, lab.vocab_skip, lab.cross_fit, "
+                             "lab.gt_agents)")
         skip = [m for m in lab.pop("vocab_skip", "").split("+") if m]
         lab = {k: float(v) for k, v in lab.items()}
         vseed = int(lab.get("seed", seed))
@@ -398,18 +416,24 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                     losses.append(float(loss))
             variables = {"params": dict(body["params"], ranker=rparams), "batch_stats": body["batch_stats"]}
             lg = jax.device_get(model.rank(variables, jnp.asarray(val["candidates"][eval_idx]),
-                                           jax.tree.map(lambda x: jnp.asarray(x[eval_idx]), val["context"]),
+                                           jax.tree.map(lambda x: jnp.asarray(x[eval_idx]), eval_context),
                                            train=False, key=None))
             return {k: np.asarray(v) for k, v in lg.items()}, losses
 
         t0 = time.perf_counter()
         n_val = len(val["candidates"])
+        if lab.get("gt_agents") and not lab.get("cross_fit"):
+            raise ValueError("lab.gt_agents replaces the val scenes' detections; the train cache has none to "
+                             "replace: use it with lab.cross_fit")
+        eval_context = logged_agents(val["context"], data) if lab.get("gt_agents") else val["context"]
         if lab.get("cross_fit"):  # rankers trained on the other folds' val rows, each scored on its own fold
             if skip:
                 raise ValueError("lab.cross_fit trains on val rows, which have no vocabulary: drop lab.vocab_skip")
             folds = int(lab["cross_fit"])
             fold_of = log_folds(data, n_val, folds)
             vrows = validation_rows(val, data, cfg)
+            if lab.get("gt_agents"):  # the scenes' logged agent boxes in place of the detections
+                vrows = dict(vrows, context=logged_agents(vrows["context"], data))
             if lab.get("imitation_pdms"):
                 vrows["imitation"] = pdms_imitation(vrows["targets"], lab["imitation_pdms"])
             logits, losses = {}, []
