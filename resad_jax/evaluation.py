@@ -326,10 +326,10 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         # A scene whose planning failed (non-finite selection) is left out here; it is reported as failed.
         ok = np.all(np.isfinite(sel[:, :k_infer]), axis=1)
         summary["within_scene"] = tables.within_scene_ranking(sel[ok, :k_infer], cand[ok, :k_infer])
-        if version == "v1" and all(m in res["cand_all"] for m in ("nc", "dac", "ep", "ttc", "c")):
+        if version == "v1" and all(m in res["cand_all"] for m in tables.V1_METRICS):
             # the regret (best candidate - pick) split over the sub-metrics that lose it
             summary["within_scene"]["regret_by_metric"] = tables.regret_by_metric(
-                sel[ok, :k_infer], {m: res["cand_all"][m][ok, :k_infer] for m in ("nc", "dac", "ep", "ttc", "c")})
+                sel[ok, :k_infer], {m: res["cand_all"][m][ok, :k_infer] for m in tables.V1_METRICS})
         if res["ranker_logits"]:  # each head's logit alone as the selection: its Spearman with the PDMS
             summary["within_scene"]["heads"] = {
                 m: tables.within_scene_ranking(lg[ok, :k_infer], cand[ok, :k_infer])["spearman"]

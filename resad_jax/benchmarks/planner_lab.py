@@ -37,7 +37,7 @@ from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.metrics import pdms_v1
 from resad_jax.training.losses import imitation_targets, pdms_imitation_targets
-from resad_jax.pdm.tables import auc, regret_by_metric, within_scene_ranking
+from resad_jax.pdm.tables import V1_METRICS, auc, regret_by_metric, within_scene_ranking
 from resad_jax.training.state import abstract_train_state, inference_variables
 
 BATCH_KEYS = ("camera", "lidar_bev", "ego_status", "trajectory", "agent_states", "agent_labels", "bev_semantic")
@@ -454,9 +454,8 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                "oracle": float(np.mean(score.max(1))),
                "auc": {m: round(auc(logits[m], np.asarray(val["targets"][m]) >= 0.5), 3) for m in names},
                "within_scene": within_scene_ranking(sel, score),
-               "regret_by_metric": {m: round(v, 4) if m != "scenes" else v for m, v in regret_by_metric(
-                   sel, {m: np.asarray(val["targets"][m]) for m in ("nc", "dac", "ep", "ttc", "c")}).items()}
-               if all(m in val["targets"] for m in ("nc", "dac", "ep", "ttc", "c")) else None,
+               "regret_by_metric": {m: round(v, 4) for m, v in regret_by_metric(sel, val["targets"]).items()}
+               if all(m in val["targets"] for m in V1_METRICS) else None,
                "within_scene_heads": {m: round(within_scene_ranking(logits[m], score)["spearman"], 3)
                                       for m in list(names) + ["imi"]},
                "weight_search": weight_search(r)[:3]}

@@ -16,6 +16,9 @@ EGO_LENGTH = EGO_FRONT_LENGTH + EGO_REAR_LENGTH  # [m] 5.176
 EGO_WHEEL_BASE = 3.089  # [m]
 EGO_REAR_AXLE_TO_CENTER = 1.461  # [m] rear axle -> box centre, along the heading
 
+# --- PDMS v1 = NC * DAC * (5 EP + 5 TTC + 2 C) / 12: the weights of its averaged sub-metrics ---------
+WEIGHT_EP, WEIGHT_TTC, WEIGHT_C = 5.0, 5.0, 2.0
+
 # --- Time -------------------------------------------------------------------------------------------
 DT = 0.1  # [s] 10 Hz: simulation, observation and comfort-metric step
 NUM_POSES = 40  # NAVSIM proposal_sampling.num_poses: 40 x 0.1 s (41 states incl. t = 0)

@@ -40,6 +40,9 @@ from resad_jax.pdm.constants import (
     HEADING,
     VX,
     VY,
+    WEIGHT_C,
+    WEIGHT_EP,
+    WEIGHT_TTC,
 )
 STOPPED_SPEED_COLLISION = 5e-2  # nuPlan get_collision_type
 STOPPED_SPEED_TTC = 5e-3  # PDMScorerConfig.stopped_speed_threshold
@@ -49,7 +52,6 @@ AHEAD_ANGLE = np.deg2rad(30.0)
 BEHIND_ANGLE = np.deg2rad(150.0)
 DDC_HORIZON = 10
 DDC_COMPLIANCE, DDC_VIOLATION = 2.0, 6.0
-WEIGHT_EP, WEIGHT_TTC, WEIGHT_C = 5.0, 5.0, 2.0
 # comfort bounds (pdm_comfort_metrics.py)
 MAX_LON_ACCEL, MIN_LON_ACCEL = 2.40, -4.05
 MAX_ABS_LAT_ACCEL = 4.89

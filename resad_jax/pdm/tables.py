@@ -30,6 +30,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from resad_jax.pdm.constants import WEIGHT_C, WEIGHT_EP, WEIGHT_TTC
+
 METRICS = {
     "v1": ("nc", "dac", "ddc", "ep", "ttc", "c"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),
@@ -259,7 +261,8 @@ def _average_ranks(x: np.ndarray) -> np.ndarray:
 
 
 V1_MULTIPLIERS = ("nc", "dac")
-V1_WEIGHTS = {"ep": 5.0, "ttc": 5.0, "c": 2.0}  # PDMS v1 = NC * DAC * (5 EP + 5 TTC + 2 C) / 12
+V1_WEIGHTS = {"ep": WEIGHT_EP, "ttc": WEIGHT_TTC, "c": WEIGHT_C}  # PDMS v1 = NC * DAC * (5 EP + 5 TTC + 2 C) / 12
+V1_METRICS = V1_MULTIPLIERS + tuple(V1_WEIGHTS)  # the sub-scores regret_by_metric splits over
 
 
 def regret_by_metric(selection, subscores: Mapping) -> dict:
@@ -272,7 +275,7 @@ def regret_by_metric(selection, subscores: Mapping) -> dict:
         m   = NC_p DAC_p w_m (m_b - m_p) / 12   for m in ep, ttc, c,
     so the terms sum to the regret (a term is negative where the pick is better on that metric). Returns
     the mean of each over the scenes with finite sub-scores, "regret" (their sum) and "scenes"."""
-    names = V1_MULTIPLIERS + tuple(V1_WEIGHTS)
+    names = V1_METRICS
     missing = [m for m in names if m not in subscores]
     if missing:
         raise TableError(f"regret_by_metric: no sub-scores {missing} (have {sorted(subscores)}); it splits the "
