@@ -109,3 +109,36 @@ def test_logged_agents_replace_the_detections():
     assert out["scene_tokens"] is ctx["scene_tokens"] and ctx["agent_logits"].sum() == 0  # input untouched
     with pytest.raises(ValueError, match="against the context"):
         planner_lab.logged_agents(dict(ctx, agent_states=np.zeros((2, 4, 5))), data)
+
+
+def test_scene_agents_per_waypoint():
+    """`lab.gt_agents=now|cv|future`: the ScoringScenes' objects per waypoint (0.5 s = 5 log steps):
+    "future" the logged boxes at steps 5, 10, ..., "now" the t = 0 boxes repeated, "cv" the t = 0 boxes
+    moved by the t = 0 velocity times the waypoint's time; logits +-8 by validity at that time."""
+    import types
+
+    import numpy as np
+    import pytest
+
+    s, t, a = 2, 51, 3
+    rng = np.random.default_rng(0)
+    boxes = rng.normal(size=(s, t, a, 5)).astype(np.float32)
+    valid = rng.random((s, t, a)) > 0.3
+    vel = rng.normal(size=(s, t, a, 2)).astype(np.float32)
+    data = {"val": {"scoring": types.SimpleNamespace(agent_boxes=boxes, agent_valid=valid, agent_velocity=vel)}}
+    ctx = {"agent_states": np.zeros((s, 30, 5), np.float32), "agent_logits": np.zeros((s, 30), np.float32)}
+    fut = planner_lab.scene_agents(ctx, data, "future", 8, 0.5)
+    assert fut["agent_states"].shape == (s, 8, a, 5) and fut["agent_logits"].shape == (s, 8, a)
+    np.testing.assert_array_equal(fut["agent_states"][:, 2], boxes[:, 15])
+    np.testing.assert_array_equal(fut["agent_logits"][:, 7], np.where(valid[:, 40], 8.0, -8.0))
+    now = planner_lab.scene_agents(ctx, data, "now", 8, 0.5)
+    np.testing.assert_array_equal(now["agent_states"][:, 5], boxes[:, 0])
+    np.testing.assert_array_equal(now["agent_logits"][:, 3], np.where(valid[:, 0], 8.0, -8.0))
+    cv = planner_lab.scene_agents(ctx, data, "cv", 8, 0.5)
+    np.testing.assert_allclose(cv["agent_states"][1, 3, 2, :2], boxes[1, 0, 2, :2] + 2.0 * vel[1, 0, 2], rtol=1e-6)
+    np.testing.assert_array_equal(cv["agent_states"][..., 2:], now["agent_states"][..., 2:])
+    assert boxes[1, 0, 2, 0] == data["val"]["scoring"].agent_boxes[1, 0, 2, 0]  # input untouched
+    with pytest.raises(ValueError, match="expected one of"):
+        planner_lab.scene_agents(ctx, data, "past", 8, 0.5)
+    with pytest.raises(ValueError, match="log steps"):
+        planner_lab.scene_agents(ctx, data, "future", 12, 0.5)

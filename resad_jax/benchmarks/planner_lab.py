@@ -317,6 +317,42 @@ def logged_agents(context: dict, data: dict) -> dict:
     return dict(context, agent_states=states, agent_logits=np.where(labels, 8.0, -8.0).astype(np.float32))
 
 
+GT_AGENT_MODES = ("targets", "now", "cv", "future")
+
+
+def scene_agents(context: dict, data: dict, mode: str, num_poses: int, interval_s: float) -> dict:
+    """The context with the val scenes' logged agents of the ScoringScenes (every object the PDM score
+    collides with, `agent_valid` at t = 0, [S, A_s]) in place of the detections, per waypoint
+    ([S, T, A_s, 5], `agent_distance_features`' per-waypoint form): "now" the boxes at t = 0 at every
+    waypoint, "cv" those boxes moved by their logged t = 0 velocity to each waypoint's time (a
+    constant-velocity forecast from perfect state), "future" the logged boxes at each waypoint's time
+    (perfect forecast; agents not valid then count as absent). agent_logits +-8 as in `logged_agents`."""
+    sc = data["val"]["scoring"]
+    boxes, valid = np.asarray(sc.agent_boxes, np.float32), np.asarray(sc.agent_valid, bool)  # [S, 51, A, 5]
+    if "agent_states" not in context:
+        raise ValueError("lab.gt_agents: the ranker context has no agent_states (ranker.context='perception' "
+                         "reads them)")
+    if len(boxes) != len(context["agent_states"]):
+        raise ValueError(f"lab.gt_agents: {len(boxes)} scoring scenes against {len(context['agent_states'])} "
+                         "cached val scenes")
+    steps = np.round(np.arange(1, num_poses + 1) * interval_s / 0.1).astype(int)  # 10 Hz log steps
+    if steps[-1] >= boxes.shape[1]:
+        raise ValueError(f"lab.gt_agents: waypoint at {steps[-1]} log steps, the scoring scenes hold {boxes.shape[1]}")
+    if mode == "future":
+        states, present = boxes[:, steps], valid[:, steps]
+    elif mode in ("now", "cv"):
+        states = np.repeat(boxes[:, :1], num_poses, axis=1)
+        present = np.repeat(valid[:, :1], num_poses, axis=1)
+        if mode == "cv":
+            t = (steps * 0.1).astype(np.float32)[None, :, None, None]
+            vel = np.asarray(sc.agent_velocity, np.float32)[:, :1]  # [S, 1, A, 2] ego frame
+            states = states.copy()
+            states[..., :2] += vel * t
+    else:
+        raise ValueError(f"lab.gt_agents={mode!r}: expected one of {GT_AGENT_MODES}")
+    return dict(context, agent_states=states, agent_logits=np.where(present, 8.0, -8.0).astype(np.float32))
+
+
 def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0,
                  dump: str | Path | None = None):
     """Fresh rankers trained on a workdir's ranker cache (`training.ranker_source="cached"`), one per
@@ -362,7 +398,9 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         # i.e. a ranker whose training scenes are drawn like the ones it ranks (a diagnostic: how much of
         # the pick's gap comes from training on the body's own train scenes). With it, "lab.gt_agents=1"
         # gives the ranker the scenes' logged agent boxes at t = 0 instead of the detections
-        # (`logged_agents`; a diagnostic: what perfect detection at t = 0 would buy).
+        # (`logged_agents`; a diagnostic: what perfect detection at t = 0 would buy); "lab.gt_agents=now" /
+        # "=cv" / "=future" the ScoringScenes' objects per waypoint (`scene_agents`: at t = 0, moved at their
+        # logged t = 0 velocity, or logged at each waypoint's time; what a motion forecast would buy).
         lab = {o.split("=", 1)[0][4:]: o.split("=", 1)[1] for o in overrides if o.startswith("lab.")}
         unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms", "vocab_skip",
                               "cross_fit", "gt_agents"}
@@ -371,7 +409,18 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                              "lab.seed, lab.body_only, lab.imitation_pdms, lab.vocab_skip, lab.cross_fit, "
                              "lab.gt_agents)")
         skip = [m for m in lab.pop("vocab_skip", "").split("+") if m]
+        gt_mode = lab.pop("gt_agents", None)
+        gt_mode = {"1": "targets", "0": None}.get(gt_mode, gt_mode)
+        if gt_mode is not None and gt_mode not in GT_AGENT_MODES:
+            raise ValueError(f"--variant: lab.gt_agents={gt_mode!r}: expected 1 (= targets) or one of {GT_AGENT_MODES}")
         lab = {k: float(v) for k, v in lab.items()}
+        if gt_mode is not None:
+            lab["gt_agents"] = 1.0
+
+        def gt_context(context):
+            if gt_mode == "targets":
+                return logged_agents(context, data)
+            return scene_agents(context, data, gt_mode, cfg.model.num_poses, cfg.residual.interval_s)
         vseed = int(lab.get("seed", seed))
         n_steps = int(lab.get("steps", steps))
         cfg = config_lib.apply_overrides(config, [o for o in overrides if not o.startswith("lab.")])
@@ -425,7 +474,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         if lab.get("gt_agents") and not lab.get("cross_fit"):
             raise ValueError("lab.gt_agents replaces the val scenes' detections; the train cache has none to "
                              "replace: use it with lab.cross_fit")
-        eval_context = logged_agents(val["context"], data) if lab.get("gt_agents") else val["context"]
+        eval_context = gt_context(val["context"]) if lab.get("gt_agents") else val["context"]
         if lab.get("cross_fit"):  # rankers trained on the other folds' val rows, each scored on its own fold
             if skip:
                 raise ValueError("lab.cross_fit trains on val rows, which have no vocabulary: drop lab.vocab_skip")
@@ -433,7 +482,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
             fold_of = log_folds(data, n_val, folds)
             vrows = validation_rows(val, data, cfg)
             if lab.get("gt_agents"):  # the scenes' logged agent boxes in place of the detections
-                vrows = dict(vrows, context=logged_agents(vrows["context"], data))
+                vrows = dict(vrows, context=gt_context(vrows["context"]))
             if lab.get("imitation_pdms"):
                 vrows["imitation"] = pdms_imitation(vrows["targets"], lab["imitation_pdms"])
             logits, losses = {}, []

@@ -247,15 +247,26 @@ def pool_tokens(bev_feature: jax.Array, side: int) -> jax.Array:
 def agent_distance_features(points: jax.Array, agent_states: jax.Array, agent_logits: jax.Array) -> jax.Array:
     """Per waypoint [B, K, T, 2] (metres): features of the nearest predicted agent [B, K, T, 4].
 
-    agent_states [B, A, 5] (x, y, heading, length, width; the encoder's agent head), agent_logits [B, A].
-    Each agent's distance is its centre distance minus half its diagonal, plus 50 m times (1 - p) so that
-    unlikely detections count as far away; returned: log1p(clipped distance) of the nearest one, its
-    probability, and the ego-frame offset to it / 10 m. The agents are the current-frame detections
-    (no forecast), so this sees obstacles ahead, not where moving agents will be.
+    agent_states [B, A, 5] (x, y, heading, length, width; the encoder's agent head) with agent_logits
+    [B, A]: the same agents at every waypoint; or [B, T, A, 5] with logits [B, T, A]: each waypoint
+    against the agents at that waypoint's time (a forecast, or the logged future in the lab's
+    diagnostics). Each agent's distance is its centre distance minus half its diagonal, plus 50 m times
+    (1 - p) so that unlikely detections count as far away; returned: log1p(clipped distance) of the
+    nearest one, its probability, and the ego-frame offset to it / 10 m. The encoder's agents are the
+    current-frame detections (no forecast), so with them this sees obstacles ahead, not where moving
+    agents will be.
     """
-    p = jax.nn.sigmoid(agent_logits.astype(jnp.float32))[:, None, None, :]  # [B, 1, 1, A]
-    a_xy = agent_states[..., :2].astype(jnp.float32)[:, None, None, :, :]  # [B, 1, 1, A, 2]
-    half_diag = 0.5 * jnp.hypot(agent_states[..., 3], agent_states[..., 4]).astype(jnp.float32)[:, None, None, :]
+    if agent_states.ndim == 3:  # static agents: one set for every waypoint
+        agent_states, agent_logits = agent_states[:, None], agent_logits[:, None]
+    if agent_states.ndim != 4 or agent_logits.shape != agent_states.shape[:3]:
+        raise ValueError(f"agent_distance_features: agent_states {agent_states.shape} / agent_logits "
+                         f"{agent_logits.shape}: expected [B, A, 5] / [B, A] or [B, T, A, 5] / [B, T, A]")
+    if agent_states.shape[1] not in (1, points.shape[-2]):
+        raise ValueError(f"agent_distance_features: agents at {agent_states.shape[1]} times for "
+                         f"{points.shape[-2]} waypoints")
+    p = jax.nn.sigmoid(agent_logits.astype(jnp.float32))[:, None]  # [B, 1, T|1, A]
+    a_xy = agent_states[..., :2].astype(jnp.float32)[:, None]  # [B, 1, T|1, A, 2]
+    half_diag = 0.5 * jnp.hypot(agent_states[..., 3], agent_states[..., 4]).astype(jnp.float32)[:, None]
     off = a_xy - points.astype(jnp.float32)[..., None, :]  # [B, K, T, A, 2]
     dist = jnp.linalg.norm(off, axis=-1) - half_diag + 50.0 * (1.0 - p)
     i = jnp.argmin(dist, axis=-1)
