@@ -32,11 +32,21 @@ from pathlib import Path
 
 import numpy as np
 
+from resad_jax import checkpoint as ckpt_lib
+from resad_jax import config as config_lib
+from resad_jax import training
+from resad_jax.benchmarks.planner_lab import MemorySource, load_data
+from resad_jax.model.factory import default_model
+from resad_jax.model.ranker import ranker_metrics, selection_score
+from resad_jax.pdm import score as pdm_score
 from resad_jax.pdm.constants import ALL_TYPES
+from resad_jax.pdm.tables import V1_METRICS, auc
+from resad_jax.training.state import abstract_train_state, inference_variables
 
 FLOOR = 1e-3
 WORLDS = ("detections", "logged_t0", "logged_cv")
 CHECK_METRICS = ("nc", "ttc")
+VEHICLE = ALL_TYPES.index("vehicle")  # the type a frozen world's boxes get
 
 
 def with_agents(scene, boxes, valid, velocity=None, step_s: float = 0.1):
@@ -59,9 +69,8 @@ def with_agents(scene, boxes, valid, velocity=None, step_s: float = 0.1):
     vel = np.zeros((s, a, 2), np.float32) if velocity is None else np.asarray(velocity, np.float32)
     moved = np.repeat(boxes[:, None], t, 1)
     moved[..., :2] += vel[:, None] * (np.arange(t, dtype=np.float32) * step_s)[None, :, None, None]
-    kinds = dict(agent_type=np.zeros((s, a), np.int32), agent_is_agent=np.ones((s, a), bool)) if velocity is None \
+    kinds = dict(agent_type=np.full((s, a), VEHICLE, np.int32), agent_is_agent=np.ones((s, a), bool)) if velocity is None \
         else dict(agent_type=np.asarray(scene.agent_type), agent_is_agent=np.asarray(scene.agent_is_agent))
-    assert ALL_TYPES[0] == "vehicle"
     return dataclasses.replace(
         scene, agent_boxes=moved, agent_velocity=np.repeat(vel[:, None], t, 1), agent_valid=np.repeat(valid[:, None], t, 1),
         agent_first_velocity=vel, agent_first_heading=boxes[..., 2].copy(), agent_exists=valid,
@@ -71,8 +80,6 @@ def with_agents(scene, boxes, valid, velocity=None, step_s: float = 0.1):
 def exact_selection(logits: dict, targets: dict, config, exact) -> np.ndarray:
     """`ranker.selection_score` with the heads in `exact` scored by their true sub-scores: head m's
     ``w_m log sigmoid(s_m)`` becomes ``w_m log max(target_m, FLOOR)``."""
-    from resad_jax.model.ranker import ranker_metrics, selection_score
-
     sel = np.asarray(selection_score(logits, config), np.float64)
     for m in exact:
         if m not in ranker_metrics(config):
@@ -85,8 +92,6 @@ def exact_selection(logits: dict, targets: dict, config, exact) -> np.ndarray:
 
 def within_scene_auc(values, target) -> tuple[float, int]:
     """Mean AUC of `values` [S, K] for target [S, K] bool over the scenes where it varies, and their count."""
-    from resad_jax.pdm.tables import auc
-
     aucs = [auc(v, t) for v, t in zip(np.asarray(values), np.asarray(target, bool)) if 0 < t.sum() < len(t)]
     return (float(np.mean(aucs)) if aucs else float("nan")), len(aucs)
 
@@ -97,14 +102,6 @@ def ceiling(workdir, data, weight: float = 1.0, batch: int = 40) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    from resad_jax import checkpoint as ckpt_lib
-    from resad_jax import config as config_lib
-    from resad_jax import training
-    from resad_jax.benchmarks.planner_lab import MemorySource
-    from resad_jax.model.factory import default_model
-    from resad_jax.pdm import score as pdm_score
-    from resad_jax.pdm.tables import V1_METRICS
-    from resad_jax.training.state import abstract_train_state, inference_variables
 
     workdir = Path(workdir)
     config = config_lib.from_json((workdir / "config.json").read_text())
@@ -183,8 +180,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.out and Path(a.out).exists():
         raise SystemExit(f"{a.out} exists; choose another --out")
-    from resad_jax.benchmarks.planner_lab import load_data
-
     data = load_data(a.data)
     if "val" not in data or "scoring" not in data["val"]:
         raise SystemExit(f"{a.data}: no val split with scoring scenes (planner_lab build --splits val)")
