@@ -10,7 +10,11 @@ per variant of the selection:
 
 * ``exact_<m>``: the selection with head m's term ``w_m log sigmoid(s_m)`` replaced by
   ``w_m log max(target_m, 1e-3)`` (the candidate's true sub-score): what a perfect head m would buy, and
-  ``exact_nc+ttc`` / ``exact_all`` for several at once;
+  ``exact_nc+ttc`` / ``exact_nc+dac+ep`` ... / ``exact_all`` for several at once (cumulative in the
+  order of `pdm.tables.regret_by_metric`, multipliers first). A candidate that fails NC or DAC has EP 0
+  (NAVSIM multiplies the raw progress by them) and fails TTC (a collision is a zero time to collision),
+  so exact EP or TTC also reveal the collisions; ``exact_<m>_where_nc_dac_pass`` makes the head exact
+  only on the candidates that pass NC and DAC (the others keep the ranker's selection);
 * ``check_<world>``: the selection plus ``weight * (log NC' + log TTC')`` (floors 1e-3), NC' / TTC' the
   PDM scorer's no-collision and time-to-collision of the candidate in the val scene with its agents
   replaced by a world model (`with_agents`): ``detections`` (the body's agent head, p > 0.5, frozen at
@@ -143,7 +147,18 @@ def ceiling(workdir, data, weight: float = 1.0, batch: int = 40) -> list[dict]:
     for m in metrics:
         rows.append(row(f"exact_{m}", exact_selection(logits, targets, config, (m,))))
     rows.append(row("exact_nc+ttc", exact_selection(logits, targets, config, CHECK_METRICS)))
+    # EP is 0 and TTC fails wherever NC or DAC fail (NAVSIM multiplies the raw progress by them; a
+    # collision is a zero time to collision), so an exact EP or TTC head also knows the collisions: the
+    # cumulative rows in the regret split's order (multipliers first) and the heads made exact only on
+    # the candidates that pass NC and DAC separate what each adds
+    for i in range(2, len(metrics)):
+        rows.append(row("exact_" + "+".join(metrics[:i + 1]), exact_selection(logits, targets, config, metrics[:i + 1])))
     rows.append(row("exact_all", exact_selection(logits, targets, config, metrics)))
+    passing = (targets["nc"] * targets["dac"]) > 0
+    for m in ("ep", "ttc"):
+        if m in metrics:
+            rows.append(row(f"exact_{m}_where_nc_dac_pass",
+                            np.where(passing, exact_selection(logits, targets, config, (m,)), base)))
     head = {m: within_scene_auc(logits[m], targets[m] >= 0.5) for m in CHECK_METRICS}
     sc = data["val"]["scoring"]
     p_det = 1.0 / (1.0 + np.exp(-np.asarray(val["context"]["agent_logits"], np.float64)))
