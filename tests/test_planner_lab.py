@@ -142,3 +142,21 @@ def test_scene_agents_per_waypoint():
         planner_lab.scene_agents(ctx, data, "past", 8, 0.5)
     with pytest.raises(ValueError, match="log steps"):
         planner_lab.scene_agents(ctx, data, "future", 12, 0.5)
+
+
+def test_conditional_weights_keep_the_candidates_that_pass_nc_and_dac():
+    """`lab.conditional=ep+ttc`: weight 1 where NC * DAC > 0 (NC 0.5 counts as passing), 0 elsewhere, for
+    each named metric; merged with the vocabulary weights by product; a missing target is refused."""
+    import numpy as np
+    import pytest
+
+    t = {"nc": np.array([[1.0, 0.0, 0.5, 1.0]]), "dac": np.array([[1.0, 1.0, 1.0, 0.0]]),
+         "ep": np.ones((1, 4)), "ttc": np.ones((1, 4))}
+    w = planner_lab.conditional_weights(t, ["ep", "ttc"])
+    assert sorted(w) == ["ep", "ttc"]
+    np.testing.assert_array_equal(w["ep"], [[1.0, 0.0, 1.0, 0.0]])
+    merged = planner_lab._merge_weights(planner_lab.vocabulary_weights(t, ["ep"], 2), w)
+    np.testing.assert_array_equal(merged["ep"], [[1.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(merged["ttc"], w["ttc"])
+    with pytest.raises(ValueError, match="no cached target 'c'"):
+        planner_lab.conditional_weights(t, ["c"])

@@ -270,6 +270,27 @@ def vocabulary_weights(targets: dict, metrics, k: int) -> dict:
     return out
 
 
+def conditional_weights(targets: dict, metrics) -> dict:
+    """Per-candidate BCE weights that train the heads in `metrics` only on the candidates that pass NC and
+    DAC (weight 1 where nc * dac > 0, else 0): a candidate failing either has EP 0 and fails TTC in
+    NAVSIM's scoring, so without this the EP and TTC heads learn the collisions again instead of the
+    progress or the near misses of the candidates that do not collide, which is what their terms add
+    to the multipliers' in the selection."""
+    for m in ("nc", "dac", *metrics):
+        if m not in targets:
+            raise ValueError(f"lab.conditional: no cached target {m!r} (have {sorted(targets)})")
+    passing = (np.asarray(targets["nc"], np.float32) * np.asarray(targets["dac"], np.float32) > 0).astype(np.float32)
+    return {m: passing for m in metrics}
+
+
+def _merge_weights(a: dict | None, b: dict) -> dict:
+    """Per-metric candidate weights `a` and `b` multiplied where both name a metric."""
+    out = dict(a or {})
+    for m, w in b.items():
+        out[m] = out[m] * w if m in out else w
+    return out
+
+
 def log_folds(data: dict, n: int, folds: int) -> np.ndarray:
     """Fold [n] of each val scene of a `build` pickle: its log's position among the split's sorted log
     names, modulo `folds` (a log's scenes stay in one fold)."""
@@ -401,14 +422,17 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         # (`logged_agents`; a diagnostic: what perfect detection at t = 0 would buy); "lab.gt_agents=now" /
         # "=cv" / "=future" the ScoringScenes' objects per waypoint (`scene_agents`: at t = 0, moved at their
         # logged t = 0 velocity, or logged at each waypoint's time; what a motion forecast would buy).
+        # "lab.conditional=ep+ttc" trains those heads only on the candidates that pass NC and DAC
+        # (`conditional_weights`).
         lab = {o.split("=", 1)[0][4:]: o.split("=", 1)[1] for o in overrides if o.startswith("lab.")}
         unknown = set(lab) - {"warmup", "clip", "steps", "seed", "body_only", "imitation_pdms", "vocab_skip",
-                              "cross_fit", "gt_agents"}
+                              "cross_fit", "gt_agents", "conditional"}
         if unknown:
             raise ValueError(f"--variant: unknown lab settings {sorted(unknown)} (lab.warmup, lab.clip, lab.steps, "
                              "lab.seed, lab.body_only, lab.imitation_pdms, lab.vocab_skip, lab.cross_fit, "
-                             "lab.gt_agents)")
+                             "lab.gt_agents, lab.conditional)")
         skip = [m for m in lab.pop("vocab_skip", "").split("+") if m]
+        conditional = [m for m in lab.pop("conditional", "").split("+") if m]
         gt_mode = lab.pop("gt_agents", None)
         gt_mode = {"1": "targets", "0": None}.get(gt_mode, gt_mode)
         if gt_mode is not None and gt_mode not in GT_AGENT_MODES:
@@ -431,6 +455,9 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         if skip:  # those metrics' BCE leaves out the vocabulary candidates (after the body's K)
             rows_cache = dict(rows_cache, target_weights=vocabulary_weights(rows_cache["targets"], skip,
                                                                             config.training.num_modes))
+        if conditional:  # those metrics' BCE only on the candidates that pass NC and DAC
+            rows_cache = dict(rows_cache, target_weights=_merge_weights(
+                rows_cache.get("target_weights"), conditional_weights(rows_cache["targets"], conditional)))
         args = lambda c, x: (x, c["scene_tokens"], c["ego_status"], c.get("agent_tokens"), c.get("bev_feature"),  # noqa: E731
                              c.get("agent_states"), c.get("agent_logits"), c.get("bev_semantic_logits"),
                              c.get("lidar_occupancy"))
@@ -485,6 +512,8 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
                 vrows = dict(vrows, context=gt_context(vrows["context"]))
             if lab.get("imitation_pdms"):
                 vrows["imitation"] = pdms_imitation(vrows["targets"], lab["imitation_pdms"])
+            if conditional:
+                vrows["target_weights"] = conditional_weights(vrows["targets"], conditional)
             logits, losses = {}, []
             for f in range(folds):
                 train_idx, eval_idx = np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)
