@@ -36,24 +36,21 @@ from pathlib import Path
 
 import numpy as np
 
-from resad_jax import checkpoint as ckpt_lib
-from resad_jax import config as config_lib
 from resad_jax import training
-from resad_jax.benchmarks.planner_lab import MemorySource, load_data
+from resad_jax.benchmarks.planner_lab import MemorySource, load_data, restore_workdir
 from resad_jax.model.factory import default_model
 from resad_jax.model.ranker import ranker_metrics, selection_score
 from resad_jax.pdm import score as pdm_score
-from resad_jax.pdm.constants import ALL_TYPES
+from resad_jax.pdm.constants import ALL_TYPES, DT
 from resad_jax.pdm.tables import V1_METRICS, auc
-from resad_jax.training.state import abstract_train_state, inference_variables
+from resad_jax.training.state import inference_variables
 
 FLOOR = 1e-3
-WORLDS = ("detections", "logged_t0", "logged_cv")
 CHECK_METRICS = ("nc", "ttc")
 VEHICLE = ALL_TYPES.index("vehicle")  # the type a frozen world's boxes get
 
 
-def with_agents(scene, boxes, valid, velocity=None, step_s: float = 0.1):
+def with_agents(scene, boxes, valid, velocity=None, step_s: float = DT):
     """A stacked ScoringScene [S, ...] whose agents are `boxes` [S, A', 5] (ego frame at t = 0) with
     `valid` [S, A'] at every log step, frozen (`velocity` None: zero velocity, vehicles) or moved at
     `velocity` [S, A', 2] m/s (then the scene's own agent types, which requires A' = the scene's A).
@@ -106,31 +103,21 @@ def ceiling(workdir, data, weight: float = 1.0, batch: int = 40) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-
     workdir = Path(workdir)
-    config = config_lib.from_json((workdir / "config.json").read_text())
+    config, state, meta = restore_workdir(workdir)
     if not config.ranker.enabled:
         raise ValueError(f"{workdir}: ranker.enabled is false; the ceiling varies the ranker's selection")
     if config.ranker.context != "perception":
         raise ValueError(f"{workdir}: ranker.context={config.ranker.context!r}: the detections world needs "
                          "the perception context's agent_states")
     model = default_model(config)
-    mgr = ckpt_lib.CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
-    state, _, meta = mgr.restore(abstract_train_state(config, model))
-    mgr.close()
     variables = inference_variables(state)
     t0 = time.perf_counter()
     val = training.build_validation_cache(config, variables, state.prnorm, MemorySource(config, data), model)
     n = len(val["candidates"])
     print(f"[ceiling] {n} val scenes drawn in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    logits = {}
-    for i in range(0, n, batch):
-        lg = jax.device_get(model.rank(variables, jnp.asarray(val["candidates"][i:i + batch]),
-                                       jax.tree.map(lambda x: jnp.asarray(x[i:i + batch]), val["context"]),
-                                       train=False, key=None))
-        for k, v in lg.items():
-            logits.setdefault(k, []).append(np.asarray(v))
-    logits = {k: np.concatenate(v) for k, v in logits.items()}
+    logits = {k: np.asarray(v) for k, v in jax.device_get(model.rank(  # all scenes at once, as validate_from_cache
+        variables, jnp.asarray(val["candidates"]), jax.tree.map(jnp.asarray, val["context"]), train=False, key=None)).items()}
     score = np.asarray(val["score"], np.float64)
     targets = {m: np.asarray(v, np.float64) for m, v in val["targets"].items()}
     rows_idx = np.arange(n)

@@ -35,6 +35,7 @@ from resad_jax.data.source import NavsimSource
 from resad_jax.model.ranker import Ranker, selection_score
 from resad_jax.model.factory import default_model
 from resad_jax.pdm import score as pdm_score
+from resad_jax.pdm.constants import DT
 from resad_jax.pdm.metrics import pdms_v1
 from resad_jax.training.losses import imitation_targets, pdms_imitation_targets
 from resad_jax.pdm.tables import V1_METRICS, auc, regret_by_metric, within_scene_ranking
@@ -356,7 +357,7 @@ def scene_agents(context: dict, data: dict, mode: str, num_poses: int, interval_
     if len(boxes) != len(context["agent_states"]):
         raise ValueError(f"lab.gt_agents: {len(boxes)} scoring scenes against {len(context['agent_states'])} "
                          "cached val scenes")
-    steps = np.round(np.arange(1, num_poses + 1) * interval_s / 0.1).astype(int)  # 10 Hz log steps
+    steps = np.round(np.arange(1, num_poses + 1) * interval_s / DT).astype(int)  # 10 Hz log steps
     if steps[-1] >= boxes.shape[1]:
         raise ValueError(f"lab.gt_agents: waypoint at {steps[-1]} log steps, the scoring scenes hold {boxes.shape[1]}")
     if mode == "future":
@@ -365,13 +366,25 @@ def scene_agents(context: dict, data: dict, mode: str, num_poses: int, interval_
         states = np.repeat(boxes[:, :1], num_poses, axis=1)
         present = np.repeat(valid[:, :1], num_poses, axis=1)
         if mode == "cv":
-            t = (steps * 0.1).astype(np.float32)[None, :, None, None]
+            t = (steps * DT).astype(np.float32)[None, :, None, None]
             vel = np.asarray(sc.agent_velocity, np.float32)[:, :1]  # [S, 1, A, 2] ego frame
             states = states.copy()
             states[..., :2] += vel * t
     else:
         raise ValueError(f"lab.gt_agents={mode!r}: expected one of {GT_AGENT_MODES}")
     return dict(context, agent_states=states, agent_logits=np.where(present, 8.0, -8.0).astype(np.float32))
+
+
+def restore_workdir(workdir):
+    """(config, train state, meta) of a trained workdir's latest checkpoint, in the workdir's own config."""
+    workdir = Path(workdir)
+    config = config_lib.from_json((workdir / "config.json").read_text())
+    mgr = ckpt_lib.CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
+    try:
+        state, _, meta = mgr.restore(abstract_train_state(config, default_model(config)))
+    finally:
+        mgr.close()
+    return config, state, meta
 
 
 def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float = 1e-3, batch_size: int = 0,
@@ -389,11 +402,7 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
     import optax
 
     workdir = Path(workdir)
-    config = config_lib.from_json((workdir / "config.json").read_text())
-    target = abstract_train_state(config, default_model(config))
-    mgr = ckpt_lib.CheckpointManager(workdir, max(config.training.keep_checkpoints, 1))
-    state, _, meta = mgr.restore(target)
-    mgr.close()
+    config, state, meta = restore_workdir(workdir)
     with np.load(workdir / training.RANKER_CACHE_FILE) as z:
         cache = training.ranker_cache._unflatten_cache({k: z[k] for k in z.files if k != "__key__"})
     src = MemorySource(config, data)
@@ -438,16 +447,14 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
         if gt_mode is not None and gt_mode not in GT_AGENT_MODES:
             raise ValueError(f"--variant: lab.gt_agents={gt_mode!r}: expected 1 (= targets) or one of {GT_AGENT_MODES}")
         lab = {k: float(v) for k, v in lab.items()}
-        if gt_mode is not None:
-            lab["gt_agents"] = 1.0
-
-        def gt_context(context):
-            if gt_mode == "targets":
-                return logged_agents(context, data)
-            return scene_agents(context, data, gt_mode, cfg.model.num_poses, cfg.residual.interval_s)
         vseed = int(lab.get("seed", seed))
         n_steps = int(lab.get("steps", steps))
         cfg = config_lib.apply_overrides(config, [o for o in overrides if not o.startswith("lab.")])
+
+        def gt_context(context):  # the logged agents of lab.gt_agents in place of the detections
+            if gt_mode == "targets":
+                return logged_agents(context, data)
+            return scene_agents(context, data, gt_mode, cfg.model.num_poses, cfg.residual.interval_s)
         model = default_model(cfg)
         rows_cache = body_rows(cache, config.training.num_modes) if lab.get("body_only") else cache
         if lab.get("imitation_pdms"):  # the imitation head's target: softmax(PDMS / T) over each row
@@ -498,17 +505,17 @@ def ranker_sweep(workdir, data, variants, steps: int, seed: int = 0, lr: float =
 
         t0 = time.perf_counter()
         n_val = len(val["candidates"])
-        if lab.get("gt_agents") and not lab.get("cross_fit"):
+        if gt_mode is not None and not lab.get("cross_fit"):
             raise ValueError("lab.gt_agents replaces the val scenes' detections; the train cache has none to "
                              "replace: use it with lab.cross_fit")
-        eval_context = gt_context(val["context"]) if lab.get("gt_agents") else val["context"]
+        eval_context = gt_context(val["context"]) if gt_mode is not None else val["context"]
         if lab.get("cross_fit"):  # rankers trained on the other folds' val rows, each scored on its own fold
             if skip:
                 raise ValueError("lab.cross_fit trains on val rows, which have no vocabulary: drop lab.vocab_skip")
             folds = int(lab["cross_fit"])
             fold_of = log_folds(data, n_val, folds)
             vrows = validation_rows(val, data, cfg)
-            if lab.get("gt_agents"):  # the scenes' logged agent boxes in place of the detections
+            if gt_mode is not None:  # the scenes' logged agent boxes in place of the detections
                 vrows = dict(vrows, context=gt_context(vrows["context"]))
             if lab.get("imitation_pdms"):
                 vrows["imitation"] = pdms_imitation(vrows["targets"], lab["imitation_pdms"])
