@@ -6,6 +6,7 @@ Layout of a training workdir `W`:
     W/best/<step>/          the one train state with the highest validation score (meta.score)
     W/prnorm.json           PRNorm statistics fit on the train split (written by resad_jax/training/prnorm.py)
     W/metrics.jsonl         one JSON object per logged step / validation
+    W/vocabulary.npy        the ranker vocabulary [V, T, 3] (ranker.vocabulary_size > 0; written by the ranker stage)
 
 A train state is saved as a nested dict of arrays (`state`), the data iterator position as JSON
 (`data`) and a JSON `meta` (step, stage, config hash, score). Restoring is strict: the saved tree is
@@ -17,6 +18,7 @@ An export (`export(...)`) is a self-contained inference checkpoint folder:
     E/variables/   orbax tree {"params", "batch_stats", "prnorm"}
     E/config.json  the resolved training config (resad_jax.config.to_json)
     E/export.json  code version, step, config hash, validation score, PRNorm stats (readable)
+    E/vocabulary.npy  the ranker vocabulary [V, T, 3], when the model has one (ranker.vocabulary_size > 0)
 
 `export` refuses to write into an existing folder unless `overwrite=True`. `load_for_inference`
 reads an export or a training workdir back (what evaluation and the benchmarks plan with).
@@ -235,10 +237,13 @@ def code_version() -> str:
 
 
 def export(path: str | Path, config, params, batch_stats, prnorm, *, step: int, score: float | None = None,
-           extra: Mapping | None = None, overwrite: bool = False) -> Path:
+           extra: Mapping | None = None, overwrite: bool = False, vocabulary=None) -> Path:
     """Writes an inference checkpoint folder (see the module docstring). Returns its path.
 
+    vocabulary: the ranker vocabulary [V, T, 3] (`load_vocabulary`), written as E/vocabulary.npy.
     Raises FileExistsError when `path` exists and `overwrite` is False."""
+    if vocabulary is not None:
+        vocabulary = check_vocabulary(vocabulary, config, "vocabulary")
     path = Path(path).absolute()
     if path.exists():
         if not overwrite:
@@ -259,9 +264,55 @@ def export(path: str | Path, config, params, batch_stats, prnorm, *, step: int, 
         "score": None if score is None else float(score),
         "prnorm": {k: np.asarray(v).tolist() for k, v in flatten_paths(jax.device_get(prnorm)).items()},
     }
+    if vocabulary is not None:
+        np.save(path / state_lib.VOCABULARY_FILE, vocabulary)
+        info["vocabulary_size"] = int(len(vocabulary))
     info.update(extra or {})
     (path / "export.json").write_text(json.dumps(info, indent=2))
     return path
+
+
+def check_vocabulary(vocabulary, config, where: str) -> np.ndarray:
+    """`vocabulary` as float32 [V, T, 3], checked against the config (V = ranker.vocabulary_size, T =
+    model.num_poses, finite); a ValueError naming `where` otherwise."""
+    v = np.asarray(vocabulary)
+    want = (int(config.ranker.vocabulary_size), int(config.model.num_poses), 3)
+    if v.shape != want:
+        raise ValueError(f"{where}: ranker vocabulary of shape {v.shape}, expected {want} (ranker.vocabulary_size, "
+                         "model.num_poses, x / y / heading)")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: the ranker vocabulary holds non-finite values")
+    return v.astype(np.float32)
+
+
+def load_vocabulary(path, config) -> np.ndarray | None:
+    """The ranker vocabulary [V, T, 3] of an export or a training workdir (`vocabulary.npy` in it), or
+    None when the config has none (ranker.vocabulary_size = 0). A workdir trained before the file
+    existed has the vocabulary in its ranker cache (the columns after the body's K_train candidates of
+    any row): it is read from there and the file written. FileNotFoundError when neither is there."""
+    if int(config.ranker.vocabulary_size) == 0:
+        return None
+    path = Path(path)
+    f = path / state_lib.VOCABULARY_FILE
+    if f.is_file():
+        return check_vocabulary(np.load(f, allow_pickle=False), config, str(f))
+    cache = path / state_lib.RANKER_CACHE_FILE
+    if is_export(path) or not cache.is_file():
+        raise FileNotFoundError(f"{path}: no {state_lib.VOCABULARY_FILE} (ranker.vocabulary_size="
+                                f"{config.ranker.vocabulary_size}){'' if is_export(path) else ' and no ' + cache.name}: "
+                                "the ranker vocabulary is written by the ranker stage; export again from a workdir "
+                                "trained with this code")
+    k = int(config.training.num_modes)
+    with np.load(cache, allow_pickle=False) as z:
+        cands = z["candidates"]
+    if cands.ndim != 4 or cands.shape[1] <= k or len(cands) == 0:
+        raise ValueError(f"{cache}: candidates {cands.shape} hold no vocabulary after the {k} body candidates")
+    vocab = check_vocabulary(cands[0, k:], config, str(cache))
+    tmp = f.with_name(f.name + ".tmp.npy")
+    np.save(tmp, vocab)
+    tmp.replace(f)
+    print(f"[checkpoint] {path}: ranker vocabulary read from {cache.name}, written to {f.name}", file=sys.stderr)
+    return vocab
 
 
 def is_export(path: str | Path) -> bool:
@@ -371,7 +422,18 @@ def export_from_workdir(workdir, out, *, best: bool | None = None, overwrite: bo
         variables, prnorm = state_lib.inference_variables(state), state.prnorm
         config = apply_pick(config_lib.from_json((workdir / "config.json").read_text()), info, workdir)
     return export(out, config, variables["params"], variables["batch_stats"], prnorm, step=int(info.get("step", 0)),
-                  score=info.get("score"), extra={"source": str(workdir)}, overwrite=overwrite)
+                  score=info.get("score"), extra={"source": str(workdir)}, overwrite=overwrite,
+                  vocabulary=_workdir_vocabulary(workdir, config))
+
+
+def _workdir_vocabulary(workdir, config):
+    """`load_vocabulary` of a workdir for its export; None with a warning when the ranker stage has not
+    written it yet (an export taken before that stage: it cannot rank the vocabulary at inference)."""
+    try:
+        return load_vocabulary(workdir, config)
+    except FileNotFoundError as err:
+        warnings.warn(f"exporting without the ranker vocabulary: {err}", stacklevel=3)
+        return None
 
 
 # --------------------------------------------------------------------------

@@ -332,6 +332,14 @@ class EvaluationConfig:
     batch_size: int = 8
     render: int = 0
     allow_incomplete: bool = False
+    # The pick also ranks the ranker's trajectory vocabulary (`ranker.vocabulary_size` k-means
+    # trajectories of the train split's expert futures, saved with the checkpoint): the plan is the
+    # best-selected of the body's K candidates and those V, as Hydra-MDP / GTRS pick from a scored
+    # vocabulary. A deviation from the paper (its ranker picks among the K candidates alone), off by
+    # default; it needs ranker.enabled, ranker.pick="ranker" and ranker.vocabulary_size > 0.
+    # Validation during training still picks among the body's candidates (TRAINING.md, "The
+    # vocabulary at inference").
+    vocabulary: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

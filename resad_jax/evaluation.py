@@ -17,6 +17,15 @@ k (the ranker scores candidates independently and the imitation log-softmax only
 constant per subset, so the argmax over the first k equals ranking a k-candidate draw). Candidates
 are i.i.d. over modes (IRP and noise), so the first k of K_max are a k-sample draw.
 
+With `evaluation.vocabulary` (off by default; a deviation from the paper) the ranker also scores its
+trajectory vocabulary (`ranker.vocabulary_size` k-means trajectories of the train split's expert
+futures, `resad_jax.checkpoint.load_vocabulary`) in every scene, after the K candidates: the V
+vocabulary trajectories are never keys of the candidates' self-attention (`ranker.candidate_attention`),
+so the body's candidates are scored exactly as without them, and the plan is the best-selected of the
+first k candidates and all V (`pick_columns`). P_m stays the body candidates' mean; the summary's
+"vocabulary" entry has the body-only pick of the same draw, the vocabulary's share of the picks and
+both oracles; the K sweep varies k with the V always there.
+
 Outputs in `--out O`:
   O/scenes.csv        per-scene sub-metrics and score of the pick (resad_jax.pdm.tables format)
   O/summary.json      score (PDMS or EPDMS), every sub-metric, P_m, scene count, version, config hash;
@@ -89,17 +98,61 @@ class IncompleteSplitError(RuntimeError):
 # --------------------------------------------------------------------------
 
 
-def make_plan_and_score(config, model, num_modes: int, num_steps: int, version: str):
-    """jit((variables, features, scoring, prnorm, key) -> (plan outputs, candidate scores dict [B, K]))."""
+def with_vocabulary(config, model, variables, context, out: dict, vocabulary) -> dict:
+    """Plan outputs `out` (K body candidates) with the ranker vocabulary [V, T, 3] ranked after them:
+    candidates / logits / scores [B, K + V], index and trajectory the best-selected of all K + V (the
+    ranker's selection, `ranker.selection_score`). The vocabulary is no key of the candidates'
+    self-attention, so the first K columns equal the ranking without it; references and mode_logits
+    keep the body's K."""
+    b, k = out["candidates"].shape[:2]
+    vocab = jnp.broadcast_to(jnp.asarray(vocabulary, jnp.float32), (b,) + tuple(np.shape(vocabulary)))
+    cands = jnp.concatenate([out["candidates"], vocab], axis=1)
+    n = cands.shape[1]
+    ctx = dict(context, **{ranker_lib.CANDIDATE_KEY_MASK: jnp.broadcast_to(jnp.arange(n) < k, (b, n))}) \
+        if config.ranker.candidate_attention else context
+    logits = model.rank(variables, cands, ctx, train=False, key=None)
+    scores = model.selection(logits)
+    index = jnp.argmax(scores, axis=-1)
+    trajectory = jnp.take_along_axis(cands, index[:, None, None, None], axis=1)[:, 0]
+    return dict(out, candidates=cands, logits=logits, scores=scores, index=index, trajectory=trajectory)
+
+
+def check_vocabulary_pick(config, vocabulary):
+    """Raises ValueError when `evaluation.vocabulary` cannot be honoured: it needs the ranker's pick and
+    a vocabulary (`resad_jax.checkpoint.load_vocabulary`)."""
+    if not config.evaluation.vocabulary:
+        return
+    if not config.ranker.enabled or ranker_lib.configured_pick(config) != "ranker":
+        raise ValueError("evaluation.vocabulary ranks the ranker vocabulary beside the candidates: it needs "
+                         f"ranker.enabled and ranker.pick='ranker' (ranker.enabled={config.ranker.enabled}, "
+                         f"pick={ranker_lib.configured_pick(config)!r})")
+    if vocabulary is None:
+        raise ValueError("evaluation.vocabulary needs a ranker vocabulary: this checkpoint was trained with "
+                         "ranker.vocabulary_size=0")
+
+
+def pick_columns(k: int, k_draw: int, num_vocabulary: int) -> np.ndarray:
+    """Column indices of the candidates the pick chooses from at K_infer = k, when k_draw body candidates
+    and then `num_vocabulary` vocabulary trajectories were ranked: the first k, then all V."""
+    if not 1 <= k <= k_draw:
+        raise ValueError(f"k={k}: expected 1 <= k <= {k_draw} (the candidates drawn)")
+    return np.concatenate([np.arange(k), np.arange(k_draw, k_draw + num_vocabulary)]).astype(np.int64)
+
+
+def make_plan_and_score(config, model, num_modes: int, num_steps: int, version: str, vocabulary=None):
+    """jit((variables, features, scoring, prnorm, key) -> (plan outputs, candidate scores dict [B, K]));
+    with `vocabulary` [V, T, 3] the outputs and scores are [B, K + V] (`with_vocabulary`)."""
     def fn(variables, features, scoring, prnorm, key):
         ctx, _ = model.encode(variables, features, train=False, key=None)
         out = model.plan_from_context(variables, ctx, key, num_modes=num_modes, num_steps=num_steps, prnorm=prnorm)
+        if vocabulary is not None:
+            out = with_vocabulary(config, model, variables, ctx, out, vocabulary)
         scores = pdm_score.score_candidates(scoring, out["candidates"], version)
         keep = {k: out[k] for k in ("trajectory", "index", "scores", "candidates", "references") if k in out}
         # The selection that did not pick, beside out["scores"] (the one that did), so that
         # `ranker_lib.summarize_picks` can compare both on val.
         picked_by = ranker_lib.configured_pick(config)
-        if picked_by != "decoder" and "mode_logits" in out:
+        if picked_by != "decoder" and "mode_logits" in out and vocabulary is None:
             keep["select_decoder"] = out["mode_logits"]
         if picked_by != "ranker" and out.get("logits") and hasattr(model, "selection"):
             keep["select_ranker"] = model.selection(out["logits"])
@@ -116,8 +169,10 @@ def _features(batch):
 
 def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: int, num_steps: int,
               version: str, batch_size: int, max_scenes: int = 0, seed: int = 0, keep_candidates: int = 0,
-              process_index=None, process_count=None, progress: bool = False):
-    """Plans and scores every scene of (this process's share of) `split`.
+              process_index=None, process_count=None, progress: bool = False, vocabulary=None):
+    """Plans and scores every scene of (this process's share of) `split`; with `vocabulary` [V, T, 3] the
+    ranker vocabulary is ranked after the num_modes candidates (`with_vocabulary`: every [S, K] below
+    is then [S, K + V]).
 
     Returns dict(tokens [S], picked {metric: [S]}, cand_score [S, K] (PDMS/EPDMS of every
     candidate), cand_all {metric: [S, K]} (every candidate's sub-scores), sel_score [S, K] (the
@@ -126,7 +181,7 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
     without a ranker), kept (first `keep_candidates` scenes' candidates / references / scores / index /
     ground truth / scoring scene), failed [tokens]).
     """
-    fn = make_plan_and_score(config, model, num_modes, num_steps, version)
+    fn = make_plan_and_score(config, model, num_modes, num_steps, version, vocabulary)
     key = jax.random.PRNGKey(seed)
     tokens, picked, cand, sel, kept, failed, selections, rlogits = [], {}, [], [], [], [], {}, {}
     picked_by = ranker_lib.configured_pick(config)
@@ -178,17 +233,25 @@ def pick_metrics(cand_all: dict, sel_score: np.ndarray, k: int) -> dict:
     return {m: v[np.arange(len(idx)), idx] for m, v in cand_all.items()}
 
 
-def k_sweep_table(cand_score: np.ndarray, sel_score: np.ndarray, ks) -> list[dict]:
-    """Per k: mean score of the ranker's pick among the first k candidates, and P_m over them."""
+def k_sweep_table(cand_score: np.ndarray, sel_score: np.ndarray, ks, num_vocabulary: int = 0) -> list[dict]:
+    """Per k: mean score of the ranker's pick among the first k candidates, and P_m over them. With
+    `num_vocabulary` V > 0 the last V columns are the ranker vocabulary, always in the pick's choice
+    (`pick_columns`): "oracle" is then over the first k and the V, "oracle_body" over the first k, and
+    "vocabulary_share" the fraction of scenes whose pick is a vocabulary trajectory."""
     rows = []
-    kmax = cand_score.shape[1]
+    kmax = cand_score.shape[1] - num_vocabulary
     for k in ks:
         if k > kmax:
             raise ValueError(f"k_sweep value {k} exceeds the {kmax} candidates drawn")
-        idx = np.argmax(sel_score[:, :k], axis=1)
-        pick = cand_score[np.arange(len(idx)), idx]
-        rows.append({"k": int(k), "score": float(np.nanmean(pick)), "p_m": float(np.nanmean(cand_score[:, :k])),
-                     "oracle": float(np.nanmean(np.nanmax(cand_score[:, :k], axis=1)))})
+        cols = pick_columns(int(k), kmax, num_vocabulary)
+        idx = np.argmax(sel_score[:, cols], axis=1)
+        pick = cand_score[:, cols][np.arange(len(idx)), idx]
+        row = {"k": int(k), "score": float(np.nanmean(pick)), "p_m": float(np.nanmean(cand_score[:, :k])),
+               "oracle": float(np.nanmean(np.nanmax(cand_score[:, cols], axis=1)))}
+        if num_vocabulary:
+            row["oracle_body"] = float(np.nanmean(np.nanmax(cand_score[:, :k], axis=1)))
+            row["vocabulary_share"] = float(np.mean(idx >= k))
+        rows.append(row)
     return rows
 
 
@@ -265,6 +328,9 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     if version != config.scoring.version:
         config = config_lib.override(config, "scoring.version", version)
     model = (model_factory or default_model)(config)
+    vocabulary = ckpt_lib.load_vocabulary(checkpoint, config) if config.evaluation.vocabulary else None
+    check_vocabulary_pick(config, vocabulary)
+    nv = 0 if vocabulary is None else len(vocabulary)
     compile_cache.enable(config)
     if data is None:
         data = source_lib.NavsimSource(config, reference_versions=(version,))  # only this version's PDM-Closed
@@ -286,7 +352,7 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     k_draw = max([k_infer] + sweep)
     res = run_split(config, variables, prnorm, data, split, model=model, num_modes=k_draw, num_steps=num_steps,
                     version=version, batch_size=batch_size, max_scenes=max_scenes, seed=seed,
-                    keep_candidates=int(render), progress=progress)
+                    keep_candidates=int(render), progress=progress, vocabulary=vocabulary)
     n_done = len(res["tokens"]) - len(res["failed"])
     complete = n_done == n_split
     if not complete and not allow_incomplete:
@@ -294,11 +360,14 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
             f"split {split!r}: scored {n_done} of {n_split} scenes ({len(res['failed'])} failed"
             f"{', --max-scenes ' + str(max_scenes) if max_scenes else ''}); refusing to report a score on an "
             f"incomplete split (pass --allow-incomplete to write it anyway, marked incomplete)")
-    # The reported pick: the ranker's choice among the first k_infer candidates (same rule as the sweep).
+    # The reported pick: the ranker's choice among the first k_infer candidates (same rule as the sweep),
+    # and the vocabulary's V after them with evaluation.vocabulary (`pick_columns`).
     cand, sel = res["cand_score"], res["sel_score"]
-    res["picked"] = pick_metrics(res["cand_all"], sel, k_infer)
+    cols = pick_columns(k_infer, k_draw, nv)
+    res["picked"] = pick_metrics({m: v[:, cols] for m, v in res["cand_all"].items()}, sel[:, cols], len(cols)) \
+        if sel.size else pick_metrics(res["cand_all"], sel, k_infer)
     for kept in res["kept"]:
-        kept["candidates"], kept["scores"] = kept["candidates"][:k_infer], kept["scores"][:k_infer]
+        kept["candidates"], kept["scores"] = kept["candidates"][cols], kept["scores"][cols]
         kept["references"] = None if kept["references"] is None else kept["references"][:k_infer]
         kept["index"] = int(np.argmax(kept["scores"]))
     rows = tables.scene_rows(res["tokens"], dict(res["picked"], score=res["picked"][SCORE_KEY[version]]), version)
@@ -324,22 +393,33 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
         # How well the selection orders the candidates within a scene (what the pick needs; a pooled AUC
         # also credits telling easy scenes from hard ones).
         # A scene whose planning failed (non-finite selection) is left out here; it is reported as failed.
-        ok = np.all(np.isfinite(sel[:, :k_infer]), axis=1)
-        summary["within_scene"] = tables.within_scene_ranking(sel[ok, :k_infer], cand[ok, :k_infer])
+        ok = np.all(np.isfinite(sel[:, cols]), axis=1)
+        sel_ok, cand_ok = sel[ok][:, cols], cand[ok][:, cols]
+        summary["within_scene"] = tables.within_scene_ranking(sel_ok, cand_ok)
         if version == "v1" and all(m in res["cand_all"] for m in tables.V1_METRICS):
             # the regret (best candidate - pick) split over the sub-metrics that lose it
             summary["within_scene"]["regret_by_metric"] = tables.regret_by_metric(
-                sel[ok, :k_infer], {m: res["cand_all"][m][ok, :k_infer] for m in tables.V1_METRICS})
+                sel_ok, {m: res["cand_all"][m][ok][:, cols] for m in tables.V1_METRICS})
         if res["ranker_logits"]:  # each head's logit alone as the selection: its Spearman with the PDMS
             summary["within_scene"]["heads"] = {
-                m: tables.within_scene_ranking(lg[ok, :k_infer], cand[ok, :k_infer])["spearman"]
+                m: tables.within_scene_ranking(lg[ok][:, cols], cand_ok)["spearman"]
                 for m, lg in res["ranker_logits"].items()}
+        if nv:
+            # the same draw's pick among the body's k_infer candidates alone (what evaluation.vocabulary=false
+            # reports), the vocabulary's share of the picks, its mean score and both oracles
+            idx = np.argmax(sel[:, cols], axis=1)
+            body = cand[np.arange(len(cand)), np.argmax(sel[:, :k_infer], axis=1)]
+            summary["vocabulary"] = {
+                "size": nv, "score_body_only": float(np.nanmean(body)), "picked_share": float(np.mean(idx >= k_infer)),
+                "vocabulary_mean": float(np.nanmean(cand[:, k_draw:])),
+                "oracle_body": float(np.nanmean(np.nanmax(cand[:, :k_infer], axis=1))),
+                "oracle": float(np.nanmean(np.nanmax(cand[:, cols], axis=1)))}
     if pick_on_val is not None:
         summary["pick_on_val"] = pick_on_val
     if overrides:
         summary["overrides"] = list(overrides)
     if sweep:
-        table = k_sweep_table(cand, sel, sweep)
+        table = k_sweep_table(cand, sel, sweep, nv)
         lines = ["k_infer,score,p_m,oracle"] + [f"{r['k']},{r['score']:.6f},{r['p_m']:.6f},{r['oracle']:.6f}"
                                                 for r in table]
         (out / "k_sweep.csv").write_text("\n".join(lines) + "\n")

@@ -33,9 +33,9 @@ from resad_jax.training import state as state_lib
 from resad_jax.training import step as step_lib
 from resad_jax.training.losses import ranker_ensemble_loss, ranker_imitation_targets
 from resad_jax.training.sharding import batch_sharding
+from resad_jax.training.state import RANKER_CACHE_FILE, VOCABULARY_FILE
 
 RANKER_CONTEXT_KEYS = ("scene_tokens", "ego_status", "agent_tokens", "bev_feature", "agent_states", "agent_logits")
-RANKER_CACHE_FILE = "ranker_cache.npz"
 
 
 def ranker_context_keys(config) -> tuple[str, ...]:
@@ -318,7 +318,9 @@ def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, m
         try:
             with np.load(path, allow_pickle=False) as z:
                 if str(z["__key__"]) == key:
-                    return _unflatten_cache({k: z[k] for k in z.files if k != "__key__"}), 0.0
+                    cache = _unflatten_cache({k: z[k] for k in z.files if k != "__key__"})
+                    save_vocabulary(workdir, config, cache)
+                    return cache, 0.0
             print(f"[train] {path} was built for another config or diffusion stage; rebuilding", file=sys.stderr)
         except (OSError, ValueError, KeyError) as err:
             print(f"[train] {path} is unreadable ({err}); rebuilding", file=sys.stderr)
@@ -328,11 +330,31 @@ def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, m
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, __key__=np.asarray(key), **_flatten_cache(cache))
     os.replace(tmp, path)
+    save_vocabulary(workdir, config, cache)
     n = len(cache["candidates"])
     if jax.process_index() == 0:
         print(f"[train] ranker cache: {n} scene draws x {cache['candidates'].shape[1]} candidates in {seconds:.1f} s "
               f"-> {path}", file=sys.stderr, flush=True)
     return cache, seconds
+
+
+def save_vocabulary(workdir: Path, config, cache: dict) -> Path | None:
+    """Writes `<workdir>/vocabulary.npy`, the ranker vocabulary [V, T, 3] of a ranker cache (the columns
+    after the body's K_train candidates; the same V in every row), when ranker.vocabulary_size > 0 and the
+    file is not there yet (process 0 only). Returns its path, or None."""
+    v, k = int(config.ranker.vocabulary_size), int(config.training.num_modes)
+    path = Path(workdir) / VOCABULARY_FILE
+    if v == 0 or jax.process_index() != 0:
+        return None
+    cands = np.asarray(cache["candidates"])
+    if cands.ndim != 4 or cands.shape[1] != k + v or len(cands) == 0:
+        raise ValueError(f"ranker cache candidates {cands.shape}: expected [N, K_train + V = {k} + {v}, T, 3] "
+                         "with ranker.vocabulary_size set")
+    if not path.exists():
+        tmp = path.with_name(path.name + ".tmp.npy")
+        np.save(tmp, cands[0, k:].astype(np.float32))
+        os.replace(tmp, path)
+    return path
 
 
 def cached_ranker_rows(num_rows: int, index: int, batch_size: int, seed: int) -> np.ndarray:

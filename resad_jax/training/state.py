@@ -27,6 +27,13 @@ from flax import struct
 
 from resad_jax.residual import PRNormStats
 
+# Files of a training workdir that the layers above the training package read (checkpoint, evaluation):
+# the ranker stage's cache of scored candidates (`training.ranker_cache`) and the ranker vocabulary
+# [V, T, 3] beside it (`ranker.vocabulary_size` k-means trajectories; an export carries it, and
+# `evaluation.vocabulary` ranks it at inference).
+RANKER_CACHE_FILE = "ranker_cache.npz"
+VOCABULARY_FILE = "vocabulary.npy"
+
 
 def _gated(inner: optax.GradientTransformation, active_fn: Callable[[jax.Array], jax.Array]):
     """Applies `inner` only on steps where `active_fn(count)`; elsewhere zero updates, state unchanged."""
