@@ -23,8 +23,8 @@ futures, `resad_jax.checkpoint.load_vocabulary`) in every scene, after the K can
 vocabulary trajectories are never keys of the candidates' self-attention (`ranker.candidate_attention`),
 so the body's candidates are scored exactly as without them, and the plan is the best-selected of the
 first k candidates and all V (`pick_columns`). P_m stays the body candidates' mean; the summary's
-"vocabulary" entry has the body-only pick of the same draw, the vocabulary's share of the picks and
-both oracles; the K sweep varies k with the V always there.
+"vocabulary" entry has the same draw's pick among the body's candidates alone and among the V alone,
+the vocabulary's share of the picks and both oracles; the K sweep varies k with the V always there.
 
 Outputs in `--out O`:
   O/scenes.csv        per-scene sub-metrics and score of the pick (resad_jax.pdm.tables format)
@@ -408,9 +408,12 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
             # the same draw's pick among the body's k_infer candidates alone (what evaluation.vocabulary=false
             # reports), the vocabulary's share of the picks, its mean score and both oracles
             idx = np.argmax(sel[:, cols], axis=1)
-            body = cand[np.arange(len(cand)), np.argmax(sel[:, :k_infer], axis=1)]
+            rows_i = np.arange(len(cand))
+            body = cand[rows_i, np.argmax(sel[:, :k_infer], axis=1)]
+            alone = cand[rows_i, k_draw + np.argmax(sel[:, k_draw:], axis=1)]  # the ranker's pick among the V alone
             summary["vocabulary"] = {
-                "size": nv, "score_body_only": float(np.nanmean(body)), "picked_share": float(np.mean(idx >= k_infer)),
+                "size": nv, "score_body_only": float(np.nanmean(body)), "score_vocabulary_only": float(np.nanmean(alone)),
+                "picked_share": float(np.mean(idx >= k_infer)),
                 "vocabulary_mean": float(np.nanmean(cand[:, k_draw:])),
                 "oracle_body": float(np.nanmean(np.nanmax(cand[:, :k_infer], axis=1))),
                 "oracle": float(np.nanmean(np.nanmax(cand[:, cols], axis=1)))}

@@ -174,7 +174,8 @@ def test_train_export_evaluate_with_the_vocabulary(toy_root, tmp_path, monkeypat
     assert voc["score_body_only"] == pytest.approx(plain["score"], abs=1e-9)
     assert res["p_m"] == pytest.approx(plain["p_m"], abs=1e-9)
     assert res["score"] == pytest.approx(voc["oracle"], abs=1e-6) and voc["oracle_body"] == pytest.approx(plain["score"], abs=1e-6)
-    best_vocab = float(np.mean(np.clip(vocab[:, -1, 0] / 30.0, 0, 1).max()))
+    best_vocab = float(np.clip(vocab[:, -1, 0] / 30.0, 0, 1).max())  # the same V in every scene
+    assert voc["score_vocabulary_only"] == pytest.approx(best_vocab, abs=1e-5)
     assert res["score"] >= max(plain["score"], best_vocab) - 1e-6
     assert voc["vocabulary_mean"] == pytest.approx(float(np.mean(np.clip(vocab[:, -1, 0] / 30.0, 0, 1))), abs=1e-5)
     sweep = {r["k"]: r for r in res["k_sweep"]}
