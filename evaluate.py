@@ -61,6 +61,12 @@ def main(argv=None) -> int:
         print(f"  {k:6s} {v:.4f}")
     if "k_sweep" in s:
         print("  K_infer sweep: " + ", ".join(f"{r['k']}: {r['score']:.4f}" for r in s["k_sweep"]))
+    if s.get("vocabulary"):
+        v = s["vocabulary"]
+        print(f"  vocabulary ({v['size']} trajectories ranked beside the K_infer candidates, evaluation.vocabulary): "
+              f"picked in {100 * v['picked_share']:.0f} % of the scenes; the same draw's pick among the candidates alone "
+              f"{v['score_body_only']:.4f}, among the vocabulary alone {v['score_vocabulary_only']:.4f}; oracle "
+              f"{v['oracle_body']:.4f} -> {v['oracle']:.4f}")
     if s.get("ranker_auc"):
         print("  ranker AUC (pass / fail of each sub-metric, first K_infer candidates): " +
               ", ".join(f"{m} {v:.3f}" for m, v in s["ranker_auc"].items()))

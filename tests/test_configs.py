@@ -102,6 +102,9 @@ def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
                                                       "ranker.weight_imitation"}
     assert (pdms["ranker.imitation_target"], pdms["ranker.imitation_temperature"], pdms["ranker.weight_imitation"]) == \
         ("pdms", 0.03, 1.0)
+    vpick = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256_vpick.py"))  # + the vocabulary at inference
+    assert {k for k in vpick if vpick[k] != lid[k]} == {"name", "evaluation.vocabulary"}
+    assert vpick["evaluation.vocabulary"] and not lid["evaluation.vocabulary"]
     m0 = _flat(C.load_config(CONFIGS / "bench_m0_base.py"))
     m0_lid = _flat(C.load_config(CONFIGS / "bench_m0_lidar256.py"))  # M0 at the 256-px recipe's resolution
     assert {k for k in m0_lid if m0_lid[k] != m0[k]} == {"name", "data.lidar_resolution"}
