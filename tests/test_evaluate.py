@@ -118,23 +118,30 @@ def test_inference_overrides_allow_list():
         evaluation.inference_overrides(c, ["residual.sigma_vx=1"])  # exact keys, not prefixes
 
 
-def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, monkeypatch):
-    """`evaluate(pick="val")` (evaluate.py --pick val) scores the ranker's and the decoder's pick on the val
-    split and evaluates with the better; here val is the test split, so its score is the larger of the two."""
+def toy_ranker_setup(toy_root, monkeypatch, scores, **ranker):
+    """(config, NavsimSource) of a stand-in run with a cached ranker stage on the toy dataset (val = test),
+    `scores` as the PDM scorer, PDM-Closed stubbed; `ranker` sets fields of config.ranker."""
     import dataclasses
 
-    from resad_jax import evaluation
     from resad_jax.data.source import NavsimSource
 
-    monkeypatch.setattr(pdm_score, "score_candidates", centred_scores)
+    monkeypatch.setattr(pdm_score, "score_candidates", scores)
     fake_references(monkeypatch)
     monkeypatch.setattr(experiment.T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
     config = tiny_config(max_steps=1, ranker_steps=2, ranker_source="cached", ranker_draws=1, checkpoint_every_steps=3)
     config = dataclasses.replace(config, data=dataclasses.replace(
         config.data, data_root=str(toy_root), batch_size=2, train_split="train", val_split="test", test_split="test"),
         evaluation=dataclasses.replace(config.evaluation, batch_size=3, k_infer=4),
-        ranker=dataclasses.replace(config.ranker, enabled=True))
-    data = NavsimSource(config)
+        ranker=dataclasses.replace(config.ranker, enabled=True, **ranker))
+    return config, NavsimSource(config)
+
+
+def test_evaluate_pick_val_chooses_the_better_pick_on_val(toy_root, tmp_path, monkeypatch):
+    """`evaluate(pick="val")` (evaluate.py --pick val) scores the ranker's and the decoder's pick on the val
+    split and evaluates with the better; here val is the test split, so its score is the larger of the two."""
+    from resad_jax import evaluation
+
+    config, data = toy_ranker_setup(toy_root, monkeypatch, centred_scores)
     experiment.train_and_evaluate(config, tmp_path / "run", model=FakeModel(config), data=data, progress=False)
 
     class Opposed(FakeModel):

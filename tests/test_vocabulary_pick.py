@@ -10,20 +10,17 @@ import dataclasses
 import sys
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from resad_jax import checkpoint, evaluation, experiment
 from resad_jax.model import ranker as ranker_lib
-from resad_jax.pdm import score as pdm_score
 from resad_jax.training import ranker_cache, state as state_lib
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import FakeModel, fake_references, tiny_config  # noqa: E402
-
-METRICS = ("nc", "dac", "ddc", "ep", "ttc", "c")
+from train_helpers import FakeModel, tiny_config  # noqa: E402
+from test_evaluate import fake_scores, toy_ranker_setup, toy_root  # noqa: E402,F401  (EP = PDMS = last x / 30)
 
 
 def test_pick_columns_are_the_first_k_then_the_vocabulary():
@@ -111,46 +108,17 @@ def test_check_vocabulary_names_what_is_wrong(tmp_path):
         checkpoint.load_vocabulary(tmp_path, config)
 
 
-def fake_scores(scoring, cands, version):
-    """EP (and PDMS) = the candidate's last x / 30, the other metrics 1."""
-    ep = jnp.clip(cands[..., -1, 0] / 30.0, 0.0, 1.0)
-    out = {m: jnp.ones_like(ep) for m in METRICS}
-    out["ep"] = ep
-    out["pdms"] = ep
-    return out
-
-
 class LengthRanker(FakeModel):
-    """The trained stand-in whose ranker's selection is the candidate's length: under `fake_scores` the
-    pick is the best candidate it is offered."""
+    """The trained stand-in whose ranker's selection is the candidate's length: under `fake_scores` (EP =
+    PDMS = the last x / 30, the other metrics 1) the pick is the best candidate it is offered."""
 
     def rank(self, variables, candidates, context, *, train, key, members=False):
         out = dict(super().rank(variables, candidates, context, train=train, key=key), imi=candidates[..., -1, 0])
         return {n: v[None] for n, v in out.items()} if members else out
 
 
-@pytest.fixture(scope="module")
-def toy_root(tmp_path_factory):
-    from resad_jax.data import toy
-
-    root = tmp_path_factory.mktemp("toy")
-    toy.write_toy_dataset(root, split="train", full_size_log=None)
-    toy.write_toy_dataset(root, split="test", full_size_log=None, overwrite=True)
-    return root
-
-
 def test_train_export_evaluate_with_the_vocabulary(toy_root, tmp_path, monkeypatch):
-    from resad_jax.data.source import NavsimSource
-
-    monkeypatch.setattr(pdm_score, "score_candidates", fake_scores)
-    fake_references(monkeypatch)
-    monkeypatch.setattr(experiment.T.step, "ranker_metric_names", lambda c: ("nc", "dac", "ep", "ttc", "c"))
-    config = tiny_config(max_steps=1, ranker_steps=2, ranker_source="cached", ranker_draws=1, checkpoint_every_steps=3)
-    config = dataclasses.replace(config, data=dataclasses.replace(
-        config.data, data_root=str(toy_root), batch_size=2, train_split="train", val_split="test", test_split="test"),
-        evaluation=dataclasses.replace(config.evaluation, batch_size=3, k_infer=4),
-        ranker=dataclasses.replace(config.ranker, enabled=True, vocabulary_size=3))
-    data = NavsimSource(config)
+    config, data = toy_ranker_setup(toy_root, monkeypatch, fake_scores, vocabulary_size=3)
     w = tmp_path / "run"
     experiment.train_and_evaluate(config, w, model=FakeModel(config), data=data, progress=False)
     # the ranker stage wrote the vocabulary beside its cache: the columns after the K_train candidates
