@@ -105,6 +105,12 @@ def test_benchmark_rows_differ_from_the_recipe_only_in_their_switches():
     vpick = _flat(C.load_config(CONFIGS / "resad_bench_vocab_lidar256_vpick.py"))  # + the vocabulary at inference
     assert {k for k in vpick if vpick[k] != lid[k]} == {"name", "evaluation.vocabulary"}
     assert vpick["evaluation.vocabulary"] and not lid["evaluation.vocabulary"]
+    tfv = _flat(C.load_config(CONFIGS / "bench_transfuser_vocab_ranker.py"))  # Transfuser + the vocabulary ranker
+    tf = _flat(C.load_config(CONFIGS / "bench_transfuser.py"))
+    assert {k for k in tfv if tfv[k] != tf[k]} == {"name", "data.lidar_resolution", "ranker.enabled", "ranker.vocabulary_size",
+                                                   "training.ranker_steps", "evaluation.vocabulary"}
+    assert all(tfv[k] == lid[k] for k in tfv if k.startswith("ranker.") or k in (
+        "data.lidar_resolution", "training.ranker_steps", "training.ranker_source", "training.ranker_draws"))
     m0 = _flat(C.load_config(CONFIGS / "bench_m0_base.py"))
     m0_lid = _flat(C.load_config(CONFIGS / "bench_m0_lidar256.py"))  # M0 at the 256-px recipe's resolution
     assert {k for k in m0_lid if m0_lid[k] != m0[k]} == {"name", "data.lidar_resolution"}
