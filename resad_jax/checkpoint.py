@@ -302,15 +302,9 @@ def load_vocabulary(path, config) -> np.ndarray | None:
                                 f"{config.ranker.vocabulary_size}){'' if is_export(path) else ' and no ' + cache.name}: "
                                 "the ranker vocabulary is written by the ranker stage; export again from a workdir "
                                 "trained with this code")
-    k = int(config.training.num_modes)
     with np.load(cache, allow_pickle=False) as z:
-        cands = z["candidates"]
-    if cands.ndim != 4 or cands.shape[1] <= k or len(cands) == 0:
-        raise ValueError(f"{cache}: candidates {cands.shape} hold no vocabulary after the {k} body candidates")
-    vocab = check_vocabulary(cands[0, k:], config, str(cache))
-    tmp = f.with_name(f.name + ".tmp.npy")
-    np.save(tmp, vocab)
-    tmp.replace(f)
+        vocab = state_lib.write_cache_vocabulary(path, config, z["candidates"], str(cache))
+    vocab = check_vocabulary(vocab, config, str(cache))
     print(f"[checkpoint] {path}: ranker vocabulary read from {cache.name}, written to {f.name}", file=sys.stderr)
     return vocab
 

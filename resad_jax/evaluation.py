@@ -219,17 +219,20 @@ def run_split(config, variables, prnorm, data, split: str, *, model, num_modes: 
         sys.stderr.write("\n")
     cand_all = {k: np.asarray(v) for k, v in picked.items()}  # [S, K] per metric
     sel = np.asarray(sel)
-    return {"tokens": tokens, "picked": pick_metrics(cand_all, sel, sel.shape[1] if sel.size else 1),
+    nv = 0 if vocabulary is None else len(vocabulary)
+    return {"tokens": tokens, "picked": pick_metrics(cand_all, sel, sel.shape[1] - nv if sel.size else 1, nv),
             "cand_all": cand_all, "cand_score": np.asarray(cand), "sel_score": sel, "kept": kept, "failed": failed,
             "ranker_logits": {m: np.asarray(v) for m, v in rlogits.items()},
             "selections": dict({k: np.asarray(v) for k, v in selections.items()}, **{picked_by: sel})}
 
 
-def pick_metrics(cand_all: dict, sel_score: np.ndarray, k: int) -> dict:
-    """Sub-metrics [S] of the ranker's pick among the first k candidates."""
+def pick_metrics(cand_all: dict, sel_score: np.ndarray, k: int, num_vocabulary: int = 0) -> dict:
+    """Sub-metrics [S] of the ranker's pick among the first k candidates (and the last `num_vocabulary`
+    columns, the ranker vocabulary: `pick_columns`)."""
     if sel_score.size == 0:
         return {m: np.zeros((0,)) for m in cand_all}
-    idx = np.argmax(sel_score[:, :k], axis=1)
+    cols = pick_columns(k, sel_score.shape[1] - num_vocabulary, num_vocabulary)
+    idx = cols[np.argmax(sel_score[:, cols], axis=1)]
     return {m: v[np.arange(len(idx)), idx] for m, v in cand_all.items()}
 
 
@@ -364,8 +367,7 @@ def evaluate(checkpoint, out, *, data_root=None, split=None, k_infer=None, num_s
     # and the vocabulary's V after them with evaluation.vocabulary (`pick_columns`).
     cand, sel = res["cand_score"], res["sel_score"]
     cols = pick_columns(k_infer, k_draw, nv)
-    res["picked"] = pick_metrics({m: v[:, cols] for m, v in res["cand_all"].items()}, sel[:, cols], len(cols)) \
-        if sel.size else pick_metrics(res["cand_all"], sel, k_infer)
+    res["picked"] = pick_metrics(res["cand_all"], sel, k_infer, nv)
     for kept in res["kept"]:
         kept["candidates"], kept["scores"] = kept["candidates"][cols], kept["scores"][cols]
         kept["references"] = None if kept["references"] is None else kept["references"][:k_infer]

@@ -338,23 +338,11 @@ def load_or_build_ranker_cache(workdir: Path, config, variables, prnorm, data, m
     return cache, seconds
 
 
-def save_vocabulary(workdir: Path, config, cache: dict) -> Path | None:
-    """Writes `<workdir>/vocabulary.npy`, the ranker vocabulary [V, T, 3] of a ranker cache (the columns
-    after the body's K_train candidates; the same V in every row), when ranker.vocabulary_size > 0 and the
-    file is not there yet (process 0 only). Returns its path, or None."""
-    v, k = int(config.ranker.vocabulary_size), int(config.training.num_modes)
-    path = Path(workdir) / VOCABULARY_FILE
-    if v == 0 or jax.process_index() != 0:
-        return None
-    cands = np.asarray(cache["candidates"])
-    if cands.ndim != 4 or cands.shape[1] != k + v or len(cands) == 0:
-        raise ValueError(f"ranker cache candidates {cands.shape}: expected [N, K_train + V = {k} + {v}, T, 3] "
-                         "with ranker.vocabulary_size set")
-    if not path.exists():
-        tmp = path.with_name(path.name + ".tmp.npy")
-        np.save(tmp, cands[0, k:].astype(np.float32))
-        os.replace(tmp, path)
-    return path
+def save_vocabulary(workdir: Path, config, cache: dict) -> None:
+    """`<workdir>/vocabulary.npy` from a ranker cache (`state.write_cache_vocabulary`) when
+    ranker.vocabulary_size > 0 and the file is not there yet (process 0 only)."""
+    if int(config.ranker.vocabulary_size) and jax.process_index() == 0 and not (Path(workdir) / VOCABULARY_FILE).exists():
+        state_lib.write_cache_vocabulary(workdir, config, cache["candidates"])
 
 
 def cached_ranker_rows(num_rows: int, index: int, batch_size: int, seed: int) -> np.ndarray:

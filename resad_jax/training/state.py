@@ -18,10 +18,13 @@ rest of training, all below checkpoint). The model factory they share is
 from __future__ import annotations
 
 import dataclasses
+import os
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -33,6 +36,25 @@ from resad_jax.residual import PRNormStats
 # `evaluation.vocabulary` ranks it at inference).
 RANKER_CACHE_FILE = "ranker_cache.npz"
 VOCABULARY_FILE = "vocabulary.npy"
+
+
+def write_cache_vocabulary(workdir, config, candidates, where: str = "ranker cache") -> np.ndarray:
+    """The ranker vocabulary [V, T, 3] of ranker-cache candidates [N, K_train + V, T, 3] (the columns after
+    the body's K_train = training.num_modes; the same V in every row), written to
+    `<workdir>/vocabulary.npy` unless the file is there. A ValueError naming `where` when the rows hold no
+    vocabulary of ranker.vocabulary_size."""
+    v, k = int(config.ranker.vocabulary_size), int(config.training.num_modes)
+    cands = np.asarray(candidates)
+    if v == 0 or cands.ndim != 4 or cands.shape[1] != k + v or len(cands) == 0:
+        raise ValueError(f"{where}: candidates {cands.shape}, expected [N, K_train + V = {k} + {v}, T, 3] with "
+                         "ranker.vocabulary_size > 0")
+    vocab = cands[0, k:].astype(np.float32)
+    path = Path(workdir) / VOCABULARY_FILE
+    if not path.exists():
+        tmp = path.with_name(path.name + ".tmp.npy")
+        np.save(tmp, vocab)
+        os.replace(tmp, path)
+    return vocab
 
 
 def _gated(inner: optax.GradientTransformation, active_fn: Callable[[jax.Array], jax.Array]):
